@@ -1,0 +1,3 @@
+from footholds.cli import main
+
+raise SystemExit(main())
