@@ -1,7 +1,8 @@
 """Entry point of the ``footholds`` command.
 
 Subcommands are contributed by the packages: each package's ``cli`` module
-defines ``register(subparsers)`` adding its subcommands (each sets
+and ``cli_*`` modules (one per subcommand family, so teams do not edit one
+file) define ``register(subparsers)`` adding its subcommands (each sets
 ``func=callable(args) -> int``), and may define ``CONFIG_SECTIONS``, a
 mapping from a configuration section name to the component's frozen config
 dataclass. ``footholds config show [--config FILE]`` prints the effective
@@ -13,9 +14,9 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import json
 import logging
+import pkgutil
 import sys
 from collections.abc import Sequence
 from types import ModuleType
@@ -24,23 +25,22 @@ from typing import Any
 from foothold_api.config import from_mapping, load_file, to_dict
 from foothold_api.errors import ConfigError, FootholdsError
 
-#: Packages whose ``cli`` module contributes subcommands, in help order.
-PACKAGE_CLIS = (
-    "mapping_service.cli",
-    "controller_client.cli",
-    "sim.cli",
-    "datasets.cli",
-    "benchmarks.cli",
-)
+#: Packages whose ``cli`` / ``cli_*`` modules contribute subcommands, in help order.
+PACKAGES = ("mapping_service", "controller_client", "sim", "datasets", "benchmarks")
 
 log = logging.getLogger("footholds")
 
 
 def _package_modules() -> list[ModuleType]:
     mods = []
-    for name in PACKAGE_CLIS:
-        if importlib.util.find_spec(name) is not None:
-            mods.append(importlib.import_module(name))
+    for pkg_name in PACKAGES:
+        pkg = importlib.import_module(pkg_name)
+        names = sorted(
+            info.name
+            for info in pkgutil.iter_modules(pkg.__path__)
+            if info.name == "cli" or info.name.startswith("cli_")
+        )
+        mods.extend(importlib.import_module(f"{pkg_name}.{n}") for n in names)
     return mods
 
 
