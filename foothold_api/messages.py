@@ -69,7 +69,9 @@ def _frozen_array(
         arr = np.array(value, dtype=dtype, copy=True, order="C")
     except (TypeError, ValueError) as exc:
         raise MessageError(f"{owner}.{name}: not convertible to {np.dtype(dtype)}: {exc}") from exc
-    if arr.ndim != len(shape) or any(s is not None and s != a for s, a in zip(shape, arr.shape)):
+    if arr.ndim != len(shape) or any(
+        s is not None and s != a for s, a in zip(shape, arr.shape, strict=True)
+    ):
         want = "x".join("N" if s is None else str(s) for s in shape)
         raise MessageError(f"{owner}.{name}: expected shape ({want}), got {arr.shape}")
     if finite and arr.dtype.kind == "f" and not np.all(np.isfinite(arr)):

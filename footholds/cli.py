@@ -32,7 +32,7 @@ log = logging.getLogger("footholds")
 
 
 def _package_modules() -> list[ModuleType]:
-    mods = []
+    mods: list[ModuleType] = []
     for pkg_name in PACKAGES:
         pkg = importlib.import_module(pkg_name)
         names = sorted(
@@ -96,7 +96,12 @@ def build_parser() -> argparse.ArgumentParser:
     show.add_argument("--config", help="YAML or TOML file with overrides")
     show.add_argument("--format", choices=("yaml", "json"), default="yaml")
     show.set_defaults(func=_cmd_config_show)
-    cfg.set_defaults(func=lambda a: (cfg.print_help(), 2)[1])
+
+    def _config_help(_args: argparse.Namespace) -> int:
+        cfg.print_help()
+        return 2
+
+    cfg.set_defaults(func=_config_help)
 
     for mod in _package_modules():
         mod.register(sub)

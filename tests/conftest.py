@@ -26,7 +26,9 @@ def validation_data() -> pathlib.Path:
     """Folder of the shared validation data; skips the test when absent."""
     d = validation_data_dir()
     if d is None:
-        pytest.skip("validation data not found: set FOOTHOLDS_VALIDATION_DATA or provide ../shared/data")
+        pytest.skip(
+            "validation data not found: set FOOTHOLDS_VALIDATION_DATA or provide ../shared/data"
+        )
     return d
 
 
