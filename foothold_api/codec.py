@@ -24,7 +24,7 @@ Examples
 b'FH\\x01\\x00'
 >>> decode(data)
 Request(header=Header(seq=7, stamp_ns=10, frame_id='odom'), kind='status')
->>> decode(data[:-1])
+>>> decode(data[:-1])  # doctest: +ELLIPSIS
 Traceback (most recent call last):
 ...
 foothold_api.errors.DecodeError: malformed msgpack: ...
