@@ -1,0 +1,275 @@
+"""The abstract robot interface the controller runs against.
+
+A backend (PyBullet in :mod:`sim.pybullet_robot`, UDP hardware bridge in
+:mod:`controller_client.udp_backend`) reads the robot's state and accepts joint
+torques. The controller never touches a backend's internals: it reads joints
+and contacts by name.
+
+Conventions (``ARCHITECTURE.md``): SI units, x forward, y left, z up. The base
+orientation is a unit quaternion ``(w, x, y, z)``; linear and angular base
+velocities are both expressed in the world (odom) frame. Time is the robot's
+own clock in seconds (simulated steps for a simulator), never the wall clock.
+
+Examples
+--------
+>>> import numpy as np
+>>> s = RobotSample(
+...     time_s=0.0, base_position=np.zeros(3), base_quat_wxyz=np.array([1.0, 0, 0, 0]),
+...     base_linear_velocity=np.zeros(3), base_angular_velocity=np.zeros(3),
+...     joint_names=("knee",), joint_positions=np.array([0.3]), joint_velocities=np.zeros(1),
+...     contacts={"left_toe": True})
+>>> s.q("knee"), s.in_contact("left_toe")
+(0.3, True)
+"""
+
+from __future__ import annotations
+
+import abc
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from foothold_api.errors import FootholdsError
+
+__all__ = [
+    "RobotError",
+    "RobotSample",
+    "Robot",
+    "SimulatedRobot",
+    "quat_wxyz_to_matrix",
+    "matrix_to_quat_wxyz",
+    "torque_vector",
+]
+
+
+class RobotError(FootholdsError, ValueError):
+    """Misuse of a robot backend: unknown joint names, bad shapes, NaN torques."""
+
+
+def _vec(owner: str, name: str, value: object, n: int) -> np.ndarray:
+    arr = np.array(value, dtype=np.float64, copy=True)
+    if arr.shape != (n,):
+        raise RobotError(f"{owner}.{name}: expected shape ({n},), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise RobotError(f"{owner}.{name}: contains NaN or inf")
+    arr.setflags(write=False)
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class RobotSample:
+    """One reading of the robot's state.
+
+    Parameters
+    ----------
+    time_s : float
+        Robot time of the reading, seconds.
+    base_position : (3,) array
+        Floating-base origin in the world frame, m.
+    base_quat_wxyz : (4,) array
+        Base orientation, unit quaternion (w, x, y, z); normalised on construction.
+    base_linear_velocity : (3,) array
+        Base origin velocity in the world frame, m/s.
+    base_angular_velocity : (3,) array
+        Base angular velocity in the world frame, rad/s.
+    joint_names : tuple of str
+        Order of the joint arrays.
+    joint_positions, joint_velocities : (n,) arrays
+        rad and rad/s (m and m/s for prismatic joints), in ``joint_names`` order.
+    contacts : mapping str -> bool
+        Contact flag of each named contact point (``"left_toe"``, ...).
+    applied_torques : (n,) array or None
+        Torques the robot actually applied last (after limits and watchdog),
+        when the backend reports them.
+    """
+
+    time_s: float
+    base_position: np.ndarray
+    base_quat_wxyz: np.ndarray
+    base_linear_velocity: np.ndarray
+    base_angular_velocity: np.ndarray
+    joint_names: tuple[str, ...]
+    joint_positions: np.ndarray
+    joint_velocities: np.ndarray
+    contacts: Mapping[str, bool] = field(default_factory=dict)
+    applied_torques: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        o = "RobotSample"
+        if not math.isfinite(self.time_s):
+            raise RobotError(f"{o}.time_s: not finite")
+        object.__setattr__(self, "time_s", float(self.time_s))
+        for name in ("base_position", "base_linear_velocity", "base_angular_velocity"):
+            object.__setattr__(self, name, _vec(o, name, getattr(self, name), 3))
+        quat = _vec(o, "base_quat_wxyz", self.base_quat_wxyz, 4)
+        norm = float(np.linalg.norm(quat))
+        if not 0.5 < norm < 2.0:
+            raise RobotError(f"{o}.base_quat_wxyz: norm {norm} is not close to 1")
+        quat = quat / norm
+        quat.setflags(write=False)
+        object.__setattr__(self, "base_quat_wxyz", quat)
+        names = tuple(self.joint_names)
+        if len(set(names)) != len(names):
+            raise RobotError(f"{o}.joint_names: duplicate names")
+        object.__setattr__(self, "joint_names", names)
+        n = len(names)
+        object.__setattr__(self, "joint_positions",
+                           _vec(o, "joint_positions", self.joint_positions, n))
+        object.__setattr__(self, "joint_velocities",
+                           _vec(o, "joint_velocities", self.joint_velocities, n))
+        if self.applied_torques is not None:
+            object.__setattr__(self, "applied_torques",
+                               _vec(o, "applied_torques", self.applied_torques, n))
+        object.__setattr__(self, "contacts", {str(k): bool(v) for k, v in self.contacts.items()})
+        object.__setattr__(self, "_index", {nm: i for i, nm in enumerate(names)})
+
+    def _i(self, name: str) -> int:
+        try:
+            return self._index[name]  # type: ignore[attr-defined, no-any-return]
+        except KeyError:
+            raise RobotError(f"unknown joint {name!r}; known: {list(self.joint_names)}") from None
+
+    def q(self, name: str) -> float:
+        """Position of joint ``name``."""
+        return float(self.joint_positions[self._i(name)])
+
+    def qd(self, name: str) -> float:
+        """Velocity of joint ``name``."""
+        return float(self.joint_velocities[self._i(name)])
+
+    def in_contact(self, name: str) -> bool:
+        """Contact flag of contact point ``name`` (``False`` when not reported)."""
+        return bool(self.contacts.get(name, False))
+
+    @property
+    def base_rotation(self) -> np.ndarray:
+        """(3, 3) rotation world <- base."""
+        return quat_wxyz_to_matrix(self.base_quat_wxyz)
+
+    @property
+    def base_pose(self) -> np.ndarray:
+        """(4, 4) homogeneous ``T_world_base``."""
+        t = np.eye(4)
+        t[:3, :3] = self.base_rotation
+        t[:3, 3] = self.base_position
+        return t
+
+
+def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
+    """(3, 3) rotation matrix of the unit quaternion ``q = (w, x, y, z)``."""
+    w, x, y, z = (float(v) for v in q)
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ])
+
+
+def matrix_to_quat_wxyz(r: np.ndarray) -> np.ndarray:
+    """Unit quaternion (w, x, y, z), ``w >= 0``, of the (3, 3) rotation ``r``."""
+    r = np.asarray(r, dtype=np.float64)
+    tr = r[0, 0] + r[1, 1] + r[2, 2]
+    if tr > 0:
+        s = 2.0 * math.sqrt(tr + 1.0)
+        q = np.array([0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s,
+                      (r[1, 0] - r[0, 1]) / s])
+    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
+        q = np.array([(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s,
+                      (r[0, 2] + r[2, 0]) / s])
+    elif r[1, 1] > r[2, 2]:
+        s = 2.0 * math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
+        q = np.array([(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s,
+                      (r[1, 2] + r[2, 1]) / s])
+    else:
+        s = 2.0 * math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
+        q = np.array([(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s,
+                      (r[1, 2] + r[2, 1]) / s, 0.25 * s])
+    q /= np.linalg.norm(q)
+    return -q if q[0] < 0 else q
+
+
+def torque_vector(joint_names: Sequence[str], torques: Mapping[str, float]) -> np.ndarray:
+    """Torques by name -> (n,) array in ``joint_names`` order; missing joints get 0.
+
+    Raises
+    ------
+    RobotError
+        On a name not in ``joint_names`` or a non-finite value.
+    """
+    index = {n: i for i, n in enumerate(joint_names)}
+    out = np.zeros(len(joint_names))
+    for name, value in torques.items():
+        i = index.get(name)
+        if i is None:
+            raise RobotError(f"unknown joint {name!r}; known: {list(joint_names)}")
+        v = float(value)
+        if not math.isfinite(v):
+            raise RobotError(f"torque for {name!r} is not finite: {value!r}")
+        out[i] = v
+    return out
+
+
+class Robot(abc.ABC):
+    """A robot the controller can read and command.
+
+    Subclasses provide :attr:`joint_names`, :attr:`contact_names`,
+    :meth:`read_state` and :meth:`send_torques`.
+    """
+
+    @property
+    @abc.abstractmethod
+    def joint_names(self) -> tuple[str, ...]:
+        """Names of the actuated joints, in the order of the state arrays."""
+
+    @property
+    @abc.abstractmethod
+    def contact_names(self) -> tuple[str, ...]:
+        """Names of the contact points whose flags :meth:`read_state` reports."""
+
+    @abc.abstractmethod
+    def read_state(self) -> RobotSample:
+        """The latest state reading."""
+
+    @abc.abstractmethod
+    def send_torques(self, torques: Mapping[str, float]) -> None:
+        """Command joint torques by name, N m (joints not named get zero).
+
+        Raises
+        ------
+        RobotError
+            On unknown names or non-finite values.
+        """
+
+    def torque_limits(self) -> Mapping[str, float]:
+        """Symmetric torque limit of each joint, N m (``inf`` when unknown)."""
+        return {n: math.inf for n in self.joint_names}
+
+
+class SimulatedRobot(Robot):
+    """A robot whose time advances only when :meth:`step` is called.
+
+    The controller loop calls :meth:`send_torques` then :meth:`step`;
+    :attr:`time_step_s` is the physics step, and control periods must be
+    exact multiples of it.
+    """
+
+    @property
+    @abc.abstractmethod
+    def time_step_s(self) -> float:
+        """Physics step, s."""
+
+    @property
+    @abc.abstractmethod
+    def step_count(self) -> int:
+        """Number of physics steps taken since construction or reset."""
+
+    @abc.abstractmethod
+    def step(self, n: int = 1) -> None:
+        """Advance the simulation ``n`` physics steps, holding the last torques."""
+
+    def apply_base_impulse(self, impulse_ns: np.ndarray) -> None:
+        """Apply a world-frame linear impulse (N s) to the base at its CoM, for push tests."""
+        raise RobotError(f"{type(self).__name__} does not support pushes")
