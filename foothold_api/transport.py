@@ -75,6 +75,8 @@ __all__ = [
     "RequestServer",
     "RequestClient",
     "DEFAULT_HWM",
+    "ChannelEndpoints",
+    "free_base_port",
 ]
 
 log = logging.getLogger(__name__)
@@ -181,6 +183,73 @@ def is_local_endpoint(endpoint: str) -> bool:
         return ipaddress.ip_address(host).is_loopback
     except ValueError:
         return False
+
+
+@dataclass(frozen=True)
+class ChannelEndpoints:
+    """The three endpoints of one service.
+
+    By convention (``PROTOCOL.md``, "Channels") a service at base
+    ``tcp://HOST:PORT`` serves footholds on ``PORT``, receives state on
+    ``PORT + 1`` and answers requests on ``PORT + 2``.
+
+    Examples
+    --------
+    >>> ChannelEndpoints.from_base("tcp://127.0.0.1:5555").request
+    'tcp://127.0.0.1:5557'
+    """
+
+    footholds: str
+    state: str
+    request: str
+
+    @classmethod
+    def from_base(cls, base: str) -> ChannelEndpoints:
+        """Endpoints from ``tcp://HOST:PORT`` (ports PORT, PORT+1, PORT+2).
+
+        ``PORT`` 0 gives three independent random ports (bind side only).
+        """
+        parts = urlsplit(base)
+        try:
+            port = parts.port
+        except ValueError as exc:
+            raise TransportError(f"base endpoint {base!r}: {exc}") from None
+        if parts.scheme != "tcp" or parts.hostname is None or port is None:
+            raise TransportError(f"base endpoint {base!r}: expected tcp://HOST:PORT")
+        if port != 0 and port + 2 > 65535:
+            raise TransportError(f"base endpoint {base!r}: PORT + 2 must be <= 65535")
+        host = parts.netloc.rsplit(":", 1)[0]
+        if port == 0:
+            return cls(*(f"tcp://{host}:0" for _ in range(3)))
+        return cls(f"tcp://{host}:{port}", f"tcp://{host}:{port + 1}", f"tcp://{host}:{port + 2}")
+
+
+def free_base_port(host: str = "127.0.0.1", n: int = 3, attempts: int = 200,
+                   seed: int | None = None) -> int:
+    """A port ``p`` such that ``p .. p + n - 1`` are free on ``host`` right now.
+
+    Another process may still take them before they are bound; callers that
+    cannot tolerate that race bind port 0 instead.
+    """
+    import random
+    import socket
+
+    rng = random.Random(seed)
+    for _ in range(attempts):
+        base = rng.randrange(20000, 60000 - n)
+        socks = []
+        try:
+            for i in range(n):
+                s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+                socks.append(s)
+                s.bind((host, base + i))
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+        return base
+    raise TransportError(f"no {n} consecutive free ports found on {host}")
 
 
 def _bind_address(endpoint: str) -> str:

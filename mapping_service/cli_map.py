@@ -1,0 +1,155 @@
+"""``footholds map``: the mapping service process; ``footholds keygen``: CurveZMQ keys.
+
+``footholds map --source truth:stairs [--bind tcp://127.0.0.1:5555]`` serves
+the exact footholds of a built-in (or JSON) terrain around the robot position
+it receives (the paper's ideal-terrain mode). ``python -m mapping_service``
+runs the same command. A non-loopback ``--bind`` needs ``--curve-secret``
+and ``--curve-allow`` (see ``foothold_api/PROTOCOL.md``, "Security").
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import pathlib
+import signal
+import sys
+from typing import Any
+
+from foothold_api.config import from_mapping, load_file
+from foothold_api.errors import ConfigError, TransportError
+from foothold_api.transport import ChannelEndpoints, CurveServerKeys
+from mapping_service.service import MappingService, ServiceConfig
+from mapping_service.truth_source import TruthSource, TruthSourceConfig, terrain_from_spec
+
+__all__ = ["register", "add_map_arguments", "run_map", "CONFIG_SECTIONS", "load_server_keys"]
+
+#: Configuration sections of ``footholds config show``.
+CONFIG_SECTIONS = {"service": ServiceConfig, "truth_source": TruthSourceConfig}
+
+log = logging.getLogger(__name__)
+
+
+def add_map_arguments(p: argparse.ArgumentParser) -> None:
+    """Options of the service command (shared by ``footholds map`` and ``python -m``)."""
+    p.add_argument("--source", default="truth:stairs",
+                   help="foothold source: truth:NAME (flat, curb, stairs, stepping_stones, "
+                        "slope, random) or truth:FILE.json (default: %(default)s)")
+    p.add_argument("--terrain-param", action="append", default=[], metavar="KEY=VALUE",
+                   help="built-in terrain parameter, e.g. rise_m=0.1 (repeatable)")
+    p.add_argument("--bind", default="tcp://127.0.0.1:5555",
+                   help="base endpoint: footholds on PORT, state on PORT+1, requests on PORT+2; "
+                        "PORT 0 picks free ports (default: %(default)s)")
+    p.add_argument("--duration-s", type=float, default=None,
+                   help="stop after this many seconds (default: run until SIGINT/SIGTERM)")
+    p.add_argument("--config", help="YAML/TOML file; sections 'service' and 'truth_source'")
+    p.add_argument("--curve-secret", metavar="FILE",
+                   help="server secret certificate (footholds keygen); enables CurveZMQ")
+    p.add_argument("--curve-allow", metavar="DIR",
+                   help="directory of the public certificates of the clients to admit")
+
+
+def _parse_params(items: list[str]) -> dict[str, Any]:
+    import yaml
+
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ConfigError(f"--terrain-param {item!r}: expected KEY=VALUE")
+        out[key] = yaml.safe_load(value)
+    return out
+
+
+def load_server_keys(secret_file: str | None, allow_dir: str | None) -> CurveServerKeys | None:
+    """CurveZMQ server keys from a secret certificate and a directory of client certificates."""
+    if secret_file is None and allow_dir is None:
+        return None
+    if secret_file is None or allow_dir is None:
+        raise TransportError("CurveZMQ needs both --curve-secret and --curve-allow")
+    import zmq.auth
+
+    try:
+        public, secret = zmq.auth.load_certificate(secret_file)
+        if secret is None:
+            raise TransportError(f"{secret_file}: not a secret certificate")
+        d = pathlib.Path(allow_dir)
+        if not d.is_dir():
+            raise TransportError(f"--curve-allow {allow_dir}: not a directory")
+        allowed = frozenset(zmq.auth.load_certificates(str(d)))
+    except (OSError, ValueError) as exc:
+        raise TransportError(f"cannot load CurveZMQ certificates: {exc}") from exc
+    return CurveServerKeys(public, secret, allowed)
+
+
+def run_map(args: argparse.Namespace) -> int:
+    """Run the service until ``--duration-s`` passes or SIGINT/SIGTERM."""
+    data = load_file(args.config) if args.config else {}
+    service_cfg = from_mapping(ServiceConfig, data.get("service"))
+    truth_cfg = from_mapping(TruthSourceConfig, data.get("truth_source"))
+    terrain = terrain_from_spec(args.source, _parse_params(args.terrain_param))
+    keys = load_server_keys(args.curve_secret, args.curve_allow)
+    source = TruthSource(terrain, truth_cfg)
+    stop = {"flag": False}
+
+    def _stop(signum: int, frame: object) -> None:
+        stop["flag"] = True
+
+    old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        with MappingService(source, ChannelEndpoints.from_base(args.bind), service_cfg,
+                            server_keys=keys) as svc:
+            e = svc.endpoints
+            print(f"footholds map: serving {args.source} ({terrain.name}) "
+                  f"footholds={e.footholds} state={e.state} request={e.request}", flush=True)
+            svc.run(args.duration_s, should_stop=lambda: stop["flag"])
+            c = svc.status().counters
+            print(f"footholds map: stopped; states {c['robot_states']}, sets published "
+                  f"{c['sets_published']}, rejected state {c['state_rejected']} / request "
+                  f"{c['request_rejected']}", flush=True)
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    return 0
+
+
+def _run_keygen(args: argparse.Namespace) -> int:
+    import zmq.auth
+
+    d = pathlib.Path(args.directory)
+    d.mkdir(parents=True, exist_ok=True)
+    for name in args.name:
+        pub, sec = zmq.auth.create_certificates(str(d), name)
+        print(f"wrote {pub} and {sec}")
+    return 0
+
+
+def register(sub: Any) -> None:
+    """Add ``map`` and ``keygen`` to the ``footholds`` command."""
+    p = sub.add_parser("map", help="run the mapping service (ideal-terrain source: truth:NAME)")
+    add_map_arguments(p)
+    p.set_defaults(func=run_map)
+    k = sub.add_parser("keygen", help="create CurveZMQ certificates (NAME.key, NAME.key_secret)")
+    k.add_argument("directory")
+    k.add_argument("--name", action="append", default=None,
+                   help="certificate name (repeatable; default: server and client)")
+    k.set_defaults(func=lambda a: _run_keygen(
+        argparse.Namespace(directory=a.directory, name=a.name or ["server", "client"])))
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m mapping_service``."""
+    from foothold_api.errors import FootholdsError
+
+    parser = argparse.ArgumentParser(prog="python -m mapping_service",
+                                     description="footholds mapping service")
+    parser.add_argument("-v", "--verbose", action="count", default=0)
+    add_map_arguments(parser)
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING - 10 * min(args.verbose, 2),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return run_map(args)
+    except FootholdsError as exc:
+        print(f"mapping_service: error: {exc}", file=sys.stderr)
+        return 2
