@@ -1,0 +1,283 @@
+"""``footholds bench mpfc``: MPFC MIQP solve time vs number of footholds.
+
+For 1, 3, 5, 7, 10 and 15 footholds, seeded random instances (stepping
+stones and stairs around the walking path, random ALIP state near the
+reference, random time left in the stance, velocity and yaw) are solved by
+the project's branch-and-bound (``controller_client.mpfc``) and, in the same
+run, by Gurobi (one reused model, 1 thread, solver time only) and by SCIP
+through cvxpy (fewer instances; skipped when absent). Reported: median, p90,
+p99 and max solve time, QPs per solve, the largest relative cost difference
+to Gurobi, the Gurobi/footholds ratios, and a PNG of solve time against the
+number of footholds (like the paper's solve-time figure) next to the JSON.
+
+The project's time is the whole ``MPFC.solve`` call (frame change, pruning,
+condensing, search); Gurobi's is ``Model.optimize`` alone (its model updates
+are excluded), which favours Gurobi.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import math
+import pathlib
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from benchmarks.common import BenchReport, versions
+from controller_client.mpfc import MPFC, MPFCParams, rot_z
+from foothold_api.messages import ConvexFoothold
+
+NAME = "mpfc"
+HELP = "MPFC MIQP solve time vs number of footholds (branch-and-bound vs Gurobi, SCIP)"
+
+__all__ = ["NAME", "HELP", "add_arguments", "run", "Instance", "random_instance",
+           "random_terrain"]
+
+log = logging.getLogger(__name__)
+
+FOOTHOLD_COUNTS = (1, 3, 5, 7, 10, 15)
+
+
+@dataclass(frozen=True)
+class Instance:
+    """One seeded MPFC query (world frame)."""
+
+    x0: np.ndarray
+    stance_foot: np.ndarray
+    stance_side: str
+    footholds: list[ConvexFoothold]
+    v_des: np.ndarray
+    t_remaining_s: float
+    yaw_rad: float
+
+
+def _tilted(xy: np.ndarray, centre_z: float, tilt: np.ndarray, fid: int) -> ConvexFoothold:
+    n = np.array([-tilt[0], -tilt[1], 1.0])
+    n /= np.linalg.norm(n)
+    c = xy.mean(axis=0)
+    offset = float(n @ np.array([c[0], c[1], centre_z]))
+    return ConvexFoothold.from_polygon(xy, normal=n, offset=offset, foothold_id=fid)
+
+
+def random_terrain(
+    rng: np.random.Generator,
+    n_footholds: int,
+    path_points: np.ndarray,
+    *,
+    kind: str = "stones",
+    yaw_rad: float = 0.0,
+) -> list[ConvexFoothold]:
+    """Seeded random footholds around a walking path.
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+    n_footholds : int
+    path_points : (k, 2) array
+        World xy points the footholds scatter around (the reference steps).
+    kind : {"stones", "stairs"}
+        ``"stones"``: convex stepping stones (random rotated rectangles or
+        pentagons, 0.15-0.5 m, heights +-0.15 m, tilt up to ~6 degrees)
+        scattered within 0.6 m of the path. ``"stairs"``: treads 0.25-0.4 m
+        deep across the walking direction, rising 0-0.15 m each, split
+        laterally into pieces, plus stones when there are more footholds
+        than treads.
+    yaw_rad : float
+        Walking direction (the stairs are perpendicular to it).
+    """
+    out: list[ConvexFoothold] = []
+    R2 = rot_z(yaw_rad)[:2, :2]
+    if kind == "stairs":
+        n_treads = max(1, min(n_footholds, int(rng.integers(2, 6))))
+        start = path_points[0] + R2 @ np.array([-0.3, 0.0])
+        s, z = 0.0, 0.0
+        for t in range(n_treads):
+            depth = rng.uniform(0.25, 0.4)
+            width = rng.uniform(0.8, 1.4)
+            y0 = rng.uniform(-0.2, 0.2)
+            local = np.array([[s, y0 - width / 2], [s + depth, y0 - width / 2],
+                              [s + depth, y0 + width / 2], [s, y0 + width / 2]])
+            xy = start + local @ R2.T
+            out.append(_tilted(xy, z, np.zeros(2), fid=100 + t))
+            s += depth + rng.uniform(0.0, 0.06)
+            z += rng.uniform(0.0, 0.15)
+    while len(out) < n_footholds:
+        centre = path_points[rng.integers(len(path_points))] + rng.uniform(-0.6, 0.6, 2)
+        size = rng.uniform(0.15, 0.5, 2)
+        ang = rng.uniform(0, math.pi)
+        if rng.random() < 0.5:
+            local = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * size / 2
+        else:
+            th = np.sort(rng.uniform(0, 2 * math.pi, 5))
+            local = np.column_stack([np.cos(th), np.sin(th)]) * size / 2
+        xy = centre + local @ rot_z(ang)[:2, :2].T
+        area = 0.5 * abs(np.dot(xy[:, 0], np.roll(xy[:, 1], -1))
+                         - np.dot(xy[:, 1], np.roll(xy[:, 0], -1)))
+        if area < 1e-3:
+            continue
+        out.append(_tilted(xy, rng.uniform(-0.15, 0.15), rng.uniform(-0.1, 0.1, 2),
+                           fid=len(out)))
+    return out[:n_footholds]
+
+
+def random_instance(rng: np.random.Generator, mpfc: MPFC, n_footholds: int,
+                    kind: str | None = None) -> Instance:
+    """A seeded random query for ``mpfc`` with ``n_footholds`` footholds."""
+    p = mpfc.params
+    side = "left" if rng.random() < 0.5 else "right"
+    v = np.array([rng.uniform(0.0, 0.6), rng.uniform(-0.2, 0.2)])
+    t_rem = float(rng.uniform(0.02, p.t_ss_s))
+    yaw = float(rng.uniform(-math.pi, math.pi))
+    foot = np.array([*rng.uniform(-3, 3, 2), rng.uniform(-0.1, 0.1)])
+    x0 = mpfc.reference_state(side, v, t_rem)
+    x0 = x0 + rng.normal(0, 1, 4) * np.array([0.03, 0.03, 1.5, 1.5])
+    R = rot_z(yaw)
+    prob_ref = mpfc.build_problem(x0, foot, side, [], v, t_rem, yaw_rad=yaw)
+    path = foot[:2] + prob_ref.p_ref[:, :2] @ R[:2, :2].T
+    path = np.vstack([foot[:2], path])
+    kind = kind if kind is not None else ("stairs" if rng.random() < 0.4 else "stones")
+    fhs = random_terrain(rng, n_footholds, path, kind=kind, yaw_rad=yaw)
+    return Instance(x0, foot, side, fhs, v, t_rem, yaw)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--instances", type=int, default=200,
+                        help="instances per foothold count (default 200)")
+    parser.add_argument("--scip-instances", type=int, default=10,
+                        help="instances per count solved by SCIP through cvxpy (default 10)")
+    parser.add_argument("--counts", type=int, nargs="+", default=list(FOOTHOLD_COUNTS),
+                        help="foothold counts")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--no-gurobi", action="store_true", help="skip the Gurobi anchor")
+    parser.add_argument("--png", default=None,
+                        help="figure path (default: next to --json, else mpfc_solve_time.png)")
+
+
+def _plot(path: pathlib.Path, counts: Sequence[int], series: dict[str, dict[int, np.ndarray]],
+          ) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.0, 4.0))
+    colors = {"footholds": "tab:green", "gurobi": "tab:blue", "scip": "tab:red"}
+    for name, data in series.items():
+        xs = [c for c in counts if c in data and len(data[c])]
+        if not xs:
+            continue
+        col = colors.get(name, "k")
+        med = [np.median(data[c]) for c in xs]
+        mn = [np.min(data[c]) for c in xs]
+        p90 = [np.percentile(data[c], 90) for c in xs]
+        mx = [np.max(data[c]) for c in xs]
+        ax.plot(xs, med, "-o", color=col, label=f"{name} median")
+        ax.plot(xs, p90, "--", color=col, label=f"{name} p90")
+        ax.plot(xs, mx, ":", color=col, label=f"{name} max")
+        ax.fill_between(xs, mn, mx, color=col, alpha=0.12)
+    ax.set_yscale("log")
+    ax.set_xlabel("number of footholds")
+    ax.set_ylabel("solve time (ms)")
+    ax.set_title("MPFC MIQP solve time (N=3, K=10)")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def run(args: argparse.Namespace) -> BenchReport:
+    from controller_client.mpfc_backends import (
+        GurobiMPFC,
+        cvxpy_solver_available,
+        gurobi_available,
+        solve_cvxpy,
+    )
+
+    params = MPFCParams()
+    counts = list(args.counts)
+    use_gurobi = not args.no_gurobi and gurobi_available()
+    use_scip = args.scip_instances > 0 and cvxpy_solver_available("SCIP")
+    report = BenchReport(
+        benchmark=NAME,
+        params={
+            "instances": args.instances, "scip_instances": args.scip_instances if use_scip else 0,
+            "counts": counts, "seed": args.seed, "n_modes": params.n_modes,
+            "n_knots": params.n_knots, "gurobi": use_gurobi, "scip": use_scip,
+            "gurobi_settings": "1 thread, presolve off, MIPGap 1e-9, model reused",
+            "versions": versions("daqp", "gurobipy", "cvxpy", "numpy", "scipy"),
+            "timing": "footholds: whole MPFC.solve call; gurobi/scip: solver call only",
+        },
+    )
+    grb = GurobiMPFC(max(counts), params.n_modes, params.n_knots) if use_gurobi else None
+    series: dict[str, dict[int, np.ndarray]] = {"footholds": {}, "gurobi": {}, "scip": {}}
+    try:
+        for nf in counts:
+            rng = np.random.default_rng([args.seed, nf])
+            mpfc = MPFC(params)
+            times, qps, g_times, diffs, s_times, s_diffs = [], [], [], [], [], []
+            n_infeasible = 0
+            for it in range(args.instances):
+                inst = random_instance(rng, mpfc, nf)
+                mpfc.reset()  # independent instances: no warm start between them
+                sol = mpfc.solve(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
+                                 inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
+                times.append(sol.solve_time_s * 1e3)
+                qps.append(sol.qp_count)
+                n_infeasible += not sol
+                prob = sol.problem
+                assert prob is not None
+                if grb is not None:
+                    g = grb.solve(prob)
+                    g_times.append(g.solve_time_s * 1e3)
+                    if g.feasible and sol:
+                        diffs.append(abs(sol.cost - g.cost) / max(1.0, abs(g.cost)))
+                    elif g.feasible != bool(sol):
+                        log.warning("feasibility disagrees with Gurobi (instance %d)", it)
+                        diffs.append(float("inf"))
+                if use_scip and it < args.scip_instances:
+                    sres = solve_cvxpy(prob, "SCIP")
+                    s_times.append(sres.solve_time_s * 1e3)
+                    if sres.feasible and sol:
+                        s_diffs.append(abs(sol.cost - sres.cost) / max(1.0, abs(sres.cost)))
+            case = {"footholds": nf}
+            report.add_stats(case, "footholds", "solve_time", "ms", times)
+            report.add_stats(case, "footholds", "qps_per_solve", "1", qps)
+            report.add_value(case, "footholds", "mean_qps_per_solve", "1", float(np.mean(qps)))
+            report.add_value(case, "footholds", "infeasible_instances", "1", n_infeasible)
+            series["footholds"][nf] = np.asarray(times)
+            if g_times:
+                report.add_stats(case, "gurobi", "solve_time", "ms", g_times)
+                series["gurobi"][nf] = np.asarray(g_times)
+                if diffs:
+                    report.add_value(case, "footholds", "rel_cost_diff_vs_gurobi", "1",
+                                     max(diffs))
+                report.add_ratio(case, "gurobi/footholds median solve_time",
+                                 np.median(g_times) / np.median(times))
+                report.add_ratio(case, "gurobi/footholds max solve_time",
+                                 np.max(g_times) / np.max(times))
+            if s_times:
+                report.add_stats(case, "scip", "solve_time", "ms", s_times)
+                series["scip"][nf] = np.asarray(s_times)
+                if s_diffs:
+                    report.add_value(case, "footholds", "rel_cost_diff_vs_scip", "1",
+                                     max(s_diffs))
+                report.add_ratio(case, "scip/footholds median solve_time",
+                                 np.median(s_times) / np.median(times))
+            log.info("footholds=%d done", nf)
+    finally:
+        if grb is not None:
+            grb.close()
+    if args.png:
+        png = pathlib.Path(args.png)
+    elif getattr(args, "json", None):
+        png = pathlib.Path(args.json).with_suffix(".png")
+    else:
+        png = pathlib.Path("mpfc_solve_time.png")
+    png.parent.mkdir(parents=True, exist_ok=True)
+    _plot(png, counts, series)
+    report.params["figure"] = str(png)
+    return report

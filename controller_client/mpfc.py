@@ -1,0 +1,860 @@
+"""ALIP model-predictive footstep controller (MPFC) as an exact MIQP.
+
+The controller of Acosta & Posa 2023, section "MIQP Model Predictive Footstep
+Controller" (eq. ``mpfc``), solved exactly by the project's own
+branch-and-bound (``controller_client.mpfc_bnb``) with DAQP for the QPs.
+
+Usage
+-----
+Set the controller up once, then call :meth:`MPFC.solve` at 50-200 Hz::
+
+    mpfc = MPFC(MPFCParams())
+    sol = mpfc.solve(x0, stance_foot, "left", footholds, v_des, t_remaining_s,
+                     yaw_rad=yaw)
+    if sol:                                  # falsy when infeasible
+        target = sol.next_footstep_world     # (3,) swing-foot target, odom
+        u_ankle = sol.ankle_torque_now_nm    # sagittal ankle torque, N m
+        com_plan = sol.states[0]             # (K, 4) ALIP plan of this stance
+
+Inputs (all in SI units)
+------------------------
+``x0``
+    ALIP state ``[x_com, y_com, L_x, L_y]`` now, in the stance frame: the
+    CoM position relative to the stance contact point and the angular
+    momentum about it, both along the yaw-frame axes.
+``stance_foot``
+    (3,) stance contact point in ``odom`` (the frame of the footholds).
+``stance_side``
+    ``"left"`` or ``"right"``.
+``footholds``
+    ``foothold_api.ConvexFoothold`` list in ``odom``.
+``v_des``
+    (2,) desired walking velocity in the yaw frame (m/s).
+``t_remaining_s``
+    Time left in the current single stance, in ``[0, t_ss_s]``.
+``yaw_rad`` (keyword)
+    Yaw of the yaw frame ``Y`` in ``odom``; the stance frame ``S`` has the
+    axes of ``Y`` and its origin at ``stance_foot``.
+
+Formulation (after the paper, with the authors' code where the paper is silent)
+------------------------------------------------------------------------------
+* ``N`` stance modes of ``K`` knots (defaults 3 and 10). Mode 1 is the
+  current stance: its knots are spread over ``t_remaining_s``; modes 2..N
+  last ``t_ss_s``. ``x_{n,k+1} = A_d x_{n,k} + B_d u_{n,k}`` (exact
+  discretisation) and ``x_{n+1,1} = A_r x_{n,K} + B_r (p_{n+1} - p_n)``.
+* Cost: ``sum_{n,k<K} x~' Q x~ + R u^2 + x~_{N,K}' Q_f x~_{N,K}`` with ``x~``
+  the error from the period-2 reference orbit (section "Reference Design"),
+  timed so that mode 1's reference is the orbit ``t_ss_s - t_remaining_s``
+  into its stance. ``Q_f`` solves the discrete Riccati equation of the
+  step-to-step system ``(A_s, B_s)`` with state weight ``Q`` and step weight
+  ``terminal_step_weight`` (the authors' choice of a Riccati terminal cost,
+  ANCHOR_FACTS; the step weight is not published and is a parameter here).
+* Footsteps ``p_2 .. p_N`` are 3D in the stance frame. Per step, one binary
+  per foothold, exactly one chosen, big-M (``big_m``, paper: 10) on the
+  normalised half-spaces and on both sides of the plane equality (eq.
+  ``bigM``). The height of a step enters only its plane equality, so the
+  solver eliminates it (``mpfc_bnb``).
+* CoM box ``|x_com| <= com_x_limit_m``, ``|y_com| <= com_y_limit_m`` at every
+  knot but the fixed first one, softened by one slack with weight
+  ``com_box_slack_weight`` as in the authors' code (0 makes it hard);
+  ``|u| <= ankle_torque_limit_nm`` (paper: 5 N m); no foot crossing: the
+  swing foot lands at least ``no_crossing_margin_m`` to its own side of the
+  stance foot's x-z plane (authors: 5 cm).
+* End of swing: when ``t_remaining_s <= end_of_swing_time_s`` (0.25 s) and
+  the previous solve was in this same stance, the next footstep's xy is
+  boxed to ``+- end_of_swing_box_m`` (0.10 m) around that solve's next
+  footstep.
+
+Foothold pruning (the rule)
+---------------------------
+A foothold is kept when the xy distance from its polygon to the *anchor
+point* is at most ``reach_radius_m`` (1.8 m, the authors' value); the anchor
+is the previous solve's next footstep when that solve was in this same
+stance, otherwise the reference next footstep. At most ``max_footholds`` are
+kept (the closest; ties by input order). The authors keep up to 20; the
+default here is 15 so the Gurobi verification backend fits its size-limited
+pip licence (~200 variables with quadratic terms).
+
+Warm start
+----------
+The previous solve's foothold assignment (by ``foothold_id``; shifted by one
+step when the stance has switched) is the first incumbent of the
+branch-and-bound. :meth:`MPFC.reset` forgets it.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+import scipy.linalg
+
+from controller_client.alip import AlipModel, ReferenceOrbit, ResetHold, stance_sign
+from controller_client.mpfc_bnb import INF, CondensedMIQP, solve_bnb
+from foothold_api.config import check_choice, check_nonnegative, check_positive, check_range
+from foothold_api.errors import ConfigError
+from foothold_api.messages import ConvexFoothold
+
+__all__ = [
+    "MPFC",
+    "MPFCParams",
+    "MPFCProblem",
+    "MPFCSolution",
+    "MPFCStatus",
+    "StanceFoothold",
+    "condense",
+    "prune_footholds",
+    "rot_z",
+]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class MPFCParams:
+    """MPFC parameters (defaults: the paper, else the authors' simulation gains).
+
+    Parameters
+    ----------
+    mass_kg, com_height_m, gravity_mps2 : float
+        ALIP model (Cassie ~33 kg; H = 0.85 m in the authors' simulation).
+    n_modes : int
+        Stance modes ``N`` in the horizon (authors' simulation: 3).
+    n_knots : int
+        Knots ``K`` per mode (the issue's problem family: 10).
+    t_ss_s, t_ds_s : float
+        Single / double stance durations (authors' simulation: 0.32 / 0.10 s).
+    stance_width_m : float
+        Reference stance width ``l`` (authors' simulation: 0.30 m).
+    reset_hold : {"foh", "zoh"}
+        Double-stance CoP profile of the reset map (paper: first-order hold).
+    q_diag : 4 floats
+        Diagonal of ``Q`` (authors' simulation: 1, 2, 0.02, 0.02).
+    r_weight : float
+        Ankle-torque weight ``R`` in 1/(N m)^2 (authors' simulation: 100).
+    terminal_step_weight : float
+        Step weight of the Riccati problem giving ``Q_f`` (1/m^2).
+    big_m : float
+        Big-M of eq. ``bigM`` in metres (paper: 10).
+    ankle_torque_limit_nm : float
+        ``|u|`` bound (paper: 5 N m).
+    com_x_limit_m, com_y_limit_m : float
+        CoM box half-widths relative to the stance foot (authors: 0.45, 0.35).
+    com_box_slack_weight : float
+        Quadratic weight of the single CoM-box slack (0: hard box).
+    no_crossing_margin_m : float
+        Lateral clearance of the swing foot (authors: 0.05 m).
+    end_of_swing_time_s, end_of_swing_box_m : float
+        End-of-swing box (0.25 s, 0.10 m; ANCHOR_FACTS).
+    reach_radius_m : float
+        Pruning radius (1.8 m, authors).
+    max_footholds : int
+        Footholds kept after pruning (see module docstring).
+    bnb_rel_tol : float
+        Relative optimality tolerance of the branch-and-bound.
+    qp_primal_tol_m : float
+        DAQP primal feasibility tolerance.
+    max_qps : int
+        QP budget per solve (0: none).
+    time_budget_s : float
+        Wall-time budget per solve, read from the injected clock (0: none).
+    """
+
+    mass_kg: float = 33.0
+    com_height_m: float = 0.85
+    gravity_mps2: float = 9.81
+    n_modes: int = 3
+    n_knots: int = 10
+    t_ss_s: float = 0.32
+    t_ds_s: float = 0.10
+    stance_width_m: float = 0.30
+    reset_hold: str = "foh"
+    q_diag: tuple[float, float, float, float] = (1.0, 2.0, 0.02, 0.02)
+    r_weight: float = 100.0
+    terminal_step_weight: float = 100.0
+    big_m: float = 10.0
+    ankle_torque_limit_nm: float = 5.0
+    com_x_limit_m: float = 0.45
+    com_y_limit_m: float = 0.35
+    com_box_slack_weight: float = 1.0e4
+    no_crossing_margin_m: float = 0.05
+    end_of_swing_time_s: float = 0.25
+    end_of_swing_box_m: float = 0.10
+    reach_radius_m: float = 1.8
+    max_footholds: int = 15
+    bnb_rel_tol: float = 1e-9
+    qp_primal_tol_m: float = 1e-9
+    max_qps: int = 0
+    time_budget_s: float = 0.0
+
+    def __post_init__(self) -> None:
+        o = "MPFCParams"
+        for name in ("mass_kg", "com_height_m", "gravity_mps2", "t_ss_s", "t_ds_s",
+                     "r_weight", "terminal_step_weight", "big_m", "ankle_torque_limit_nm",
+                     "com_x_limit_m", "com_y_limit_m", "reach_radius_m", "bnb_rel_tol",
+                     "qp_primal_tol_m"):
+            check_positive(o, name, getattr(self, name))
+        for name in ("stance_width_m", "com_box_slack_weight", "no_crossing_margin_m",
+                     "end_of_swing_time_s", "end_of_swing_box_m", "time_budget_s"):
+            check_nonnegative(o, name, getattr(self, name))
+        for name in ("n_modes", "n_knots", "max_footholds", "max_qps"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int):
+                raise ConfigError(f"{o}.{name} must be an int, got {v!r}")
+        check_range(o, "n_modes", self.n_modes, 1, 10)
+        check_range(o, "n_knots", self.n_knots, 2, 100)
+        check_range(o, "max_footholds", self.max_footholds, 1, 64)
+        check_nonnegative(o, "max_qps", self.max_qps)
+        check_choice(o, "reset_hold", self.reset_hold, ("foh", "zoh"))
+        if len(self.q_diag) != 4 or any(not (math.isfinite(q) and q > 0) for q in self.q_diag):
+            raise ConfigError(f"{o}.q_diag must be 4 positive numbers, got {self.q_diag!r}")
+
+    @property
+    def alip(self) -> AlipModel:
+        """The ALIP model of these parameters."""
+        return AlipModel(self.mass_kg, self.com_height_m, self.gravity_mps2)
+
+
+class MPFCStatus(enum.Enum):
+    """Outcome of one MPFC solve."""
+
+    OPTIMAL = "optimal"
+    #: The time or QP budget ran out; the result is the best incumbent found.
+    BUDGET = "budget"
+    INFEASIBLE = "infeasible"
+
+
+@dataclass(frozen=True)
+class StanceFoothold:
+    """A foothold expressed in the stance frame.
+
+    Attributes
+    ----------
+    F : (m, 2) array
+        Unit half-space rows, ``F p_xy <= c``.
+    c : (m,) array
+    normal : (3,) array
+        Unit plane normal, ``normal . p = offset``.
+    offset : float
+    vertices : (k, 3) array
+    foothold_id : int
+    source_index : int
+        Index in the list given to :meth:`MPFC.solve`.
+    """
+
+    F: np.ndarray
+    c: np.ndarray
+    normal: np.ndarray
+    offset: float
+    vertices: np.ndarray
+    foothold_id: int
+    source_index: int
+
+    def height_at(self, xy: npt.ArrayLike) -> float:
+        """Plane height at stance-frame ``xy`` (2,)."""
+        p = np.asarray(xy, float)
+        return float((self.offset - self.normal[:2] @ p) / self.normal[2])
+
+
+def rot_z(yaw_rad: float) -> np.ndarray:
+    """Rotation matrix (3, 3) about z by ``yaw_rad``."""
+    cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
+    return np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+
+
+def to_stance_frame(
+    f: ConvexFoothold, stance_foot: np.ndarray, R: np.ndarray, source_index: int
+) -> StanceFoothold:
+    """Express an ``odom`` foothold in the stance frame ``p_S = R' (p_W - stance_foot)``."""
+    R2 = R[:2, :2]
+    n_s = R.T @ f.normal
+    off = float(f.offset - f.normal @ stance_foot)
+    F = f.A @ R2
+    c = f.c - f.A @ stance_foot[:2]
+    V = (f.vertices - stance_foot) @ R
+    return StanceFoothold(F=F, c=c, normal=n_s, offset=off, vertices=V,
+                          foothold_id=f.foothold_id, source_index=source_index)
+
+
+def _polygon_distance_xy(fh: StanceFoothold, q: np.ndarray) -> float:
+    """xy distance from point ``q`` (2,) to the foothold polygon (0 inside)."""
+    if np.max(fh.F @ q - fh.c) <= 0.0:
+        return 0.0
+    a = fh.vertices[:, :2]
+    b = np.roll(a, -1, axis=0)
+    ab = b - a
+    denom = np.einsum("ij,ij->i", ab, ab)
+    t = np.clip(np.einsum("ij,ij->i", q - a, ab) / np.where(denom > 0, denom, 1.0), 0.0, 1.0)
+    closest = a + t[:, None] * ab
+    return float(np.min(np.linalg.norm(closest - q, axis=1)))
+
+
+def prune_footholds(
+    footholds: Sequence[StanceFoothold], anchor_xy: np.ndarray, radius_m: float, max_count: int
+) -> list[StanceFoothold]:
+    """Keep footholds within ``radius_m`` (xy) of ``anchor_xy``: at most ``max_count``, closest.
+
+    Ties keep the input order, so the result is deterministic.
+    """
+    d = np.array([_polygon_distance_xy(f, anchor_xy) for f in footholds])
+    order = np.argsort(d, kind="stable")
+    return [footholds[i] for i in order if d[i] <= radius_m][:max_count]
+
+
+@dataclass
+class MPFCProblem:
+    """One MPFC instance in the stance frame, after pruning (backend-independent).
+
+    Every backend (the project's branch-and-bound, Gurobi, SCIP, brute force)
+    solves exactly this data.
+
+    Attributes
+    ----------
+    params : MPFCParams
+    x0 : (4,) array
+        Initial ALIP state.
+    sides : tuple of str
+        Stance side of each mode.
+    dt : (N,) array
+        Knot spacing of each mode (s).
+    Ad : (N, 4, 4) array
+    Bd : (N, 4) array
+    A_r : (4, 4) array
+    B_r : (4, 2) array
+        xy columns of the reset map's step input.
+    x_ref : (N, K, 4) array
+        Reference ALIP states.
+    p_ref : (N - 1, 3) array
+        Reference footsteps (stance frame; heights 0).
+    Q, Qf : (4, 4) arrays
+    footholds : list of StanceFoothold
+    eos_center : (2,) array or None
+        End-of-swing box centre for the next footstep (None: inactive).
+    """
+
+    params: MPFCParams
+    x0: np.ndarray
+    sides: tuple[str, ...]
+    dt: np.ndarray
+    Ad: np.ndarray
+    Bd: np.ndarray
+    A_r: np.ndarray
+    B_r: np.ndarray
+    x_ref: np.ndarray
+    p_ref: np.ndarray
+    Q: np.ndarray
+    Qf: np.ndarray
+    footholds: list[StanceFoothold]
+    eos_center: np.ndarray | None = None
+
+    @property
+    def N(self) -> int:  # noqa: N802 - the paper's symbol
+        return int(self.params.n_modes)
+
+    @property
+    def K(self) -> int:  # noqa: N802 - the paper's symbol
+        return int(self.params.n_knots)
+
+    @property
+    def n_steps(self) -> int:
+        """Future footsteps ``N - 1``."""
+        return self.N - 1
+
+    @property
+    def has_slack(self) -> bool:
+        return self.params.com_box_slack_weight > 0
+
+    def knot_weight(self, n: int, k: int) -> np.ndarray:
+        """State weight (4, 4) of knot ``(n, k)`` in the cost (0-based)."""
+        if n == self.N - 1 and k == self.K - 1:
+            return self.Qf
+        if k == self.K - 1:
+            return np.zeros((4, 4))
+        return self.Q
+
+
+@dataclass(frozen=True)
+class Condensed:
+    """Condensed QP data plus the affine map back to states.
+
+    ``X = X0 + Gx @ z`` with ``X`` of shape (N, K, 4) flattened; ``z`` holds
+    ``[u (N (K-1)), p_xy (2 (N-1)), slack (0 or 1)]``.
+    """
+
+    miqp: CondensedMIQP
+    X0: np.ndarray
+    Gx: np.ndarray
+    n_u: int
+    p_cols: np.ndarray
+    slack_col: int | None
+
+
+def condense(prob: MPFCProblem) -> Condensed:
+    """Condense the dynamics of ``prob`` into a QP in ``z`` (see :class:`Condensed`)."""
+    par = prob.params
+    N, K, S = prob.N, prob.K, prob.n_steps
+    n_u = N * (K - 1)
+    n_p = 2 * S
+    n_s = 1 if prob.has_slack else 0
+    nz = n_u + n_p + n_s
+    p_cols = (n_u + np.arange(n_p)).reshape(S, 2) if S else np.zeros((0, 2), dtype=int)
+    slack_col = n_u + n_p if n_s else None
+
+    X0 = np.zeros((N, K, 4))
+    Gx = np.zeros((N, K, 4, nz))
+    X0[0, 0] = prob.x0
+    for n in range(N):
+        Ad, Bd = prob.Ad[n], prob.Bd[n]
+        for k in range(K - 1):
+            X0[n, k + 1] = Ad @ X0[n, k]
+            Gx[n, k + 1] = Ad @ Gx[n, k]
+            Gx[n, k + 1, :, n * (K - 1) + k] += Bd
+        if n < N - 1:
+            X0[n + 1, 0] = prob.A_r @ X0[n, K - 1]
+            Gx[n + 1, 0] = prob.A_r @ Gx[n, K - 1]
+            Gx[n + 1, 0][:, p_cols[n]] += prob.B_r
+            if n > 0:
+                Gx[n + 1, 0][:, p_cols[n - 1]] -= prob.B_r
+
+    W = np.zeros((N, K, 4, 4))
+    for n in range(N):
+        for k in range(K):
+            W[n, k] = prob.knot_weight(n, k)
+    E = X0 - prob.x_ref
+    WG = np.einsum("nkij,nkjz->nkiz", W, Gx)
+    P = np.einsum("nkiz,nkiy->zy", Gx, WG)
+    q = np.einsum("nkiz,nki->z", WG, E)
+    r = float(np.einsum("nki,nkij,nkj->", E, W, E))
+    P[np.arange(n_u), np.arange(n_u)] += par.r_weight
+    if slack_col is not None:
+        P[slack_col, slack_col] += par.com_box_slack_weight
+    H = 2.0 * (P + P.T) / 2.0
+    f = 2.0 * q
+
+    lb = np.full(nz, -INF)
+    ub = np.full(nz, INF)
+    lb[:n_u] = -par.ankle_torque_limit_nm
+    ub[:n_u] = par.ankle_torque_limit_nm
+    if slack_col is not None:
+        lb[slack_col] = 0.0
+    if S and prob.eos_center is not None:
+        lb[p_cols[0]] = prob.eos_center - par.end_of_swing_box_m
+        ub[p_cols[0]] = prob.eos_center + par.end_of_swing_box_m
+
+    # CoM box on every knot except the fixed initial one.
+    Gk = Gx.reshape(N * K, 4, nz)[1:]
+    X0k = X0.reshape(N * K, 4)[1:]
+    rows, lo, hi = [], [], []
+    for dim, lim in ((0, par.com_x_limit_m), (1, par.com_y_limit_m)):
+        g = Gk[:, dim, :]
+        x0d = X0k[:, dim]
+        if slack_col is None:
+            rows.append(g)
+            lo.append(-lim - x0d)
+            hi.append(lim - x0d)
+        else:
+            gs = g.copy()
+            gs[:, slack_col] -= 1.0
+            rows.append(gs)
+            lo.append(np.full(len(x0d), -INF))
+            hi.append(lim - x0d)
+            gs = -g.copy()
+            gs[:, slack_col] -= 1.0
+            rows.append(gs)
+            lo.append(np.full(len(x0d), -INF))
+            hi.append(lim + x0d)
+    # No crossing: the step p_{j+1} - p_j lands on the swing foot's side.
+    for j in range(S):
+        row = np.zeros((1, nz))
+        row[0, p_cols[j][1]] = 1.0
+        if j > 0:
+            row[0, p_cols[j - 1][1]] = -1.0
+        sigma = stance_sign(prob.sides[j])
+        margin = par.no_crossing_margin_m
+        rows.append(row)
+        if sigma < 0:  # left stance: the right foot lands to the right
+            lo.append(np.array([-INF]))
+            hi.append(np.array([-margin]))
+        else:
+            lo.append(np.array([margin]))
+            hi.append(np.array([INF]))
+    G = np.vstack(rows)
+    miqp = CondensedMIQP(
+        H=H, f=f, r=r, lb=lb, ub=ub, G=G, bl=np.concatenate(lo), bu=np.concatenate(hi),
+        p_cols=p_cols,
+        F=[fh.F for fh in prob.footholds], c=[fh.c for fh in prob.footholds],
+        normal=np.array([fh.normal for fh in prob.footholds]).reshape(-1, 3),
+        offset=np.array([fh.offset for fh in prob.footholds], dtype=float),
+        big_m=par.big_m, primal_tol=par.qp_primal_tol_m,
+    )
+    return Condensed(miqp=miqp, X0=X0, Gx=Gx, n_u=n_u, p_cols=p_cols, slack_col=slack_col)
+
+
+@dataclass(frozen=True)
+class MPFCSolution:
+    """Typed result of :meth:`MPFC.solve`; falsy when infeasible.
+
+    Attributes
+    ----------
+    status : MPFCStatus
+        ``OPTIMAL``; ``BUDGET`` (time/QP budget hit: best incumbent, not
+        proven optimal); ``INFEASIBLE`` (no plan; see ``reason``).
+    reason : str
+        Human-readable cause of the status.
+    footsteps_stance : (N-1, 3) array
+        Planned footsteps ``p_2 .. p_N`` in the stance frame (m).
+    footsteps_world : (N-1, 3) array
+        The same in ``odom``.
+    ankle_torques_nm : (N, K-1) array
+        Planned sagittal ankle torque per mode and knot interval.
+    states : (N, K, 4) array
+        Planned ALIP states; mode ``n`` is relative to its own stance foot.
+    knot_times_s : (N, K) array
+        Time of each knot from now (s); double stance sits between modes.
+    chosen_foothold_ids : tuple of int
+        ``foothold_id`` of the foothold of each future step.
+    chosen_foothold_indices : tuple of int
+        Index of that foothold in the list given to ``solve``.
+    cost : float
+        The paper's objective at the solution (``inf`` when infeasible).
+    lower_bound : float
+        Proven lower bound (equals ``cost`` within tolerance when optimal).
+    solve_time_s : float
+        Wall time of the whole ``solve`` call (injected clock).
+    qp_count : int
+        QPs solved by the branch-and-bound.
+    node_count : int
+        Branch-and-bound nodes expanded.
+    n_footholds_used : int
+        Footholds left after pruning.
+    com_slack_m : float
+        Value of the CoM-box slack (0 when the box holds).
+    """
+
+    status: MPFCStatus
+    reason: str
+    footsteps_stance: np.ndarray
+    footsteps_world: np.ndarray
+    ankle_torques_nm: np.ndarray
+    states: np.ndarray
+    knot_times_s: np.ndarray
+    chosen_foothold_ids: tuple[int, ...]
+    chosen_foothold_indices: tuple[int, ...]
+    cost: float
+    lower_bound: float
+    solve_time_s: float
+    qp_count: int
+    node_count: int
+    n_footholds_used: int
+    com_slack_m: float = 0.0
+    problem: MPFCProblem | None = field(default=None, repr=False, compare=False)
+
+    def __bool__(self) -> bool:
+        return self.status is not MPFCStatus.INFEASIBLE
+
+    @property
+    def next_footstep_world(self) -> np.ndarray:
+        """(3,) target of the swing foot in ``odom``."""
+        return self.footsteps_world[0]
+
+    @property
+    def ankle_torque_now_nm(self) -> float:
+        """Ankle torque to apply now (first planned input)."""
+        return float(self.ankle_torques_nm[0, 0])
+
+
+def _as_vector(name: str, value: npt.ArrayLike, n: int) -> np.ndarray:
+    try:
+        a = np.array(value, dtype=float).reshape(-1)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{name}: not a numeric vector: {exc}") from exc
+    if a.shape != (n,):
+        raise ValueError(f"{name}: expected shape ({n},), got {np.shape(value)}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name}: contains NaN or inf")
+    return a
+
+
+@dataclass
+class _Memory:
+    stance_side: str
+    stance_foot: np.ndarray
+    footsteps_world: np.ndarray
+    foothold_ids: tuple[int, ...]
+
+
+class MPFC:
+    """The MPFC: set up once from parameters, then :meth:`solve` each control tick.
+
+    Parameters
+    ----------
+    params : MPFCParams
+    clock : callable, optional
+        Returns seconds (monotonic); used for ``solve_time_s`` and the time
+        budget only. Defaults to ``time.perf_counter``.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from foothold_api.messages import ConvexFoothold
+    >>> mpfc = MPFC(MPFCParams())
+    >>> ground = ConvexFoothold.from_polygon(
+    ...     [[-2, -2], [2, -2], [2, 2], [-2, 2]], normal=(0, 0, 1), offset=0.0)
+    >>> x0 = mpfc.reference_state("left", v_des=(0.3, 0.0), t_remaining_s=0.32)
+    >>> sol = mpfc.solve(x0, np.zeros(3), "left", [ground], (0.3, 0.0), 0.32)
+    >>> sol.status.value, np.round(sol.next_footstep_world, 3).tolist()
+    ('optimal', [0.126, -0.3, 0.0])
+    """
+
+    def __init__(self, params: MPFCParams | None = None,
+                 clock: Callable[[], float] | None = None) -> None:
+        self.params = params if params is not None else MPFCParams()
+        self._clock = clock if clock is not None else time.perf_counter
+        p = self.params
+        self.alip = p.alip
+        hold: ResetHold = "foh" if p.reset_hold == "foh" else "zoh"
+        self._hold = hold
+        self.reset_map = self.alip.reset_map(p.t_ds_s, hold)
+        self.dt_ss = p.t_ss_s / (p.n_knots - 1)
+        self.Ad_ss, Bd = self.alip.discretize(self.dt_ss)
+        self.Bd_ss = Bd[:, 0]
+        self.Q = np.diag(np.asarray(p.q_diag, dtype=float))
+        A_s, B_s = self.alip.step_to_step(p.t_ss_s, p.t_ds_s, hold)
+        # Terminal cost: Riccati solution of the step-to-step system (ANCHOR_FACTS).
+        self.Qf = scipy.linalg.solve_discrete_are(
+            A_s, B_s, self.Q, p.terminal_step_weight * np.eye(2)
+        )
+        self.Qf = 0.5 * (self.Qf + self.Qf.T)
+        self._orbit_cache: dict[tuple[float, float], ReferenceOrbit] = {}
+        self._memory: _Memory | None = None
+
+    def reset(self) -> None:
+        """Forget the previous solve (warm start and end-of-swing box)."""
+        self._memory = None
+
+    def reference_orbit(self, v_des: npt.ArrayLike) -> ReferenceOrbit:
+        """Period-2 reference orbit for ``v_des`` (2,) m/s (cached)."""
+        v = _as_vector("v_des", v_des, 2)
+        key = (float(v[0]), float(v[1]))
+        orb = self._orbit_cache.get(key)
+        if orb is None:
+            p = self.params
+            orb = self.alip.reference_orbit(v, p.stance_width_m, p.t_ss_s, p.t_ds_s, self._hold)
+            if len(self._orbit_cache) > 64:
+                self._orbit_cache.clear()
+            self._orbit_cache[key] = orb
+        return orb
+
+    def reference_state(self, stance_side: str, v_des: npt.ArrayLike,
+                        t_remaining_s: float) -> np.ndarray:
+        """Reference ALIP state (4,) ``t_ss_s - t_remaining_s`` into a ``stance_side`` stance."""
+        orb = self.reference_orbit(v_des)
+        t = self.params.t_ss_s - float(t_remaining_s)
+        return self.alip.expm(t) @ orb.start_state(stance_side)
+
+    def build_problem(
+        self,
+        x0: npt.ArrayLike,
+        stance_foot: npt.ArrayLike,
+        stance_side: str,
+        footholds: Sequence[ConvexFoothold],
+        v_des: npt.ArrayLike,
+        t_remaining_s: float,
+        *,
+        yaw_rad: float = 0.0,
+    ) -> MPFCProblem:
+        """The stance-frame problem :meth:`solve` would solve (for other backends).
+
+        Same arguments as :meth:`solve`. Uses (does not change) the memory of
+        the previous solve for pruning and the end-of-swing box.
+        """
+        p = self.params
+        x0v = _as_vector("x0", x0, 4)
+        foot = _as_vector("stance_foot", stance_foot, 3)
+        stance_sign(stance_side)
+        v = _as_vector("v_des", v_des, 2)
+        if not math.isfinite(float(yaw_rad)):
+            raise ValueError(f"yaw_rad must be finite, got {yaw_rad!r}")
+        t_rem = float(t_remaining_s)
+        if not (math.isfinite(t_rem) and -1e-9 <= t_rem <= p.t_ss_s + 1e-9):
+            raise ValueError(f"t_remaining_s must be in [0, {p.t_ss_s}], got {t_remaining_s!r}")
+        t_rem = min(max(t_rem, 0.0), p.t_ss_s)
+        if not all(isinstance(f, ConvexFoothold) for f in footholds):
+            raise TypeError("footholds must be foothold_api.messages.ConvexFoothold objects")
+
+        N, K = p.n_modes, p.n_knots
+        other = "right" if stance_side == "left" else "left"
+        sides = tuple(stance_side if n % 2 == 0 else other for n in range(N))
+        orb = self.reference_orbit(v)
+        dt0 = t_rem / (K - 1)
+        Ad0, Bd0 = self.alip.discretize(dt0)
+        Ad = np.stack([Ad0] + [self.Ad_ss] * (N - 1))
+        Bd = np.stack([Bd0[:, 0]] + [self.Bd_ss] * (N - 1))
+        dt = np.array([dt0] + [self.dt_ss] * (N - 1))
+        x_ref = np.empty((N, K, 4))
+        tau0 = p.t_ss_s - t_rem
+        x_ref[0] = self.alip.expm(tau0 + dt0 * np.arange(K)) @ orb.start_state(sides[0])
+        phi = self.alip.expm(self.dt_ss * np.arange(K))
+        for n in range(1, N):
+            x_ref[n] = phi @ orb.start_state(sides[n])
+        p_ref = np.zeros((N - 1, 3))
+        acc = np.zeros(3)
+        for j in range(N - 1):
+            acc = acc + orb.step(sides[j])
+            p_ref[j] = acc
+
+        R = rot_z(float(yaw_rad))
+        local = [to_stance_frame(f, foot, R, i) for i, f in enumerate(footholds)]
+        mem = self._same_stance_memory(stance_side, foot)
+        eos = None
+        if mem is not None:
+            prev_next = R.T @ (mem.footsteps_world[0] - foot)
+            anchor = prev_next[:2]
+            if t_rem <= p.end_of_swing_time_s and N > 1:
+                eos = prev_next[:2].copy()
+        else:
+            anchor = p_ref[0, :2] if N > 1 else np.zeros(2)
+        kept = prune_footholds(local, anchor, p.reach_radius_m, p.max_footholds)
+        return MPFCProblem(
+            params=p, x0=x0v, sides=sides, dt=dt, Ad=Ad, Bd=Bd,
+            A_r=self.reset_map.A_r, B_r=self.reset_map.B_r[:, :2].copy(),
+            x_ref=x_ref, p_ref=p_ref, Q=self.Q, Qf=self.Qf, footholds=kept, eos_center=eos,
+        )
+
+    def _same_stance_memory(self, stance_side: str, foot: np.ndarray) -> _Memory | None:
+        m = self._memory
+        if m is None or m.stance_side != stance_side:
+            return None
+        if np.linalg.norm(m.stance_foot - foot) > 0.05:
+            return None
+        return m
+
+    def _first_guess(self, prob: MPFCProblem, stance_side: str,
+                     foot: np.ndarray) -> tuple[int, ...] | None:
+        m = self._memory
+        if m is None or prob.n_steps == 0:
+            return None
+        ids = m.foothold_ids
+        if self._same_stance_memory(stance_side, foot) is None:
+            # The stance has switched: shift the previous plan by one step.
+            ids = ids[1:] + ids[-1:]
+        index = {fh.foothold_id: i for i, fh in enumerate(prob.footholds)}
+        guess = tuple(index.get(fid, -1) for fid in ids[: prob.n_steps])
+        if len(guess) != prob.n_steps or min(guess) < 0:
+            return None
+        return guess
+
+    def solve(
+        self,
+        x0: npt.ArrayLike,
+        stance_foot: npt.ArrayLike,
+        stance_side: str,
+        footholds: Sequence[ConvexFoothold],
+        v_des: npt.ArrayLike,
+        t_remaining_s: float,
+        *,
+        yaw_rad: float = 0.0,
+    ) -> MPFCSolution:
+        """Plan footsteps and ankle torques.
+
+        Parameters
+        ----------
+        x0 : (4,) array_like
+            ALIP state in the stance frame (see the module docstring).
+        stance_foot : (3,) array_like
+            Stance contact point in ``odom`` (m).
+        stance_side : {"left", "right"}
+        footholds : sequence of ConvexFoothold
+            Candidate footholds in ``odom``.
+        v_des : (2,) array_like
+            Desired velocity in the yaw frame (m/s).
+        t_remaining_s : float
+            Time left in the current single stance, in ``[0, t_ss_s]``.
+        yaw_rad : float, keyword-only
+            Yaw of the yaw frame in ``odom``.
+
+        Returns
+        -------
+        MPFCSolution
+            Falsy (``status`` INFEASIBLE, with ``reason``) when no plan exists.
+
+        Raises
+        ------
+        ValueError
+            On malformed input (shapes, NaN, stance side, time out of range).
+        TypeError
+            If ``footholds`` holds something other than ``ConvexFoothold``.
+        """
+        t_start = self._clock()
+        p = self.params
+        prob = self.build_problem(x0, stance_foot, stance_side, footholds, v_des,
+                                  t_remaining_s, yaw_rad=yaw_rad)
+        foot = np.asarray(stance_foot, dtype=float).reshape(3)
+        R = rot_z(float(yaw_rad))
+        cond = condense(prob)
+        guess = self._first_guess(prob, stance_side, foot)
+        deadline = t_start + p.time_budget_s if p.time_budget_s > 0 else None
+        out_of_time = (lambda: self._clock() >= deadline) if deadline is not None else None
+        res = solve_bnb(cond.miqp, first_guess=guess, rel_tol=p.bnb_rel_tol,
+                        max_qps=p.max_qps or None, out_of_time=out_of_time)
+        N, K, S = prob.N, prob.K, prob.n_steps
+        knot_times = self._knot_times(prob)
+        if res.z is None:
+            if not prob.footholds and S > 0:
+                reason = (f"no foothold within {p.reach_radius_m} m of the planned next "
+                          f"footstep (of {len(footholds)} given)")
+            else:
+                reason = res.reason
+            log.info("MPFC infeasible: %s", reason)
+            status = MPFCStatus.INFEASIBLE
+            return MPFCSolution(
+                status=status, reason=reason,
+                footsteps_stance=np.full((S, 3), np.nan), footsteps_world=np.full((S, 3), np.nan),
+                ankle_torques_nm=np.full((N, K - 1), np.nan), states=np.full((N, K, 4), np.nan),
+                knot_times_s=knot_times, chosen_foothold_ids=(), chosen_foothold_indices=(),
+                cost=float("inf"), lower_bound=res.lower_bound,
+                solve_time_s=self._clock() - t_start, qp_count=res.qp_count,
+                node_count=res.node_count, n_footholds_used=len(prob.footholds), problem=prob,
+            )
+        z = res.z
+        assert res.assignment is not None
+        states = (cond.X0.reshape(-1) + cond.Gx.reshape(-1, cond.Gx.shape[-1]) @ z).reshape(
+            N, K, 4)
+        torques = z[: cond.n_u].reshape(N, K - 1)
+        steps = np.zeros((S, 3))
+        for j, a in enumerate(res.assignment):
+            xy = z[cond.p_cols[j]]
+            steps[j, :2] = xy
+            steps[j, 2] = prob.footholds[a].height_at(xy)
+        world = foot + steps @ R.T
+        ids = tuple(prob.footholds[a].foothold_id for a in res.assignment)
+        idx = tuple(prob.footholds[a].source_index for a in res.assignment)
+        slack = float(z[cond.slack_col]) if cond.slack_col is not None else 0.0
+        status = MPFCStatus.OPTIMAL if res.status == "optimal" else MPFCStatus.BUDGET
+        if status is MPFCStatus.BUDGET:
+            log.warning("MPFC budget hit after %d QPs: %s", res.qp_count, res.reason)
+        self._memory = _Memory(stance_side, foot.copy(), world.copy(), ids)
+        return MPFCSolution(
+            status=status, reason=res.reason, footsteps_stance=steps, footsteps_world=world,
+            ankle_torques_nm=torques, states=states, knot_times_s=knot_times,
+            chosen_foothold_ids=ids, chosen_foothold_indices=idx, cost=res.cost,
+            lower_bound=res.lower_bound, solve_time_s=self._clock() - t_start,
+            qp_count=res.qp_count, node_count=res.node_count,
+            n_footholds_used=len(prob.footholds), com_slack_m=slack, problem=prob,
+        )
+
+    def _knot_times(self, prob: MPFCProblem) -> np.ndarray:
+        p = self.params
+        K = prob.K
+        out = np.empty((prob.N, K))
+        start = 0.0
+        for n in range(prob.N):
+            out[n] = start + prob.dt[n] * np.arange(K)
+            start = out[n, -1] + p.t_ds_s
+        return out

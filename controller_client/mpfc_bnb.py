@@ -1,0 +1,524 @@
+"""Exact best-first branch-and-bound for the condensed MPFC MIQP.
+
+The MPFC of Acosta & Posa 2023 (eq. ``mpfc``) has continuous variables and,
+per future footstep, one binary per foothold with exactly one chosen. After
+the dynamics are condensed away (``controller_client.mpfc``), the problem is
+
+    minimise    1/2 z' H z + f' z + r
+    subject to  lb <= z <= ub,  bl <= G z <= bu                 (general rows)
+                for every future step j with chosen foothold a_j:
+                    F_{a_j} p_j <= c_{a_j},  p_j^z = plane_{a_j}(p_j^xy)
+                    every other foothold i relaxed by M (eq. ``bigM``)
+
+with ``p_j = z[p_cols[j]]`` the step's xy position. A binary assignment is a
+tuple ``a`` of foothold indices, one per future step. The height ``p_j^z``
+enters neither the cost nor the dynamics (the ALIP height is constant), only
+the plane equalities; it is therefore eliminated: ``p_j^z`` equals the chosen
+plane's height at ``p_j^xy``, and the relaxed plane rows of the other
+footholds become rows in ``p_j^xy``.
+
+Algorithm
+---------
+* A node fixes the footholds of some steps. Its bound is the QP with the
+  foothold rows of the assigned steps only (those of unassigned steps are
+  dropped, so it is a relaxation of every completion of the node).
+* If a node's QP solution already puts every unassigned step inside some
+  foothold (and satisfies every big-M row), it is feasible for the MIQP at
+  the node's bound: it closes the node and becomes the incumbent when better.
+* Otherwise the node branches on the unassigned step farthest from every
+  foothold. Children are not solved when created: each gets the key
+  ``bound + delta_i``, where ``delta_i`` is a valid lower bound on the cost
+  increase from forcing the step into foothold ``i``. With ``z*`` optimal for
+  the parent, ``f(z) - f(z*) >= 1/2 (z - z*)' H (z - z*)`` for every
+  parent-feasible ``z`` (first-order optimality), and the least such value
+  that crosses one half-space ``a' p_j <= c`` is
+  ``1/2 max(0, a' p_j* - c)^2 / (a' S_j a)`` with ``S_j = E_j H^-1 E_j'``.
+  The largest over the foothold's half-spaces is kept. Far footholds are
+  then pruned without ever solving their QP.
+* Nodes are expanded best first; the search stops when the smallest key is
+  no better than the incumbent (relative tolerance ``rel_tol``): the
+  incumbent is then optimal.
+* Leaves (all steps assigned) first solve without the big-M rows of the
+  unchosen footholds; when the solution violates one (rare: it needs a
+  foothold more than ``M`` metres away in the plane rows), the leaf is solved
+  again with all of them, so leaves are always exact.
+
+QPs are solved with DAQP (a dual active-set solver) through one
+``daqp.Model`` per solve that holds every foothold row; a node switches rows
+on and off through their bounds, and DAQP reuses the previous working set
+(warm start). DAQP's own mixed-binary mode is not used: it returned wrong
+"optimal" answers on this problem (ANCHOR_FACTS, "Measured here").
+"""
+
+from __future__ import annotations
+
+import heapq
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import daqp
+import numpy as np
+
+__all__ = ["CondensedMIQP", "BnBResult", "solve_bnb", "solve_assignment", "INF"]
+
+log = logging.getLogger(__name__)
+
+#: DAQP treats bounds at or beyond this magnitude as infinite.
+INF = 1e30
+
+#: DAQP exit flags that mean "solved" (1 optimal, 2 soft-optimal).
+_DAQP_OK = (1, 2)
+#: DAQP exit flag for a primal infeasible QP.
+_DAQP_INFEASIBLE = -1
+
+
+@dataclass
+class CondensedMIQP:
+    """Condensed MPFC MIQP data (see the module docstring).
+
+    Attributes
+    ----------
+    H : (nz, nz) array
+        Positive-definite Hessian (objective ``1/2 z' H z + f' z + r``).
+    f : (nz,) array
+    r : float
+        Constant term, so the objective equals the paper's cost.
+    lb, ub : (nz,) arrays
+        Simple bounds (``+-INF`` where absent).
+    G : (mg, nz) array
+        General rows (CoM box, no crossing).
+    bl, bu : (mg,) arrays
+    p_cols : (S, 2) int array
+        Columns of ``z`` holding the xy position of each future step.
+    F : list of (m_i, 2) arrays
+        Foothold half-spaces (unit rows) in the stance frame.
+    c : list of (m_i,) arrays
+    normal : (nf, 3) array
+        Foothold plane unit normals (``normal . p = offset``).
+    offset : (nf,) array
+    big_m : float
+        The big-M constant of eq. ``bigM`` (m).
+    primal_tol : float
+        Feasibility tolerance of DAQP and of the containment tests (m).
+    """
+
+    H: np.ndarray
+    f: np.ndarray
+    r: float
+    lb: np.ndarray
+    ub: np.ndarray
+    G: np.ndarray
+    bl: np.ndarray
+    bu: np.ndarray
+    p_cols: np.ndarray
+    F: list[np.ndarray]
+    c: list[np.ndarray]
+    normal: np.ndarray
+    offset: np.ndarray
+    big_m: float = 10.0
+    primal_tol: float = 1e-9
+    _rows: dict[str, np.ndarray] = field(default_factory=dict, init=False, repr=False)
+
+    @property
+    def n_steps(self) -> int:
+        """Number of future footsteps ``S``."""
+        return int(self.p_cols.shape[0])
+
+    @property
+    def n_footholds(self) -> int:
+        """Number of footholds (after pruning)."""
+        return len(self.F)
+
+    @property
+    def nz(self) -> int:
+        """Number of condensed decision variables."""
+        return int(self.H.shape[0])
+
+    def foothold_row_blocks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """All foothold rows ``F_i p_j <= c_i`` for every step and foothold.
+
+        Returns
+        -------
+        rows : (S * sum m_i, nz) array
+        rhs : (S * sum m_i,) array
+        owner : (S * sum m_i, 2) int array
+            ``(step j, foothold i)`` of each row.
+        """
+        if "rows" not in self._rows:
+            nz = self.nz
+            blocks, rhs, owner = [], [], []
+            for j in range(self.n_steps):
+                for i, (Fi, ci) in enumerate(zip(self.F, self.c, strict=True)):
+                    blk = np.zeros((Fi.shape[0], nz))
+                    blk[:, self.p_cols[j]] = Fi
+                    blocks.append(blk)
+                    rhs.append(ci)
+                    owner.append(np.tile([j, i], (Fi.shape[0], 1)))
+            if blocks:
+                self._rows["rows"] = np.vstack(blocks)
+                self._rows["rhs"] = np.concatenate(rhs)
+                self._rows["owner"] = np.vstack(owner)
+            else:
+                self._rows["rows"] = np.zeros((0, nz))
+                self._rows["rhs"] = np.zeros(0)
+                self._rows["owner"] = np.zeros((0, 2), dtype=int)
+        return self._rows["rows"], self._rows["rhs"], self._rows["owner"]
+
+    def big_m_rows(self, assignment: Sequence[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Rows of the unchosen footholds' relaxed constraints for a full assignment.
+
+        For step ``j`` on foothold ``a``: ``F_i p <= c_i + M`` and
+        ``|n_i . p - b_i| <= M`` for every ``i != a``, with ``p_z`` on plane
+        ``a``. Returns ``(rows (k, nz), lower (k,), upper (k,))``.
+        """
+        nz, M = self.nz, self.big_m
+        rows, lo, hi = [], [], []
+        for j, a in enumerate(assignment):
+            na, ba = self.normal[a], self.offset[a]
+            for i in range(self.n_footholds):
+                if i == a:
+                    continue
+                blk = np.zeros((self.F[i].shape[0], nz))
+                blk[:, self.p_cols[j]] = self.F[i]
+                rows.append(blk)
+                lo.append(np.full(self.F[i].shape[0], -INF))
+                hi.append(self.c[i] + M)
+                ni, bi = self.normal[i], self.offset[i]
+                # n_i . (p_xy, h_a(p_xy)) with h_a = (b_a - n_a,xy . p_xy) / n_a,z
+                coef = ni[:2] - ni[2] * na[:2] / na[2]
+                const = ni[2] * ba / na[2]
+                row = np.zeros((1, nz))
+                row[0, self.p_cols[j]] = coef
+                rows.append(row)
+                lo.append(np.array([bi - M - const]))
+                hi.append(np.array([bi + M - const]))
+        if not rows:
+            return np.zeros((0, nz)), np.zeros(0), np.zeros(0)
+        return np.vstack(rows), np.concatenate(lo), np.concatenate(hi)
+
+    def step_height(self, j: int, a: int, z: np.ndarray) -> float:
+        """Height of step ``j`` on foothold ``a``'s plane at its xy position."""
+        p = z[self.p_cols[j]]
+        n = self.normal[a]
+        return float((self.offset[a] - n[:2] @ p) / n[2])
+
+    def containing(self, j: int, z: np.ndarray) -> list[int]:
+        """Footholds whose half-spaces contain step ``j``'s xy position."""
+        p = z[self.p_cols[j]]
+        tol = self.primal_tol
+        return [i for i in range(self.n_footholds) if np.max(self.F[i] @ p - self.c[i]) <= tol]
+
+    def big_m_satisfied(self, assignment: Sequence[int], z: np.ndarray) -> bool:
+        """Whether ``z`` satisfies every relaxed row of ``assignment`` (tolerance ``M``-scaled)."""
+        if self.n_footholds <= 1:
+            return True
+        rows, lo, hi = self.big_m_rows(assignment)
+        v = rows @ z
+        tol = self.primal_tol
+        return bool(np.all(v <= hi + tol) and np.all(v >= lo - tol))
+
+    def objective(self, z: np.ndarray) -> float:
+        """The paper's cost at ``z``."""
+        return float(0.5 * z @ self.H @ z + self.f @ z + self.r)
+
+
+@dataclass(frozen=True)
+class BnBResult:
+    """Outcome of :func:`solve_bnb`.
+
+    Attributes
+    ----------
+    status : {"optimal", "budget", "infeasible"}
+        ``"budget"``: the time or QP budget ran out; ``z``/``assignment`` are
+        the best incumbent (``None`` when none was found).
+    z : (nz,) array or None
+    assignment : tuple of int or None
+        Foothold index per future step.
+    cost : float
+        Objective of the incumbent (``inf`` without one).
+    lower_bound : float
+        Proven lower bound on the optimum (``inf`` if infeasible).
+    qp_count : int
+        QPs solved.
+    node_count : int
+        Nodes popped from the queue.
+    reason : str
+        Why the search ended, for logs and the typed infeasible result.
+    """
+
+    status: str
+    z: np.ndarray | None
+    assignment: tuple[int, ...] | None
+    cost: float
+    lower_bound: float
+    qp_count: int
+    node_count: int
+    reason: str
+
+
+class _NodeSolver:
+    """One DAQP model holding every row; nodes toggle foothold rows by bounds."""
+
+    def __init__(self, prob: CondensedMIQP) -> None:
+        self.prob = prob
+        rows, rhs, owner = prob.foothold_row_blocks()
+        self.n_gen = prob.G.shape[0]
+        self.rhs = rhs
+        self.owner = owner
+        self.A = np.vstack([prob.G, rows]) if rows.shape[0] else prob.G.copy()
+        nz = prob.nz
+        self.lower = np.concatenate([prob.lb, prob.bl, np.full(rows.shape[0], -INF)])
+        self.upper_base = np.concatenate([prob.ub, prob.bu, np.full(rows.shape[0], INF)])
+        self.off = nz + self.n_gen
+        # Row index ranges per (step, foothold) in the stacked matrix.
+        self.slices: dict[tuple[int, int], slice] = {}
+        start = 0
+        for j in range(prob.n_steps):
+            for i in range(prob.n_footholds):
+                m = prob.F[i].shape[0]
+                self.slices[(j, i)] = slice(self.off + start, self.off + start + m)
+                start += m
+        self.model = daqp.Model()
+        sense = np.zeros(self.upper_base.shape[0], dtype=np.int32)
+        self.model.setup(prob.H, prob.f, self.A, self.upper_base.copy(), self.lower, sense)
+        self.model.settings = {"primal_tol": prob.primal_tol, "eps_prox": 0.0}
+        self.qp_count = 0
+
+    def solve(self, assignment: Sequence[int]) -> tuple[np.ndarray | None, float]:
+        """QP of a node; ``assignment[j] < 0`` marks an unassigned step.
+
+        Returns ``(z, objective)``; ``(None, inf)`` when infeasible.
+        """
+        upper = self.upper_base.copy()
+        for j, a in enumerate(assignment):
+            if a >= 0:
+                sl = self.slices[(j, a)]
+                upper[sl] = self.rhs[sl.start - self.off: sl.stop - self.off]
+        self.model.update(bupper=upper)
+        self.qp_count += 1
+        x, fval, flag, _info = self.model.solve()
+        if flag in _DAQP_OK:
+            return np.array(x, dtype=float), float(fval) + self.prob.r
+        if flag != _DAQP_INFEASIBLE:
+            log.warning("DAQP exit flag %d on a node QP; treating the node as infeasible", flag)
+        return None, float("inf")
+
+    def solve_exact_leaf(self, assignment: Sequence[int]) -> tuple[np.ndarray | None, float]:
+        """Leaf QP with every big-M row of the unchosen footholds (cold start)."""
+        z, cost = self.solve(assignment)
+        if z is None or self.prob.big_m_satisfied(assignment, z):
+            return z, cost
+        log.debug("leaf %s violates a big-M row; solving again with all of them", assignment)
+        return solve_assignment(self.prob, assignment, count=self)
+
+
+def solve_assignment(
+    prob: CondensedMIQP, assignment: Sequence[int], count: _NodeSolver | None = None
+) -> tuple[np.ndarray | None, float]:
+    """Solve the QP of one full assignment with every row (brute-force building block).
+
+    Parameters
+    ----------
+    prob : CondensedMIQP
+    assignment : sequence of int
+        Foothold index per future step.
+
+    Returns
+    -------
+    z : (nz,) array or None
+        ``None`` when this assignment is infeasible.
+    cost : float
+        The paper's cost (``inf`` when infeasible).
+    """
+    rows, rhs, _ = prob.foothold_row_blocks()
+    sel = []
+    for j, a in enumerate(assignment):
+        if not 0 <= a < prob.n_footholds:
+            raise ValueError(f"assignment[{j}] = {a} is not a foothold index")
+        start = sum(prob.F[i].shape[0] for i in range(prob.n_footholds)) * j
+        start += sum(prob.F[i].shape[0] for i in range(a))
+        sel.extend(range(start, start + prob.F[a].shape[0]))
+    mrows, mlo, mhi = prob.big_m_rows(assignment)
+    A = np.vstack([prob.G, rows[sel], mrows])
+    upper = np.concatenate([prob.ub, prob.bu, rhs[sel], mhi])
+    lower = np.concatenate([prob.lb, prob.bl, np.full(len(sel), -INF), mlo])
+    if count is not None:
+        count.qp_count += 1
+    x, fval, flag, _ = daqp.solve(
+        prob.H, prob.f, A, upper, lower, primal_tol=prob.primal_tol, eps_prox=0.0
+    )
+    if flag in _DAQP_OK:
+        return np.array(x, dtype=float), float(fval) + prob.r
+    return None, float("inf")
+
+
+def _step_metric(prob: CondensedMIQP) -> np.ndarray:
+    """``S_j = E_j H^-1 E_j'`` for each step, shape (S, 2, 2)."""
+    Hinv = np.linalg.inv(prob.H)
+    return np.stack([Hinv[np.ix_(cols, cols)] for cols in prob.p_cols])
+
+
+def _child_deltas(prob: CondensedMIQP, S_j: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Lower bounds (nf,) on the cost increase of moving step position ``p`` into each foothold."""
+    out = np.empty(prob.n_footholds)
+    for i in range(prob.n_footholds):
+        Fi = prob.F[i]
+        viol = Fi @ p - prob.c[i]
+        pos = viol > 0
+        if not np.any(pos):
+            out[i] = 0.0
+            continue
+        a = Fi[pos]
+        curv = np.einsum("ri,ij,rj->r", a, S_j, a)
+        out[i] = float(np.max(0.5 * viol[pos] ** 2 / curv))
+    # Guard the bound against the QP's own tolerance.
+    return np.maximum(out * (1.0 - 1e-7) - 1e-12, 0.0)
+
+
+def solve_bnb(
+    prob: CondensedMIQP,
+    *,
+    first_guess: Sequence[int] | None = None,
+    rel_tol: float = 1e-9,
+    max_qps: int | None = None,
+    out_of_time: Callable[[], bool] | None = None,
+) -> BnBResult:
+    """Exact best-first branch-and-bound (see the module docstring).
+
+    Parameters
+    ----------
+    prob : CondensedMIQP
+    first_guess : sequence of int, optional
+        An assignment (usually the previous solve's) tried as the first
+        incumbent when the root relaxation is not already feasible.
+    rel_tol : float
+        Nodes whose bound is within ``rel_tol * max(1, |incumbent|)`` of the
+        incumbent are pruned.
+    max_qps : int, optional
+        QP budget; when reached the best incumbent is returned with status
+        ``"budget"``.
+    out_of_time : callable, optional
+        Called before each node; returning True ends the search like
+        ``max_qps``. (The caller owns the clock.)
+
+    Returns
+    -------
+    BnBResult
+    """
+    S, nf = prob.n_steps, prob.n_footholds
+    if nf == 0:
+        return BnBResult("infeasible", None, None, float("inf"), float("inf"), 0, 0,
+                         "no footholds to step on")
+    solver = _NodeSolver(prob)
+    best_z: np.ndarray | None = None
+    best_a: tuple[int, ...] | None = None
+    best = float("inf")
+    nodes = 0
+
+    def tol() -> float:
+        return rel_tol * max(1.0, abs(best))
+
+    def result(status: str, lower: float, reason: str) -> BnBResult:
+        return BnBResult(status, best_z, best_a, best, lower, solver.qp_count, nodes, reason)
+
+    def completion(assign: tuple[int, ...], z: np.ndarray) -> tuple[int, ...] | None:
+        """A full assignment that ``z`` satisfies, or None."""
+        choices = []
+        for j, a in enumerate(assign):
+            if a >= 0:
+                choices.append([a])
+            else:
+                inside = prob.containing(j, z)
+                if not inside:
+                    return None
+                choices.append(inside)
+        # Usually one choice each; try combinations in order, bounded by overlap count.
+        stack: list[tuple[int, ...]] = [()]
+        for opts in choices:
+            stack = [s + (o,) for s in stack for o in opts][:64]
+        for full in stack:
+            if prob.big_m_satisfied(full, z):
+                return full
+        return None
+
+    def budget_hit() -> bool:
+        if max_qps is not None and solver.qp_count >= max_qps:
+            return True
+        return out_of_time is not None and out_of_time()
+
+    unassigned = tuple([-1] * S)
+    if S == 0:
+        z, cost = solver.solve(())
+        if z is None:
+            return result("infeasible", float("inf"), "the QP without footsteps is infeasible")
+        best_z, best_a, best = z, (), cost
+        return result("optimal", cost, "no future footsteps")
+
+    z_root, root_cost = solver.solve(unassigned)
+    if z_root is None:
+        return result("infeasible", float("inf"),
+                      "relaxation infeasible: the CoM box, ankle-torque, no-crossing and "
+                      "end-of-swing constraints conflict before any foothold is imposed")
+    full = completion(unassigned, z_root)
+    if full is not None:
+        best_z, best_a, best = z_root, full, root_cost
+        return result("optimal", root_cost, "root relaxation feasible")
+
+    if first_guess is not None and len(first_guess) == S and all(
+        0 <= a < nf for a in first_guess
+    ):
+        z, cost = solver.solve_exact_leaf(tuple(first_guess))
+        if z is not None:
+            best_z, best_a, best = z, tuple(int(a) for a in first_guess), cost
+
+    S_metric = _step_metric(prob)
+    counter = 0
+    # Heap entries: (key, counter, assignment, solved z or None, solved cost)
+    heap: list[tuple[float, int, tuple[int, ...], np.ndarray | None, float]] = []
+
+    def branch(assign: tuple[int, ...], z: np.ndarray, cost: float) -> None:
+        nonlocal counter
+        free = [j for j in range(S) if assign[j] < 0]
+        deltas = {j: _child_deltas(prob, S_metric[j], z[prob.p_cols[j]]) for j in free}
+        # Branch on the step that is farthest (in cost) from every foothold.
+        j = max(free, key=lambda jj: (float(np.min(deltas[jj])), -jj))
+        for i in np.argsort(deltas[j], kind="stable"):
+            key = cost + float(deltas[j][i])
+            if key >= best - tol():
+                continue
+            child = assign[:j] + (int(i),) + assign[j + 1:]
+            counter += 1
+            heapq.heappush(heap, (key, counter, child, None, key))
+
+    branch(unassigned, z_root, root_cost)
+    while heap:
+        key, _, assign, _, _ = heapq.heappop(heap)
+        if key >= best - tol():
+            heap.clear()
+            break
+        if budget_hit():
+            heapq.heappush(heap, (key, 0, assign, None, key))
+            lower = min(heap[0][0], best)
+            if best_z is None:
+                return result("budget", lower, "budget exhausted before a feasible assignment")
+            return result("budget", lower, "budget exhausted; returning the best incumbent")
+        nodes += 1
+        is_leaf = all(a >= 0 for a in assign)
+        if is_leaf:
+            z, cost = solver.solve_exact_leaf(assign)
+        else:
+            z, cost = solver.solve(assign)
+        if z is None or cost >= best - tol():
+            continue
+        full = assign if is_leaf else completion(assign, z)
+        if full is not None:
+            best_z, best_a, best = z, tuple(full), cost
+            continue
+        branch(assign, z, cost)
+
+    if best_z is None:
+        return result("infeasible", float("inf"),
+                      "no foothold assignment is feasible (every branch infeasible under the "
+                      "reach, no-crossing, CoM-box, ankle and end-of-swing constraints)")
+    return result("optimal", best, "search complete")
