@@ -1,0 +1,681 @@
+"""Operational space controller: an inverse-dynamics QP every control tick.
+
+Acosta & Posa 2023, section "Output Tracking via Operational Space Control";
+the QP follows the authors' earlier Cassie OSC (Yang & Posa 2021), with the
+tasks and gains listed in ANCHOR_FACTS.
+
+Decision variables ``x = [qdd (nv), lambda (3 nc)]``: generalised
+accelerations and world-frame contact forces at the active toe and heel
+points. Joint torques are eliminated through the actuated rows of the
+equations of motion, ``tau = (M qdd + h - Jc^T lambda)[actuated]``, and the
+unactuated floating-base rows become six equality constraints. Then::
+
+    minimise   sum_i || W_i^(1/2) (J_i qdd + Jdot_i v - a_i) ||^2      (PD tasks)
+             + w_c || Jc qdd + Jdot_c v ||^2                           (soft contact)
+             + w_ff (tau_ankle - tau_ff)^2                             (MPFC ankle torque)
+             + small regularisation on qdd, lambda, tau
+    s.t.       floating-base rows of the dynamics
+               lambda_z >= 0, |lambda_x|, |lambda_y| <= mu lambda_z    (friction pyramids)
+               -tau_max <= tau <= tau_max
+
+The contact constraint is a penalty (a slack with weight ``w_c``, 8000 as in
+the authors' code), so an impact or a foot that is still sliding never makes
+the QP infeasible. ``a_i = a_ff + Kp e + Kd e_dot`` for each task.
+
+Solver: DAQP on the dense QP (22-28 variables), which measured faster than
+OSQP here (see :func:`solve_qp` and ``docs/walking.md``); OSQP is available
+with ``solver="osqp"`` (warm-started, the authors' settings).
+
+Dynamics come from pinocchio (:class:`WholeBodyModel`): mass matrix,
+nonlinear effects, frame and CoM Jacobians and ``Jdot v``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+
+from controller_client.robot import RobotError, RobotSample
+from controller_client.swing import SwingTrajectory
+from foothold_api.config import check_choice, check_nonnegative, check_positive
+from foothold_api.errors import ConfigError
+
+__all__ = [
+    "TaskGains",
+    "OscConfig",
+    "TaskTerm",
+    "ContactTerm",
+    "OscResult",
+    "WholeBodyModel",
+    "OscQP",
+    "OscReference",
+    "BipedOsc",
+    "solve_qp",
+    "yaw_rotation",
+]
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class TaskGains:
+    """Weight, proportional and derivative gain of a task, one entry per task axis."""
+
+    weight: tuple[float, ...]
+    kp: tuple[float, ...]
+    kd: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        n = len(self.weight)
+        if not (len(self.kp) == n == len(self.kd)) or n == 0:
+            raise ConfigError("TaskGains: weight, kp and kd need the same non-zero length")
+        for name in ("weight", "kp", "kd"):
+            for v in getattr(self, name):
+                check_nonnegative("TaskGains", name, v)
+        object.__setattr__(self, "_w", np.array(self.weight, dtype=np.float64))
+        object.__setattr__(self, "_kp", np.array(self.kp, dtype=np.float64))
+        object.__setattr__(self, "_kd", np.array(self.kd, dtype=np.float64))
+
+    def accel(self, err: np.ndarray, derr: np.ndarray, ff: np.ndarray | float = 0.0
+              ) -> np.ndarray:
+        """``ff + Kp err + Kd derr``."""
+        return ff + self._kp * err + self._kd * derr  # type: ignore[attr-defined, no-any-return]
+
+    @property
+    def w(self) -> np.ndarray:
+        """Weights as an array."""
+        return self._w  # type: ignore[attr-defined, no-any-return]
+
+
+def _g(w: tuple[float, ...], kp: tuple[float, ...], kd: tuple[float, ...]) -> TaskGains:
+    return TaskGains(w, kp, kd)
+
+
+@dataclass(frozen=True)
+class OscConfig:
+    """OSC tasks, contact model and solver.
+
+    Defaults: the authors' simulation gains (issue 9, ANCHOR_FACTS):
+    CoM z (10, 100, 6); pelvis roll / pitch weights 2 / 4, Kp 200, Kd 10;
+    pelvis yaw rate (weight 0.02 in the authors' code, Kd 4); swing foot
+    weights (4, 4, 2), Kp (220, 180, 180), Kd (4, 3.5, 3.5); swing toe
+    (1, 1500, 10); swing hip yaw (2, 40, 2); soft contact weight 8000;
+    friction 1.0 in simulation.
+
+    Parameters
+    ----------
+    pelvis_yaw_rate : TaskGains
+        Only ``kd`` acts (a rate task).
+    friction_coefficient : float
+        mu of the friction pyramids.
+    contact_weight : float
+        Weight of the soft contact-acceleration penalty.
+    ankle_ff_weight : float
+        Weight pulling the stance ankle torque to the MPFC's feed-forward.
+    stance_ankle_torque_limit_nm : float
+        Stance-ankle torque limit (the MPFC assumes 5 N m, paper section
+        "State, Input, and Footstep Limits"); other joints use the robot's.
+    qdd_reg, force_reg, torque_reg : float
+        Regularisation weights.
+    solver : {"daqp", "osqp"}
+    """
+
+    com_z: TaskGains = field(default_factory=lambda: _g((10.0,), (100.0,), (6.0,)))
+    pelvis_roll_pitch: TaskGains = field(
+        default_factory=lambda: _g((2.0, 4.0), (200.0, 200.0), (10.0, 10.0)))
+    pelvis_yaw_rate: TaskGains = field(default_factory=lambda: _g((0.02,), (0.0,), (4.0,)))
+    swing_foot: TaskGains = field(
+        default_factory=lambda: _g((4.0, 4.0, 2.0), (220.0, 180.0, 180.0), (4.0, 3.5, 3.5)))
+    swing_toe: TaskGains = field(default_factory=lambda: _g((1.0,), (1500.0,), (10.0,)))
+    hip_yaw: TaskGains = field(default_factory=lambda: _g((2.0,), (40.0,), (2.0,)))
+    friction_coefficient: float = 1.0
+    contact_weight: float = 8000.0
+    ankle_ff_weight: float = 1e-3
+    stance_ankle_torque_limit_nm: float = 5.0
+    qdd_reg: float = 1e-4
+    force_reg: float = 1e-7
+    torque_reg: float = 1e-6
+    solver: str = "daqp"
+
+    def __post_init__(self) -> None:
+        o = "OscConfig"
+        for name, n in (("com_z", 1), ("pelvis_roll_pitch", 2), ("pelvis_yaw_rate", 1),
+                        ("swing_foot", 3), ("swing_toe", 1), ("hip_yaw", 1)):
+            g = getattr(self, name)
+            if not isinstance(g, TaskGains) or len(g.weight) != n:
+                raise ConfigError(f"{o}.{name}: expected TaskGains with {n} axes")
+        check_positive(o, "friction_coefficient", self.friction_coefficient)
+        check_positive(o, "contact_weight", self.contact_weight)
+        check_nonnegative(o, "ankle_ff_weight", self.ankle_ff_weight)
+        check_positive(o, "stance_ankle_torque_limit_nm", self.stance_ankle_torque_limit_nm)
+        for name in ("qdd_reg", "force_reg", "torque_reg"):
+            check_positive(o, name, getattr(self, name))
+        check_choice(o, "solver", self.solver, ("daqp", "osqp"))
+
+
+@dataclass
+class TaskTerm:
+    """One weighted acceleration task ``J qdd + jdot_v ~ accel``.
+
+    Shapes: ``jacobian`` (k, nv), ``jdot_v``, ``accel``, ``weight`` (k,).
+    """
+
+    name: str
+    jacobian: np.ndarray
+    jdot_v: np.ndarray
+    accel: np.ndarray
+    weight: np.ndarray
+
+
+@dataclass
+class ContactTerm:
+    """An active point contact: world-frame linear Jacobian (3, nv) and ``Jdot v`` (3,)."""
+
+    name: str
+    jacobian: np.ndarray
+    jdot_v: np.ndarray
+
+
+@dataclass
+class OscResult:
+    """Outcome of one OSC tick.
+
+    ``torques`` (na,) in actuated-joint order, N m; ``qdd`` (nv,);
+    ``forces`` (nc, 3) world-frame contact forces, N; ``status`` is "ok" or
+    the solver's failure reason (torques are then the gravity-free fallback
+    of the last good solve, see :class:`OscQP`).
+    """
+
+    torques: np.ndarray
+    qdd: np.ndarray
+    forces: np.ndarray
+    status: str
+    cost: float
+
+
+def solve_qp(h: np.ndarray, f: np.ndarray, a: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+             n_eq: int, solver: str = "daqp", osqp_state: dict | None = None
+             ) -> tuple[np.ndarray | None, str]:
+    """Solve ``min 0.5 x'Hx + f'x  s.t. lo <= A x <= hi`` (the first ``n_eq`` rows equalities).
+
+    Returns ``(x, "ok")`` or ``(None, reason)``. With ``solver="osqp"`` a
+    dict ``osqp_state`` keeps the solver between calls (warm start; it is
+    set up again when the problem size changes).
+    """
+    if solver == "daqp":
+        import daqp
+
+        sense = np.zeros(a.shape[0], dtype=np.int32)
+        sense[:n_eq] = 5
+        x, _fval, flag, _info = daqp.solve(h, f, a, hi, lo, sense)
+        if flag < 1:
+            return None, f"daqp exit flag {flag}"
+        return np.asarray(x), "ok"
+    import osqp
+    from scipy import sparse
+
+    st = osqp_state if osqp_state is not None else {}
+    n, m = h.shape[0], a.shape[0]
+    # Dense patterns (every upper-triangular entry of P, every entry of A), so numeric
+    # updates never change the sparsity structure OSQP factorised.
+    iu = np.triu_indices(n)
+    order_p = np.lexsort((iu[0], iu[1]))  # CSC: column-major
+    rows_p, cols_p = iu[0][order_p], iu[1][order_p]
+    px = h[rows_p, cols_p]
+    ax = a.T.ravel()  # column-major values of A
+    if st.get("shape") != (n, m):
+        p = sparse.csc_matrix((px, (rows_p, cols_p)), shape=(n, n))
+        p.data[:] = px
+        a_csc = sparse.csc_matrix(
+            (ax, (np.tile(np.arange(m), n), np.repeat(np.arange(n), m))), shape=(m, n))
+        a_csc.data[:] = ax
+        solver_obj = osqp.OSQP()
+        solver_obj.setup(p, f, a_csc, lo, hi, rho=1e-4, eps_abs=1e-6, eps_rel=1e-6,
+                         warm_starting=True, polishing=True, verbose=False, max_iter=4000)
+        st.update(shape=(n, m), solver=solver_obj)
+    else:
+        solver_obj = st["solver"]
+        solver_obj.update(Px=px, Ax=ax, q=f, l=lo, u=hi)
+    res = solver_obj.solve(raise_error=False)
+    status = str(res.info.status)
+    if res.x is None or "solved" not in status or "inaccurate" in status:
+        return None, f"osqp {status}"
+    return np.asarray(res.x), "ok"
+
+
+class OscQP:
+    """The OSC quadratic program, assembled from dynamics, contacts and tasks.
+
+    Parameters
+    ----------
+    n_v : int
+        Number of generalised velocities.
+    actuated_v : sequence of int
+        Velocity indices of the actuated joints, in torque order.
+    torque_limits_nm : (na,) array
+    config : OscConfig
+    floating_base : bool
+        Whether velocity rows 0..5 are an unactuated free flyer.
+    """
+
+    def __init__(self, n_v: int, actuated_v: Sequence[int], torque_limits_nm: np.ndarray,
+                 config: OscConfig, floating_base: bool) -> None:
+        self.nv = n_v
+        self.act = np.asarray(actuated_v, dtype=np.int64)
+        self.tau_max = np.asarray(torque_limits_nm, dtype=np.float64)
+        if self.tau_max.shape != self.act.shape:
+            raise ConfigError("OscQP: one torque limit per actuated joint")
+        self.config = config
+        self.floating = floating_base
+        self._osqp: dict = {}
+        self.last_torques = np.zeros(len(self.act))
+
+    def solve(self, mass: np.ndarray, bias: np.ndarray, contacts: Sequence[ContactTerm],
+              tasks: Sequence[TaskTerm], torque_target: Mapping[int, float] | None = None,
+              torque_limits_nm: np.ndarray | None = None) -> OscResult:
+        """Solve one tick.
+
+        Parameters
+        ----------
+        mass : (nv, nv) array
+            Joint-space mass matrix M.
+        bias : (nv,) array
+            Nonlinear effects h (Coriolis, centrifugal, gravity).
+        contacts : sequence of ContactTerm
+            Active point contacts.
+        tasks : sequence of TaskTerm
+        torque_target : mapping actuated index -> N m, optional
+            Feed-forward torques pulled towards with ``ankle_ff_weight``.
+        torque_limits_nm : (na,) array, optional
+            Limits for this tick (defaults to the constructor's).
+        """
+        cfg = self.config
+        nv, nc = self.nv, len(contacts)
+        n = nv + 3 * nc
+        tau_max = self.tau_max if torque_limits_nm is None else torque_limits_nm
+        jc = np.vstack([c.jacobian for c in contacts]) if nc else np.zeros((0, nv))
+        jcdv = np.concatenate([c.jdot_v for c in contacts]) if nc else np.zeros(0)
+        # tau = T x + t0 with T = [M_act, -Jc_act^T]
+        t_mat = np.hstack([mass[self.act], -jc.T[self.act]])
+        t0 = bias[self.act]
+        hq = np.zeros((n, n))
+        fq = np.zeros(n)
+        for t in tasks:
+            w = t.weight
+            jw = t.jacobian * w[:, None]
+            hq[:nv, :nv] += t.jacobian.T @ jw
+            fq[:nv] += jw.T @ (t.jdot_v - t.accel)
+        if nc:
+            hq[:nv, :nv] += cfg.contact_weight * jc.T @ jc
+            fq[:nv] += cfg.contact_weight * jc.T @ jcdv
+        hq[:nv, :nv] += cfg.qdd_reg * np.eye(nv)
+        hq[nv:, nv:] += cfg.force_reg * np.eye(3 * nc)
+        hq += cfg.torque_reg * t_mat.T @ t_mat
+        fq += cfg.torque_reg * t_mat.T @ t0
+        if torque_target:
+            for i, target in torque_target.items():
+                row = t_mat[i]
+                hq += cfg.ankle_ff_weight * np.outer(row, row)
+                fq += cfg.ankle_ff_weight * row * (t0[i] - target)
+        hq = 2.0 * hq
+        fq = 2.0 * fq
+        rows, lo, hi = [], [], []
+        n_eq = 0
+        if self.floating:
+            eq = np.hstack([mass[:6], -jc.T[:6]])
+            rows.append(eq)
+            lo.append(-bias[:6])
+            hi.append(-bias[:6])
+            n_eq = 6
+        mu = cfg.friction_coefficient
+        if nc:
+            fr = np.zeros((5 * nc, n))
+            for k in range(nc):
+                c = nv + 3 * k
+                fr[5 * k, c + 2] = 1.0  # lambda_z >= 0
+                fr[5 * k + 1, [c, c + 2]] = (1.0, -mu)
+                fr[5 * k + 2, [c, c + 2]] = (-1.0, -mu)
+                fr[5 * k + 3, [c + 1, c + 2]] = (1.0, -mu)
+                fr[5 * k + 4, [c + 1, c + 2]] = (-1.0, -mu)
+            rows.append(fr)
+            flo = np.full(5 * nc, -np.inf)
+            fhi = np.zeros(5 * nc)
+            flo[0::5] = 0.0
+            fhi[0::5] = np.inf
+            lo.append(flo)
+            hi.append(fhi)
+        rows.append(t_mat)
+        lo.append(-tau_max - t0)
+        hi.append(tau_max - t0)
+        a = np.vstack(rows)
+        lo_v = np.concatenate(lo)
+        hi_v = np.concatenate(hi)
+        big = 1e20  # DAQP and OSQP take large finite numbers for "no bound"
+        lo_v = np.maximum(lo_v, -big)
+        hi_v = np.minimum(hi_v, big)
+        x, status = solve_qp(hq, fq, a, lo_v, hi_v, n_eq, cfg.solver, self._osqp)
+        if x is None:
+            logger.warning("OSC QP failed (%s): holding the last torques", status)
+            return OscResult(self.last_torques.copy(), np.zeros(nv), np.zeros((nc, 3)), status,
+                             math.nan)
+        tau = np.clip(t_mat @ x + t0, -tau_max, tau_max)
+        self.last_torques = tau
+        cost = float(0.5 * x @ hq @ x + fq @ x)
+        return OscResult(tau, x[:nv], x[nv:].reshape(nc, 3), status, cost)
+
+
+class WholeBodyModel:
+    """pinocchio model of a URDF with robot joint names mapped to q / v indices.
+
+    Parameters
+    ----------
+    urdf_xml : str
+        URDF text.
+    joint_names : sequence of str
+        The robot's actuated joints, in torque order (all must be 1-DoF).
+    floating_base : bool
+        Add a free-flyer root joint.
+    """
+
+    def __init__(self, urdf_xml: str, joint_names: Sequence[str], floating_base: bool = True
+                 ) -> None:
+        if floating_base:
+            self.model = pin.buildModelFromXML(urdf_xml, pin.JointModelFreeFlyer())
+        else:
+            self.model = pin.buildModelFromXML(urdf_xml)
+        self.data = self.model.createData()
+        self.floating = floating_base
+        self.joint_names = tuple(joint_names)
+        qi, vi = [], []
+        for name in self.joint_names:
+            if not self.model.existJointName(name):
+                raise RobotError(f"joint {name!r} not in the URDF")
+            j = self.model.joints[self.model.getJointId(name)]
+            if j.nq != 1 or j.nv != 1:
+                raise RobotError(f"joint {name!r} is not a 1-DoF joint")
+            qi.append(j.idx_q)
+            vi.append(j.idx_v)
+        self.q_index = np.array(qi)
+        self.v_index = np.array(vi)
+        self.nv = self.model.nv
+        self.total_mass_kg = float(pin.computeTotalMass(self.model))
+        self.q = pin.neutral(self.model)
+        self.v = np.zeros(self.nv)
+        self._zero = np.zeros(self.nv)
+
+    def frame_id(self, name: str) -> int:
+        """pinocchio frame id of ``name``."""
+        if not self.model.existFrame(name):
+            raise RobotError(f"frame {name!r} not in the URDF")
+        return int(self.model.getFrameId(name))
+
+    def set_state(self, q: np.ndarray, v: np.ndarray) -> None:
+        """Set the configuration (nq,) and velocity (nv,) and compute every quantity."""
+        self.q = np.asarray(q, dtype=np.float64)
+        self.v = np.asarray(v, dtype=np.float64)
+        m, d = self.model, self.data
+        pin.computeAllTerms(m, d, self.q, self.v)
+        pin.forwardKinematics(m, d, self.q, self.v, self._zero)
+        pin.updateFramePlacements(m, d)
+        pin.centerOfMass(m, d, self.q, self.v, self._zero)
+
+    def set_from_sample(self, s: RobotSample) -> None:
+        """Set the state from a robot reading (world-frame base velocities)."""
+        q = pin.neutral(self.model)
+        v = np.zeros(self.nv)
+        if self.floating:
+            r = s.base_rotation
+            w, x, y, z = s.base_quat_wxyz
+            q[0:3] = s.base_position
+            q[3:7] = (x, y, z, w)
+            v[0:3] = r.T @ s.base_linear_velocity
+            v[3:6] = r.T @ s.base_angular_velocity
+        idx = {n: i for i, n in enumerate(s.joint_names)}
+        try:
+            order = [idx[n] for n in self.joint_names]
+        except KeyError as exc:
+            raise RobotError(f"robot sample lacks joint {exc}") from None
+        q[self.q_index] = s.joint_positions[order]
+        v[self.v_index] = s.joint_velocities[order]
+        self.set_state(q, v)
+
+    @property
+    def mass_matrix(self) -> np.ndarray:
+        """(nv, nv) symmetric mass matrix."""
+        m = self.data.M
+        return np.triu(m) + np.triu(m, 1).T
+
+    @property
+    def bias(self) -> np.ndarray:
+        """(nv,) nonlinear effects (Coriolis, centrifugal and gravity)."""
+        return np.asarray(self.data.nle).copy()
+
+    def frame_pose(self, fid: int) -> np.ndarray:
+        """(4, 4) world pose of frame ``fid``."""
+        return np.asarray(self.data.oMf[fid].homogeneous)
+
+    def frame_jacobian(self, fid: int) -> np.ndarray:
+        """(6, nv) world-aligned Jacobian of frame ``fid`` ([linear; angular])."""
+        return np.asarray(pin.getFrameJacobian(self.model, self.data, fid,
+                                               pin.ReferenceFrame.LOCAL_WORLD_ALIGNED))
+
+    def frame_velocity(self, fid: int) -> np.ndarray:
+        """(6,) world-aligned velocity of frame ``fid`` ([linear; angular])."""
+        return np.asarray(pin.getFrameVelocity(self.model, self.data, fid,
+                                               pin.ReferenceFrame.LOCAL_WORLD_ALIGNED).vector)
+
+    def frame_jdot_v(self, fid: int) -> np.ndarray:
+        """(6,) ``Jdot v`` of frame ``fid``: its classical acceleration at zero qdd."""
+        return np.asarray(pin.getFrameClassicalAcceleration(
+            self.model, self.data, fid, pin.ReferenceFrame.LOCAL_WORLD_ALIGNED).vector)
+
+    @property
+    def com(self) -> np.ndarray:
+        """(3,) CoM position, world."""
+        return np.asarray(self.data.com[0]).copy()
+
+    @property
+    def com_velocity(self) -> np.ndarray:
+        """(3,) CoM velocity, world."""
+        return np.asarray(self.data.vcom[0]).copy()
+
+    @property
+    def com_jacobian(self) -> np.ndarray:
+        """(3, nv) CoM Jacobian, world."""
+        return np.asarray(self.data.Jcom).copy()
+
+    @property
+    def com_jdot_v(self) -> np.ndarray:
+        """(3,) CoM acceleration at zero qdd."""
+        return np.asarray(self.data.acom[0]).copy()
+
+    def angular_momentum_about(self, point: np.ndarray) -> np.ndarray:
+        """(3,) whole-body angular momentum about a world point, kg m^2/s."""
+        pin.computeCentroidalMomentum(self.model, self.data, self.q, self.v)
+        hg = self.data.hg
+        l_com = np.asarray(hg.angular)
+        p = np.asarray(hg.linear)  # m * vcom
+        return l_com + np.cross(self.com - np.asarray(point), p)
+
+
+def yaw_rotation(yaw: float) -> np.ndarray:
+    """(3, 3) rotation about z by ``yaw`` rad."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@dataclass
+class OscReference:
+    """What the walking controller asks the OSC to track this tick.
+
+    Parameters
+    ----------
+    stance_side : {"left", "right"}
+    double_stance : bool
+        Both feet in contact (no swing tasks).
+    stance_foot : (3,) array
+        Stance contact point (the foot frame origin), world.
+    com_height_m : float
+        H of the CoM plane ``z = H + k_x x + k_y y`` in the stance frame.
+    plane_kx, plane_ky : float
+        Slopes of the least-inclined plane through the stance foot and the
+        next footstep (paper section "Center of Mass Reference").
+    yaw_rad : float
+        Yaw of the stance/yaw frame.
+    yaw_rate_radps : float
+        Commanded pelvis yaw rate.
+    swing : SwingTrajectory or None
+    swing_time_s : float
+        Time since the swing started.
+    stance_ankle_torque_nm : float
+        The MPFC's ankle torque u (acts on L_y); applied as ``-u`` at the ankle joint.
+    """
+
+    stance_side: str
+    double_stance: bool
+    stance_foot: np.ndarray
+    com_height_m: float
+    plane_kx: float = 0.0
+    plane_ky: float = 0.0
+    yaw_rad: float = 0.0
+    yaw_rate_radps: float = 0.0
+    swing: SwingTrajectory | None = None
+    swing_time_s: float = 0.0
+    stance_ankle_torque_nm: float = 0.0
+
+
+class BipedOsc:
+    """The walking OSC of the project's biped: references -> joint torques.
+
+    Parameters
+    ----------
+    urdf_xml : str
+    joint_names : sequence of str
+        ``sim.biped.JOINT_NAMES`` order: per side ``hip_roll, hip_yaw,
+        hip_pitch, knee, ankle_pitch``.
+    torque_limits_nm : mapping joint -> N m
+    config : OscConfig
+    pelvis_frame : str
+    foot_frames, toe_frames, heel_frames : mapping side -> frame name
+    """
+
+    def __init__(self, urdf_xml: str, joint_names: Sequence[str],
+                 torque_limits_nm: Mapping[str, float], config: OscConfig | None = None,
+                 pelvis_frame: str = "pelvis",
+                 foot_frames: Mapping[str, str] | None = None,
+                 toe_frames: Mapping[str, str] | None = None,
+                 heel_frames: Mapping[str, str] | None = None) -> None:
+        self.config = config or OscConfig()
+        self.wbm = WholeBodyModel(urdf_xml, joint_names, floating_base=True)
+        self.joint_names = tuple(joint_names)
+        sides = ("left", "right")
+        foot_frames = foot_frames or {s: f"{s}_foot" for s in sides}
+        toe_frames = toe_frames or {s: f"{s}_toe" for s in sides}
+        heel_frames = heel_frames or {s: f"{s}_heel" for s in sides}
+        w = self.wbm
+        self.f_pelvis = w.frame_id(pelvis_frame)
+        self.f_foot = {s: w.frame_id(foot_frames[s]) for s in sides}
+        self.f_points = {s: (w.frame_id(toe_frames[s]), w.frame_id(heel_frames[s]))
+                         for s in sides}
+        self.jidx = {n: i for i, n in enumerate(self.joint_names)}
+        for s in sides:
+            for j in ("hip_yaw", "ankle_pitch"):
+                if f"{s}_{j}" not in self.jidx:
+                    raise RobotError(f"joint {s}_{j} missing from joint_names")
+        self.tau_max = np.array([torque_limits_nm[n] for n in self.joint_names])
+        self.qp = OscQP(w.nv, w.v_index, self.tau_max, self.config, floating_base=True)
+
+    def _joint_task(self, name: str, gains: TaskGains, q_des: float) -> TaskTerm:
+        i = self.jidx[name]
+        jac = np.zeros((1, self.wbm.nv))
+        jac[0, self.wbm.v_index[i]] = 1.0
+        q = self.wbm.q[self.wbm.q_index[i]]
+        qd = self.wbm.v[self.wbm.v_index[i]]
+        acc = gains.accel(np.array([q_des - q]), np.array([-qd]))
+        return TaskTerm(name, jac, np.zeros(1), acc, gains.w)
+
+    def tasks_and_contacts(self, ref: OscReference
+                           ) -> tuple[list[TaskTerm], list[ContactTerm]]:
+        """The task and contact terms for ``ref`` at the model's current state."""
+        cfg, w = self.config, self.wbm
+        r_y = yaw_rotation(ref.yaw_rad)
+        tasks: list[TaskTerm] = []
+        # CoM height on the plane: y = z - kx x_s - ky y_s (stance-frame coordinates) -> H.
+        c_dir = r_y @ np.array([-ref.plane_kx, -ref.plane_ky, 1.0])
+        rel = w.com - ref.stance_foot
+        y = float(c_dir @ rel)
+        yd = float(c_dir @ w.com_velocity)
+        jc = c_dir @ w.com_jacobian
+        acc = cfg.com_z.accel(np.array([ref.com_height_m - y]), np.array([-yd]))
+        tasks.append(TaskTerm("com_z", jc[None, :], np.array([c_dir @ w.com_jdot_v]), acc,
+                              cfg.com_z.w))
+        # Pelvis roll and pitch to zero in the yaw frame; yaw rate.
+        r_p = w.frame_pose(self.f_pelvis)[:3, :3]
+        err = pin.log3(r_y @ r_p.T)  # world-frame rotation vector taking R_p to R_des
+        err_y = r_y.T @ err
+        jp = w.frame_jacobian(self.f_pelvis)[3:]
+        om = w.frame_velocity(self.f_pelvis)[3:]
+        jdv = w.frame_jdot_v(self.f_pelvis)[3:]
+        jp_y = r_y.T @ jp
+        om_y = r_y.T @ om
+        jdv_y = r_y.T @ jdv
+        acc = cfg.pelvis_roll_pitch.accel(err_y[:2], -om_y[:2])
+        tasks.append(TaskTerm("pelvis_roll_pitch", jp_y[:2], jdv_y[:2], acc,
+                              cfg.pelvis_roll_pitch.w))
+        acc = cfg.pelvis_yaw_rate.accel(np.zeros(1), np.array([ref.yaw_rate_radps - om[2]]))
+        tasks.append(TaskTerm("pelvis_yaw_rate", jp[2:3], jdv[2:3], acc,
+                              cfg.pelvis_yaw_rate.w))
+        sides = ("left", "right")
+        stance = ref.stance_side
+        swing_side = "right" if stance == "left" else "left"
+        active = sides if ref.double_stance else (stance,)
+        contacts = []
+        for s in active:
+            for k, fid in enumerate(self.f_points[s]):
+                jac = w.frame_jacobian(fid)[:3]
+                contacts.append(ContactTerm(f"{s}_{'toe' if k == 0 else 'heel'}", jac,
+                                            w.frame_jdot_v(fid)[:3]))
+        if not ref.double_stance and ref.swing is not None:
+            fid = self.f_foot[swing_side]
+            p_des, v_des, a_des = ref.swing.evaluate(ref.swing_time_s)
+            pose = w.frame_pose(fid)
+            jf = w.frame_jacobian(fid)
+            vf = w.frame_velocity(fid)
+            jdv_f = w.frame_jdot_v(fid)
+            acc_w = r_y @ cfg.swing_foot.accel(r_y.T @ (p_des - pose[:3, 3]),
+                                               r_y.T @ (v_des - vf[:3]), r_y.T @ a_des)
+            tasks.append(TaskTerm("swing_foot", r_y.T @ jf[:3], r_y.T @ jdv_f[:3],
+                                  r_y.T @ acc_w, cfg.swing_foot.w))
+            # Swing toe: foot pitch (in the yaw frame) to -atan(k_x) (toe up when stepping up).
+            rf = pose[:3, :3]
+            xf = r_y.T @ rf[:, 0]
+            pitch = math.atan2(-xf[2], math.hypot(xf[0], xf[1]))
+            pitch_des = -math.atan(ref.plane_kx)
+            jang = (r_y.T @ jf[3:])[1:2]
+            om_f = (r_y.T @ vf[3:])[1]
+            acc = cfg.swing_toe.accel(np.array([pitch_des - pitch]), np.array([-om_f]))
+            tasks.append(TaskTerm("swing_toe", jang, (r_y.T @ jdv_f[3:])[1:2], acc,
+                                  cfg.swing_toe.w))
+            tasks.append(self._joint_task(f"{swing_side}_hip_yaw", cfg.hip_yaw, 0.0))
+        return tasks, contacts
+
+    def compute(self, sample: RobotSample, ref: OscReference) -> OscResult:
+        """Joint torques (``joint_names`` order) for one control tick."""
+        self.wbm.set_from_sample(sample)
+        tasks, contacts = self.tasks_and_contacts(ref)
+        limits = self.tau_max.copy()
+        target: dict[int, float] = {}
+        i_ank = self.jidx[f"{ref.stance_side}_ankle_pitch"]
+        lim = self.config.stance_ankle_torque_limit_nm
+        if not ref.double_stance:
+            limits[i_ank] = min(limits[i_ank], lim)
+            # ALIP: L_y' = m g x + u, and the ground moment on the robot is minus the
+            # ankle joint torque on the (fixed) foot, so tau_ankle = -u.
+            target[i_ank] = float(np.clip(-ref.stance_ankle_torque_nm, -lim, lim))
+        return self.qp.solve(self.wbm.mass_matrix, self.wbm.bias, contacts, tasks, target,
+                             limits)

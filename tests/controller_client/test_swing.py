@@ -1,0 +1,96 @@
+"""Swing spline: waypoints, boundary conditions, smoothness and minimum snap."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from scipy.integrate import quad
+from scipy.linalg import null_space
+
+from controller_client.swing import SwingConfig, SwingTrajectory, min_snap_two_segments
+from foothold_api.errors import ConfigError
+
+
+def _deriv(c: np.ndarray, t: float, d: int) -> float:
+    return float(sum(c[k] * math.perm(k, d) * t ** (k - d) for k in range(d, 8)))
+
+
+def test_waypoints_and_boundary_conditions() -> None:
+    cfg = SwingConfig(target_offset_z_m=0.0)
+    start, target = np.array([0.1, 0.15, 0.0]), np.array([0.5, 0.12, 0.15])
+    tr = SwingTrajectory.plan(start, target, 0.32, cfg)
+    p0, v0, a0 = tr.evaluate(0.0)
+    np.testing.assert_allclose(p0, start, atol=1e-12)
+    np.testing.assert_allclose(v0, 0.0, atol=1e-10)
+    np.testing.assert_allclose(a0, 0.0, atol=1e-8)
+    p1, _, _ = tr.evaluate(0.16)
+    np.testing.assert_allclose(p1, tr.mid, atol=1e-10)
+    p2, v2, a2 = tr.evaluate(0.32)
+    np.testing.assert_allclose(p2, target, atol=1e-10)
+    np.testing.assert_allclose(v2, [0, 0, cfg.end_velocity_z_mps], atol=1e-9)
+    np.testing.assert_allclose(a2, 0.0, atol=1e-7)
+    # stepping up 15 cm: mid raised by apex + 0.4 h along the step normal
+    step = target - start
+    horiz = np.hypot(*step[:2])
+    normal = np.array([-step[0] / horiz * step[2], -step[1] / horiz * step[2], horiz])
+    normal /= np.linalg.norm(normal)
+    expected = 0.5 * (start + target) + (0.14 + 0.4 * 0.15) * normal
+    np.testing.assert_allclose(tr.mid, expected, atol=1e-12)
+
+
+def test_junction_continuity_to_sixth_derivative() -> None:
+    rng = np.random.default_rng(1)
+    w = rng.normal(size=(3, 2))
+    c = min_snap_two_segments(w[0], w[1], w[2], 0.4, rng.normal(size=2), rng.normal(size=2))
+    for k in range(2):
+        for d in range(7):
+            assert _deriv(c[0, :, k], 0.2, d) == pytest.approx(_deriv(c[1, :, k], 0.0, d),
+                                                               abs=1e-6 * 10**d)
+
+
+def test_minimum_snap_optimality_against_perturbations() -> None:
+    """Any coefficient change that keeps the constraints raises the snap integral (quadrature)."""
+    t_seg = 0.16
+    w0, w1, w2 = np.array([0.0]), np.array([0.2]), np.array([0.3])
+    c = min_snap_two_segments(w0, w1, w2, 2 * t_seg, np.zeros(1), np.array([-0.3]))
+    x = np.concatenate([c[0, :, 0], c[1, :, 0]])
+
+    def cost(xv: np.ndarray) -> float:
+        return sum(quad(lambda t, s=s: _deriv(xv[8 * s:8 * s + 8], t, 4) ** 2, 0, t_seg)[0]
+                   for s in range(2))
+
+    rows = []
+    for d in range(3):
+        r = np.zeros(16)
+        r[:8] = [math.perm(k, d) * 0.0 ** (k - d) if k >= d else 0 for k in range(8)]
+        rows.append(r)
+        r = np.zeros(16)
+        r[8:] = [math.perm(k, d) * t_seg ** (k - d) if k >= d else 0 for k in range(8)]
+        rows.append(r)
+    r = np.zeros(16)
+    r[:8] = [t_seg**k for k in range(8)]
+    rows.append(r)
+    for d in range(7):
+        r = np.zeros(16)
+        r[:8] = [math.perm(k, d) * t_seg ** (k - d) if k >= d else 0 for k in range(8)]
+        r[8:] = [-(math.perm(k, d) * 0.0 ** (k - d)) if k >= d else 0 for k in range(8)]
+        rows.append(r)
+    ns = null_space(np.array(rows))
+    base = cost(x)
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        dx = ns @ rng.normal(size=ns.shape[1])
+        dx *= 1e-2 / np.linalg.norm(dx)
+        assert cost(x + dx) > base
+
+
+def test_bad_input() -> None:
+    with pytest.raises(ConfigError):
+        SwingConfig(end_velocity_z_mps=0.5)
+    with pytest.raises(ValueError):
+        SwingTrajectory.plan(np.zeros(3), np.array([np.nan, 0, 0]), 0.3, SwingConfig())
+    with pytest.raises(ValueError):
+        min_snap_two_segments(np.zeros(1), np.zeros(1), np.zeros(1), 0.0, np.zeros(1),
+                              np.zeros(1))
