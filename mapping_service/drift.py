@@ -363,8 +363,13 @@ class DriftEstimatorConfig:
     robust_kernel : {"cauchy", "huber", "none"}
         M-estimator on the whitened measurement residual.
     robust_k : float
-        Kernel width in sigmas. 2.3849 (Cauchy) and 1.345 (Huber) are the
-        95 %-efficiency constants of Holland & Welsch (1977).
+        Kernel width in sigmas. The 95 %-efficiency constants of Holland &
+        Welsch (1977) are 2.3849 (Cauchy) and 1.345 (Huber); the default
+        Cauchy k = 1 is narrower on purpose: on the synthetic 1 cm per step
+        walk a single 5 cm wrong stance (foot in grass) moved the estimate
+        9.9 mm at k = 2.3849, 4.7 mm at 1.5 and 2.6 mm at 1.0 (22.8 mm without
+        a kernel; Huber 1.345: 12.2 mm), while the map error under 2 cm
+        Gaussian contact noise stayed within 0.3 mm of the no-kernel value.
     max_iterations : int
         Levenberg-Marquardt iterations per smoother update.
     """
@@ -381,7 +386,7 @@ class DriftEstimatorConfig:
     min_valid_fraction: float = 0.5
     max_patch_spread_m: float = 0.03
     robust_kernel: Literal["cauchy", "huber", "none"] = "cauchy"
-    robust_k: float = 2.3849
+    robust_k: float = 1.0
     max_iterations: int = 20
 
     def __post_init__(self) -> None:
