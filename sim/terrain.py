@@ -382,6 +382,7 @@ class Terrain:
         Solids whose footprints do not overlap (touching edges are fine).
     ground_height_m : float or None
         Height of the infinite ground plane, or None for no ground (void).
+        Every top face must lie at or above it.
     name : str
         Generator name (``"stairs"``...) or ``"custom"``.
     params : mapping
@@ -390,8 +391,8 @@ class Terrain:
     Raises
     ------
     TerrainError
-        If footprints overlap, no primitive and no ground is given, or an
-        entry is not a Box or Ramp.
+        If footprints overlap, a top lies below the ground plane, no
+        primitive and no ground is given, or an entry is not a Box or Ramp.
     """
 
     def __init__(
@@ -409,6 +410,14 @@ class Terrain:
             ground_height_m = _finite("Terrain", "ground_height_m", ground_height_m)
         if not prims and ground_height_m is None:
             raise TerrainError("Terrain: needs at least one primitive or a ground plane")
+        if ground_height_m is not None:
+            for i, p in enumerate(prims):
+                low = min(p.z_start_m, p.z_end_m) if isinstance(p, Ramp) else p.z_top_m
+                if low < ground_height_m:
+                    raise TerrainError(
+                        f"Terrain: primitive {i} has a top below the ground plane "
+                        f"({low} < {ground_height_m}); a solid cannot model a pit"
+                    )
         self.primitives: tuple[Primitive, ...] = prims
         self.ground_height_m: float | None = ground_height_m
         self.name = str(name)
