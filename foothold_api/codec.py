@@ -85,7 +85,8 @@ MAX_BYTES_BY_TYPE: dict[str, int] = {
     # 4,000,000 float32 points x 3 = 48 MB, plus a small header.
     "PointCloudFrame": 48_000_000 + 64 * 1024,
     "ServiceStatus": 64 * 1024,
-    "ErrorReply": 16 * 1024,
+    # A 4096-char reason may take 4 UTF-8 bytes per char.
+    "ErrorReply": 32 * 1024,
     "Request": 1024,
 }
 #: Hard cap on any frame, checked before parsing anything.
@@ -552,7 +553,7 @@ def decode(
             raw=False,
             use_list=True,
             strict_map_key=True,
-            max_str_len=MAX_STRING_CHARS,
+            max_str_len=4 * MAX_STRING_CHARS,  # a msgpack limit in UTF-8 bytes, not chars
             max_bin_len=MAX_MESSAGE_BYTES,
             max_array_len=_MAX_CONTAINER_LEN,
             max_map_len=_MAX_CONTAINER_LEN,
@@ -564,7 +565,10 @@ def decode(
     except Exception as exc:  # msgpack raises several unrelated types on bad bytes
         raise DecodeError(f"malformed msgpack: {type(exc).__name__}: {exc}") from None
     try:
-        return _decode_frame(frame, len(data), expect)
+        # Hostile magnitudes (1e300 in a pose) overflow in the invariant checks; the
+        # result (inf / NaN) is rejected by them, so the warning itself is noise.
+        with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
+            return _decode_frame(frame, len(data), expect)
     except DecodeError:
         raise
     except MessageError as exc:
