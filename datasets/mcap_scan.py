@@ -149,7 +149,10 @@ class McapScanner:
         Set when the scan ended inside an incomplete record (or the file has
         no data-end record): the writer did not finish the file.
     complete : bool
-        True when the data section ended with its data-end record.
+        True when the file ended with its footer and closing magic.
+    data_complete : bool
+        True once the data section's end record was read (every message is
+        there even if the summary after it is cut).
     """
 
     def __init__(self, path: str | pathlib.Path) -> None:
@@ -158,6 +161,7 @@ class McapScanner:
         self.channels: dict[int, Channel] = {}
         self.truncation: Truncation | None = None
         self.complete = False
+        self.data_complete = False
         self.profile = ""
 
     def _where(self, offset: int, what: str = "") -> str:
@@ -176,6 +180,7 @@ class McapScanner:
         self.channels.clear()
         self.truncation = None
         self.complete = False
+        self.data_complete = False
         try:
             size = self.path.stat().st_size
             f = self.path.open("rb")
@@ -195,10 +200,12 @@ class McapScanner:
             raise DatasetError(f"{self._where(0)}: not an MCAP file (bad magic {magic!r})")
         offset = 8
         first = True
+        in_summary = False
         while True:
             head = f.read(9)
             if len(head) == 0:
-                self.truncation = Truncation(offset, "file ends before the data-end record")
+                what = "the footer" if in_summary else "the data-end record"
+                self.truncation = Truncation(offset, f"file ends before {what}")
                 return
             if len(head) < 9:
                 self.truncation = Truncation(offset, f"file ends inside a record header "
@@ -216,9 +223,23 @@ class McapScanner:
             first = False
             body = f.read(length)
             where = self._where(offset, name)
-            if op in (0x0F, 0x02):
+            if op == 0x02:
+                tail = f.read(8)
+                if tail != MAGIC:
+                    if len(tail) < 8 and MAGIC.startswith(tail):
+                        self.truncation = Truncation(offset + 9 + length,
+                                                     "file ends inside the closing magic")
+                        return
+                    raise DatasetError(f"{where}: footer not followed by the MCAP magic")
                 self.complete = True
                 return
+            if op == 0x0F:
+                # Data section complete; the summary is only an index, skip its records.
+                in_summary = True
+                self.data_complete = True
+            if in_summary:
+                offset += 9 + length
+                continue
             if op == 0x01:
                 b = _Buf(body, where)
                 self.profile = b.string()

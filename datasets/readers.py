@@ -192,7 +192,10 @@ class RosbagReader:
         if len(clouds) == 1:
             log.info("%s: cloud topic %s absent, using %s", self.path, want, clouds[0])
             return clouds[0]
-        raise DatasetError(f"{self.path}: no cloud topic {want!r}; topics: {listing}")
+        trunc = self.source.truncation
+        note = (f" (the recording is unfinished: {self.source.file} is truncated at byte "
+                f"{trunc.offset}: {trunc.reason})" if trunc is not None else "")
+        raise DatasetError(f"{self.path}: no cloud topic {want!r}; topics: {listing}{note}")
 
     def _first_pass(self) -> dict[str, Any]:
         tp = self.config.topics

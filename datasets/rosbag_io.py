@@ -17,6 +17,7 @@ file order, with a ``deserialize`` that knows the recording's types.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import pathlib
 from collections.abc import Collection, Iterator
@@ -91,6 +92,22 @@ def _parse_types(defs: list[tuple[str, str, str]], where: str) -> dict[str, Any]
             raise DatasetError(f"{where}: cannot parse the definition of {msgtype!r}: "
                                f"{exc}") from None
     return typs
+
+
+@functools.lru_cache(maxsize=16)
+def _store_for(defs: tuple[tuple[str, str, str], ...], where: str) -> Any:
+    """A typestore of a recording's definitions, with Jazzy and footholds types as fallback.
+
+    Cached by the definitions (building a typestore generates and compiles code).
+    """
+    from rosbags.typesys import Stores, get_typestore
+
+    typs = _parse_types(list(defs), where)
+    for name, fdef in schema.typestore().fielddefs.items():
+        typs.setdefault(name, fdef)
+    store = get_typestore(Stores.EMPTY)
+    store.register(typs)
+    return store
 
 
 class BagSource:
@@ -188,17 +205,9 @@ class BagSource:
             log.warning("%s; reading up to the last complete chunk", text)
 
     def _set_mcap_types(self, scanner: McapScanner) -> None:
-        from rosbags.typesys import Stores, get_typestore
-
-        defs = [(s.name, s.encoding, s.data.decode("utf-8", "replace"))
-                for s in scanner.schemas.values() if s.data]
-        typs = _parse_types(defs, str(self.file))
-        fallback = schema.typestore()
-        for name, fdef in fallback.fielddefs.items():
-            typs.setdefault(name, fdef)
-        store = get_typestore(Stores.EMPTY)
-        store.register(typs)
-        self._store = store
+        defs = tuple(sorted((s.name, s.encoding, s.data.decode("utf-8", "replace"))
+                            for s in scanner.schemas.values() if s.data))
+        self._store = _store_for(defs, str(self.file))
         self.topics = {}
         for ch in scanner.channels.values():
             if ch.message_encoding != "cdr":

@@ -1,0 +1,157 @@
+"""Unfinished and damaged recordings.
+
+The reference for "what is complete" is the chunk index rosbags reads from
+the intact file's summary: a frame survives a cut at byte L exactly when
+the chunk holding its cloud ends at or before L.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import shutil
+
+import numpy as np
+import pytest
+from conftest import Synthetic, make_recording
+
+from datasets.errors import DatasetError
+from datasets.mcap_scan import McapScanner
+from datasets.readers import BagReaderConfig, RosbagReader
+
+
+def _cloud_chunks(mcap: pathlib.Path) -> list[tuple[int, int]]:
+    """(start, end) offsets of the chunks holding clouds, from rosbags' reading of the summary."""
+    from rosbags.rosbag2.storage_mcap import McapReader
+
+    r = McapReader(mcap)
+    r.open()
+    try:
+        (cloud_id,) = [c.id for c in r.connections if c.topic == "/camera/points"]
+        ends = []
+        for ch in r.chunks:
+            ends.extend([(ch.chunk_start_offset, ch.chunk_start_offset + ch.chunk_length)]
+                        * ch.channel_count.get(cloud_id, 0))
+    finally:
+        r.close()
+    return sorted(ends)
+
+
+def _cloud_chunk_ends(mcap: pathlib.Path) -> list[int]:
+    return [e for _, e in _cloud_chunks(mcap)]
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory: pytest.TempPathFactory) -> Synthetic:
+    return make_recording(tmp_path_factory.mktemp("trunc") / "rec", seed=11, n_frames=8)
+
+
+def _cut(src: pathlib.Path, dst_dir: pathlib.Path, length: int) -> pathlib.Path:
+    """A killed recorder's bag: a prefix of the MCAP file and no metadata.yaml."""
+    dst_dir.mkdir()
+    data = (src / "rec.mcap").read_bytes()[:length]
+    (dst_dir / "rec.mcap").write_bytes(data)
+    return dst_dir
+
+
+def test_truncated_recording_reads_up_to_last_complete_frame(
+        recording: Synthetic, tmp_path: pathlib.Path) -> None:
+    mcap = recording.path / "rec.mcap"
+    size = mcap.stat().st_size
+    ends = _cloud_chunk_ends(mcap)
+    assert len(ends) == len(recording.clouds)
+    rng = np.random.default_rng(5)
+    cuts = sorted({9, 40, ends[0] - 1, ends[0], ends[0] + 1, ends[3] + 17, size - 1,
+                   *rng.integers(100, size, 6).tolist()})
+    for k, cut in enumerate(cuts):
+        bag = _cut(recording.path, tmp_path / f"cut{k}", cut)
+        expect = sum(e <= cut for e in ends)
+        if expect == 0:
+            # Nothing usable yet: a clear error that names the file and the offset,
+            # or no frames at all once the schemas are there.
+            try:
+                frames = list(RosbagReader(bag))
+            except DatasetError as exc:
+                assert "rec.mcap" in str(exc)
+                continue
+            assert frames == []
+            continue
+        reader = RosbagReader(bag)
+        frames = list(reader)
+        assert len(frames) == expect, cut
+        for f, cloud in zip(frames, recording.clouds, strict=False):
+            assert f.cloud == cloud
+        assert reader.source.truncation is not None
+        assert reader.source.truncation.offset <= cut
+        # Strict mode refuses, naming the file and where it broke.
+        with pytest.raises(DatasetError, match=r"rec\.mcap.*truncated at byte \d+"):
+            RosbagReader(bag, BagReaderConfig(strict=True))
+
+
+def test_complete_file_is_not_reported_truncated(recording: Synthetic) -> None:
+    reader = RosbagReader(recording.path, BagReaderConfig(strict=True))
+    assert len(list(reader)) == len(recording.clouds)
+    assert reader.source.truncation is None
+
+
+def test_scanner_agrees_with_rosbags(recording: Synthetic) -> None:
+    """Every message the forward scanner finds, rosbags finds from the index, same bytes."""
+    from rosbags.rosbag2 import Reader
+
+    sc = McapScanner(recording.path / "rec.mcap")
+    mine = [(sc.channels[m.channel_id].topic, m.log_time_ns, m.data) for m in sc.messages()]
+    assert sc.complete
+    with Reader(recording.path) as r:
+        theirs = [(c.topic, t, bytes(d)) for c, t, d in r.messages()]
+    assert sorted(mine) == sorted(theirs)
+
+
+def test_corrupt_chunk_is_an_error_naming_file_and_offset(
+        recording: Synthetic, tmp_path: pathlib.Path) -> None:
+    data = bytearray((recording.path / "rec.mcap").read_bytes())
+    # Break the length of a record inside the third cloud chunk (its uncompressed
+    # bytes): the chunk is complete but inconsistent.
+    bag = tmp_path / "bad"
+    bag.mkdir()
+    start = _cloud_chunks(recording.path / "rec.mcap")[2][0]
+    assert data[start] == 0x06
+    # chunk header: op(1) len(8) start(8) end(8) usize(8) crc(4) compr(4+0) rlen(8)
+    inner = start + 9 + 8 + 8 + 8 + 4 + 4 + 8
+    data[inner + 1:inner + 9] = (2**40).to_bytes(8, "little")
+    (bag / "rec.mcap").write_bytes(bytes(data))
+    with pytest.raises(DatasetError, match=rf"rec\.mcap: at byte {start} \(chunk\).*overruns"):
+        list(RosbagReader(bag))
+
+
+def test_message_that_does_not_decode_names_topic(
+        recording: Synthetic, tmp_path: pathlib.Path) -> None:
+    """Overwrite a cloud's CDR payload so that its field count is absurd."""
+    from rosbags.rosbag2.storage_mcap import McapReader
+
+    src = recording.path / "rec.mcap"
+    data = bytearray(src.read_bytes())
+    sc = McapScanner(src)
+    cloud = next(m for m in sc.messages() if sc.channels[m.channel_id].topic == "/camera/points")
+    pos = data.find(cloud.data[:64])
+    assert pos > 0
+    # After the CDR header and std_msgs/Header (stamp 8, frame_id "camera" 4+7 pad)
+    # come height, width and the field-array length: make that length huge.
+    off = pos + 4 + 8 + 4 + 7 + 1 + 4 + 4
+    data[off:off + 4] = (2**31 - 1).to_bytes(4, "little")
+    bag = tmp_path / "garbled"
+    bag.mkdir()
+    (bag / "rec.mcap").write_bytes(bytes(data))
+    del McapReader
+    with pytest.raises(DatasetError, match=r"rec\.mcap: /camera/points message 0 .*decode"):
+        list(RosbagReader(bag))
+
+
+def test_not_an_mcap_file(tmp_path: pathlib.Path) -> None:
+    bag = tmp_path / "junk.mcap"
+    bag.write_bytes(b"hello world, this is not a recording")
+    with pytest.raises(DatasetError, match=r"junk\.mcap: at byte 0: not an MCAP file"):
+        RosbagReader(bag)
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    with pytest.raises(DatasetError, match="no .mcap or .db3"):
+        RosbagReader(empty)
+    shutil.rmtree(empty)
