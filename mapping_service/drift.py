@@ -926,8 +926,9 @@ class DriftScenario:
     Attributes
     ----------
     terrain : {"flat", "steps"}
-        ``steps``: platforms 1.5 m long with heights uniform in
-        +- ``platform_height_m`` (their edges may fall under a foot).
+        ``steps``: platforms ``platform_length_m`` long with heights uniform
+        in +- ``platform_height_m``. At the default 1.05 m every other edge
+        falls under the middle of a foot (a rough patch).
     hole_step : int or None
         Put a ``hole_depth_m`` deep hole under the back/front half of the foot
         of that touchdown (the foot rests on the rim; 6 of 9 patch cells at
@@ -959,6 +960,7 @@ class DriftScenario:
     contact_noise_m: float = 0.0
     terrain: Literal["flat", "steps"] = "flat"
     platform_height_m: float = 0.08
+    platform_length_m: float = 1.05
     hole_step: int | None = None
     hole_depth_m: float = 0.05
     premapped: bool = False
@@ -971,7 +973,8 @@ class DriftScenario:
         if isinstance(self.n_steps, bool) or self.n_steps < 1:
             raise ConfigError(f"{o}.n_steps must be >= 1, got {self.n_steps}")
         for name in ("stance_width_m", "step_period_s", "cloud_rate_hz",
-                     "resolution_m", "patch_side_m", "crop_far_m", "platform_height_m"):
+                     "resolution_m", "patch_side_m", "crop_far_m", "platform_height_m",
+                     "platform_length_m"):
             check_positive(o, name, getattr(self, name))
         for name in ("step_length_m", "crop_near_m", "sensor_noise_m", "drift_touchdown_sigma_m",
                      "drift_time_sigma_m_per_sqrt_s", "contact_noise_m", "hole_depth_m",
@@ -1062,7 +1065,7 @@ def _sim_terrain(sc: DriftScenario, xs: npt.NDArray[np.float64], ys: npt.NDArray
                  rng: np.random.Generator) -> npt.NDArray[np.float64]:
     h = np.zeros((xs.size, ys.size))
     if sc.terrain == "steps":
-        platform = np.floor(xs / 1.5).astype(int)
+        platform = np.floor(xs / sc.platform_length_m + 1e-9).astype(int)
         heights = rng.uniform(-sc.platform_height_m, sc.platform_height_m,
                               platform.max() - platform.min() + 1)
         h += heights[platform - platform.min()][:, None]
