@@ -1,0 +1,382 @@
+"""Approximate convex decomposition (ACD) of polygons with holes.
+
+After Lien & Amato, "Approximate convex decomposition of polygons",
+Computational Geometry 35 (2006) 100-123 (the paper's reference for its
+decomposition step). A polygon is *tau-approximately convex* when it has no
+hole and the concavity of each of its vertices is at most ``tau``; the
+concavity of a vertex is its straight-line distance to the bridge (the
+convex-hull edge that closes its pocket), Lien & Amato's SL-concavity.
+Decomposition repeats, on a stack of pieces:
+
+* a piece with holes is cut through its largest hole by the shortest pair of
+  collinear chords that join the hole to the rest of the boundary (Lien &
+  Amato resolve holes first, since a hole makes a polygon non-convex
+  regardless of tau);
+* otherwise the notch (reflex vertex) of largest concavity is resolved by a
+  cut: either a diagonal to another reflex vertex that also splits that
+  vertex's reflex angle (resolving two notches at once), or the bisector of
+  the notch's angle up to the first boundary it meets; the candidate with the
+  most concavity resolved per metre of cut wins (Lien & Amato's cut score,
+  simplified to concavity / length).
+
+Cuts of hole-free pieces split the boundary ring by index, so the pieces'
+union equals the input up to the rounding of one inserted point per cut.
+
+Examples
+--------
+>>> from shapely.geometry import Polygon, box
+>>> ring = box(0, 0, 1, 1).difference(box(0.3, 0.3, 0.7, 0.7))
+>>> pieces = approximate_convex_decomposition(ring, tau_m=0.05)
+>>> len(pieces) >= 2, round(sum(p.area for p in pieces), 9)
+(True, 0.84)
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+import shapely
+from scipy.spatial import ConvexHull, QhullError
+from shapely.geometry import LineString, MultiLineString, Polygon
+from shapely.geometry.polygon import orient
+
+__all__ = [
+    "approximate_convex_decomposition",
+    "vertex_concavity",
+    "ring_of",
+    "is_tau_convex",
+]
+
+log = logging.getLogger(__name__)
+
+_MAX_CUTS = 512
+_N_HOLE_DIRECTIONS = 8
+_MAX_DIAGONAL_CANDIDATES = 6
+
+
+def ring_of(poly: Polygon) -> np.ndarray:
+    """(n, 2) counter-clockwise exterior vertices of ``poly`` (no closing repeat)."""
+    p = orient(poly, 1.0)
+    return np.asarray(p.exterior.coords, dtype=np.float64)[:-1]
+
+
+def _turn(v: np.ndarray) -> np.ndarray:
+    """Cross product of the incoming and outgoing edge at every vertex of ring v (n, 2)."""
+    e_in = v - np.roll(v, 1, axis=0)
+    e_out = np.roll(v, -1, axis=0) - v
+    return e_in[:, 0] * e_out[:, 1] - e_in[:, 1] * e_out[:, 0]
+
+
+def _seg_dist(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance of points p (n, 2) to segments a-b (n, 2 each)."""
+    ab = b - a
+    ll = np.einsum("ij,ij->i", ab, ab)
+    t = np.where(ll > 0, np.einsum("ij,ij->i", p - a, ab) / np.where(ll > 0, ll, 1.0), 0.0)
+    t = np.clip(t, 0.0, 1.0)
+    d = p - (a + t[:, None] * ab)
+    return np.sqrt(np.einsum("ij,ij->i", d, d))
+
+
+def vertex_concavity(v: np.ndarray) -> np.ndarray:
+    """SL-concavity of every vertex of a simple CCW ring ``v`` (n, 2), metres.
+
+    Hull vertices have concavity 0; a pocket vertex has its distance to the
+    pocket's bridge.
+    """
+    n = v.shape[0]
+    if n < 4:
+        return np.zeros(n)
+    try:
+        hull = ConvexHull(v).vertices
+    except QhullError:
+        return np.zeros(n)
+    hv = np.roll(hull, -int(np.argmin(hull)))
+    if np.any(np.diff(hv) <= 0):
+        hv = np.sort(hull)
+    k = np.searchsorted(hv, np.arange(n), side="right") - 1
+    a_idx = hv[k]  # k == -1 wraps to the last hull vertex
+    b_idx = hv[(k + 1) % hv.size]
+    out = _seg_dist(v, v[a_idx], v[b_idx])
+    out[hv] = 0.0
+    return out
+
+
+def is_tau_convex(poly: Polygon, tau_m: float) -> bool:
+    """True when ``poly`` has no hole and every vertex concavity is <= ``tau_m``."""
+    if len(poly.interiors) > 0:
+        return False
+    c = vertex_concavity(ring_of(poly))
+    return bool(c.size == 0 or c.max() <= tau_m)
+
+
+def _ray_hits(origin: np.ndarray, d: np.ndarray, a: np.ndarray, b: np.ndarray):
+    """Ray origin + t d against segments a-b (m, 2): (t, s) with NaN where no hit."""
+    e = b - a
+    den = d[0] * e[:, 1] - d[1] * e[:, 0]
+    w = a - origin
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (w[:, 0] * e[:, 1] - w[:, 1] * e[:, 0]) / den
+        s = (w[:, 0] * d[1] - w[:, 1] * d[0]) / den
+    bad = (np.abs(den) < 1e-300) | (s < -1e-12) | (s > 1 + 1e-12)
+    t = np.where(bad, np.nan, t)
+    return t, s
+
+
+def _split_ring(v: np.ndarray, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
+    """Split ring v at vertices i != j into the rings i..j and j..i (both inclusive)."""
+    if i < j:
+        return v[i:j + 1], np.concatenate([v[j:], v[:i + 1]])
+    return np.concatenate([v[i:], v[:j + 1]]), v[j:i + 1]
+
+
+def _segments_clear(v: np.ndarray, i: int, j: int) -> bool:
+    """True if segment v[i]-v[j] meets no edge of ring v except the four incident ones."""
+    n = v.shape[0]
+    p, q = v[i], v[j]
+    a = v
+    b = np.roll(v, -1, axis=0)
+    idx = np.arange(n)
+    # Edge k joins v[k] and v[k+1]; skip edges touching i or j.
+    skip = (idx == i) | ((idx + 1) % n == i) | (idx == j) | ((idx + 1) % n == j)
+
+    def orient2(o: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        return (x[..., 0] - o[..., 0]) * (y[..., 1] - o[..., 1]) - \
+            (x[..., 1] - o[..., 1]) * (y[..., 0] - o[..., 0])
+
+    d1 = orient2(p, q, a)
+    d2 = orient2(p, q, b)
+    d3 = orient2(a, b, p[None, :])
+    d4 = orient2(a, b, q[None, :])
+    scale = max(float(np.ptp(v[:, 0])), float(np.ptp(v[:, 1])), 1e-12)
+    eps = 1e-12 * scale * scale
+    hit = (d1 * d2 <= eps) & (d3 * d4 <= eps)
+    return not bool(np.any(hit & ~skip))
+
+
+def _in_wedge(v: np.ndarray, i: int, d: np.ndarray) -> bool:
+    """True if direction d splits the (reflex) angle at vertex i into two angles <= 180 deg."""
+    n = v.shape[0]
+    e_in = v[i] - v[(i - 1) % n]
+    e_out = v[(i + 1) % n] - v[i]
+    c1 = e_out[0] * d[1] - e_out[1] * d[0]
+    c2 = e_in[0] * d[1] - e_in[1] * d[0]
+    return bool(c1 >= 0.0 and c2 >= 0.0)
+
+
+def _bisector_cut(v: np.ndarray, i: int) -> tuple[np.ndarray, float] | None:
+    """Cut ring v from reflex vertex i along its angle bisector; returns (ring points, length)."""
+    n = v.shape[0]
+    e_in = v[i] - v[(i - 1) % n]
+    e_out = v[(i + 1) % n] - v[i]
+    u_in = e_in / max(np.linalg.norm(e_in), 1e-300)
+    u_out = e_out / max(np.linalg.norm(e_out), 1e-300)
+    # The interior of a CCW ring is on the left of each edge: the sum of the
+    # two edges' left normals bisects the interior angle.
+    left_in = np.array([-u_in[1], u_in[0]])
+    left_out = np.array([-u_out[1], u_out[0]])
+    d = left_in + left_out
+    if np.linalg.norm(d) < 1e-12:
+        d = -u_in
+    d = d / np.linalg.norm(d)
+    a = v
+    b = np.roll(v, -1, axis=0)
+    t, s = _ray_hits(v[i], d, a, b)
+    ks = np.arange(n)
+    t[(ks == i) | (ks == (i - 1) % n)] = np.nan
+    scale = max(float(np.ptp(v[:, 0])), float(np.ptp(v[:, 1])), 1e-12)
+    t[t <= 1e-9 * scale] = np.nan
+    if np.all(np.isnan(t)):
+        return None
+    k = int(np.nanargmin(t))
+    tk = float(t[k])
+    sk = float(s[k])
+    q = v[i] + tk * d
+    return _insert_and_split_point(v, i, k, sk, q), tk
+
+
+def _insert_and_split_point(v: np.ndarray, i: int, k: int, s: float, q: np.ndarray):
+    """Ring with q on edge k (from v[k] to v[k+1]), then the index pair to split at."""
+    n = v.shape[0]
+    if s <= 1e-9:
+        return v, i, k
+    if s >= 1 - 1e-9:
+        return v, i, (k + 1) % n
+    w = np.insert(v, k + 1, q, axis=0)
+    ii = i if i <= k else i + 1
+    return w, ii, k + 1
+
+
+def _cut_notch(v: np.ndarray, conc: np.ndarray, reflex: np.ndarray, r: int) -> list[np.ndarray]:
+    """Resolve notch r of ring v; returns the two rings (or [] if no cut was found)."""
+    best: tuple[float, np.ndarray, int, int] | None = None
+    # Diagonals to other notches that resolve both angles.
+    cand = np.flatnonzero(reflex)
+    cand = cand[cand != r]
+    if cand.size:
+        order = np.argsort(-conc[cand])[:_MAX_DIAGONAL_CANDIDATES]
+        # Also the nearest reflex vertices: short cuts score well.
+        dist = np.linalg.norm(v[cand] - v[r], axis=1)
+        near = np.argsort(dist)[:_MAX_DIAGONAL_CANDIDATES]
+        for t in cand[np.unique(np.concatenate([order, near]))]:
+            d = v[t] - v[r]
+            ln = float(np.linalg.norm(d))
+            if ln <= 0:
+                continue
+            if not (_in_wedge(v, r, d) and _in_wedge(v, int(t), -d)):
+                continue
+            n = v.shape[0]
+            if (t - r) % n in (1, n - 1):
+                continue
+            if not _segments_clear(v, r, int(t)):
+                continue
+            score = (conc[r] + conc[t]) / ln
+            if best is None or score > best[0]:
+                best = (score, v, r, int(t))
+    bis = _bisector_cut(v, r)
+    if bis is not None:
+        (w, ii, jj), ln = bis
+        score = conc[r] / max(ln, 1e-12)
+        if best is None or score > best[0]:
+            best = (score, w, ii, jj)
+    if best is None:
+        return []
+    _, w, ii, jj = best
+    if (jj - ii) % w.shape[0] in (0, 1, w.shape[0] - 1):
+        return []
+    r1, r2 = _split_ring(w, ii, jj)
+    return [r1, r2]
+
+
+def _hole_cut(poly: Polygon) -> list[Polygon]:
+    """Split a polygon with holes through its largest hole by two collinear chords."""
+    holes = [Polygon(h) for h in poly.interiors]
+    hole = max(holes, key=lambda h: h.area)
+    c = np.asarray(hole.centroid.coords[0])
+    if not hole.contains(shapely.geometry.Point(c)):
+        c = np.asarray(hole.representative_point().coords[0])
+    rings = [np.asarray(poly.exterior.coords)] + [np.asarray(h.coords) for h in poly.interiors]
+    a = np.concatenate([r[:-1] for r in rings])
+    b = np.concatenate([r[1:] for r in rings])
+    scale = math.sqrt(max(poly.area, 1e-18))
+    options = []
+    for k in range(_N_HOLE_DIRECTIONS):
+        th = math.pi * k / _N_HOLE_DIRECTIONS
+        d = np.array([math.cos(th), math.sin(th)])
+        chords = []
+        for sgn in (1.0, -1.0):
+            t, _ = _ray_hits(c, sgn * d, a, b)
+            t = np.sort(t[np.isfinite(t) & (t > 0)])
+            if t.size < 2:
+                break
+            chords.append((c + sgn * t[0] * d, c + sgn * t[1] * d))
+        if len(chords) == 2:
+            length = sum(float(np.linalg.norm(q - p)) for p, q in chords)
+            options.append((length, chords))
+    options.sort(key=lambda o: o[0])
+    for _, chords in options:
+        ext = 1e-7 * scale
+        lines = []
+        for p, q in chords:
+            u = (q - p) / max(float(np.linalg.norm(q - p)), 1e-300)
+            lines.append(LineString([p - ext * u, q + ext * u]))
+        noded = shapely.union_all([poly.boundary, MultiLineString(lines)])
+        faces = [f for f in shapely.get_parts(shapely.polygonize([noded]))
+                 if poly.contains(f.representative_point())]
+        if len(faces) >= 2:
+            tot = sum(f.area for f in faces)
+            if abs(tot - poly.area) <= 1e-9 * poly.area:
+                return [orient(f, 1.0) for f in faces]
+    # Fallback: split along the hole's centroid line by half-planes (always succeeds).
+    minx, miny, maxx, maxy = poly.bounds
+    big = max(maxx - minx, maxy - miny) * 4 + 1.0
+    half = shapely.geometry.box(c[0] - big, c[1] - big, c[0] + big, c[1])
+    parts = [poly.intersection(half), poly.difference(half)]
+    return [orient(q, 1.0) for g in parts for q in shapely.get_parts(g)
+            if isinstance(q, Polygon) and q.area > 0]
+
+
+def approximate_convex_decomposition(
+    poly: Polygon, tau_m: float, min_area_m2: float = 0.0
+) -> list[Polygon]:
+    """Decompose a polygon with holes into tau-approximately convex pieces.
+
+    Parameters
+    ----------
+    poly : shapely Polygon
+        Simple polygon, possibly with holes (map-frame metres).
+    tau_m : float
+        Concavity tolerance (authors 0.15 m; S3 0.25).
+    min_area_m2 : float
+        Pieces smaller than this are dropped as soon as they appear (no
+        sub-piece of them could pass an area filter at this size). 0 keeps
+        every piece, so the pieces' union is the input.
+
+    Returns
+    -------
+    list of shapely Polygon
+        Hole-free, counter-clockwise pieces, each with concavity <= ``tau_m``.
+
+    Raises
+    ------
+    ValueError
+        On an empty or invalid polygon or a negative ``tau_m``.
+    """
+    if not isinstance(poly, Polygon) or poly.is_empty:
+        raise ValueError("approximate_convex_decomposition: expected a non-empty Polygon")
+    if not tau_m >= 0:
+        raise ValueError(f"approximate_convex_decomposition: tau_m must be >= 0, got {tau_m}")
+    if not poly.is_valid:
+        raise ValueError("approximate_convex_decomposition: polygon is not valid")
+    out: list[Polygon] = []
+    stack: list[Polygon | np.ndarray] = [orient(poly, 1.0)]
+    cuts = 0
+    while stack:
+        item = stack.pop()
+        if isinstance(item, Polygon):
+            if item.area < min_area_m2:
+                continue
+            if len(item.interiors) > 0:
+                stack.extend(_hole_cut(item))
+                cuts += 1
+                continue
+            v = ring_of(item)
+        else:
+            v = item
+            if _ring_area(v) < max(min_area_m2, 0.0) or v.shape[0] < 3:
+                continue
+        v = _drop_duplicates(v)
+        if v.shape[0] < 3:
+            continue
+        conc = vertex_concavity(v)
+        turn = _turn(v)
+        scale2 = max(float(np.ptp(v[:, 0])), float(np.ptp(v[:, 1])), 1e-12) ** 2
+        reflex = turn < -1e-12 * scale2
+        cr = np.where(reflex, conc, 0.0)
+        if cr.size == 0 or cr.max() <= tau_m or cuts >= _MAX_CUTS:
+            if cuts >= _MAX_CUTS and cr.size and cr.max() > tau_m:
+                log.warning("ACD: cut budget exhausted; piece left with concavity %.3f", cr.max())
+            out.append(Polygon(v))
+            continue
+        r = int(np.argmax(cr))
+        rings = _cut_notch(v, conc, reflex, r)
+        if not rings:
+            log.warning("ACD: no valid cut at notch %d (concavity %.3f)", r, cr[r])
+            out.append(Polygon(v))
+            continue
+        cuts += 1
+        stack.extend(rings)
+    return out
+
+
+def _ring_area(v: np.ndarray) -> float:
+    x, y = v[:, 0], v[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+
+
+def _drop_duplicates(v: np.ndarray) -> np.ndarray:
+    """Remove consecutive duplicate vertices of ring v."""
+    d = np.linalg.norm(v - np.roll(v, -1, axis=0), axis=1)
+    scale = max(float(np.ptp(v[:, 0])), float(np.ptp(v[:, 1])), 1e-12)
+    return v[d > 1e-12 * scale]

@@ -1,0 +1,512 @@
+"""Steppability classification and planar regions (polygons with holes) of a height grid.
+
+Stages (paper, "Planar Segmentation"; parameters in ANCHOR_FACTS):
+
+1. :func:`steppability` -- a local PCA plane per cell over a square window
+   gives the inclination (angle of the normal to z) and the roughness (RMS
+   orthogonal distance to the plane). The window moments come from box
+   filters, and the smallest eigenpair of each 3x3 covariance is computed in
+   closed form (a full window has a diagonal xy block), so the whole map costs
+   a handful of OpenCV filters and elementwise NumPy. Optional: the positive
+   part of a Laplacian of Gaussian as a curvature term, and hysteresis
+   against the previous frame's mask (both from the S3 follow-up). Also, a
+   cell next to a height jump larger than ``max_step_m`` between 4-neighbours
+   (on the median-filtered heights) is unsafe, so no region spans a step
+   that the smoothed roughness would hide.
+2. :func:`extract_regions` -- 4-connected components of the safe mask; per
+   component the exact outline of its cells (a polygon with holes, traced on
+   a doubled lattice so cell corners are vertices), simplified, then shrunk
+   inward by the safety margin (default 5 cm); and a plane fitted (PCA) to
+   the component's median-filtered heights.
+
+Every polygon returned is contained in the union of the safe cells eroded
+by ``margin_m``: simplification moves edges by at most ``tolerance`` and the
+erosion is by ``margin_m + tolerance`` with mitred joins, which is never
+larger than the exact Minkowski erosion.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import shapely
+from shapely.geometry import MultiPolygon, Polygon
+
+from foothold_api.config import check_nonnegative, check_positive, check_range
+from foothold_api.errors import ConfigError
+from mapping_service.elevation_image import GridGeometry
+
+__all__ = [
+    "SteppabilityConfig",
+    "RegionConfig",
+    "Steppability",
+    "PlanarRegion",
+    "steppability",
+    "extract_regions",
+    "fit_plane",
+    "shift_mask",
+]
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SteppabilityConfig:
+    """Thresholds of the per-cell classification.
+
+    Parameters
+    ----------
+    window_cells : int
+        Odd side of the PCA window. ETH's sliding-window extractor uses 3
+        (cpd_parameters.yaml); S3 uses about 0.17 m.
+    max_inclination_deg : float
+        Authors' limits 30-35 degrees (ANCHOR_FACTS); ETH 30 per patch.
+    max_roughness_m : float
+        Plane RMS limit; authors 0.02-0.04 m, ETH 0.02 m.
+    max_step_m : float
+        Largest height difference between 4-neighbouring cells of the
+        median-filtered map inside one region (0 = off). 0.04 m keeps 35
+        degree slopes at 5 cm cells (3.5 cm per cell) and splits steps above
+        the 5 cm the validation checks.
+    use_curvature : bool
+        Reject cells where the Laplacian of Gaussian is above ``max_curvature_per_m``.
+    curvature_sigma_m : float
+        LoG scale; S3 uses 0.045 m.
+    max_curvature_per_m : float
+        Limit of the positive part of the LoG of the heights (1/m).
+    hysteresis : float
+        With a previous mask, cells safe in it keep their status while they
+        stay within ``(1 + hysteresis)`` times each threshold (0 = off).
+    opening_cells : int
+        Morphological opening of the safe mask with a square kernel (0 = off).
+    """
+
+    window_cells: int = 3
+    max_inclination_deg: float = 30.0
+    max_roughness_m: float = 0.02
+    max_step_m: float = 0.04
+    use_curvature: bool = False
+    curvature_sigma_m: float = 0.045
+    max_curvature_per_m: float = 5.0
+    hysteresis: float = 0.0
+    opening_cells: int = 0
+
+    def __post_init__(self) -> None:
+        o = "SteppabilityConfig"
+        if self.window_cells < 3 or self.window_cells % 2 == 0 or self.window_cells > 31:
+            raise ConfigError(f"{o}.window_cells must be odd in [3, 31], got {self.window_cells}")
+        check_range(o, "max_inclination_deg", self.max_inclination_deg, 0.0, 89.0)
+        check_positive(o, "max_roughness_m", self.max_roughness_m)
+        check_nonnegative(o, "max_step_m", self.max_step_m)
+        check_positive(o, "curvature_sigma_m", self.curvature_sigma_m)
+        check_positive(o, "max_curvature_per_m", self.max_curvature_per_m)
+        check_range(o, "hysteresis", self.hysteresis, 0.0, 10.0)
+        if not 0 <= self.opening_cells <= 15:
+            raise ConfigError(f"{o}.opening_cells must be in [0, 15]")
+
+
+@dataclass(frozen=True)
+class RegionConfig:
+    """Polygon extraction.
+
+    Parameters
+    ----------
+    margin_m : float
+        Inward safety margin; the paper's 5 cm.
+    simplify_tolerance_cells : float
+        Douglas-Peucker tolerance in cells; the erosion grows by the same
+        amount so the margin still holds.
+    min_area_m2 : float
+        Polygons (after the margin) smaller than this are dropped; the
+        paper's 0.1 m^2 piece filter, applied early because no piece of a
+        smaller polygon could pass it.
+    """
+
+    margin_m: float = 0.05
+    simplify_tolerance_cells: float = 0.5
+    min_area_m2: float = 0.1
+
+    def __post_init__(self) -> None:
+        o = "RegionConfig"
+        check_nonnegative(o, "margin_m", self.margin_m)
+        check_range(o, "simplify_tolerance_cells", self.simplify_tolerance_cells, 0.0, 5.0)
+        check_nonnegative(o, "min_area_m2", self.min_area_m2)
+
+
+@dataclass(frozen=True, eq=False)
+class Steppability:
+    """Per-cell classification, all (H, W).
+
+    Attributes
+    ----------
+    inclination_rad, roughness_m : float arrays
+    curvature_per_m : float array or None
+        Positive part of the LoG (only with ``use_curvature``).
+    jump : bool array
+        Cells next to a height jump above ``max_step_m``.
+    safe : bool array
+        Steppable cells.
+    """
+
+    inclination_rad: np.ndarray
+    roughness_m: np.ndarray
+    curvature_per_m: np.ndarray | None
+    jump: np.ndarray
+    safe: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class PlanarRegion:
+    """A steppable polygon with holes and its plane (map frame).
+
+    Attributes
+    ----------
+    label : int
+        Connected-component label in this frame.
+    polygon : shapely Polygon
+        Outline after simplification and the margin, xy metres.
+    outline : shapely Polygon
+        Exact outline of the component's cells (before the margin).
+    normal : (3,) array
+        Unit plane normal, ``normal[2] > 0``.
+    offset : float
+        ``normal . p = offset`` on the plane.
+    rms_m : float
+        RMS distance of the component's cells to the plane.
+    n_cells : int
+    """
+
+    label: int
+    polygon: Polygon
+    outline: Polygon
+    normal: np.ndarray
+    offset: float
+    rms_m: float
+    n_cells: int
+
+    def height_at(self, xy: np.ndarray) -> np.ndarray:
+        """Plane height at points ``xy`` (N, 2)."""
+        xy = np.atleast_2d(xy)
+        return (self.offset - xy @ self.normal[:2]) / self.normal[2]
+
+
+def _window_moments(z: np.ndarray, k: int) -> tuple[np.ndarray, ...]:
+    """Mean, E[du z], E[dv z], E[z^2] over a k x k window (in index units)."""
+    r = k // 2
+    off = np.arange(-r, r + 1, dtype=np.float64)
+    ksum = 1.0 / (k * k)
+    box = dict(ddepth=-1, ksize=(k, k), normalize=True, borderType=cv2.BORDER_REPLICATE)
+    mean = cv2.boxFilter(z, **box)
+    sq = cv2.boxFilter(z * z, **box)
+    # filter2D computes correlation: out(i, j) = sum kern(a, b) z(i + a, j + b).
+    ku = (np.repeat(off[:, None], k, axis=1) * ksum)
+    kv = ku.T.copy()
+    mu = cv2.filter2D(z, -1, ku, borderType=cv2.BORDER_REPLICATE)
+    mv = cv2.filter2D(z, -1, kv, borderType=cv2.BORDER_REPLICATE)
+    return mean, mu, mv, sq
+
+
+def steppability(
+    smoothed: np.ndarray,
+    denoised: np.ndarray,
+    valid: np.ndarray,
+    resolution_m: float,
+    config: SteppabilityConfig | None = None,
+    previous_safe: np.ndarray | None = None,
+) -> Steppability:
+    """Classify every cell as steppable or not.
+
+    Parameters
+    ----------
+    smoothed : (H, W) array
+        Heights after all filters (metres), dense.
+    denoised : (H, W) array
+        Median-filtered heights (metres), dense; used for the jump test.
+    valid : (H, W) bool
+        Observed cells; unobserved cells are never safe.
+    resolution_m : float
+    config : SteppabilityConfig, optional
+    previous_safe : (H, W) bool, optional
+        The previous frame's safe mask expressed on this grid (see
+        :func:`shift_mask`); used for hysteresis.
+
+    Returns
+    -------
+    Steppability
+    """
+    cfg = config or SteppabilityConfig()
+    z = np.asarray(smoothed, dtype=np.float64)
+    if z.ndim != 2 or z.shape != np.shape(denoised) or z.shape != np.shape(valid):
+        raise ValueError("steppability: smoothed, denoised and valid must share one (H, W) shape")
+    if not np.isfinite(z).all() or not np.isfinite(denoised).all():
+        raise ValueError("steppability: heights must be dense (fill unobserved cells first)")
+    if not resolution_m > 0:
+        raise ValueError(f"steppability: resolution_m must be > 0, got {resolution_m}")
+    k = cfg.window_cells
+    ref = float(np.mean(z))
+    zc = z - ref
+    mean, mu, mv, sq = _window_moments(zc, k)
+    res = float(resolution_m)
+    # Covariance of (u, v, z) over a full window: diag(s, s) in xy, u and v in metres.
+    s = res * res * (k * k - 1) / 12.0
+    a = mu * res
+    b = mv * res
+    c = np.maximum(sq - mean * mean, 0.0)
+    half = 0.5 * (s + c)
+    lam = half - np.sqrt((0.5 * (c - s)) ** 2 + a * a + b * b)
+    lam = np.maximum(lam, 0.0)
+    # Eigenvector (a, b, lam - s): see the module docstring.
+    nz = s - lam
+    nrm = np.sqrt(a * a + b * b + nz * nz)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos_incl = np.where(nrm > 0, nz / nrm, 0.0)
+    incl = np.arccos(np.clip(cos_incl, 0.0, 1.0))
+    rough = np.sqrt(lam)
+
+    curv = None
+    relax = 1.0
+    prev = None
+    if previous_safe is not None and cfg.hysteresis > 0:
+        prev = np.asarray(previous_safe, dtype=bool)
+        if prev.shape != z.shape:
+            raise ValueError(f"steppability: previous_safe shape {prev.shape} != {z.shape}")
+        relax = 1.0 + cfg.hysteresis
+
+    def passes(factor: float) -> np.ndarray:
+        ok = (incl <= math.radians(min(cfg.max_inclination_deg * factor, 89.9))) & (
+            rough <= cfg.max_roughness_m * factor
+        )
+        if curv is not None:
+            ok &= curv <= cfg.max_curvature_per_m * factor
+        return ok
+
+    if cfg.use_curvature:
+        sig = cfg.curvature_sigma_m / res
+        g = cv2.GaussianBlur(zc, (0, 0), sig, borderType=cv2.BORDER_REPLICATE)
+        lap = cv2.Laplacian(g, cv2.CV_64F, ksize=1, borderType=cv2.BORDER_REPLICATE) / (res * res)
+        curv = np.maximum(lap, 0.0)
+    safe = passes(1.0)
+    if prev is not None:
+        safe |= prev & passes(relax)
+
+    jump = np.zeros(z.shape, dtype=bool)
+    if cfg.max_step_m > 0:
+        d = np.asarray(denoised, dtype=np.float64)
+        dx = np.abs(np.diff(d, axis=0)) > cfg.max_step_m
+        dy = np.abs(np.diff(d, axis=1)) > cfg.max_step_m
+        jump[:-1] |= dx
+        jump[1:] |= dx
+        jump[:, :-1] |= dy
+        jump[:, 1:] |= dy
+    safe &= ~jump
+    safe &= np.asarray(valid, dtype=bool)
+    if cfg.opening_cells >= 2:
+        kern = np.ones((cfg.opening_cells, cfg.opening_cells), np.uint8)
+        safe = cv2.morphologyEx(safe.astype(np.uint8), cv2.MORPH_OPEN, kern).astype(bool)
+    return Steppability(incl, rough, curv, jump, safe)
+
+
+def shift_mask(mask: np.ndarray, di: int, dj: int) -> np.ndarray:
+    """Shift a (H, W) bool mask by whole cells: ``out[i + di, j + dj] = mask[i, j]``.
+
+    Use it to express the previous frame's safe mask on a recentred grid;
+    cells shifted in from outside are False.
+    """
+    m = np.asarray(mask, dtype=bool)
+    out = np.zeros_like(m)
+    h, w = m.shape
+    si = slice(max(0, -di), min(h, h - di))
+    sj = slice(max(0, -dj), min(w, w - dj))
+    ti = slice(max(0, di), min(h, h + di))
+    tj = slice(max(0, dj), min(w, w + dj))
+    if si.start < si.stop and sj.start < sj.stop:
+        out[ti, tj] = m[si, sj]
+    return out
+
+
+def fit_plane(points: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """PCA plane of points (N, 3): unit normal (z > 0), offset, RMS distance.
+
+    Raises
+    ------
+    ValueError
+        With fewer than 3 points or non-finite values.
+    """
+    p = np.asarray(points, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 3 or not np.isfinite(p).all():
+        raise ValueError("fit_plane: need (N>=3, 3) finite points")
+    c = p.mean(axis=0)
+    q = p - c
+    w, v = np.linalg.eigh(q.T @ q / p.shape[0])
+    n = v[:, 0]
+    if n[2] < 0:
+        n = -n
+    return n, float(n @ c), float(math.sqrt(max(w[0], 0.0)))
+
+
+def _region_planes(
+    labels: np.ndarray, n_labels: int, z: np.ndarray, geometry: GridGeometry
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """PCA planes of every label at once from per-label moment sums."""
+    x, y = geometry.cell_centers()
+    x = x - geometry.origin_xy[0]
+    y = y - geometry.origin_xy[1]
+    zr = float(np.median(z))
+    zz = z - zr
+    lab = labels.ravel()
+    cnt = np.bincount(lab, minlength=n_labels).astype(np.float64)
+    cols = (x.ravel(), y.ravel(), zz.ravel())
+    sums = np.stack([np.bincount(lab, weights=q, minlength=n_labels) for q in cols], axis=1)
+    mean = sums / np.maximum(cnt, 1.0)[:, None]
+    cov = np.empty((n_labels, 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            m = np.bincount(lab, weights=cols[a] * cols[b], minlength=n_labels)
+            cov[:, a, b] = cov[:, b, a] = m / np.maximum(cnt, 1.0) - mean[:, a] * mean[:, b]
+    w, v = np.linalg.eigh(cov)
+    n = v[:, :, 0]
+    n = np.where(n[:, 2:3] < 0, -n, n)
+    centre = mean + np.array([geometry.origin_xy[0], geometry.origin_xy[1], zr])
+    offset = np.einsum("ij,ij->i", n, centre)
+    rms = np.sqrt(np.maximum(w[:, 0], 0.0))
+    return n, offset, rms
+
+
+def _component_outline(
+    comp: np.ndarray, i0: int, j0: int, geometry: GridGeometry
+) -> Polygon | MultiPolygon | None:
+    """Exact union of a component's cell squares as shapely geometry (map frame).
+
+    ``comp`` is the component's (h, w) bool crop whose cell (0, 0) is grid
+    cell (i0, j0). The crop is put on a lattice of half cells (cell centres
+    at odd indices, corners at even ones) and dilated, so the traced
+    boundary runs through cell corners and edge midpoints.
+    """
+    h, w = comp.shape
+    lat = np.zeros((2 * h + 3, 2 * w + 3), np.uint8)
+    lat[2:-1:2, 2:-1:2] = comp
+    lat = cv2.dilate(lat, np.ones((3, 3), np.uint8))
+    contours, hier = cv2.findContours(lat, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+    if hier is None:
+        return None
+    hier = hier[0]
+    # Lattice (row p, col q) -> continuous grid index i = i0 + (p - 2) / 2.
+    rings = []
+    for cnt in contours:
+        pq = cnt[:, 0, ::-1].astype(np.float64)
+        ij = np.empty_like(pq)
+        ij[:, 0] = i0 + (pq[:, 0] - 2.0) * 0.5
+        ij[:, 1] = j0 + (pq[:, 1] - 2.0) * 0.5
+        rings.append(geometry.index_to_xy(ij))
+    polys = []
+    for idx, hrow in enumerate(hier):
+        if hrow[3] != -1 or len(rings[idx]) < 3:
+            continue
+        holes = []
+        child = hrow[2]
+        while child != -1:
+            if len(rings[child]) >= 3:
+                holes.append(rings[child])
+            child = hier[child][0]
+        polys.append(Polygon(rings[idx], holes))
+    if not polys:
+        return None
+    geom = polys[0] if len(polys) == 1 else MultiPolygon(polys)
+    if not geom.is_valid:
+        geom = shapely.make_valid(geom)
+    return geom
+
+
+def _polygons_of(geom: object) -> list[Polygon]:
+    if isinstance(geom, Polygon):
+        return [] if geom.is_empty else [geom]
+    out: list[Polygon] = []
+    for g in getattr(geom, "geoms", []):
+        out.extend(_polygons_of(g))
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class Regions:
+    """Output of :func:`extract_regions`.
+
+    Attributes
+    ----------
+    labels : (H, W) int32
+        Component label per cell (0 = not safe).
+    regions : list of PlanarRegion
+    """
+
+    labels: np.ndarray
+    regions: list[PlanarRegion] = field(default_factory=list)
+
+
+def extract_regions(
+    safe: np.ndarray,
+    heights: np.ndarray,
+    geometry: GridGeometry,
+    config: RegionConfig | None = None,
+) -> Regions:
+    """Connected safe components -> planar polygons with holes, shrunk by the margin.
+
+    Parameters
+    ----------
+    safe : (H, W) bool
+        Steppable cells.
+    heights : (H, W) array
+        Dense heights used for the plane fits (the median-filtered map).
+    geometry : GridGeometry
+    config : RegionConfig, optional
+
+    Returns
+    -------
+    Regions
+        One :class:`PlanarRegion` per connected part that survives the margin
+        and the area filter (a component the margin splits gives several).
+    """
+    cfg = config or RegionConfig()
+    m = np.asarray(safe, dtype=np.uint8)
+    if m.shape != geometry.shape or np.shape(heights) != geometry.shape:
+        raise ValueError(
+            f"extract_regions: safe {m.shape} and heights {np.shape(heights)} must match "
+            f"the geometry {geometry.shape}"
+        )
+    z = np.asarray(heights, dtype=np.float64)
+    n_lab, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=4)
+    res = geometry.resolution_m
+    cell_area = res * res
+    keep = [lab for lab in range(1, n_lab) if stats[lab, cv2.CC_STAT_AREA] * cell_area
+            >= cfg.min_area_m2]
+    out: list[PlanarRegion] = []
+    if not keep:
+        return Regions(labels, out)
+    normals, offsets, rms = _region_planes(labels, n_lab, z, geometry)
+    tol = cfg.simplify_tolerance_cells * res
+    erode = cfg.margin_m + tol
+    for lab in keep:
+        x0, y0, w, h = (int(stats[lab, k]) for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP,
+                                                     cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
+        comp = labels[y0:y0 + h, x0:x0 + w] == lab
+        outline = _component_outline(comp, y0, x0, geometry)
+        if outline is None:
+            continue
+        simple = outline.simplify(tol, preserve_topology=True) if tol > 0 else outline
+        shrunk = simple.buffer(-erode, join_style="mitre", mitre_limit=2.0) if erode > 0 \
+            else simple
+        for part in _polygons_of(shrunk):
+            if part.area < max(cfg.min_area_m2, 1e-12):
+                continue
+            out.append(PlanarRegion(
+                label=int(lab),
+                polygon=shapely.geometry.polygon.orient(part, 1.0),
+                outline=outline if isinstance(outline, Polygon) else part,
+                normal=normals[lab].copy(),
+                offset=float(offsets[lab]),
+                rms_m=float(rms[lab]),
+                n_cells=int(stats[lab, cv2.CC_STAT_AREA]),
+            ))
+    return Regions(labels, out)

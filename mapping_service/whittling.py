@@ -1,0 +1,403 @@
+"""The paper's whittling algorithm (Algorithm 1): a convex inner approximation.
+
+``Whittle(V)`` starts from the convex hull of a polygon and, while a vertex
+of the original polygon lies in the interior of the current convex polygon
+``P``, intersects ``P`` with the half-plane ``H = {x : a^T (x - v) <= 0}``
+found by ``MakeCut(v, P)``: the small QP minimising the squared hinge loss
+``sum_i max(a^T (p_i - v), 0)^2`` over the vertices ``p_i`` of ``P``, with a
+normalisation of ``a`` (without one, ``a = 0`` is optimal).
+
+Two normalisations are offered, both solved exactly in closed form:
+
+* ``"linear"`` -- the authors' 2023 QP (ANCHOR_FACTS): ``(v - c)^T a = delta``
+  with ``c`` the centroid of ``P`` (the constraint is active at the optimum,
+  since scaling ``a`` down lowers the loss). Writing ``a = a0 + s w`` with
+  ``w`` orthogonal to ``v - c`` turns it into the one-dimensional convex
+  piecewise-quadratic ``f(s) = sum max(alpha_i + s beta_i, 0)^2``; on each
+  interval between the breakpoints ``-alpha_i / beta_i`` its derivative is
+  linear, so the minimiser is the clipped stationary point of one interval.
+  All intervals are evaluated at once (O(n^2) for n <= 64 vertices).
+* ``"unit"`` -- ``|a| = 1``, the authors' later variant (they ran gradient
+  descent on the unit circle). Here the global minimum is exact: between the
+  angles where some ``a^T (p_i - v)`` changes sign the loss is the quadratic
+  form ``a^T M a`` with ``M = sum_active d_i d_i^T``, whose stationary points
+  on the circle are the eigenvectors of ``M``; the minimum over all arcs'
+  eigenvectors and breakpoints is the global one.
+
+The paper notes that containment in the input is not guaranteed: an edge of
+the input can cross ``P`` with both of its end points outside ``P``.
+:func:`whittle` therefore checks the result and, when it leaves the input,
+repairs it: it cuts ``P`` along the line of a crossing edge (keeping the
+input's side), choosing each time the crossing edge whose cut keeps the most
+area, until no edge of the input crosses ``P``. Each cut removes one crossing
+and none is created, so the repair ends after at most as many cuts as the
+input has edges. The raw result and how far it left the input are reported.
+
+Examples
+--------
+>>> from shapely.geometry import Polygon
+>>> L = Polygon([(0, 0), (2, 0), (2, 1), (1, 1), (1, 2), (0, 2)])
+>>> r = whittle(L)
+>>> r.contained, round(r.area, 6) >= 2.0
+(True, True)
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import shapely
+from scipy.spatial import ConvexHull, QhullError
+from shapely.geometry import Polygon
+from shapely.geometry.polygon import orient
+
+__all__ = [
+    "WhittleResult",
+    "whittle",
+    "make_cut",
+    "make_cut_linear",
+    "make_cut_unit",
+    "clip_convex",
+    "halfspaces_of",
+    "squared_hinge_loss",
+]
+
+log = logging.getLogger(__name__)
+
+
+def squared_hinge_loss(a: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """``sum_i max(a . d_i, 0)^2`` for directions a (m, 2) and offsets d (n, 2); (m,)."""
+    return np.sum(np.maximum(np.atleast_2d(a) @ d.T, 0.0) ** 2, axis=1)
+
+
+def make_cut_linear(v: np.ndarray, verts: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """MakeCut with the authors' linear normalisation ``(v - centre)^T a = 1``.
+
+    Parameters
+    ----------
+    v : (2,) array
+        The vertex to cut at (inside the convex polygon).
+    verts : (n, 2) array
+        Vertices of the current convex polygon.
+    centre : (2,) array
+        Its centroid.
+
+    Returns
+    -------
+    (2,) array
+        Unit normal ``a`` of the cut ``a^T (x - v) <= 0``.
+
+    Raises
+    ------
+    ValueError
+        If ``v`` coincides with ``centre`` (use :func:`make_cut_unit`).
+    """
+    g = np.asarray(v, float) - np.asarray(centre, float)
+    gg = float(g @ g)
+    if gg <= 0:
+        raise ValueError("make_cut_linear: v equals the centre")
+    a0 = g / gg
+    w = np.array([-g[1], g[0]]) / math.sqrt(gg)
+    d = np.asarray(verts, float) - v
+    alpha = d @ a0
+    beta = d @ w
+    nz = np.abs(beta) > 1e-15 * (np.abs(alpha) + 1.0)
+    bp = np.sort(-alpha[nz] / beta[nz])
+    # One probe per interval (including the two unbounded ones).
+    if bp.size:
+        mids = np.concatenate([[bp[0] - 1.0], 0.5 * (bp[1:] + bp[:-1]), [bp[-1] + 1.0]])
+        lo = np.concatenate([[-np.inf], bp])
+        hi = np.concatenate([bp, [np.inf]])
+    else:
+        mids, lo, hi = np.zeros(1), np.array([-np.inf]), np.array([np.inf])
+    act = (alpha[None, :] + mids[:, None] * beta[None, :]) > 0
+    sab = (act * (alpha * beta)[None, :]).sum(axis=1)
+    sbb = (act * (beta * beta)[None, :]).sum(axis=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        root = np.where(sbb > 0, -sab / sbb, mids)
+    root = np.clip(root, lo, hi)
+    cand = np.concatenate([root[np.isfinite(root)], bp])
+    vals = np.sum(np.maximum(alpha[None, :] + cand[:, None] * beta[None, :], 0.0) ** 2, axis=1)
+    s = float(cand[int(np.argmin(vals))])
+    a = a0 + s * w
+    return a / np.linalg.norm(a)
+
+
+def make_cut_unit(v: np.ndarray, verts: np.ndarray) -> np.ndarray:
+    """MakeCut with ``|a| = 1``: the exact global minimiser on the unit circle (2,)."""
+    d = np.asarray(verts, float) - v
+    d = d[np.einsum("ij,ij->i", d, d) > 0]
+    if d.shape[0] == 0:
+        return np.array([1.0, 0.0])
+    ang = np.arctan2(d[:, 1], d[:, 0])
+    bp = np.sort(np.mod(np.concatenate([ang + 0.5 * np.pi, ang - 0.5 * np.pi]), 2 * np.pi))
+    nxt = np.concatenate([bp[1:], [bp[0] + 2 * np.pi]])
+    mid = 0.5 * (bp + nxt)
+    um = np.stack([np.cos(mid), np.sin(mid)], axis=1)
+    act = (um @ d.T) > 0
+    m = np.einsum("ki,ia,ib->kab", act.astype(float), d, d)
+    # Eigenvectors of each 2x2 [[p, q], [q, r]] in closed form (angle of the principal axis).
+    p, q, r = m[:, 0, 0], m[:, 0, 1], m[:, 1, 1]
+    phi = 0.5 * np.arctan2(2 * q, p - r)
+    eig = np.concatenate([phi, phi + 0.5 * np.pi, phi + np.pi, phi + 1.5 * np.pi])
+    cand = np.concatenate([eig, bp])
+    u = np.stack([np.cos(cand), np.sin(cand)], axis=1)
+    vals = squared_hinge_loss(u, d)
+    return u[int(np.argmin(vals))]
+
+
+def make_cut(v: np.ndarray, verts: np.ndarray, normalisation: str = "linear") -> np.ndarray:
+    """MakeCut(v, P): unit normal ``a`` of the half-plane ``a^T (x - v) <= 0`` (2,)."""
+    if normalisation == "unit":
+        return make_cut_unit(v, verts)
+    if normalisation != "linear":
+        raise ValueError(f"make_cut: normalisation {normalisation!r} is not one of "
+                         "['linear', 'unit']")
+    c = _centroid(verts)
+    g = v - c
+    scale = float(np.ptp(verts, axis=0).max()) if verts.size else 1.0
+    if float(np.hypot(g[0], g[1])) <= 1e-9 * max(scale, 1e-12):
+        return make_cut_unit(v, verts)
+    return make_cut_linear(v, verts, c)
+
+
+def _centroid(v: np.ndarray) -> np.ndarray:
+    x, y = v[:, 0], v[:, 1]
+    xn, yn = np.roll(x, -1), np.roll(y, -1)
+    cr = x * yn - xn * y
+    a = cr.sum() * 0.5
+    if abs(a) <= 1e-300:
+        return v.mean(axis=0)
+    return np.array([((x + xn) * cr).sum(), ((y + yn) * cr).sum()]) / (6.0 * a)
+
+
+def halfspaces_of(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Unit outward normals A (k, 2) and offsets c (k,) of a CCW convex polygon v (k, 2)."""
+    e = np.roll(v, -1, axis=0) - v
+    n = np.stack([e[:, 1], -e[:, 0]], axis=1)
+    ln = np.linalg.norm(n, axis=1)
+    keep = ln > 0
+    n = n[keep] / ln[keep, None]
+    return n, np.einsum("ij,ij->i", n, v[keep])
+
+
+def clip_convex(v: np.ndarray, a: np.ndarray, b: float) -> np.ndarray:
+    """Intersection of the convex CCW polygon v (k, 2) with ``{x : a . x <= b}``; (m, 2)."""
+    s = v @ a - b
+    keep = s <= 0
+    s2 = np.roll(s, -1)
+    v2 = np.roll(v, -1, axis=0)
+    cross = (s * s2) < 0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.where(cross, s / (s - s2), 0.0)
+    ip = v + t[:, None] * (v2 - v)
+    both = np.stack([v, ip], axis=1)
+    mask = np.stack([keep, cross], axis=1)
+    return both[mask]
+
+
+def _area(v: np.ndarray) -> float:
+    if v.shape[0] < 3:
+        return 0.0
+    x, y = v[:, 0], v[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+
+
+@dataclass(frozen=True, eq=False)
+class WhittleResult:
+    """Output of :func:`whittle`.
+
+    Attributes
+    ----------
+    vertices : (k, 2) array
+        Convex CCW polygon (after the repair); ``k == 0`` when nothing is left.
+    raw_vertices : (k0, 2) array
+        Algorithm 1's output before the repair.
+    contained : bool
+        Whether the raw output lies in the input: no input edge crosses its
+        interior (beyond 1e-7 of the input's size) and its centroid is inside.
+    outside_area_m2 : float
+        Area of the raw output outside the input (only with ``measure``).
+    outside_distance_m : float
+        Largest distance from the raw output's boundary to the input (only
+        with ``measure``; sampled at 1/50 of the output's size).
+    cuts : int
+        MakeCut half-planes applied.
+    repair_cuts : int
+        Half-planes added by the repair.
+    """
+
+    vertices: np.ndarray
+    raw_vertices: np.ndarray
+    contained: bool
+    outside_area_m2: float
+    outside_distance_m: float
+    cuts: int
+    repair_cuts: int
+
+    @property
+    def area(self) -> float:
+        """Area of the (repaired) output, m^2."""
+        return _area(self.vertices)
+
+    @property
+    def polygon(self) -> Polygon:
+        """The (repaired) output as a shapely Polygon (empty when nothing is left)."""
+        return Polygon(self.vertices) if self.vertices.shape[0] >= 3 else Polygon()
+
+
+def _ring_vertices(poly: Polygon) -> np.ndarray:
+    rings = [poly.exterior, *poly.interiors]
+    return np.concatenate([np.asarray(r.coords)[:-1] for r in rings])
+
+
+def _edges(poly: Polygon) -> tuple[np.ndarray, np.ndarray]:
+    """Start and end points of every edge, rings oriented so the inside is on the left."""
+    p = orient(poly, 1.0)
+    rings = [np.asarray(p.exterior.coords)] + [np.asarray(r.coords) for r in p.interiors]
+    return (np.concatenate([r[:-1] for r in rings]), np.concatenate([r[1:] for r in rings]))
+
+
+def _chord_lengths(a: np.ndarray, b: np.ndarray, hs_a: np.ndarray, hs_c: np.ndarray):
+    """Length of each segment a-b (m, 2) inside the convex polygon {x : hs_a x <= hs_c}."""
+    d = b - a
+    num = hs_c[None, :] - a @ hs_a.T  # (m, k): slack at a
+    den = d @ hs_a.T  # (m, k)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = num / den
+    enter = np.where(den < 0, t, -np.inf).max(axis=1)
+    leave = np.where(den > 0, t, np.inf).min(axis=1)
+    # Parallel edges outside a half-space never enter.
+    outside_par = ((den == 0) & (num < 0)).any(axis=1)
+    t0 = np.maximum(enter, 0.0)
+    t1 = np.minimum(leave, 1.0)
+    ln = np.where(outside_par, 0.0, np.maximum(t1 - t0, 0.0)) * np.linalg.norm(d, axis=1)
+    return ln
+
+
+def _outside(pv: np.ndarray, poly: Polygon) -> tuple[float, float]:
+    """Area of convex polygon pv outside poly, and the largest distance of its boundary."""
+    if pv.shape[0] < 3:
+        return 0.0, 0.0
+    pp = Polygon(pv)
+    diff = pp.difference(poly)
+    area = float(diff.area)
+    if area <= 1e-9 * max(pp.area, 1e-300):
+        return area, 0.0
+    pts = [np.asarray(g.exterior.coords) for g in shapely.get_parts(diff)
+           if isinstance(g, Polygon) and not g.is_empty]
+    ring = np.vstack([pv, *pts]) if pts else pv
+    dens = shapely.segmentize(pp.exterior, max(math.sqrt(pp.area) / 50.0, 1e-9))
+    samples = np.vstack([ring, np.asarray(dens.coords)])
+    dist = shapely.distance(shapely.points(samples), poly)
+    return area, float(np.max(dist))
+
+
+def whittle(
+    poly: Polygon,
+    normalisation: str = "linear",
+    order: str = "deepest",
+    repair: bool = True,
+    measure: bool = False,
+) -> WhittleResult:
+    """Convex inner approximation of ``poly`` by Algorithm 1, repaired to stay inside.
+
+    Parameters
+    ----------
+    poly : shapely Polygon
+        Input polygon (holes allowed; their vertices are whittled too).
+    normalisation : {"linear", "unit"}
+        MakeCut normalisation (see the module docstring).
+    order : {"deepest", "sequential"}
+        ``"deepest"`` cuts first at the input vertex deepest inside ``P``
+        (the authors' code); ``"sequential"`` visits the vertices in input
+        order like Algorithm 1's loop.
+    repair : bool
+        Cut along crossing input edges when the raw result leaves the input.
+    measure : bool
+        Compute how far a non-contained raw result leaves the input (area and
+        distance, with shapely; slower). Containment itself is always tested.
+
+    Returns
+    -------
+    WhittleResult
+
+    Raises
+    ------
+    ValueError
+        On an empty or invalid polygon or an unknown option.
+    """
+    if not isinstance(poly, Polygon) or poly.is_empty or poly.area <= 0:
+        raise ValueError("whittle: expected a non-empty Polygon with positive area")
+    if order not in ("deepest", "sequential"):
+        raise ValueError(f"whittle: order {order!r} is not one of ['deepest', 'sequential']")
+    if normalisation not in ("linear", "unit"):
+        raise ValueError(f"whittle: normalisation {normalisation!r} is not one of "
+                         "['linear', 'unit']")
+    ext = np.asarray(poly.exterior.coords)[:-1]
+    try:
+        hull = ext[ConvexHull(ext).vertices]
+    except QhullError as exc:
+        raise ValueError(f"whittle: degenerate polygon: {exc}") from exc
+    verts = _ring_vertices(poly)
+    scale = float(np.ptp(ext, axis=0).max())
+    eps = 1e-9 * scale
+    p = hull
+    cuts = 0
+    done = np.zeros(verts.shape[0], dtype=bool)
+    for _ in range(4 * verts.shape[0] + 8):
+        if p.shape[0] < 3:
+            break
+        hs_a, hs_c = halfspaces_of(p)
+        depth = (hs_c[None, :] - verts @ hs_a.T).min(axis=1)
+        inside = (depth > eps) & ~done
+        if not inside.any():
+            break
+        if order == "deepest":
+            i = int(np.argmax(np.where(inside, depth, -np.inf)))
+        else:
+            i = int(np.flatnonzero(inside)[0])
+        v = verts[i]
+        a = make_cut(v, p, normalisation)
+        p = clip_convex(p, a, float(a @ v))
+        done[i] = True
+        cuts += 1
+    raw = p.copy()
+    ea, eb = _edges(poly)
+    repair_cuts = 0
+    contained = True
+    for _ in range(ea.shape[0] + 1):
+        if p.shape[0] < 3:
+            break
+        hs_a, hs_c = halfspaces_of(p)
+        # Chords on P's boundary (earlier repair cuts) must not count: erode P a little.
+        chord = _chord_lengths(ea, eb, hs_a, hs_c - 1e-9 * scale)
+        crossing = np.flatnonzero(chord > 1e-7 * scale)
+        if crossing.size == 0:
+            break
+        contained = False
+        if not repair:
+            break
+        best: tuple[float, np.ndarray] = (-1.0, p)
+        for k in crossing:
+            e = eb[k] - ea[k]
+            n = np.array([e[1], -e[0]]) / np.linalg.norm(e)  # right normal: outside of poly
+            q = clip_convex(p, n, float(n @ ea[k]))
+            ar = _area(q)
+            if ar > best[0]:
+                best = (ar, q)
+        p = best[1]
+        repair_cuts += 1
+    if contained and raw.shape[0] >= 3 and not poly.covers(shapely.geometry.Point(_centroid(raw))):
+        contained = False
+        p = np.zeros((0, 2))
+    if repair and p.shape[0] >= 3 and repair_cuts:
+        if not poly.covers(shapely.geometry.Point(_centroid(p))):
+            p = np.zeros((0, 2))
+    out_area, out_dist = _outside(raw, poly) if (measure and not contained) else (0.0, 0.0)
+    if p.shape[0] >= 3 and _area(p) <= 0:
+        p = np.zeros((0, 2))
+    return WhittleResult(p, raw, bool(contained), out_area, out_dist, cuts, repair_cuts)
