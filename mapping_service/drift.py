@@ -58,7 +58,7 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from typing import Literal, Protocol, runtime_checkable
 
@@ -86,6 +86,9 @@ __all__ = [
     "foot_patch_from_map",
     "DriftScenario",
     "DriftSimResult",
+    "TerrainGrid",
+    "WalkEvent",
+    "run_drift_loop",
     "simulate_drift",
 ]
 
@@ -855,12 +858,13 @@ class PatchSampler(Protocol):
     ``cells_in_square(center_xy_m, side_m)`` returns the stored heights (m),
     variances (m^2) and validity flags of the cells whose centres lie in the
     axis-aligned square of side ``side_m`` centred at ``center_xy_m``, as
-    three arrays of one shape.
+    three arrays of one shape (empty when the square misses the grid).
+    :class:`mapping_service.elevation.ElevationMap` provides it.
     """
 
     def cells_in_square(
-        self, center_xy_m: npt.NDArray[np.float64], side_m: float
-    ) -> tuple[npt.ArrayLike, npt.ArrayLike, npt.ArrayLike]:
+        self, center_xy_m: npt.ArrayLike, side_m: float
+    ) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64], npt.NDArray[np.bool_]]:
         """Heights, variances and validity of the cells in the square."""
         ...
 
@@ -871,19 +875,37 @@ def foot_patch_from_map(
     *,
     side_m: float = AUTHORS_PATCH_SIDE_M,
     map_shift_m: float = 0.0,
-) -> FootPatch:
+) -> FootPatch | None:
     """Build the :class:`FootPatch` under a foot from an elevation map.
 
     Parameters
     ----------
     source : PatchSampler
-        Anything with ``cells_in_square`` (see :class:`PatchSampler`).
+        Anything with ``cells_in_square``, e.g.
+        :class:`mapping_service.elevation.ElevationMap`.
     foot_xy_m : (2,) or (3,) array_like
         Foot position in the map's xy (m); a z component is ignored.
     side_m : float
         Square side (m), 7.5 cm by default (the authors' value).
     map_shift_m : float
-        Total shift already applied to the stored map (m).
+        Total shift already applied to the stored map with
+        ``shift_heights`` (m); 0 for a map kept in a fixed frame.
+
+    Returns
+    -------
+    FootPatch or None
+        None when the square misses the map (the correctors then report
+        ``"no_patch"``).
+
+    Examples
+    --------
+    A pipeline that keeps the map in odom, the paper's way::
+
+        patch = foot_patch_from_map(emap, foot[:2], map_shift_m=applied)
+        est = corrector.update(t, side, foot, touchdown, patch)
+        emap.shift_heights(est.offset_m - applied)
+        applied = est.offset_m
+        emap.update(frame, state, t)
     """
     xy = np.asarray(foot_xy_m, dtype=np.float64).ravel()
     if xy.shape not in ((2,), (3,)) or not np.all(np.isfinite(xy)):
@@ -891,8 +913,11 @@ def foot_patch_from_map(
     if not (side_m > 0 and math.isfinite(side_m)):
         raise DriftInputError(f"foot_patch_from_map: side_m must be > 0, got {side_m!r}")
     h, v, ok = source.cells_in_square(xy[:2].copy(), float(side_m))
+    heights = np.asarray(h, dtype=np.float64)
+    if heights.size == 0:
+        return None
     return FootPatch(
-        heights_m=np.asarray(h, dtype=np.float64),
+        heights_m=heights,
         variances_m2=np.asarray(v, dtype=np.float64),
         valid=np.asarray(ok, dtype=bool),
         map_shift_m=map_shift_m,
@@ -1025,45 +1050,206 @@ class DriftSimResult:
         return float(np.sqrt(np.mean(e**2))) if e.size else math.nan
 
 
-class _SimMap:
-    """Kalman-fused height grid for the simulation (cell centres on a res lattice)."""
+@dataclass(frozen=True)
+class TerrainGrid:
+    """True terrain heights on a lattice, for :func:`run_drift_loop`.
 
-    def __init__(self, x0: float, nx: int, y0: float, ny: int, res: float) -> None:
-        self.x0, self.y0, self.res = x0, y0, res
-        self.h = np.full((nx, ny), np.nan)
-        self.v = np.full((nx, ny), np.nan)
+    Attributes
+    ----------
+    x0_m, y0_m : float
+        Centre of cell (0, 0) (m); cell (i, j) is centred at
+        ``(x0_m + i res, y0_m + j res)``.
+    resolution_m : float
+    height_m : (nx, ny) float array
+        True terrain height at each cell centre (m, world frame).
+    """
+
+    x0_m: float
+    y0_m: float
+    resolution_m: float
+    height_m: npt.NDArray[np.float64]
+
+    def __post_init__(self) -> None:
+        h = np.asarray(self.height_m, dtype=np.float64)
+        if h.ndim != 2 or h.size == 0 or not np.all(np.isfinite(h)):
+            raise DriftInputError("TerrainGrid.height_m must be a finite, non-empty (nx, ny) array")
+        if not (self.resolution_m > 0 and math.isfinite(self.resolution_m)):
+            raise DriftInputError("TerrainGrid.resolution_m must be > 0")
+        h.setflags(write=False)
+        object.__setattr__(self, "height_m", h)
 
     def xs(self) -> npt.NDArray[np.float64]:
-        return self.x0 + self.res * np.arange(self.h.shape[0])
+        """Cell-centre x of each row (m)."""
+        return self.x0_m + self.resolution_m * np.arange(self.height_m.shape[0])
 
     def ys(self) -> npt.NDArray[np.float64]:
-        return self.y0 + self.res * np.arange(self.h.shape[1])
+        """Cell-centre y of each column (m)."""
+        return self.y0_m + self.resolution_m * np.arange(self.height_m.shape[1])
 
-    def index_range(self, lo: float, hi: float, origin: float, n: int) -> slice:
-        """Cells with centre in [lo, hi] (a small tolerance for lattice-aligned bounds)."""
-        eps = 1e-6 * self.res
-        i0 = max(math.ceil((lo - origin) / self.res - eps), 0)
-        i1 = min(math.floor((hi - origin) / self.res + eps), n - 1)
+    def index_range(self, lo: float, hi: float, axis: int) -> slice:
+        """Cells along ``axis`` with centre in [lo, hi] (tolerant of lattice-aligned bounds)."""
+        res = self.resolution_m
+        origin = self.x0_m if axis == 0 else self.y0_m
+        n = self.height_m.shape[axis]
+        eps = 1e-6
+        i0 = max(math.ceil((lo - origin) / res - eps), 0)
+        i1 = min(math.floor((hi - origin) / res + eps), n - 1)
         return slice(i0, max(i1 + 1, i0))
 
     def square(self, cx: float, cy: float, side: float) -> tuple[slice, slice]:
-        return (self.index_range(cx - side / 2, cx + side / 2, self.x0, self.h.shape[0]),
-                self.index_range(cy - side / 2, cy + side / 2, self.y0, self.h.shape[1]))
-
-    def fuse(self, sx: slice, z: npt.NDArray[np.float64], r: float) -> None:
-        h, v = self.h[sx], self.v[sx]
-        new = np.isnan(h)
-        h[new] = z[new]
-        v[new] = r
-        old = ~new
-        k = v[old] / (v[old] + r)
-        h[old] += k * (z[old] - h[old])
-        v[old] *= 1.0 - k
+        """Index ranges of the cells whose centres lie in the square."""
+        return (self.index_range(cx - side / 2, cx + side / 2, 0),
+                self.index_range(cy - side / 2, cy + side / 2, 1))
 
 
-def _sim_terrain(sc: DriftScenario, xs: npt.NDArray[np.float64], ys: npt.NDArray[np.float64],
-                 rng: np.random.Generator) -> npt.NDArray[np.float64]:
-    h = np.zeros((xs.size, ys.size))
+@dataclass(frozen=True)
+class WalkEvent:
+    """One cloud update of a walk, for :func:`run_drift_loop`.
+
+    Attributes
+    ----------
+    t_s : float
+    stance_side : {"left", "right"}
+    foot_position_odom : (3,) array
+        Stance foot contact point as the (drifting) estimator reports it (m).
+    touchdown : bool
+        First event of a stance phase.
+    drift_z_m : float
+        True ``z_odom - z_world`` at this time (m): corrupts the cloud heights.
+    pelvis_x_m : float
+        World x of the pelvis; the camera sees cells from ``crop_near_m`` to
+        ``crop_far_m`` ahead of it (walking along +x).
+    """
+
+    t_s: float
+    stance_side: StanceSide
+    foot_position_odom: npt.NDArray[np.float64]
+    touchdown: bool
+    drift_z_m: float
+    pelvis_x_m: float
+
+
+def _fuse(h: npt.NDArray[np.float64], v: npt.NDArray[np.float64],
+          z: npt.NDArray[np.float64], r: float) -> None:
+    """Scalar Kalman update of cells (h, v) in place with measurements z of variance r."""
+    new = np.isnan(h)
+    h[new] = z[new]
+    v[new] = r
+    old = ~new
+    k = v[old] / (v[old] + r)
+    h[old] += k * (z[old] - h[old])
+    v[old] *= 1.0 - k
+
+
+def run_drift_loop(
+    corrector: DriftCorrector,
+    terrain: TerrainGrid,
+    events: Iterable[WalkEvent],
+    *,
+    rng: np.random.Generator,
+    crop_near_m: float = 0.75,
+    crop_far_m: float = 2.0,
+    sensor_noise_m: float = 0.003,
+    patch_side_m: float = AUTHORS_PATCH_SIDE_M,
+    premapped: bool = False,
+    apply_mode: Literal["shift_cloud", "shift_map"] = "shift_cloud",
+    error_behind_m: float = 0.5,
+    error_ahead_m: float = 2.0,
+    on_update: Callable[[], None] | None = None,
+) -> DriftSimResult:
+    """Run ``corrector`` in closed loop with a simulated map over a walk.
+
+    Per event: build the :class:`FootPatch` under the stance foot from the
+    map, call ``corrector.update``, apply the offset (``apply_mode``, see
+    :class:`DriftScenario`), record the map error at touchdowns, then fuse the
+    camera band: true terrain + ``drift_z_m`` + sensor noise, converted to the
+    map frame. Only vertical drift is simulated (cells are looked up at true xy).
+
+    Parameters
+    ----------
+    corrector : DriftCorrector
+        Reset first.
+    terrain : TerrainGrid
+        Ground truth; the map uses the same lattice.
+    events : iterable of WalkEvent
+        In time order.
+    rng : numpy.random.Generator
+        Sensor noise.
+    on_update : callable, optional
+        Called just before each ``corrector.update`` (for instrumentation).
+
+    Returns
+    -------
+    DriftSimResult
+    """
+    check_choice("run_drift_loop", "apply_mode", apply_mode, ("shift_cloud", "shift_map"))
+    corrector.reset()
+    truth = terrain.height_m
+    nx = truth.shape[0]
+    h = np.full(truth.shape, np.nan)
+    v = np.full(truth.shape, np.nan)
+    r_sensor = max(sensor_noise_m, 1e-4) ** 2
+    if premapped:
+        _fuse(h, v, truth + sensor_noise_m * rng.normal(size=truth.shape), r_sensor)
+    shift_map = apply_mode == "shift_map"
+    applied = 0.0  # shift applied to the stored map (shift_map mode)
+    rows: dict[str, list[float]] = {k: [] for k in ("t", "true", "est", "map")}
+    accepted_phase: list[bool] = []
+    estimates: list[DriftEstimate] = []
+    for ev in events:
+        fx, fy = float(ev.foot_position_odom[0]), float(ev.foot_position_odom[1])
+        sx, sy = terrain.square(fx, fy, patch_side_m)
+        patch: FootPatch | None = None
+        if sx.stop > sx.start and sy.stop > sy.start:
+            patch = FootPatch(h[sx, sy].copy(), v[sx, sy].copy(),
+                              map_shift_m=applied if shift_map else 0.0)
+        if on_update is not None:
+            on_update()
+        est = corrector.update(ev.t_s, ev.stance_side, ev.foot_position_odom, ev.touchdown, patch)
+        estimates.append(est)
+        if ev.touchdown or not accepted_phase:
+            accepted_phase.append(False)
+        accepted_phase[-1] |= est.accepted
+        if shift_map:
+            h += est.offset_m - applied
+            applied = est.offset_m
+        if ev.touchdown:
+            # The map as the planner would use it now, in odom, against the truth in odom.
+            bx = terrain.index_range(ev.pelvis_x_m - error_behind_m,
+                                     ev.pelvis_x_m + error_ahead_m, 0)
+            in_odom = h[bx] + (0.0 if shift_map else est.offset_m)
+            err = in_odom - (truth[bx] + ev.drift_z_m)
+            err = err[np.isfinite(err)]
+            rows["t"].append(ev.t_s)
+            rows["true"].append(ev.drift_z_m)
+            rows["est"].append(est.offset_m)
+            rows["map"].append(float(np.sqrt(np.mean(err**2))) if err.size else math.nan)
+        band = terrain.index_range(ev.pelvis_x_m + crop_near_m, ev.pelvis_x_m + crop_far_m, 0)
+        if band.stop > band.start and band.start < nx:
+            seen = truth[band]
+            z = seen + ev.drift_z_m + sensor_noise_m * rng.normal(size=seen.shape)
+            _fuse(h[band], v[band], z if shift_map else z - est.offset_m, r_sensor)
+    return DriftSimResult(
+        t_s=np.array(rows["t"]),
+        true_offset_m=np.array(rows["true"]),
+        est_offset_m=np.array(rows["est"]),
+        map_error_rms_m=np.array(rows["map"]),
+        accepted=np.array(accepted_phase, dtype=bool),
+        estimates=estimates,
+        n_updates=len(estimates),
+    )
+
+
+def _scenario_terrain(sc: DriftScenario, rng: np.random.Generator) -> TerrainGrid:
+    res = sc.resolution_m
+    length = sc.n_steps * sc.step_length_m + sc.crop_far_m + 1.0
+    nx = int(math.ceil((length + 1.0) / res)) + 1
+    half_w = sc.stance_width_m / 2 + sc.patch_side_m + 0.1
+    ny = 2 * int(math.ceil(half_w / res)) + 1
+    x0, y0 = -1.0, -res * (ny // 2)
+    xs = x0 + res * np.arange(nx)
+    ys = y0 + res * np.arange(ny)
+    h = np.zeros((nx, ny))
     if sc.terrain == "steps":
         platform = np.floor(xs / sc.platform_length_m + 1e-9).astype(int)
         heights = rng.uniform(-sc.platform_height_m, sc.platform_height_m,
@@ -1073,65 +1259,21 @@ def _sim_terrain(sc: DriftScenario, xs: npt.NDArray[np.float64], ys: npt.NDArray
         k = sc.hole_step
         fx = (k + 0.5) * sc.step_length_m
         fy = sc.stance_width_m / 2 * (1 if k % 2 == 0 else -1)
-        eps = 1e-6 * sc.resolution_m
+        eps = 1e-6 * res
         in_x = (xs >= fx - eps) & (xs <= fx + 0.1)
         in_y = np.abs(ys - fy) <= 0.1
         h[np.ix_(in_x, in_y)] -= sc.hole_depth_m
-    return h
+    return TerrainGrid(x0, y0, res, h)
 
 
-def simulate_drift(
-    corrector: DriftCorrector,
-    scenario: DriftScenario | None = None,
-    *,
-    rng: np.random.Generator,
-    on_update: Callable[[], None] | None = None,
-) -> DriftSimResult:
-    """Run ``corrector`` in closed loop on a synthetic drifting walk.
-
-    Per cloud update (at ``cloud_rate_hz``): advance the drift, call
-    ``corrector.update`` with the stance foot and its :class:`FootPatch`,
-    apply the returned offset, then fuse the camera band into the map.
-
-    Parameters
-    ----------
-    corrector : DriftCorrector
-        A fresh (or reset) corrector; it is reset first.
-    scenario : DriftScenario, optional
-    rng : numpy.random.Generator
-        Source of terrain, drift, contact and sensor noise.
-    on_update : callable, optional
-        Called just before each ``corrector.update`` (for instrumentation).
-
-    Returns
-    -------
-    DriftSimResult
-    """
-    sc = scenario if scenario is not None else DriftScenario()
-    corrector.reset()
-    res = sc.resolution_m
-    length = sc.n_steps * sc.step_length_m + sc.crop_far_m + 1.0
-    nx = int(math.ceil((length + 1.0) / res)) + 1
-    half_w = sc.stance_width_m / 2 + sc.patch_side_m + 0.1
-    ny = 2 * int(math.ceil(half_w / res)) + 1
-    grid = _SimMap(-1.0, nx, -res * (ny // 2), ny, res)
-    xs, ys = grid.xs(), grid.ys()
-    terrain = _sim_terrain(sc, xs, ys, rng)
-
+def _scenario_events(sc: DriftScenario, terrain: TerrainGrid,
+                     rng: np.random.Generator) -> Iterator[WalkEvent]:
     speed = sc.step_length_m / sc.step_period_s
-    r_sensor = max(sc.sensor_noise_m, 1e-4) ** 2
-    if sc.premapped:
-        grid.fuse(slice(0, nx), terrain + sc.sensor_noise_m * rng.normal(size=terrain.shape),
-                  r_sensor)
     n_clouds = int(math.floor(sc.n_steps * sc.step_period_s * sc.cloud_rate_hz + 1e-9))
     drift = 0.0
-    applied = 0.0  # shift applied to the stored map (shift_map mode)
     phase = -1
     t_prev = 0.0
     contact = 0.0
-    rows: dict[str, list[float]] = {k: [] for k in ("t", "true", "est", "map")}
-    accepted_phase: list[bool] = []
-    estimates: list[DriftEstimate] = []
     for i in range(n_clouds):
         t = i / sc.cloud_rate_hz
         k = min(int(math.floor(t / sc.step_period_s + 1e-9)), sc.n_steps - 1)
@@ -1144,45 +1286,56 @@ def simulate_drift(
             if k > 0:
                 drift += sc.drift_per_touchdown_m + sc.drift_touchdown_sigma_m * rng.normal()
             contact = sc.contact_noise_m * rng.normal()
-            accepted_phase.append(False)
         side: StanceSide = "left" if k % 2 == 0 else "right"
         fx = (k + 0.5) * sc.step_length_m
         fy = sc.stance_width_m / 2 * (1 if side == "left" else -1)
-        sx, sy = grid.square(fx, fy, sc.patch_side_m)
-        foot_z = float(terrain[sx, sy].max()) + drift + contact
-        shift = applied if sc.apply_mode == "shift_map" else 0.0
-        patch = FootPatch(grid.h[sx, sy].copy(), grid.v[sx, sy].copy(), map_shift_m=shift)
-        if on_update is not None:
-            on_update()
-        est = corrector.update(t, side, np.array([fx, fy, foot_z]), touchdown, patch)
-        estimates.append(est)
-        accepted_phase[-1] |= est.accepted
-        if sc.apply_mode == "shift_map":
-            grid.h += est.offset_m - applied
-            applied = est.offset_m
-        pelvis = speed * t
-        if touchdown:
-            # Map as the planner would use it now, in odom, against the truth in odom.
-            bx = grid.index_range(pelvis - sc.error_behind_m, pelvis + sc.error_ahead_m,
-                                  grid.x0, nx)
-            stored = grid.h[bx]
-            in_odom = stored + (est.offset_m if sc.apply_mode == "shift_cloud" else 0.0)
-            err = in_odom - (terrain[bx] + drift)
-            err = err[np.isfinite(err)]
-            rows["t"].append(t)
-            rows["true"].append(drift)
-            rows["est"].append(est.offset_m)
-            rows["map"].append(float(np.sqrt(np.mean(err**2))) if err.size else math.nan)
-        band = grid.index_range(pelvis + sc.crop_near_m, pelvis + sc.crop_far_m, grid.x0, nx)
-        z_odom = terrain[band] + drift + sc.sensor_noise_m * rng.normal(size=terrain[band].shape)
-        z_store = z_odom - est.offset_m if sc.apply_mode == "shift_cloud" else z_odom
-        grid.fuse(band, z_store, r_sensor)
-    return DriftSimResult(
-        t_s=np.array(rows["t"]),
-        true_offset_m=np.array(rows["true"]),
-        est_offset_m=np.array(rows["est"]),
-        map_error_rms_m=np.array(rows["map"]),
-        accepted=np.array(accepted_phase, dtype=bool),
-        estimates=estimates,
-        n_updates=len(estimates),
+        sx, sy = terrain.square(fx, fy, sc.patch_side_m)
+        # The foot rests on the highest ground under it (on a hole's rim, not its floor).
+        foot_z = float(terrain.height_m[sx, sy].max()) + drift + contact
+        yield WalkEvent(t, side, np.array([fx, fy, foot_z]), touchdown, drift, speed * t)
+
+
+def simulate_drift(
+    corrector: DriftCorrector,
+    scenario: DriftScenario | None = None,
+    *,
+    rng: np.random.Generator,
+    on_update: Callable[[], None] | None = None,
+) -> DriftSimResult:
+    """Run ``corrector`` in closed loop on the synthetic walk of ``scenario``.
+
+    Per cloud update (at ``cloud_rate_hz``): advance the drift, call
+    ``corrector.update`` with the stance foot and its :class:`FootPatch`,
+    apply the returned offset, then fuse the camera band into the map
+    (:func:`run_drift_loop`).
+
+    Parameters
+    ----------
+    corrector : DriftCorrector
+        Reset first.
+    scenario : DriftScenario, optional
+    rng : numpy.random.Generator
+        Source of terrain, drift, contact and sensor noise.
+    on_update : callable, optional
+        Called just before each ``corrector.update`` (for instrumentation).
+
+    Returns
+    -------
+    DriftSimResult
+
+    Examples
+    --------
+    >>> r = simulate_drift(StanceFootBaseline(), DriftScenario(n_steps=20),
+    ...                    rng=np.random.default_rng(0))
+    >>> r.t_s.shape, bool(r.map_rms_m(skip=5) < 0.01)
+    ((20,), True)
+    """
+    sc = scenario if scenario is not None else DriftScenario()
+    terrain = _scenario_terrain(sc, rng)
+    events = _scenario_events(sc, terrain, rng)
+    return run_drift_loop(
+        corrector, terrain, events, rng=rng, crop_near_m=sc.crop_near_m,
+        crop_far_m=sc.crop_far_m, sensor_noise_m=sc.sensor_noise_m,
+        patch_side_m=sc.patch_side_m, premapped=sc.premapped, apply_mode=sc.apply_mode,
+        error_behind_m=sc.error_behind_m, error_ahead_m=sc.error_ahead_m, on_update=on_update,
     )

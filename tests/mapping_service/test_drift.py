@@ -17,6 +17,7 @@ from mapping_service.drift import (
     DriftEstimatorConfig,
     DriftInputError,
     FootPatch,
+    PatchSampler,
     StanceFootBaseline,
     StanceFootBaselineConfig,
     foot_patch_from_map,
@@ -397,7 +398,21 @@ def test_foot_patch_from_map_uses_the_sampler():
     assert p.n_cells == 9 and p.n_valid == int(ok.sum())
     assert p.median_height_m == pytest.approx(np.median(m.h[sel][ok]))
     assert p.map_shift_m == 0.01
+    assert foot_patch_from_map(m, np.array([5.0, 5.0])) is None  # off the map
     with pytest.raises(DriftInputError):
         foot_patch_from_map(m, np.array([math.nan, 0.0]))
     with pytest.raises(DriftInputError):
         foot_patch_from_map(m, np.zeros(2), side_m=0.0)
+
+
+def test_adapter_with_the_real_elevation_map():
+    """mapping_service.elevation.ElevationMap satisfies PatchSampler; an unobserved map
+    gives a patch of 3 x 3 invalid cells at 2.5 cm, and the smoother gates it."""
+    elevation = pytest.importorskip("mapping_service.elevation")
+    emap = elevation.ElevationMap(elevation.ElevationMapConfig(length_m=1.0, resolution_m=0.025))
+    assert isinstance(emap, PatchSampler)
+    p = foot_patch_from_map(emap, np.array([0.0125, 0.0125, 0.3]))
+    assert p is not None and p.n_cells == 9 and p.n_valid == 0
+    r = DriftEstimator().update(0.0, "left", foot(0.0), True, p)
+    assert (r.accepted, r.reason) == (False, "invalid_cells")
+    assert foot_patch_from_map(emap, np.array([10.0, 10.0])) is None
