@@ -156,3 +156,26 @@ def test_impact_bias_measurably_helps():
     with_bias = run(DriftEstimator(), seed=0)
     without = run(DriftEstimator(DriftEstimatorConfig(estimate_impact_bias=False)), seed=0)
     assert 2 * with_bias.map_rms_m(SKIP) < without.map_rms_m(SKIP)
+
+
+def test_bench_drift_reports_every_method_and_case(tmp_path):
+    """The benchmark runs end to end (short) and writes the project's JSON shape."""
+    import argparse
+    import json
+
+    from benchmarks import bench_drift
+
+    report = bench_drift.run(argparse.Namespace(seeds=1, steps=20))
+    path = tmp_path / "drift.json"
+    report.write(path)
+    data = json.loads(path.read_text())
+    assert data["benchmark"] == "drift"
+    methods = {r["method"] for r in data["results"]}
+    assert {"footholds", "authors", "authors_ungated", "uncorrected"} <= methods
+    noisy = [r for r in data["results"]
+             if r["case"] == {"sequence": "walk", "drift_mm_per_step": 10, "contact_noise_mm": 20}
+             and r["metric"] == "map_rms_error"]
+    err = {r["method"]: r["value"] for r in noisy}
+    assert err["footholds"] < err["authors"] and err["footholds"] < err["uncorrected"]
+    timing = [r for r in data["results"] if r["metric"] == "update_time"]
+    assert timing and all(r["n"] > 0 and r["median"] > 0 for r in timing)
