@@ -1,0 +1,853 @@
+"""Robot-centric Kalman-filter elevation grid in torch, one code path for CPU and CUDA.
+
+The map is the grid of Miki et al. (2022, elevation_mapping_cupy) that the
+paper builds on (Acosta & Posa 2023, Sec. "GPU Based Elevation Mapping"):
+every cell holds a height estimate and its variance, updated from depth
+points by a scalar Kalman filter, with variance growth over time, an outlier
+gate, recentring on the robot and visibility clearing. The same torch code
+runs on ``device="cpu"`` and ``device="cuda"``; nothing loops over points in
+Python.
+
+Grid and cell-centre convention
+-------------------------------
+The grid has ``n x n`` cells of side ``resolution_m``. Array axis 0 is odom
+x (increasing), axis 1 is odom y (increasing). Cell ``(i, j)`` covers
+``[x0 + i res, x0 + (i + 1) res) x [y0 + j res, y0 + (j + 1) res)`` and its
+centre is ``(x0 + (i + 0.5) res, y0 + (j + 0.5) res)``, where
+``(x0, y0) = origin_xy_m`` is the odom position of the grid's lower corner.
+``origin_xy_m`` is always a whole multiple of ``resolution_m``: the grid
+moves by whole cells (recentring), so a cell's boundaries never move and
+recentring is an exact re-indexing of the stored layers.
+
+Layers
+------
+Addressed by :class:`Layer` (never by index): ``height`` (m, odom),
+``variance`` (m^2), ``valid``, ``last_update_time`` (s) and ``point_count``
+(points fused since the cell was last (re)initialised).
+
+Fusion: batch information form per frame, gated against the prior
+-----------------------------------------------------------------
+Each point ``i`` is a measurement ``z_i`` of its cell's height with variance
+``r_i`` from :class:`mapping_service.noise_model.StructuredLightNoise`
+(depth-dependent, ANYbotics' structured-light model with RealSense D435
+coefficients). For a cell with prior ``(h, P)``:
+
+1. **Gate** every point against the prior with the Mahalanobis distance on
+   the standard deviation of the innovation,
+   ``|z_i - h| <= g sqrt(P + r_i)``, ``g = 2.5`` (ANYbotics'
+   elevation_mapping; elevation_mapping_cupy compares with the variance
+   instead, a known defect).
+2. **Fuse** the accepted points in information form, all at once:
+   ``P+ = 1 / (1/P + sum w_i)``, ``h+ = h + P+ sum w_i (z_i - h)`` with
+   ``w_i = 1 / r_i``.
+3. If the rejected points carry more information than the accepted ones
+   (``sum_rej w > sum_acc w``: most of the frame disagrees with the map,
+   so the surface changed), or the cell is empty, the cell is **re-seeded**
+   from this frame alone: the reference is the per-cell median of the
+   frame's heights, points within ``g sqrt(2 r_i)`` of it are fused in
+   information form from no prior (``P = 1 / sum w``).
+
+Why the batch form and not sequential per-point updates (ANYbotics): without
+the gate the two are the same estimator (both give ``P = 1 / (1/P0 + sum
+w)``), but with a gate the sequential result depends on the order of the
+points, which for a depth image is an accident of the pixel layout, and its
+chain of dependent updates cannot run in parallel. The batch form gates
+every point against the same prior, so it is order-free, deterministic and
+maps onto a few scatter-adds (``index_add_``) over all points at once. The
+price is that the points of one frame cannot refine each other's gate; the
+median re-seed covers the case where that matters (empty or changed cells).
+Unlike elevation_mapping_cupy, points are not averaged per cell before the
+update, so the variance is the one the model predicts for independent
+points (the flat-plane test checks it within 10 %); ``min_variance_m2``
+floors it (ANYbotics clamps at 0.003^2 m^2).
+
+Other steps of one :meth:`ElevationMap.update`, in order: variance growth
+``P += q dt`` (process noise), recentring on the robot base by whole cells,
+the crop of :mod:`mapping_service.preprocess`, a maximum height above the
+sensor, visibility clearing (below), the fusion, and dropping cells whose
+variance exceeds ``max_variance_m2``.
+
+Visibility clearing: up to ``visibility_rays`` rays per frame (a fixed
+stride over the pixels, offset by the update count, so successive frames
+cover all pixels) are marched through the grid from the sensor to their end
+point at steps of at most one cell. A cell whose stored surface lies more
+than ``visibility_margin_m + g sqrt(P)`` above the ray everywhere in the cell
+(the ray's highest point in the cell is bounded using the ray's slope) has
+been seen through: it loses confidence (``P += visibility_variance_m2``),
+and once ``P > max_variance_m2`` it is dropped. Cells within one cell of the
+end point are not tested. So an obstacle that is taken away leaves no
+ghost: rays to the floor or wall behind it pass through its old volume.
+
+Determinism: on the CPU the result is a deterministic function of the
+inputs and the sequence of calls (scatter-adds run in a fixed order; sorts
+are stable). On CUDA the scatter-adds use atomics, so sums may differ in
+the last bits between runs.
+
+Examples
+--------
+>>> import numpy as np
+>>> from foothold_api.messages import Header, PointCloudFrame, RobotState
+>>> from mapping_service.preprocess import PreprocessConfig
+>>> cfg = ElevationMapConfig(length_m=1.0, resolution_m=0.1,
+...                          preprocess=PreprocessConfig(near_band_angle_rad=1.5))
+>>> m = ElevationMap(cfg)
+>>> sensor = np.eye(4); sensor[:3, 3] = (-1.5, 0.0, 1.0)  # 1 m above the floor, looking +x
+>>> g = np.linspace(-0.45, 0.45, 40)
+>>> xy = np.stack(np.meshgrid(g, g, indexing="ij"), -1).reshape(-1, 2)
+>>> pts = np.column_stack([xy[:, 0] + 1.5, xy[:, 1], np.full(len(xy), -1.0)])  # floor z = 0
+>>> far = np.eye(4); far[0, 3] = -5.0  # feet far behind the view
+>>> state = RobotState(Header(), np.eye(4), np.zeros(6), far, far)
+>>> stats = m.update(PointCloudFrame(Header(), pts.astype(np.float32), sensor), state, t_s=0.0)
+>>> snap = m.snapshot()
+>>> snap.height_m.shape, bool(snap.valid.all()), float(np.abs(snap.height_m).max()) < 1e-6
+((10, 10), True, True)
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import numpy.typing as npt
+import torch
+
+from foothold_api.config import check_choice, check_nonnegative, check_positive, check_range
+from foothold_api.errors import ConfigError, FootholdsError
+from foothold_api.messages import PointCloudFrame, RobotState
+from mapping_service.noise_model import StructuredLightNoise
+from mapping_service.preprocess import (
+    PreprocessConfig,
+    depth_band_mask,
+    foot_box_corners_odom,
+    foot_box_transforms,
+    in_foot_boxes,
+    points_tensor,
+    preprocess,
+)
+
+__all__ = [
+    "Layer",
+    "ElevationMapConfig",
+    "ElevationMap",
+    "ElevationSnapshot",
+    "PatchSample",
+    "UpdateStats",
+    "MapInputError",
+]
+
+log = logging.getLogger(__name__)
+
+_SQRT2 = math.sqrt(2.0)
+
+
+class MapInputError(FootholdsError, ValueError):
+    """The elevation map was called with malformed input (types, NaN, time going backwards)."""
+
+
+class Layer(enum.StrEnum):
+    """Names of the map layers (see :meth:`ElevationMap.layer`)."""
+
+    HEIGHT = "height"
+    VARIANCE = "variance"
+    VALID = "valid"
+    LAST_UPDATE_TIME = "last_update_time"
+    POINT_COUNT = "point_count"
+
+
+@dataclass(frozen=True)
+class ElevationMapConfig:
+    """Settings of :class:`ElevationMap`.
+
+    Attributes
+    ----------
+    length_m : float
+        Side of the square grid, metres; the paper's map is 4 m.
+    resolution_m : float
+        Cell side, metres (``length_m / resolution_m`` must be a whole number).
+    dtype : {"float32", "float64"}
+        Float type of heights, variances and the point arithmetic.
+    mahalanobis_gate : float
+        ``g``: points with ``|z - h| > g sqrt(P + r)`` are rejected (2.5,
+        ANYbotics elevation_mapping, on the standard deviation).
+    min_variance_m2 : float
+        Floor of a cell's variance (ANYbotics: 0.003^2 m^2).
+    max_variance_m2 : float
+        Cells whose variance grows above this are dropped (invalid). With
+        the default process noise a cell survives about 20 s unobserved.
+    process_noise_m2_per_s : float
+        Variance growth per second of every valid cell; elevation_mapping_cupy
+        adds 1e-4 m^2 at 5 Hz, i.e. 5e-4 m^2/s.
+    max_height_above_sensor_m : float
+        Points higher than the sensor by more than this are ignored
+        (overhangs, ceilings); our choice.
+    visibility_clearing : bool
+        Whether rays clear cells they pass below the surface of.
+    visibility_rays : int
+        Rays marched per frame (the cost is rays x cells per ray).
+    visibility_margin_m : float
+        A ray must pass at least this far (plus ``g sqrt(P)``) below a cell's
+        surface to count against it.
+    visibility_variance_m2 : float
+        Variance added to a cell that a ray passed below in this frame.
+    noise : StructuredLightNoise
+        Sensor noise model.
+    preprocess : PreprocessConfig
+        Crop applied to every frame.
+    """
+
+    length_m: float = 4.0
+    resolution_m: float = 0.025
+    dtype: Literal["float32", "float64"] = "float32"
+    mahalanobis_gate: float = 2.5
+    min_variance_m2: float = 0.003**2
+    max_variance_m2: float = 0.01
+    process_noise_m2_per_s: float = 5e-4
+    max_height_above_sensor_m: float = 0.3
+    visibility_clearing: bool = True
+    visibility_rays: int = 1024
+    visibility_margin_m: float = 0.05
+    visibility_variance_m2: float = 0.0025
+    noise: StructuredLightNoise = field(default_factory=StructuredLightNoise)
+    preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
+
+    def __post_init__(self) -> None:
+        o = type(self).__name__
+        check_positive(o, "length_m", self.length_m)
+        check_positive(o, "resolution_m", self.resolution_m)
+        n = self.length_m / self.resolution_m
+        if abs(n - round(n)) > 1e-6 or round(n) < 1:
+            raise ConfigError(f"{o}: length_m / resolution_m must be a whole number, got {n}")
+        if round(n) > 8192:
+            raise ConfigError(f"{o}: at most 8192 cells per side, got {round(n)}")
+        check_choice(o, "dtype", self.dtype, ("float32", "float64"))
+        check_positive(o, "mahalanobis_gate", self.mahalanobis_gate)
+        check_nonnegative(o, "min_variance_m2", self.min_variance_m2)
+        check_positive(o, "max_variance_m2", self.max_variance_m2)
+        if self.max_variance_m2 <= self.min_variance_m2:
+            raise ConfigError(f"{o}: max_variance_m2 must exceed min_variance_m2")
+        check_nonnegative(o, "process_noise_m2_per_s", self.process_noise_m2_per_s)
+        check_range(o, "max_height_above_sensor_m", self.max_height_above_sensor_m, -1e3, 1e3)
+        if not isinstance(self.visibility_clearing, bool):
+            raise ConfigError(f"{o}.visibility_clearing: expected a bool")
+        if isinstance(self.visibility_rays, bool) or not isinstance(self.visibility_rays, int) \
+                or not 1 <= self.visibility_rays <= 1_000_000:
+            raise ConfigError(f"{o}.visibility_rays must be an int in [1, 1000000]")
+        check_nonnegative(o, "visibility_margin_m", self.visibility_margin_m)
+        check_nonnegative(o, "visibility_variance_m2", self.visibility_variance_m2)
+        if not isinstance(self.noise, StructuredLightNoise):
+            raise ConfigError(f"{o}.noise: expected StructuredLightNoise")
+        if not isinstance(self.preprocess, PreprocessConfig):
+            raise ConfigError(f"{o}.preprocess: expected PreprocessConfig")
+
+    @property
+    def cells_per_side(self) -> int:
+        """Number of cells along each axis."""
+        return int(round(self.length_m / self.resolution_m))
+
+
+@dataclass(frozen=True)
+class UpdateStats:
+    """What one :meth:`ElevationMap.update` did (counts)."""
+
+    n_input: int
+    n_kept: int
+    n_accepted: int
+    n_rejected: int
+    n_fused_cells: int
+    n_reseeded_cells: int
+    n_visibility_cells: int
+    n_dropped_cells: int
+
+
+@dataclass(frozen=True, eq=False)
+class ElevationSnapshot:
+    """A copy of the map for publication (read-only NumPy arrays).
+
+    Attributes
+    ----------
+    height_m : (n, n) float array
+        Cell heights in odom, NaN where invalid. Axis 0 is x, axis 1 is y.
+    variance_m2 : (n, n) float array
+        Height variances, NaN where invalid.
+    valid : (n, n) bool array
+    point_count : (n, n) int32 array
+        Points fused since the cell was last (re)initialised.
+    last_update_s : (n, n) float64 array
+        Time of the cell's last measurement, NaN if none since it was reset.
+    resolution_m : float
+    origin_xy_m : (float, float)
+        Odom xy of the lower corner of cell (0, 0) (a multiple of the
+        resolution).
+    stamp_s : float
+        Time of the newest update (NaN before the first).
+    """
+
+    height_m: np.ndarray
+    variance_m2: np.ndarray
+    valid: np.ndarray
+    point_count: np.ndarray
+    last_update_s: np.ndarray
+    resolution_m: float
+    origin_xy_m: tuple[float, float]
+    stamp_s: float
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(n_x, n_y)."""
+        return (int(self.height_m.shape[0]), int(self.height_m.shape[1]))
+
+    @property
+    def cell00_center_xy_m(self) -> tuple[float, float]:
+        """Odom xy of the centre of cell (0, 0); indices grow along +x (axis 0) and +y."""
+        return (self.origin_xy_m[0] + 0.5 * self.resolution_m,
+                self.origin_xy_m[1] + 0.5 * self.resolution_m)
+
+    def cell_centers(self) -> tuple[np.ndarray, np.ndarray]:
+        """Odom x of each row and y of each column of cell centres, ``(n_x,)`` and ``(n_y,)``."""
+        nx, ny = self.shape
+        cx, cy = self.cell00_center_xy_m
+        return (cx + self.resolution_m * np.arange(nx), cy + self.resolution_m * np.arange(ny))
+
+
+@dataclass(frozen=True, eq=False)
+class PatchSample:
+    """Cells whose centres lie in an axis-aligned square (see :meth:`ElevationMap.sample_patch`).
+
+    Attributes
+    ----------
+    heights_m, variances_m2 : (a, b) float64 arrays
+        NaN where invalid; empty when the square misses the grid.
+    valid : (a, b) bool array
+    n_cells, n_valid : int
+    median_height_m : float
+        Median of the valid heights (NaN when none).
+    median_variance_m2 : float
+        Median of the valid variances (NaN when none).
+    """
+
+    heights_m: np.ndarray
+    variances_m2: np.ndarray
+    valid: np.ndarray
+    n_cells: int
+    n_valid: int
+    median_height_m: float
+    median_variance_m2: float
+
+
+def _readonly(a: np.ndarray) -> np.ndarray:
+    a.setflags(write=False)
+    return a
+
+
+class ElevationMap:
+    """A robot-centric height grid fused from depth frames (see the module docstring).
+
+    Parameters
+    ----------
+    config : ElevationMapConfig, optional
+    device : str or torch.device
+        ``"cpu"`` or ``"cuda"`` (or ``"cuda:1"``...). The code path is the same.
+
+    Examples
+    --------
+    >>> m = ElevationMap(ElevationMapConfig(length_m=2.0, resolution_m=0.5))
+    >>> m.shape, m.origin_xy_m
+    ((4, 4), (-1.0, -1.0))
+    >>> bool(m.layer(Layer.VALID).any())
+    False
+    """
+
+    def __init__(self, config: ElevationMapConfig | None = None, *,
+                 device: str | torch.device = "cpu") -> None:
+        self._cfg = config if config is not None else ElevationMapConfig()
+        if not isinstance(self._cfg, ElevationMapConfig):
+            raise ConfigError(f"config: expected ElevationMapConfig, got {type(config).__name__}")
+        self._device = torch.device(device)
+        self._dtype = torch.float32 if self._cfg.dtype == "float32" else torch.float64
+        self._n = self._cfg.cells_per_side
+        self._c = self._n * self._n
+        self.reset()
+
+    # ------------------------------------------------------------------ state
+
+    def reset(self) -> None:
+        """Forget every measurement; the grid returns to being centred on odom (0, 0)."""
+        c1 = self._c + 1  # one extra "trash" slot absorbs points outside the grid
+        kw = {"device": self._device}
+        self._h = torch.zeros(c1, dtype=self._dtype, **kw)
+        self._p = torch.full((c1,), math.inf, dtype=self._dtype, **kw)  # inf: invalid
+        self._count = torch.zeros(c1, dtype=torch.int32, **kw)
+        self._t_cell = torch.full((c1,), math.nan, dtype=torch.float64, **kw)
+        half = self._n // 2
+        self._origin_idx = (-half, -half)
+        self._t_last: float | None = None
+        self._n_updates = 0
+
+    @property
+    def config(self) -> ElevationMapConfig:
+        """The map's configuration."""
+        return self._cfg
+
+    @property
+    def device(self) -> torch.device:
+        """Device holding the layers."""
+        return self._device
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        """(n_x, n_y) cells."""
+        return (self._n, self._n)
+
+    @property
+    def resolution_m(self) -> float:
+        """Cell side, metres."""
+        return self._cfg.resolution_m
+
+    @property
+    def origin_index(self) -> tuple[int, int]:
+        """Global index of cell (0, 0): its lower corner is ``origin_index * resolution_m``."""
+        return self._origin_idx
+
+    @property
+    def origin_xy_m(self) -> tuple[float, float]:
+        """Odom xy of the lower corner of cell (0, 0)."""
+        r = self._cfg.resolution_m
+        return (self._origin_idx[0] * r, self._origin_idx[1] * r)
+
+    @property
+    def stamp_s(self) -> float | None:
+        """Time of the newest update, or None before the first."""
+        return self._t_last
+
+    def _grid(self, flat: torch.Tensor) -> torch.Tensor:
+        return flat[: self._c].view(self._n, self._n)
+
+    def layer(self, name: Layer | str) -> torch.Tensor:
+        """A copy of one layer as an ``(n_x, n_y)`` tensor on the map's device.
+
+        Parameters
+        ----------
+        name : Layer or str
+            ``height`` and ``variance`` hold NaN where invalid; ``valid`` is
+            bool; ``last_update_time`` float64 seconds (NaN: none);
+            ``point_count`` int32.
+
+        Raises
+        ------
+        KeyError
+            For an unknown name (the message lists the valid ones).
+        """
+        try:
+            key = Layer(name)
+        except ValueError:
+            raise KeyError(f"unknown layer {name!r}; valid layers: "
+                           f"{', '.join(m.value for m in Layer)}") from None
+        valid = torch.isfinite(self._grid(self._p))
+        if key is Layer.VALID:
+            return valid.clone()
+        if key is Layer.HEIGHT:
+            return torch.where(valid, self._grid(self._h), math.nan)
+        if key is Layer.VARIANCE:
+            return torch.where(valid, self._grid(self._p), math.nan)
+        if key is Layer.LAST_UPDATE_TIME:
+            return self._grid(self._t_cell).clone()
+        return self._grid(self._count).clone()
+
+    # --------------------------------------------------------------- movement
+
+    def _shift(self, flat: torch.Tensor, dx: int, dy: int, fill: float) -> None:
+        n = self._n
+        old = self._grid(flat)
+        new = torch.full_like(old, fill)
+        if abs(dx) < n and abs(dy) < n:
+            sx = slice(max(dx, 0), n + min(dx, 0))
+            tx = slice(max(-dx, 0), n + min(-dx, 0))
+            sy = slice(max(dy, 0), n + min(dy, 0))
+            ty = slice(max(-dy, 0), n + min(-dy, 0))
+            new[tx, ty] = old[sx, sy]
+        old.copy_(new)
+
+    def recenter(self, center_xy_m: npt.ArrayLike) -> tuple[int, int]:
+        """Move the grid by whole cells so that ``center_xy_m`` lies in its central cell.
+
+        Cells that stay on the grid keep their contents bit for bit (the new
+        cell ``(i, j)`` holds the old cell ``(i + dx, j + dy)``); cells that
+        enter the grid are empty.
+
+        Returns
+        -------
+        (dx, dy) : tuple of int
+            The shift in cells.
+        """
+        xy = np.asarray(center_xy_m, dtype=np.float64).reshape(-1)
+        if xy.shape != (2,) or not np.all(np.isfinite(xy)):
+            raise MapInputError(f"recenter: center_xy_m must be 2 finite numbers, got {xy!r}")
+        r = self._cfg.resolution_m
+        half = self._n // 2
+        new = (int(math.floor(xy[0] / r)) - half, int(math.floor(xy[1] / r)) - half)
+        dx, dy = new[0] - self._origin_idx[0], new[1] - self._origin_idx[1]
+        if dx or dy:
+            self._shift(self._h, dx, dy, 0.0)
+            self._shift(self._p, dx, dy, math.inf)
+            self._shift(self._count, dx, dy, 0)
+            self._shift(self._t_cell, dx, dy, math.nan)
+            self._origin_idx = new
+        return dx, dy
+
+    def shift_heights(self, dz_m: float) -> None:
+        """Add ``dz_m`` to every stored height (drift correction), in place.
+
+        The shift is applied to the stored map (the paper's way: "we adjust
+        the height of the elevation map"); no offset is kept, so the caller
+        sums its shifts if it needs the total. Variances are unchanged.
+        """
+        dz = float(dz_m)
+        if not math.isfinite(dz):
+            raise MapInputError(f"shift_heights: dz_m must be finite, got {dz_m!r}")
+        valid = torch.isfinite(self._p)
+        self._h.add_(valid.to(self._dtype), alpha=dz)
+
+    # ----------------------------------------------------------------- update
+
+    def _drop_uncertain(self) -> int:
+        bad = self._p > self._cfg.max_variance_m2
+        bad &= torch.isfinite(self._p)
+        n_bad = int(bad.sum())
+        if n_bad:
+            self._p.masked_fill_(bad, math.inf)
+            self._h.masked_fill_(bad, 0.0)
+            self._count.masked_fill_(bad, 0)
+            self._t_cell.masked_fill_(bad, math.nan)
+        return n_bad
+
+    def update(self, frame: PointCloudFrame, robot_state: RobotState, t_s: float) -> UpdateStats:
+        """Fuse one depth frame into the map.
+
+        Parameters
+        ----------
+        frame : PointCloudFrame
+            Points in the sensor frame with ``sensor_pose`` ``T_odom_sensor``.
+        robot_state : RobotState
+            Base pose (the grid recentres on its xy) and foot poses (crop).
+        t_s : float
+            Time of the frame, seconds; must not decrease between calls.
+
+        Returns
+        -------
+        UpdateStats
+
+        Raises
+        ------
+        MapInputError
+            Wrong argument types, non-finite ``t_s`` or time going backwards.
+        """
+        if not isinstance(frame, PointCloudFrame):
+            raise MapInputError(f"frame: expected PointCloudFrame, got {type(frame).__name__}")
+        if not isinstance(robot_state, RobotState):
+            raise MapInputError(f"robot_state: expected RobotState, got "
+                                f"{type(robot_state).__name__}")
+        t = float(t_s)
+        if not math.isfinite(t):
+            raise MapInputError(f"t_s must be finite, got {t_s!r}")
+        if self._t_last is not None and t < self._t_last:
+            raise MapInputError(f"t_s went backwards: {t} < {self._t_last}")
+        cfg = self._cfg
+        dt = 0.0 if self._t_last is None else t - self._t_last
+        if dt > 0.0 and cfg.process_noise_m2_per_s > 0.0:
+            self._p.add_(cfg.process_noise_m2_per_s * dt)
+        n_dropped = self._drop_uncertain()
+        self.recenter(robot_state.base_pose[:2, 3])
+        self._t_last = t
+        self._n_updates += 1
+
+        pcfg = cfg.preprocess
+        pose = frame.sensor_pose
+        rot, trans = pose[:3, :3], pose[:3, 3]
+        tz = float(trans[2])
+        res = cfg.resolution_m
+        ox, oy = self.origin_xy_m
+        sgx, sgy = (trans[0] - ox) / res, (trans[1] - oy) / res
+        dev, dtype = self._device, self._dtype
+        if pcfg.voxel_size_m is None:
+            pts = points_tensor(frame.points, dev, dtype)
+            weights = None
+            keep = depth_band_mask(pts, frame.image_shape, pcfg)
+            crop_feet = pcfg.crop_feet
+        else:
+            cloud = preprocess(frame, robot_state, pcfg, device=dev, dtype=dtype)
+            pts, weights = cloud.points, cloud.weights
+            keep = torch.ones(pts.shape[0], dtype=torch.bool, device=dev)
+            crop_feet = False  # preprocess() has cropped the feet already
+        n_input = int(frame.points.shape[0])
+        if pts.shape[0] == 0:
+            return UpdateStats(n_input, 0, 0, 0, 0, 0, 0, n_dropped)
+
+        # Grid coordinates (in cells) and height relative to the sensor, one product for all.
+        lin = torch.as_tensor(np.column_stack([rot[0] / res, rot[1] / res, rot[2]]),
+                              dtype=dtype, device=dev)
+        rows = torch.mm(pts, lin)
+        rows += torch.tensor([sgx, sgy, 0.0], dtype=dtype, device=dev)
+        gx, gy, zr = rows.unbind(1)
+        n = self._n
+        # Comparisons with NaN are false, and R is invertible, so a NaN in any coordinate
+        # makes gx, gy or zr NaN and fails one of these tests.
+        keep &= zr <= cfg.max_height_above_sensor_m
+        keep &= gx >= 0.0
+        keep &= gx < n
+        keep &= gy >= 0.0
+        keep &= gy < n
+        cell = gx.to(torch.int64)
+        cell *= n
+        cell += gy.to(torch.int64)
+        cell.masked_fill_(~keep, self._c)
+        if crop_feet:
+            self._crop_feet(pts, cell, keep, pose, robot_state)
+
+        n_vis = 0
+        if cfg.visibility_clearing:
+            n_vis = self._clear_visibility(gx, gy, zr, keep, sgx, sgy, tz)
+            n_dropped += self._drop_uncertain()
+
+        r = cfg.noise.height_variance_m2(pts[:, 0], float(rot[2, 0]))
+        w = torch.reciprocal(r)
+        if weights is not None:
+            w *= weights
+        n_acc, n_fused, n_reseed = self._fuse(cell, zr, r, w, weights, t, tz)
+        n_kept = int(keep.sum())
+        return UpdateStats(n_input=n_input, n_kept=n_kept, n_accepted=n_acc,
+                           n_rejected=n_kept - n_acc, n_fused_cells=n_fused,
+                           n_reseeded_cells=n_reseed, n_visibility_cells=n_vis,
+                           n_dropped_cells=n_dropped)
+
+    def _crop_feet(self, pts: torch.Tensor, cell: torch.Tensor, keep: torch.Tensor,
+                   pose: np.ndarray, robot_state: RobotState) -> None:
+        """Drop points inside the foot boxes; the exact test runs only near the boxes.
+
+        A point inside a box lies inside the xy bounding box of the box's
+        corners, so only points whose cell touches that rectangle (dilated by
+        one cell against rounding) are tested with
+        :func:`mapping_service.preprocess.in_foot_boxes`.
+        """
+        pcfg = self._cfg.preprocess
+        corners = foot_box_corners_odom(robot_state, pcfg)
+        res = self._cfg.resolution_m
+        org = np.asarray(self.origin_xy_m)
+        near = torch.zeros(self._c + 1, dtype=torch.bool, device=self._device)
+        grid = self._grid(near)
+        any_box = False
+        for box in corners:
+            lo = np.floor((box[:, :2].min(axis=0) - org) / res).astype(np.int64) - 1
+            hi = np.floor((box[:, :2].max(axis=0) - org) / res).astype(np.int64) + 1
+            lo = np.maximum(lo, 0)
+            hi = np.minimum(hi, self._n - 1)
+            if np.all(hi >= lo):
+                grid[lo[0]:hi[0] + 1, lo[1]:hi[1] + 1] = True
+                any_box = True
+        if not any_box:
+            return
+        cand = near.index_select(0, cell).nonzero().squeeze(1)
+        if cand.numel() == 0:
+            return
+        fm, fo = foot_box_transforms(pose, robot_state, pcfg)
+        drop = cand[in_foot_boxes(pts[cand], fm, fo)]
+        keep[drop] = False
+        cell[drop] = self._c
+
+    def _clear_visibility(self, gx: torch.Tensor, gy: torch.Tensor, zr: torch.Tensor,
+                          keep: torch.Tensor, sgx: float, sgy: float, tz: float) -> int:
+        """March a strided subset of rays; inflate the variance of cells seen through."""
+        cfg = self._cfg
+        n_pts = keep.shape[0]
+        stride = max(1, -(-n_pts // cfg.visibility_rays))
+        offset = (self._n_updates - 1) % stride
+        cand = torch.arange(offset, n_pts, stride, device=self._device)
+        cand = cand[keep[cand]]
+        if cand.numel() == 0:
+            return 0
+        dx = gx[cand] - sgx
+        dy = gy[cand] - sgy
+        dz = zr[cand]
+        length = torch.sqrt(dx * dx + dy * dy)  # cells
+        k = int(math.ceil(float(length.max()))) + 1
+        t = (torch.arange(k, device=self._device, dtype=self._dtype) + 0.5) / k
+        px = torch.addcmul(torch.full_like(t, sgx)[None, :], dx[:, None], t[None, :])
+        py = torch.addcmul(torch.full_like(t, sgy)[None, :], dy[:, None], t[None, :])
+        slope = dz.abs() / length.clamp_min(1e-6)  # metres per cell
+        # Highest point of the ray inside the cell that the sample falls in: a cell spans at
+        # most sqrt(2) cells of the ray's xy length.
+        ztop = torch.addcmul((_SQRT2 * slope)[:, None], dz[:, None], t[None, :])
+        n = self._n
+        inside = (px >= 0.0) & (px < n) & (py >= 0.0) & (py < n)
+        inside &= ((1.0 - t)[None, :] * length[:, None]) >= 1.0
+        ci = px.to(torch.int64) * n + py.to(torch.int64)
+        ci = torch.where(inside, ci, self._c)
+        limit = self._h[ci] - (tz + cfg.visibility_margin_m)
+        limit -= cfg.mahalanobis_gate * torch.sqrt(self._p[ci])
+        conflict = ztop < limit
+        hit = torch.zeros(self._c + 1, dtype=torch.bool, device=self._device)
+        hit[ci[conflict]] = True
+        hit[self._c] = False
+        n_hit = int(hit.sum())
+        if n_hit:
+            self._p.add_(hit.to(self._dtype), alpha=cfg.visibility_variance_m2)
+        return n_hit
+
+    def _fuse(self, cell: torch.Tensor, zr: torch.Tensor, r: torch.Tensor, w: torch.Tensor,
+              weights: torch.Tensor | None, t: float, tz: float) -> tuple[int, int, int]:
+        """Gate against the prior, fuse in information form, re-seed changed or empty cells.
+
+        ``zr`` are point heights relative to the sensor height ``tz``.
+        """
+        cfg = self._cfg
+        c1 = self._c + 1
+        g2 = cfg.mahalanobis_gate**2
+        ne = (self._h - tz).index_select(0, cell)
+        ne -= zr  # h - z: minus the innovation
+        gate = self._p.index_select(0, cell)
+        gate += r
+        gate *= g2
+        acc = (ne * ne) <= gate
+        w_acc = w * acc
+        n_acc = acc.to(self._dtype) if weights is None else weights * acc
+        w_all_c = torch.zeros(c1, dtype=self._dtype, device=self._device)
+        w_all_c.scatter_add_(0, cell, w)
+        w_acc_c = torch.zeros_like(w_all_c).scatter_add_(0, cell, w_acc)
+        w_acc *= ne
+        wne_c = torch.zeros_like(w_all_c).scatter_add_(0, cell, w_acc)
+        n_acc_c = torch.zeros_like(w_all_c).scatter_add_(0, cell, n_acc)
+        valid = torch.isfinite(self._p)
+        fuse = valid & (w_acc_c > 0) & (2.0 * w_acc_c >= w_all_c)
+        fuse[self._c] = False
+        reseed = (w_all_c > 0) & ~fuse
+        reseed[self._c] = False
+        info = torch.reciprocal(self._p) + w_acc_c
+        p_new = torch.reciprocal(info).clamp_min_(cfg.min_variance_m2)
+        self._h = torch.where(fuse, self._h - wne_c / info, self._h)
+        self._p = torch.where(fuse, p_new, self._p)
+        self._count = torch.where(fuse, self._count + n_acc_c.round().to(torch.int32),
+                                  self._count)
+        self._t_cell.masked_fill_(fuse, t)
+        n_fused = int(fuse.sum())
+        n_accepted = int(n_acc_c[fuse].sum().round())
+        n_reseed = int(reseed.sum())
+        if n_reseed:
+            n_accepted += self._reseed(reseed, cell, zr, r, w, weights, t, tz)
+        return n_accepted, n_fused, n_reseed
+
+    def _reseed(self, reseed: torch.Tensor, cell: torch.Tensor, zr: torch.Tensor, r: torch.Tensor,
+                w: torch.Tensor, weights: torch.Tensor | None, t: float, tz: float) -> int:
+        """Initialise cells from this frame only: median reference, gate, information sum."""
+        cfg = self._cfg
+        idx = reseed.index_select(0, cell).nonzero().squeeze(1)
+        c2, z2 = cell[idx], zr[idx]
+        o1 = torch.argsort(z2, stable=True)
+        o2 = torch.argsort(c2[o1], stable=True)
+        perm = idx[o1[o2]]
+        cs, zs, rs, ws = cell[perm], zr[perm], r[perm], w[perm]
+        cells, seg_n = torch.unique_consecutive(cs, return_counts=True)
+        starts = torch.cumsum(seg_n, 0) - seg_n
+        med = zs[starts + (seg_n - 1) // 2]
+        seg = torch.repeat_interleave(torch.arange(cells.shape[0], device=self._device), seg_n)
+        d = zs - med[seg]
+        acc = (d * d) <= rs * (2.0 * cfg.mahalanobis_gate**2)
+        wa = ws * acc
+        na = acc.to(self._dtype) if weights is None else weights[perm] * acc
+        zk = torch.zeros(cells.shape[0], dtype=self._dtype, device=self._device)
+        w_sum = zk.index_add(0, seg, wa)
+        wd_sum = zk.index_add(0, seg, wa * d)
+        n_sum = zk.index_add(0, seg, na)
+        self._h[cells] = (med + tz) + wd_sum / w_sum
+        self._p[cells] = torch.reciprocal(w_sum).clamp_min_(cfg.min_variance_m2)
+        self._count[cells] = n_sum.round().to(torch.int32)
+        self._t_cell[cells] = t
+        return int(n_sum.sum().round())
+
+    # ---------------------------------------------------------------- readout
+
+    def snapshot(self) -> ElevationSnapshot:
+        """Copy the layers to read-only NumPy arrays (see :class:`ElevationSnapshot`)."""
+        valid = self.layer(Layer.VALID).cpu().numpy()
+        return ElevationSnapshot(
+            height_m=_readonly(self.layer(Layer.HEIGHT).cpu().numpy()),
+            variance_m2=_readonly(self.layer(Layer.VARIANCE).cpu().numpy()),
+            valid=_readonly(valid),
+            point_count=_readonly(self.layer(Layer.POINT_COUNT).cpu().numpy()),
+            last_update_s=_readonly(self.layer(Layer.LAST_UPDATE_TIME).cpu().numpy()),
+            resolution_m=self._cfg.resolution_m,
+            origin_xy_m=self.origin_xy_m,
+            stamp_s=math.nan if self._t_last is None else self._t_last,
+        )
+
+    def xy_to_index(self, xy_m: npt.ArrayLike) -> np.ndarray:
+        """Cell indices ``(i, j)`` of odom points ``xy_m`` (..., 2); may lie outside the grid."""
+        xy = np.asarray(xy_m, dtype=np.float64)
+        if xy.shape[-1:] != (2,):
+            raise MapInputError(f"xy_to_index: expected (..., 2), got {xy.shape}")
+        org = np.asarray(self.origin_xy_m)
+        return np.floor((xy - org) / self._cfg.resolution_m).astype(np.int64)
+
+    def cells_in_square(self, center_xy_m: npt.ArrayLike, side_m: float
+                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Heights, variances and validity of the cells whose centres lie in a square.
+
+        Parameters
+        ----------
+        center_xy_m : (2,) array_like
+            Odom xy of the square's centre.
+        side_m : float
+            Side of the axis-aligned square, metres (edges inclusive).
+
+        Returns
+        -------
+        heights_m, variances_m2 : (a, b) float64 arrays
+            NaN where invalid; ``(0, 0)`` when the square misses the grid.
+        valid : (a, b) bool array
+        """
+        xy = np.asarray(center_xy_m, dtype=np.float64).reshape(-1)
+        if xy.shape not in ((2,), (3,)) or not np.all(np.isfinite(xy)):
+            raise MapInputError(f"center_xy_m must be 2 finite numbers, got {xy!r}")
+        side = float(side_m)
+        if not (math.isfinite(side) and side > 0):
+            raise MapInputError(f"side_m must be > 0, got {side_m!r}")
+        res = self._cfg.resolution_m
+        org = self.origin_xy_m
+        lo, hi = [], []
+        for a in range(2):
+            u0 = (xy[a] - 0.5 * side - org[a]) / res - 0.5
+            u1 = (xy[a] + 0.5 * side - org[a]) / res - 0.5
+            lo.append(max(int(math.ceil(u0 - 1e-9)), 0))
+            hi.append(min(int(math.floor(u1 + 1e-9)), self._n - 1))
+        if hi[0] < lo[0] or hi[1] < lo[1]:
+            e = np.zeros((0, 0))
+            return e, e.copy(), np.zeros((0, 0), dtype=bool)
+        sl = (slice(lo[0], hi[0] + 1), slice(lo[1], hi[1] + 1))
+        p = self._grid(self._p)[sl].to(torch.float64).cpu().numpy()
+        h = self._grid(self._h)[sl].to(torch.float64).cpu().numpy()
+        valid = np.isfinite(p)
+        return np.where(valid, h, np.nan), np.where(valid, p, np.nan), valid
+
+    def sample_patch(self, center_xy_m: npt.ArrayLike, side_m: float = 0.075) -> PatchSample:
+        """Summarise the cells in a square around ``center_xy_m`` (drift estimation).
+
+        The default side, 7.5 cm, is the authors' patch at the stance foot
+        (``ANCHOR_FACTS.md``).
+
+        Examples
+        --------
+        >>> m = ElevationMap(ElevationMapConfig(length_m=1.0, resolution_m=0.025))
+        >>> s = m.sample_patch((0.0125, 0.0125), 0.075)  # centred on a cell: 3 x 3 cells
+        >>> s.n_cells, s.n_valid
+        (9, 0)
+        """
+        h, v, ok = self.cells_in_square(center_xy_m, side_m)
+        n_valid = int(ok.sum())
+        med_h = float(np.median(h[ok])) if n_valid else math.nan
+        med_v = float(np.median(v[ok])) if n_valid else math.nan
+        return PatchSample(heights_m=_readonly(h), variances_m2=_readonly(v), valid=_readonly(ok),
+                           n_cells=int(ok.size), n_valid=n_valid, median_height_m=med_h,
+                           median_variance_m2=med_v)
+
