@@ -40,7 +40,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
-from scipy.spatial.transform import Rotation, Slerp
 
 from foothold_api.config import check_nonnegative, check_positive
 from foothold_api.errors import ConfigError
@@ -50,6 +49,10 @@ from sim.terrain import Terrain, TerrainError
 __all__ = ["WalkConfig", "Footstep", "TrajectorySample", "ScriptedWalk", "sensor_poses"]
 
 log = logging.getLogger(__name__)
+
+#: Phase boundaries (touchdown, end of double support) are resolved with this tolerance,
+#: so sample times that hit a boundary up to rounding fall on its later side.
+_TIME_EPS_S = 1e-9
 
 
 @dataclass(frozen=True)
@@ -191,6 +194,20 @@ def sensor_poses(sample: TrajectorySample, T_base_sensor: npt.ArrayLike
     return (sample.true_state.base_pose @ Tbs, sample.estimated_state.base_pose @ Tbs)
 
 
+def _interpolate_rotation(Ra: np.ndarray, Rb: np.ndarray, e: float) -> np.ndarray:
+    """Geodesic interpolation ``Ra exp(e log(Ra^T Rb))`` (angles below pi)."""
+    Rd = Ra.T @ Rb
+    cos_t = min(1.0, max(-1.0, 0.5 * (np.trace(Rd) - 1.0)))
+    theta = math.acos(cos_t)
+    if theta < 1e-12:
+        return Ra.copy()
+    w = np.array([Rd[2, 1] - Rd[1, 2], Rd[0, 2] - Rd[2, 0], Rd[1, 0] - Rd[0, 1]])
+    axis = w / np.linalg.norm(w)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    ang = e * theta
+    return Ra @ (np.eye(3) + math.sin(ang) * K + (1 - math.cos(ang)) * K @ K)
+
+
 def _smoothstep(s: float) -> float:
     """Minimum-jerk 0 -> 1 profile."""
     return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
@@ -302,7 +319,7 @@ class ScriptedWalk:
     # ----------------------------------------------------------------- poses
     def _touchdowns(self, t: float) -> int:
         """Touchdowns in ``(0, t]`` (a touchdown at exactly ``k T`` counts from ``k T``)."""
-        return int(math.floor(t / self.config.step_period_s + 1e-9))
+        return int(math.floor(t / self.config.step_period_s + _TIME_EPS_S))
 
     def _ground_ref(self, t: float) -> float:
         """Stance height reference: linear between consecutive touchdown heights."""
@@ -340,9 +357,10 @@ class ScriptedWalk:
         stance: StanceSide = "left" if k % 2 == 0 else "right"
         swing: StanceSide = "right" if stance == "left" else "left"
         feet = {stance: self._last_step_of(stance, k).pose}
-        contacts = {stance: True, swing: phase < cfg.t_ds_s}
+        double = phase < cfg.t_ds_s - _TIME_EPS_S
+        contacts = {stance: True, swing: double}
         lift = self._last_step_of(swing, k).pose
-        if phase < cfg.t_ds_s:
+        if double:
             feet[swing] = lift
         else:
             land = self.footstep(k + 1).pose
@@ -355,13 +373,27 @@ class ScriptedWalk:
         return base, feet, stance, contacts
 
     def _swing_pose(self, a: np.ndarray, b: np.ndarray, s: float) -> np.ndarray:
+        """Swing foot at phase ``s`` in [0, 1] from pose ``a`` to pose ``b``.
+
+        A minimum-jerk blend plus a ``sin(pi s)`` arc, then lifted where needed
+        so that the sole (sampled at 7 points) stays at least
+        ``swing_height_m / 4 * sin(pi s)`` above the true terrain below it
+        (this keeps the toe off step edges when stepping up and down).
+        """
+        cfg = self.config
         e = _smoothstep(s)
         T = np.eye(4)
         T[:3, 3] = (1 - e) * a[:3, 3] + e * b[:3, 3]
         dz = abs(b[2, 3] - a[2, 3])
-        T[2, 3] += (self.config.swing_height_m + 0.5 * dz) * math.sin(math.pi * s)
-        rots = Rotation.from_matrix(np.stack([a[:3, :3], b[:3, :3]]))
-        T[:3, :3] = Slerp([0.0, 1.0], rots)(e).as_matrix()
+        arc = math.sin(math.pi * s)
+        T[2, 3] += (cfg.swing_height_m + 0.5 * dz) * arc
+        T[:3, :3] = _interpolate_rotation(a[:3, :3], b[:3, :3], e)
+        offs = np.linspace(-0.5, 0.5, 7) * cfg.foot_length_m
+        sole = T[:3, 3] + offs[:, None] * T[:3, 0]
+        h = self.terrain.height(sole[:, :2])
+        if np.any(np.isfinite(h)):
+            need = np.nanmax(h - offs * T[2, 0]) + 0.25 * cfg.swing_height_m * arc
+            T[2, 3] = max(T[2, 3], float(need))
         return T
 
     # --------------------------------------------------------------- samples

@@ -1,8 +1,8 @@
 """PyBullet worlds built from the terrain model, and the biped loaded into them.
 
 The terrain's boxes and ramps become static PyBullet bodies with identical
-collision and visual geometry (boxes as boxes, ramps as the convex hull and
-triangle mesh of their 8 corners), so what the simulated robot touches and
+collision and visual geometry (boxes as boxes, ramps as the static triangle
+mesh of their 8 corners), so what the simulated robot touches and
 what the simulated camera sees is exactly :class:`sim.terrain.Terrain`. A
 ground plane, when the terrain has one, is a large thin box whose top is at
 ``ground_height_m`` (TinyRenderer draws boxes; it is the visible ground too).
@@ -204,7 +204,10 @@ class World:
         centre = verts.mean(axis=0)
         local = (verts - centre).tolist()
         idx = [i for tri in PRISM_TRIANGLES for i in tri]
-        col = pb.createCollisionShape(pb.GEOM_MESH, vertices=local, physicsClientId=c)
+        # A static triangle mesh: exact in ray tests and contact (a convex hull would
+        # carry Bullet's collision margin and grow the ramp by about 1 mm).
+        col = pb.createCollisionShape(pb.GEOM_MESH, vertices=local, indices=idx,
+                                      flags=pb.GEOM_FORCE_CONCAVE_TRIMESH, physicsClientId=c)
         vis = pb.createVisualShape(pb.GEOM_MESH, vertices=local, indices=idx, rgbaColor=color,
                                    physicsClientId=c)
         return self._static_body(col, vis, centre.tolist(), [0.0, 0.0, 0.0, 1.0])
