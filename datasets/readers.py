@@ -149,6 +149,17 @@ class _Stamped:
         return len(self.stamps)
 
 
+def _state(entry: tuple[Any, int, str] | None) -> RobotState | None:
+    """RobotState of a ``(message, seq, where)`` entry of the first pass."""
+    if entry is None:
+        return None
+    msg, seq, where = entry
+    try:
+        return schema.state_from_msg(msg, seq)
+    except Exception as exc:  # MessageError or DatasetError from the validators
+        raise DatasetError(f"{where}: invalid robot state: {exc}") from None
+
+
 class RosbagReader:
     """Frames of a ROS 1 or ROS 2 recording.
 
@@ -215,12 +226,11 @@ class RosbagReader:
                     else:
                         tf.add(parent, child, stamp, T)
             elif raw.topic in (tp.state, tp.truth_state) and raw.msgtype == schema.ROBOT_STATE_TYPE:
-                try:
-                    st = schema.state_from_msg(msg, n_state[raw.topic])
-                except Exception as exc:
-                    raise DatasetError(f"{raw.where}: invalid robot state: {exc}") from None
+                # Converted (and validated) lazily: only the states frames use.
+                stamp = schema.stamp_to_ns(msg.header.stamp)
+                (states if raw.topic == tp.state else truth_states).add(
+                    stamp, (msg, n_state[raw.topic], raw.where))
                 n_state[raw.topic] += 1
-                (states if raw.topic == tp.state else truth_states).add(st.header.stamp_ns, st)
             elif (raw.topic in (tp.sensor_pose, tp.truth_sensor_pose)
                   and raw.msgtype == schema.POSE_MATRIX_TYPE):
                 stamp, _, _, T = schema.matrix_from_msg(msg)
@@ -267,10 +277,10 @@ class RosbagReader:
                 cloud = PointCloudFrame(Header(index, stamp, frame_id), points, pose, shape)
             except Exception as exc:
                 raise DatasetError(f"{raw.where}: invalid cloud: {exc}") from None
-            state: RobotState | None = ctx["states"].at_or_before(stamp, state_age)
+            state = _state(ctx["states"].at_or_before(stamp, state_age))
             truth = None
             t_pose = ctx["truth_poses"].get(stamp)
-            t_state = ctx["truth_states"].at_or_before(stamp, state_age)
+            t_state = _state(ctx["truth_states"].at_or_before(stamp, state_age))
             if t_pose is not None or t_state is not None or self.terrain_json is not None:
                 truth = GroundTruth(t_pose, t_state, self.terrain_json)
             yield DatasetFrame(index, cloud, state, truth, None, raw.where)
