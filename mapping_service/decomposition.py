@@ -149,25 +149,26 @@ def clean_convex(v: np.ndarray, max_vertices: int = ConvexFoothold.MAX_VERTICES)
     if scale <= 0:
         return np.zeros((0, 2))
     tol = 1e-9 * scale
-    for _ in range(v.shape[0]):
-        nxt = np.roll(v, -1, axis=0)
-        prv = np.roll(v, 1, axis=0)
-        e1 = v - prv
-        e2 = nxt - v
-        cross = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
-        l1 = np.linalg.norm(e1, axis=1)
-        bad = (l1 <= tol) | (np.abs(cross) <= tol * np.maximum(l1 + np.linalg.norm(e2, axis=1),
-                                                                 tol))
-        if not bad.any() and v.shape[0] <= max_vertices:
-            break
-        if bad.any():
-            v = v[~bad] if (~bad).sum() >= 3 else np.zeros((0, 2))
-        else:
-            # Triangle area lost by removing each corner.
-            lost = 0.5 * np.abs(cross)
-            v = np.delete(v, int(np.argmin(lost)), axis=0)
+    # Repeated corners first (keep the first of a run), then straight ones.
+    step = np.linalg.norm(np.roll(v, -1, axis=0) - v, axis=1)
+    v = v[step > tol]
+    for _ in range(v.shape[0] + 1):
         if v.shape[0] < 3:
             return np.zeros((0, 2))
+        e1 = v - np.roll(v, 1, axis=0)
+        e2 = np.roll(v, -1, axis=0) - v
+        cross = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+        norms = np.linalg.norm(e1, axis=1) + np.linalg.norm(e2, axis=1)
+        straight = np.abs(cross) <= tol * norms
+        if straight.any():
+            v = v[~straight]
+        elif v.shape[0] > max_vertices:
+            # Triangle area lost by removing each corner.
+            v = np.delete(v, int(np.argmin(np.abs(cross))), axis=0)
+        else:
+            break
+    if v.shape[0] < 3:
+        return np.zeros((0, 2))
     return v
 
 

@@ -38,9 +38,9 @@ class FilterConfig:
     Parameters
     ----------
     fill_method : {"inpaint", "nearest", "none"}
-        How unobserved cells are filled before filtering: OpenCV Telea
-        inpainting (S3 follow-up: "inpaint holes"), nearest valid cell, or
-        not at all (then every cell must be valid).
+        How unobserved cells are filled before filtering: OpenCV
+        (Navier-Stokes) inpainting (S3 follow-up: "inpaint holes"), nearest
+        valid cell, or not at all (then every cell must be valid).
     inpaint_radius_cells : int
         Neighbourhood radius of the inpainting.
     median_kernel_cells : int
@@ -117,7 +117,9 @@ def fill_invalid(heights: np.ndarray, method: str = "inpaint", radius_cells: int
     # Inpainting works on float32; remove the offset so float32 keeps millimetres.
     ref = float(np.nanmedian(h))
     src = np.where(invalid, 0.0, h - ref).astype(np.float32)
-    out = cv2.inpaint(src, invalid.astype(np.uint8), float(radius_cells), cv2.INPAINT_TELEA)
+    # Navier-Stokes inpainting: OpenCV's Telea variant was measured here to return values far
+    # outside the data on float32 input (1.35 m error on a 0.8 m plane), NS stays within 3 cm.
+    out = cv2.inpaint(src, invalid.astype(np.uint8), float(radius_cells), cv2.INPAINT_NS)
     res = out.astype(np.float64) + ref
     res[~invalid] = h[~invalid]
     return res

@@ -376,46 +376,81 @@ def _region_planes(
     return n, offset, rms
 
 
+def _lattice_ring(cnt: np.ndarray, lat: np.ndarray) -> np.ndarray:
+    """Exact axis-aligned ring (m, 2) of lattice (row, col) corners from an OpenCV contour.
+
+    OpenCV traces 8-connected borders, so at every concave corner of the
+    object it steps diagonally and cuts the corner (and a hole's border cuts
+    each corner of the hole). On the dilated lattice all true boundaries are
+    axis-aligned, so each diagonal step is replaced by the two axis steps
+    through the skipped corner (the one of the two candidates inside the
+    object); then straight runs are merged.
+    """
+    p = cnt[:, 0, 1].astype(np.int64)
+    q = cnt[:, 0, 0].astype(np.int64)
+    dp = np.roll(p, -1) - p
+    dq = np.roll(q, -1) - q
+    diag = (dp != 0) & (dq != 0)
+    if diag.any():
+        k = np.flatnonzero(diag)
+        first = lat[p[k] + dp[k], q[k]] > 0
+        ins_p = np.where(first, p[k] + dp[k], p[k])
+        ins_q = np.where(first, q[k], q[k] + dq[k])
+        p = np.insert(p, k + 1, ins_p)
+        q = np.insert(q, k + 1, ins_q)
+    dp = np.roll(p, -1) - p
+    dq = np.roll(q, -1) - q
+    turn = dp * np.roll(dq, 1) - dq * np.roll(dp, 1)
+    keep = turn != 0
+    return np.column_stack([p[keep], q[keep]]).astype(np.float64)
+
+
 def _component_outline(
     comp: np.ndarray, i0: int, j0: int, geometry: GridGeometry
 ) -> Polygon | MultiPolygon | None:
     """Exact union of a component's cell squares as shapely geometry (map frame).
 
     ``comp`` is the component's (h, w) bool crop whose cell (0, 0) is grid
-    cell (i0, j0). The crop is put on a lattice of half cells (cell centres
-    at odd indices, corners at even ones) and dilated, so the traced
-    boundary runs through cell corners and edge midpoints.
+    cell (i0, j0). Cells are put on a lattice of half cells (cell centres at
+    even indices from 2, corners at odd ones) and dilated by one lattice
+    step, so each cell becomes its closed square and every boundary runs
+    along cell edges (see :func:`_lattice_ring`).
     """
     h, w = comp.shape
     lat = np.zeros((2 * h + 3, 2 * w + 3), np.uint8)
     lat[2:-1:2, 2:-1:2] = comp
     lat = cv2.dilate(lat, np.ones((3, 3), np.uint8))
-    contours, hier = cv2.findContours(lat, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+    contours, hier = cv2.findContours(lat, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
     if hier is None:
         return None
     hier = hier[0]
-    # Lattice (row p, col q) -> continuous grid index i = i0 + (p - 2) / 2.
-    rings = []
-    for cnt in contours:
-        pq = cnt[:, 0, ::-1].astype(np.float64)
+
+    def to_xy(cnt: np.ndarray) -> np.ndarray:
+        pq = _lattice_ring(cnt, lat)
+        # Lattice (row p, col q) -> continuous grid index i = i0 + (p - 2) / 2.
         ij = np.empty_like(pq)
         ij[:, 0] = i0 + (pq[:, 0] - 2.0) * 0.5
         ij[:, 1] = j0 + (pq[:, 1] - 2.0) * 0.5
-        rings.append(geometry.index_to_xy(ij))
+        return geometry.index_to_xy(ij)
+
     polys = []
     for idx, hrow in enumerate(hier):
-        if hrow[3] != -1 or len(rings[idx]) < 3:
+        if hrow[3] != -1:
+            continue
+        shell = to_xy(contours[idx])
+        if len(shell) < 3:
             continue
         holes = []
         child = hrow[2]
         while child != -1:
-            if len(rings[child]) >= 3:
-                holes.append(rings[child])
+            ring = to_xy(contours[child])
+            if len(ring) >= 3:
+                holes.append(ring)
             child = hier[child][0]
-        polys.append(Polygon(rings[idx], holes))
+        polys.append(Polygon(shell, holes))
     if not polys:
         return None
-    geom = polys[0] if len(polys) == 1 else MultiPolygon(polys)
+    geom: Polygon | MultiPolygon = polys[0] if len(polys) == 1 else MultiPolygon(polys)
     if not geom.is_valid:
         geom = shapely.make_valid(geom)
     return geom

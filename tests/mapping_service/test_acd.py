@@ -1,0 +1,113 @@
+"""Approximate convex decomposition: tau-convexity, exact union, holes, concavity measure."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import shapely
+from segmentation_test_polygons import blocky_region, star_polygon
+from shapely.geometry import Polygon, box
+
+from mapping_service.acd import approximate_convex_decomposition, ring_of, vertex_concavity
+
+
+def _check_decomposition(poly: Polygon, pieces: list[Polygon], tau: float) -> None:
+    area = poly.area
+    assert all(len(p.interiors) == 0 for p in pieces)
+    assert all(p.is_valid for p in pieces)
+    for p in pieces:
+        c = vertex_concavity(ring_of(p))
+        assert c.max() <= tau + 1e-12
+    # Same area, and the union is the input (no overlaps, no gaps).
+    assert abs(sum(p.area for p in pieces) - area) <= 1e-9 * area
+    union = shapely.union_all(pieces)
+    assert union.symmetric_difference(poly).area <= 1e-9 * area
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_star_polygons_tau_convex_and_exact_union(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    poly = star_polygon(rng, int(rng.integers(8, 30)), scale=2.0)
+    assert poly.is_valid
+    for tau in (0.05, 0.15):
+        pieces = approximate_convex_decomposition(poly, tau)
+        _check_decomposition(poly, pieces, tau)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_regions_with_holes_tau_convex_and_exact_union(seed: int) -> None:
+    rng = np.random.default_rng(100 + seed)
+    poly = blocky_region(rng)
+    pieces = approximate_convex_decomposition(poly, 0.15)
+    _check_decomposition(poly, pieces, 0.15)
+
+
+def test_square_with_square_hole() -> None:
+    poly = box(0, 0, 2, 2).difference(box(0.7, 0.7, 1.3, 1.3))
+    pieces = approximate_convex_decomposition(poly, 0.15)
+    assert len(pieces) >= 2
+    _check_decomposition(poly, pieces, 0.15)
+
+
+def test_several_holes() -> None:
+    poly = box(0, 0, 4, 2)
+    for x in (0.5, 1.5, 2.5, 3.3):
+        poly = poly.difference(box(x, 0.8, x + 0.3, 1.2))
+    assert len(poly.interiors) == 4
+    pieces = approximate_convex_decomposition(poly, 0.1)
+    _check_decomposition(poly, pieces, 0.1)
+
+
+def test_convex_input_is_one_piece() -> None:
+    poly = Polygon([(0, 0), (2, 0), (3, 1), (1, 2)])
+    pieces = approximate_convex_decomposition(poly, 0.0)
+    assert len(pieces) == 1
+    assert pieces[0].equals(poly)
+
+
+def test_shallow_notch_below_tau_is_kept() -> None:
+    # A V notch 0.1 deep into the top edge: one piece at tau 0.15, two at tau 0.05.
+    poly = Polygon([(0, 0), (2, 0), (2, 1), (1.1, 1), (1.0, 0.9), (0.9, 1), (0, 1)])
+    assert len(approximate_convex_decomposition(poly, 0.15)) == 1
+    pieces = approximate_convex_decomposition(poly, 0.05)
+    assert len(pieces) == 2
+    _check_decomposition(poly, pieces, 0.05)
+
+
+def test_vertex_concavity_matches_notch_depth() -> None:
+    # Rectangular notch of depth 0.3: its bottom corners are 0.3 from the bridge.
+    poly = Polygon([(0, 0), (3, 0), (3, 1), (2, 1), (2, 0.7), (1, 0.7), (1, 1), (0, 1)])
+    v = ring_of(poly)
+    c = vertex_concavity(v)
+    bottom = np.isclose(v[:, 1], 0.7)
+    np.testing.assert_allclose(c[bottom], 0.3, atol=1e-12)
+    assert np.all(c[~bottom] <= 1e-12)
+
+
+def test_vertex_concavity_brute_force() -> None:
+    # Against an independent computation: distance of each vertex to the hull boundary is
+    # a lower bound, and equals SL-concavity for vertices whose closest hull edge is the bridge.
+    rng = np.random.default_rng(7)
+    poly = star_polygon(rng, 15)
+    v = ring_of(poly)
+    c = vertex_concavity(v)
+    hull = poly.convex_hull
+    d = np.array([hull.exterior.distance(shapely.Point(p)) for p in v])
+    assert np.all(c >= d - 1e-12)
+
+
+def test_min_area_drops_small_pieces() -> None:
+    poly = Polygon([(0, 0), (2, 0), (2, 1), (0.2, 1), (0.2, 1.5), (0, 1.5)])
+    pieces = approximate_convex_decomposition(poly, 0.05, min_area_m2=0.5)
+    assert len(pieces) == 1
+    assert pieces[0].area >= 0.5
+
+
+def test_bad_input() -> None:
+    with pytest.raises(ValueError):
+        approximate_convex_decomposition(Polygon(), 0.1)
+    with pytest.raises(ValueError):
+        approximate_convex_decomposition(box(0, 0, 1, 1), -1.0)
+    bowtie = Polygon([(0, 0), (1, 1), (1, 0), (0, 1)])
+    with pytest.raises(ValueError):
+        approximate_convex_decomposition(bowtie, 0.1)

@@ -1,0 +1,269 @@
+"""Steppability, regions and the whole segmentation stage on analytic terrains."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+
+from footholds.cli import main
+from mapping_service.elevation_image import GridGeometry, HeightGrid, load_height_grid
+from mapping_service.segmentation import SteppabilityConfig, shift_mask, steppability
+from mapping_service.terrain_segmentation import (
+    TerrainSegmentationConfig,
+    TerrainSegmenter,
+    segment_terrain,
+)
+
+RES = 0.04
+
+
+def _grid(h: np.ndarray, res: float = RES) -> HeightGrid:
+    return HeightGrid.from_array(h, res)
+
+
+def _slope(deg: float, n: int = 100) -> np.ndarray:
+    i = np.arange(n, dtype=float)[:, None] * np.ones((1, n))
+    return i * RES * math.tan(math.radians(deg))
+
+
+# ---------------------------------------------------------------- grid convention
+
+
+def test_grid_map_convention_matches_the_data_readme() -> None:
+    g = GridGeometry.grid_map((500, 400), 0.04)
+    lx, ly = 500 * 0.04, 400 * 0.04
+    for i, j in [(0, 0), (3, 7), (499, 399)]:
+        x, y = g.cell_center(i, j)
+        assert abs(x - (lx / 2 - (i + 0.5) * 0.04)) < 1e-12
+        assert abs(y - (ly / 2 - (j + 0.5) * 0.04)) < 1e-12
+    xs, ys = g.cell_centers()
+    assert xs[0, 0] == xs.max() and ys[0, 0] == ys.max()
+    pts = np.array([[0.3, -1.2], [-5.0, 2.0]])
+    np.testing.assert_allclose(g.index_to_xy(g.xy_to_index(pts)), pts, atol=1e-12)
+
+
+def test_lower_corner_convention() -> None:
+    g = GridGeometry.lower_corner((10, 20), 0.1, corner_xy=(1.0, 2.0))
+    np.testing.assert_allclose(g.cell_center(0, 0), [1.05, 2.05])
+    np.testing.assert_allclose(g.cell_center(9, 19), [1.95, 3.95])
+    assert g.index_of(np.array([[1.04, 2.16]])).tolist() == [[0, 1]]
+
+
+def test_load_png_and_npy(tmp_path) -> None:
+    img = np.zeros((20, 30), np.uint8)
+    img[0, 0] = 255
+    img[19, 29] = 51
+    cv2.imwrite(str(tmp_path / "t.png"), img)
+    g = load_height_grid(tmp_path / "t.png", 0.04, 1.25)
+    assert g.heights.shape == (20, 30)
+    assert abs(g.heights[0, 0] - 1.25) < 1e-12 and abs(g.heights[19, 29] - 0.25) < 1e-12
+    x, y = g.geometry.cell_center(0, 0)
+    assert x > 0 and y > 0
+    arr = np.full((5, 6), 0.2)
+    arr[1, 1] = np.nan
+    np.save(tmp_path / "h.npy", arr)
+    g2 = load_height_grid(tmp_path / "h.npy", 0.05)
+    assert np.isnan(g2.heights[1, 1]) and g2.valid.sum() == 29
+    with pytest.raises(ValueError):
+        load_height_grid(tmp_path / "missing.png", 0.04)
+    with pytest.raises(ValueError):
+        HeightGrid(np.zeros((3, 3)), GridGeometry.grid_map((4, 4), 0.1))
+
+
+# ---------------------------------------------------------------- per-cell classification
+
+
+def test_pca_moments_match_brute_force_eigh() -> None:
+    rng = np.random.default_rng(0)
+    z = np.cumsum(rng.normal(scale=0.01, size=(30, 30)), axis=0)
+    valid = np.ones(z.shape, bool)
+    for k in (3, 5):
+        st = steppability(z, z, valid, RES, SteppabilityConfig(window_cells=k, max_step_m=0))
+        r = k // 2
+        for i, j in [(5, 5), (10, 17), (20, 8), (r, 29 - r)]:
+            di, dj = np.mgrid[-r:r + 1, -r:r + 1]
+            pts = np.c_[di.ravel() * RES, dj.ravel() * RES, z[i - r:i + r + 1, j - r:j + r + 1]
+                        .ravel()]
+            c = np.cov(pts.T, bias=True)
+            w, v = np.linalg.eigh(c)
+            n = v[:, 0] * np.sign(v[2, 0])
+            assert abs(st.roughness_m[i, j] - math.sqrt(max(w[0], 0))) < 1e-9
+            assert abs(st.inclination_rad[i, j] - math.acos(min(n[2], 1.0))) < 1e-6
+
+
+@pytest.mark.parametrize("deg", [0.0, 10.0, 25.0, 45.0])
+def test_inclination_of_a_plane(deg: float) -> None:
+    z = _slope(deg, 20)
+    st = steppability(z, z, np.ones(z.shape, bool), RES, SteppabilityConfig(max_step_m=0))
+    np.testing.assert_allclose(st.inclination_rad[2:-2, 2:-2], math.radians(deg), atol=1e-7)
+    assert st.roughness_m[2:-2, 2:-2].max() < 1e-6
+
+
+def test_jump_marks_both_sides_of_a_step() -> None:
+    z = np.zeros((10, 10))
+    z[:, 5:] = 0.06
+    st = steppability(z, z, np.ones(z.shape, bool), RES)
+    assert st.jump[:, 4].all() and st.jump[:, 5].all() and not st.jump[:, :4].any()
+    assert not st.safe[:, 4:6].any()
+
+
+def test_hysteresis_keeps_previously_safe_cells() -> None:
+    z = _slope(32.0, 20)  # just above the 30 degree limit
+    valid = np.ones(z.shape, bool)
+    cfg = SteppabilityConfig(hysteresis=0.2, max_step_m=0)
+    # Border cells see a replicated (flatter) window: compare the interior.
+    inner = (slice(2, -2), slice(2, -2))
+    assert not steppability(z, z, valid, RES, cfg).safe[inner].any()
+    prev = np.zeros(z.shape, bool)
+    prev[5:10, 5:10] = True
+    st = steppability(z, z, valid, RES, cfg, previous_safe=prev)
+    np.testing.assert_array_equal(st.safe[inner], prev[inner])
+    # Beyond the relaxed limit the previous mask does not help.
+    z2 = _slope(37.0, 20)
+    assert not steppability(z2, z2, valid, RES, cfg, previous_safe=prev).safe[inner].any()
+
+
+def test_curvature_term_rejects_the_foot_of_a_step() -> None:
+    z = np.zeros((40, 40))
+    z[:, 20:] = 0.03
+    z = cv2.GaussianBlur(z, (0, 0), 3.0)
+    base = SteppabilityConfig(max_step_m=0, max_roughness_m=0.05)
+    curv = SteppabilityConfig(max_step_m=0, max_roughness_m=0.05, use_curvature=True,
+                              max_curvature_per_m=0.2)  # peak ~0.44 /m here
+    valid = np.ones(z.shape, bool)
+    a = steppability(z, z, valid, RES, base).safe
+    b = steppability(z, z, valid, RES, curv).safe
+    assert a.all()
+    assert not b.all() and b[:, :5].all()
+
+
+def test_shift_mask() -> None:
+    m = np.zeros((5, 5), bool)
+    m[1, 2] = True
+    s = shift_mask(m, 2, -1)
+    assert s[3, 1] and s.sum() == 1
+    assert not shift_mask(m, 10, 0).any()
+
+
+# ---------------------------------------------------------------- whole stage
+
+
+def test_flat_plane_gives_one_foothold() -> None:
+    res = segment_terrain(_grid(np.full((80, 80), 0.3)))
+    assert len(res.footholds) == 1
+    f = res.footholds[0]
+    np.testing.assert_allclose(f.vertices[:, 2], 0.3, atol=1e-6)
+    # 3.2 m square minus margin and simplification tolerance on each side.
+    side = 80 * RES - 2 * (0.05 + 0.5 * RES)
+    assert abs(f.area_m2 - side * side) < 1e-6
+
+
+def test_step_of_15cm_gives_two_footholds_at_the_right_heights() -> None:
+    h = np.zeros((80, 100))
+    h[:, 50:] = 0.15
+    res = segment_terrain(_grid(h))
+    assert len(res.footholds) == 2
+    zs = sorted(float(np.mean(f.vertices[:, 2])) for f in res.footholds)
+    assert abs(zs[0] - 0.0) < 0.01 and abs(zs[1] - 0.15) < 0.01
+    for f in res.footholds:
+        assert f.normal[2] > 0.9999
+
+
+def test_20_degree_slope_steppable_40_not() -> None:
+    r20 = segment_terrain(_grid(_slope(20.0)))
+    r40 = segment_terrain(_grid(_slope(40.0)))
+    assert len(r20.footholds) == 1
+    assert len(r40.footholds) == 0
+    f = r20.footholds[0]
+    assert abs(math.degrees(math.acos(f.normal[2])) - 20.0) < 0.1
+    # Plane height matches the terrain at the foothold's centre.
+    g = _grid(_slope(20.0))
+    c = f.vertices[:, :2].mean(axis=0)
+    i, j = g.geometry.index_of(c[None])[0]
+    ij = g.geometry.xy_to_index(c[None])[0]
+    expect = ij[0] * RES * math.tan(math.radians(20.0))
+    assert 0 <= i < 100 and 0 <= j < 100
+    assert abs(float(f.height_at(c)) - expect) < 0.01
+
+
+def _blocks(rng: np.random.Generator, n: int = 120) -> np.ndarray:
+    h = np.zeros((n, n))
+    for _ in range(12):
+        i, j = rng.integers(0, n - 20, 2)
+        a, b = rng.integers(8, 30, 2)
+        h[i:i + a, j:j + b] = rng.uniform(0.05, 0.4)
+    return h
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_margin_from_every_unsafe_cell(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    h = _blocks(rng)
+    h[rng.random(h.shape) < 0.002] = np.nan
+    grid = _grid(h)
+    res = segment_terrain(grid)
+    assert res.footholds
+    margin = TerrainSegmentationConfig().regions.margin_m
+    x, y = grid.geometry.cell_centers()
+    unsafe = ~res.safe
+    ux, uy = x[unsafe], y[unsafe]
+    half = 0.5 * RES
+    for f in res.footholds:
+        v = f.vertices[:, :2]
+        # Vertices, edge points and interior points of the foothold.
+        t = np.linspace(0, 1, 9)[:, None, None]
+        edges = (v[None] * (1 - t) + np.roll(v, -1, axis=0)[None] * t).reshape(-1, 2)
+        w = rng.dirichlet(np.ones(v.shape[0]), size=50)
+        pts = np.vstack([edges, w @ v])
+        dx = np.maximum(np.abs(pts[:, None, 0] - ux[None]) - half, 0)
+        dy = np.maximum(np.abs(pts[:, None, 1] - uy[None]) - half, 0)
+        d = np.sqrt(dx * dx + dy * dy).min()
+        assert d >= margin - 0.01, (f.foothold_id, d)
+        # Also inside the map by the margin.
+        lo = np.array([x.min(), y.min()]) - half
+        hi = np.array([x.max(), y.max()]) + half
+        assert np.all(pts >= lo + margin - 0.01) and np.all(pts <= hi - margin + 0.01)
+
+
+def test_segmenter_keeps_ids_when_the_map_recentres() -> None:
+    rng = np.random.default_rng(4)
+    world = _blocks(rng, 160)
+    seg = TerrainSegmenter()
+    ids = []
+    for shift in (0, 2, 4):
+        # The robot moves +x by `shift` cells; the grid_map rows run along -x.
+        crop = world[20 - shift:140 - shift, 20:140]
+        centre = (shift * RES, 0.0)
+        grid = HeightGrid.from_array(crop, RES, center_xy=centre)
+        res = seg.process(grid)
+        ids.append({f.foothold_id: f for f in res.footholds})
+    for a, b in zip(ids, ids[1:], strict=False):
+        common = set(a) & set(b)
+        assert len(common) >= 0.8 * min(len(a), len(b))
+        for k in common:
+            assert abs(float(np.mean(a[k].vertices[:, 2])) - float(np.mean(b[k].vertices[:, 2]))
+                       ) < 0.01
+
+
+def test_all_invalid_map_is_an_error() -> None:
+    with pytest.raises(ValueError):
+        segment_terrain(_grid(np.full((10, 10), np.nan)))
+
+
+def test_cli_segment_npy(tmp_path) -> None:
+    h = np.zeros((60, 60))
+    h[:, 30:] = 0.2
+    np.save(tmp_path / "h.npy", h)
+    out = tmp_path / "f.json"
+    rc = main(["segment", str(tmp_path / "h.npy"), "--resolution-m", "0.04", "--json", str(out),
+               "--plot", str(tmp_path / "f.png")])
+    assert rc == 0
+    data = json.loads(out.read_text())
+    assert data["n_footholds"] == 2
+    zs = sorted(np.mean(np.asarray(f["vertices"])[:, 2]) for f in data["footholds"])
+    assert abs(zs[0]) < 0.01 and abs(zs[1] - 0.2) < 0.01
+    assert (tmp_path / "f.png").stat().st_size > 1000

@@ -1,0 +1,164 @@
+"""Whittling (Algorithm 1): convexity, containment after repair, MakeCut optimality.
+
+The paper notes that whittling does not guarantee containment. The raw
+failure rate is measured here on random star polygons (very non-convex) and
+on tau-approximately convex ACD pieces (what the pipeline feeds it); the
+rates are logged and the repaired output is always checked against shapely.
+"""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+import pytest
+from scipy.optimize import minimize_scalar
+from segmentation_test_polygons import blocky_region, is_convex_ccw, star_polygon
+from shapely.geometry import Polygon, box
+
+from mapping_service.acd import approximate_convex_decomposition
+from mapping_service.whittling import (
+    clip_convex,
+    make_cut_linear,
+    make_cut_unit,
+    squared_hinge_loss,
+    whittle,
+)
+
+log = logging.getLogger(__name__)
+
+
+def _contained(inner: np.ndarray, outer: Polygon) -> bool:
+    if inner.shape[0] < 3:
+        return True
+    p = Polygon(inner)
+    return p.difference(outer).area <= 1e-9 * max(p.area, 1e-12)
+
+
+@pytest.mark.parametrize("normalisation", ["linear", "unit"])
+@pytest.mark.parametrize("order", ["deepest", "sequential"])
+def test_random_stars_convex_and_contained(normalisation: str, order: str) -> None:
+    rng = np.random.default_rng(11)
+    n_raw_fail = 0
+    n = 0
+    for _ in range(60):
+        poly = star_polygon(rng, int(rng.integers(5, 25)))
+        if not poly.is_valid:
+            continue
+        n += 1
+        r = whittle(poly, normalisation=normalisation, order=order, measure=True)
+        assert r.vertices.shape[0] >= 3
+        assert is_convex_ccw(r.vertices)
+        assert _contained(r.vertices, poly)
+        # The raw-containment flag agrees with shapely.
+        assert r.contained == _contained(r.raw_vertices, poly)
+        if not r.contained:
+            n_raw_fail += 1
+            assert r.outside_area_m2 > 0 and r.outside_distance_m > 0
+    log.info("whittle %s/%s: raw output left %d of %d star polygons", normalisation, order,
+             n_raw_fail, n)
+    # Containment is not guaranteed (the paper): these polygons do make it fail.
+    assert n_raw_fail > 0
+
+
+def test_acd_pieces_convex_and_contained() -> None:
+    rng = np.random.default_rng(5)
+    total = fails = 0
+    for _ in range(10):
+        region = blocky_region(rng)
+        for piece in approximate_convex_decomposition(region, 0.15):
+            if piece.area < 1e-3:
+                continue
+            r = whittle(piece, measure=True)
+            total += 1
+            fails += not r.contained
+            assert is_convex_ccw(r.vertices)
+            assert _contained(r.vertices, piece)
+            assert r.area > 0
+    log.info("whittle on ACD pieces: raw output left %d of %d pieces", fails, total)
+    assert total > 20
+
+
+def test_convex_input_is_returned_whole() -> None:
+    poly = Polygon([(0, 0), (2, 0), (3, 1), (1, 2)])
+    r = whittle(poly)
+    assert r.cuts == 0 and r.repair_cuts == 0 and r.contained
+    assert abs(r.area - poly.area) <= 1e-12
+
+
+def test_l_shape_keeps_the_larger_rectangle_side() -> None:
+    # L of two 2x1 arms: the best single cut through the reflex corner keeps area >= 2.
+    poly = Polygon([(0, 0), (2, 0), (2, 1), (1, 1), (1, 2), (0, 2)])
+    r = whittle(poly)
+    assert r.contained and _contained(r.vertices, poly)
+    assert r.area >= 2.0 - 1e-9
+
+
+def test_square_with_hole_whittled_directly() -> None:
+    poly = box(0, 0, 2, 2).difference(box(0.8, 0.8, 1.2, 1.2))
+    r = whittle(poly)
+    assert _contained(r.vertices, poly)
+    assert is_convex_ccw(r.vertices)
+    assert r.area > 0.5
+
+
+def test_make_cut_unit_is_global_minimum() -> None:
+    rng = np.random.default_rng(3)
+    th = np.linspace(0, 2 * np.pi, 200001)
+    dirs = np.c_[np.cos(th), np.sin(th)]
+    for _ in range(30):
+        verts = rng.normal(size=(int(rng.integers(3, 12)), 2))
+        v = verts.mean(axis=0) + 0.1 * rng.normal(size=2)
+        a = make_cut_unit(v, verts)
+        assert abs(np.linalg.norm(a) - 1) < 1e-12
+        best = squared_hinge_loss(dirs, verts - v).min()
+        assert squared_hinge_loss(a, verts - v)[0] <= best + 1e-12
+
+
+def test_make_cut_linear_matches_scalar_minimiser() -> None:
+    rng = np.random.default_rng(4)
+    for _ in range(30):
+        verts = rng.normal(size=(int(rng.integers(3, 12)), 2))
+        c = verts.mean(axis=0)
+        v = c + 0.3 * rng.normal(size=2)
+        g = v - c
+        a0 = g / (g @ g)
+        w = np.array([-g[1], g[0]]) / np.linalg.norm(g)
+        d = verts - v
+
+        def f(s: float, d: np.ndarray = d, a0: np.ndarray = a0, w: np.ndarray = w) -> float:
+            return float(np.sum(np.maximum(d @ (a0 + s * w), 0.0) ** 2))
+
+        ref = minimize_scalar(f, bounds=(-1e3, 1e3), method="bounded",
+                              options={"xatol": 1e-12, "maxiter": 2000})
+        a = make_cut_linear(v, verts, c)
+        # Undo the normalisation: the constrained optimum is a / (g . a) * 1.
+        a_scaled = a / (g @ a)
+        assert f(float((a_scaled - a0) @ w)) <= ref.fun * (1 + 1e-7) + 1e-15
+
+
+def test_clip_convex_against_shapely() -> None:
+    rng = np.random.default_rng(9)
+    sq = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
+    for _ in range(50):
+        ang = rng.uniform(0, 2 * np.pi)
+        a = np.array([np.cos(ang), np.sin(ang)])
+        b = float(rng.uniform(-0.5, 1.5))
+        out = clip_convex(sq, a, b)
+        big = 10.0
+        perp = np.array([-a[1], a[0]])
+        base = a * b
+        half = Polygon([base + big * perp, base - big * perp, base - big * perp - big * a,
+                        base + big * perp - big * a])
+        ref = Polygon(sq).intersection(half).area
+        got = Polygon(out).area if out.shape[0] >= 3 else 0.0
+        assert abs(got - ref) <= 1e-12
+
+
+def test_bad_input() -> None:
+    with pytest.raises(ValueError):
+        whittle(Polygon())
+    with pytest.raises(ValueError):
+        whittle(box(0, 0, 1, 1), normalisation="l2")
+    with pytest.raises(ValueError):
+        whittle(box(0, 0, 1, 1), order="random")
