@@ -155,3 +155,61 @@ def test_not_an_mcap_file(tmp_path: pathlib.Path) -> None:
     with pytest.raises(DatasetError, match="no .mcap or .db3"):
         RosbagReader(empty)
     shutil.rmtree(empty)
+
+
+def test_random_damage_gives_frames_or_a_dataset_error(tmp_path: pathlib.Path) -> None:
+    """Seeded fuzz: flipped bytes anywhere either still read or raise DatasetError only."""
+    src = make_recording(tmp_path / "rec", seed=21, n_frames=3, rows=4, cols=5)
+    data = (src.path / "rec.mcap").read_bytes()
+    rng = np.random.default_rng(9)
+    outcomes = {"read": 0, "error": 0}
+    for k in range(24):
+        buf = bytearray(data)
+        for pos in rng.integers(0, len(buf), int(rng.integers(1, 4))):
+            buf[pos] ^= int(rng.integers(1, 256))
+        bag = tmp_path / f"f{k}"
+        bag.mkdir()
+        (bag / "rec.mcap").write_bytes(bytes(buf))
+        try:
+            frames = list(RosbagReader(bag))
+        except DatasetError as exc:
+            assert "rec.mcap" in str(exc) or str(bag) in str(exc)
+            outcomes["error"] += 1
+        else:
+            assert len(frames) <= len(src.clouds)
+            outcomes["read"] += 1
+    assert outcomes["error"] > 0 and outcomes["read"] > 0
+
+
+def test_killed_recorder_is_readable(tmp_path: pathlib.Path) -> None:
+    """A real recorder process killed with SIGKILL while writing."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "killed"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "footholds", "record", "--terrain", "flat", "--seconds", "600",
+         "--width", "16", "--height", "9", "--out", str(out), "--quiet"],
+        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    mcap = out / "killed.mcap"
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None:
+            if mcap.exists() and mcap.stat().st_size > 200_000:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "recorder ended before it could be killed"
+    finally:
+        os.kill(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+    assert not (out / "metadata.yaml").exists()
+    reader = RosbagReader(out)
+    frames = list(reader)
+    assert len(frames) > 10
+    assert reader.source.truncation is not None
+    assert [f.index for f in frames] == list(range(len(frames)))
+    assert all(f.state is not None and f.truth is not None for f in frames)
+    assert all(f.cloud.image_shape == (9, 16) for f in frames)
