@@ -108,7 +108,9 @@ def scripted_walk_case(seed: int, *, n_steps: int = 40, cloud_rate_hz: float = 3
                        ) -> tuple[TerrainGrid, list[WalkEvent]] | None:
     """Terrain grid and cloud-rate events from ``sim.trajectory.ScriptedWalk`` on stairs.
 
-    Returns None when ``sim.trajectory`` is not importable. Only the vertical
+    Up and down four 15 cm steps (the paper's rise) with 1 m treads; the walk
+    is cut to the steps that fit on the course (about 56). Returns None when
+    ``sim.trajectory`` is not importable. Only the vertical
     drift is kept (the walk's xy random walk is set to 0): the simulated map
     is indexed at true xy.
     """
@@ -120,10 +122,13 @@ def scripted_walk_case(seed: int, *, n_steps: int = 40, cloud_rate_hz: float = 3
     terrain = make_terrain("stairs", direction="up_down", tread_m=1.0, rise_m=0.15)
     cfg = WalkConfig(drift_sigma_xy_m_per_sqrt_s=0.0)
     walk = ScriptedWalk(terrain, cfg, rng=np.random.default_rng(seed))
+    # The course ends at the terrain's +x bound: stop while the camera still sees it.
+    x_max = float(terrain.bounds_xy[1][0])
+    step_m = cfg.speed_mps * cfg.step_period_s
+    n_steps = min(n_steps, int(math.floor((x_max - 2.0 - 0.5) / step_m)))
     duration = n_steps * cfg.step_period_s
     res = 0.025
-    x_end = cfg.speed_mps * duration + 3.0
-    xs = np.arange(-1.0, x_end, res)
+    xs = np.arange(-1.0, x_max - 1e-6, res)
     ys = np.arange(-0.5, 0.5 + 1e-9, res)
     xy = np.stack(np.meshgrid(xs, ys, indexing="ij"), axis=-1)
     grid = TerrainGrid(float(xs[0]), float(ys[0]), res, terrain.height(xy))

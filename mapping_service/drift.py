@@ -102,6 +102,27 @@ AUTHORS_MAX_CORRECTION_M = 0.025
 _IQR_TO_SIGMA = 1.0 / 1.349
 
 
+def _vec(x: float) -> npt.NDArray[np.float64]:
+    """A scalar as a gtsam 1-vector value.
+
+    The variables are ``Vector`` (dimension 1), not ``Double``: in the gtsam 4.3
+    wheel ``Values.insert(key, float)`` costs about 50-90 us (pybind11 tries ~40
+    overloads first) against about 2 us for a 1-element array.
+    """
+    return np.array([x], dtype=np.float64)
+
+
+def _quantile_sorted(a: npt.NDArray[np.float64], q: float) -> float:
+    """``numpy.quantile(a, q)`` (linear interpolation) of a sorted non-empty 1-D array.
+
+    About 20x cheaper than ``numpy.median`` / ``numpy.percentile`` on a 9-cell patch.
+    """
+    pos = q * (a.size - 1)
+    lo = int(math.floor(pos))
+    hi = min(lo + 1, a.size - 1)
+    return float(a[lo] + (pos - lo) * (a[hi] - a[lo]))
+
+
 class DriftInputError(FootholdsError, ValueError):
     """A drift corrector was called with malformed input (shape, NaN, time going backwards)."""
 
@@ -181,12 +202,12 @@ class FootPatch:
             raise DriftInputError(f"FootPatch.map_shift_m must be finite, got {shift!r}")
         for a in (h, v, ok):
             a.setflags(write=False)
-        hv = h[ok]
+        hv = np.sort(h[ok])
         if hv.size:
-            med_h = float(np.median(hv))
-            med_v = float(np.median(v[ok]))
-            q25, q75 = np.percentile(hv, (25.0, 75.0)) if hv.size >= 2 else (0.0, 0.0)
-            spread = float(q75 - q25) * _IQR_TO_SIGMA
+            med_h = _quantile_sorted(hv, 0.5)
+            med_v = _quantile_sorted(np.sort(v[ok]), 0.5)
+            iqr = _quantile_sorted(hv, 0.75) - _quantile_sorted(hv, 0.25)
+            spread = iqr * _IQR_TO_SIGMA
         else:
             med_h = med_v = math.nan
             spread = 0.0
@@ -434,7 +455,7 @@ class DriftEstimator:
         b_k = b_j + v,          var(v) = n s_bw^2
 
     (the first as an exact linear ``JacobianFactor`` wrapped in a
-    ``LinearContainerFactor``; without the bias, a ``BetweenFactorDouble``)
+    ``LinearContainerFactor``; without the bias, a ``BetweenFactorVector``)
     and one robust measurement ``x_k = z`` per stance phase with variance
     ``contact^2 + median cell variance + spread^2``. Between measurements the
     estimate is the prediction through the same model.
@@ -584,14 +605,14 @@ class DriftEstimator:
         g = gtsam.NonlinearFactorGraph()
         v = gtsam.Values()
         ts = gtsam.FixedLagSmootherKeyTimestampMap()
-        g.add(gtsam.PriorFactorDouble(
-            X(0), 0.0, gtsam.noiseModel.Isotropic.Sigma(1, cfg.initial_offset_sigma_m)))
-        v.insert(X(0), 0.0)
+        g.add(gtsam.PriorFactorVector(
+            X(0), _vec(0.0), gtsam.noiseModel.Isotropic.Sigma(1, cfg.initial_offset_sigma_m)))
+        v.insert(X(0), _vec(0.0))
         ts.insert((X(0), t))
         if cfg.estimate_impact_bias:
-            g.add(gtsam.PriorFactorDouble(
-                B(0), 0.0, gtsam.noiseModel.Isotropic.Sigma(1, cfg.initial_bias_sigma_m)))
-            v.insert(B(0), 0.0)
+            g.add(gtsam.PriorFactorVector(
+                B(0), _vec(0.0), gtsam.noiseModel.Isotropic.Sigma(1, cfg.initial_bias_sigma_m)))
+            v.insert(B(0), _vec(0.0))
             ts.insert((B(0), t))
         self._smoother.update(g, v, ts)
         self._started = True
@@ -647,28 +668,28 @@ class DriftEstimator:
                     self._zero, sx,
                 )
                 lin = gtsam.Values()
-                lin.insert(X(j), x0)
-                lin.insert(B(j), b0)
-                lin.insert(X(k), x0 + n * b0)
+                lin.insert(X(j), _vec(x0))
+                lin.insert(B(j), _vec(b0))
+                lin.insert(X(k), _vec(x0 + n * b0))
                 g.add(gtsam.LinearContainerFactor(jf, lin))
-                g.add(gtsam.BetweenFactorDouble(B(j), B(k), 0.0, self._bias_noise(n, var_b)))
-                v.insert(B(k), b0)
+                g.add(gtsam.BetweenFactorVector(B(j), B(k), self._zero, self._bias_noise(n, var_b)))
+                v.insert(B(k), _vec(b0))
                 ts.insert((B(k), t))
             else:
-                g.add(gtsam.BetweenFactorDouble(X(j), X(k), 0.0, sx))
-            v.insert(X(k), x0 + n * b0 if cfg.estimate_impact_bias else x0)
+                g.add(gtsam.BetweenFactorVector(X(j), X(k), self._zero, sx))
+            v.insert(X(k), _vec(x0 + n * b0 if cfg.estimate_impact_bias else x0))
             ts.insert((X(k), t))
-        g.add(gtsam.PriorFactorDouble(X(k), z, self._measurement_noise(r_var)))
+        g.add(gtsam.PriorFactorVector(X(k), _vec(z), self._measurement_noise(r_var)))
         self._smoother.update(g, v, ts)
         est = self._smoother.calculateEstimate()
         marg = gtsam.Marginals(self._smoother.getFactors(), est)
         if cfg.estimate_impact_bias:
             keys = gtsam.KeyVector([X(k), B(k)])
             self._cov = np.array(marg.jointMarginalCovariance(keys).fullMatrix())
-            self._mean = np.array([est.atDouble(X(k)), est.atDouble(B(k))])
+            self._mean = np.array([est.atVector(X(k))[0], est.atVector(B(k))[0]])
         else:
             self._cov = np.array([[marg.marginalCovariance(X(k))[0, 0], 0.0], [0.0, 0.0]])
-            self._mean = np.array([est.atDouble(X(k)), 0.0])
+            self._mean = np.array([est.atVector(X(k))[0], 0.0])
         self._var_index = k
         self._var_phase = phase
         self._var_t = t

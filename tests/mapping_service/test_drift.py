@@ -55,6 +55,17 @@ def test_footpatch_statistics_match_numpy():
     assert p.valid_fraction == pytest.approx(7 / 9)
 
 
+@pytest.mark.parametrize("n", [1, 2, 3, 4, 8, 9, 16, 25])
+def test_footpatch_median_and_spread_match_numpy_for_any_size(n):
+    rng = np.random.default_rng(n)
+    h, v = rng.normal(0, 0.02, n), rng.uniform(1e-6, 1e-3, n)
+    p = FootPatch(h, v)
+    assert p.median_height_m == pytest.approx(np.median(h), abs=1e-15)
+    assert p.median_variance_m2 == pytest.approx(np.median(v), abs=1e-18)
+    iqr = np.percentile(h, 75) - np.percentile(h, 25)
+    assert p.spread_m == pytest.approx(iqr / 1.349, abs=1e-15)
+
+
 def test_footpatch_half_over_hole_has_spread_of_the_hole():
     # 6 of 9 cells 5 cm lower: the median is the hole floor, the IQR is the hole depth.
     h = np.zeros((3, 3))
