@@ -73,7 +73,7 @@ def resolve_bag_path(path: str | pathlib.Path) -> tuple[str, pathlib.Path]:
     raise DatasetError(f"{p}: directory holds no .mcap or .db3 storage file")
 
 
-def _parse_types(defs: list[tuple[str, str, str]], where: str) -> dict[str, Any]:
+def _parse_types(defs: list[tuple[str, str, str]]) -> dict[str, Any]:
     """Parse ``(msgtype, encoding, text)`` definitions into a rosbags types dict."""
     from rosbags.typesys import get_types_from_idl, get_types_from_msg
 
@@ -89,24 +89,32 @@ def _parse_types(defs: list[tuple[str, str, str]], where: str) -> dict[str, Any]
                     idl = part.split("\n", 1)[1] if part.startswith("IDL: ") else part
                     typs.update(get_types_from_idl(idl))
         except Exception as exc:  # rosbags' parser raises several error types
-            raise DatasetError(f"{where}: cannot parse the definition of {msgtype!r}: "
-                               f"{exc}") from None
+            raise DatasetError(f"cannot parse the definition of {msgtype!r}: {exc}") from None
     return typs
 
 
 @functools.lru_cache(maxsize=16)
-def _store_for(defs: tuple[tuple[str, str, str], ...], where: str) -> Any:
-    """A typestore of a recording's definitions, with Jazzy and footholds types as fallback.
+def _store_for(defs: tuple[tuple[str, str, str], ...], missing: frozenset[str]) -> Any:
+    """A typestore of a recording's definitions; cached (building one compiles code).
 
-    Cached by the definitions (building a typestore generates and compiles code).
+    ``missing`` are channel types without a definition in the file: for
+    those the ROS 2 Jazzy and footholds types are added as a fallback.
     """
     from rosbags.typesys import Stores, get_typestore
 
-    typs = _parse_types(list(defs), where)
-    for name, fdef in schema.typestore().fielddefs.items():
-        typs.setdefault(name, fdef)
+    typs = _parse_types(list(defs))
+    fallback = schema.typestore().fielddefs
+    if missing - set(typs):
+        for name, fdef in fallback.items():
+            typs.setdefault(name, fdef)
     store = get_typestore(Stores.EMPTY)
-    store.register(typs)
+    try:
+        store.register(typs)
+    except Exception:  # a definition that refers to types the file does not define
+        for name, fdef in fallback.items():
+            typs.setdefault(name, fdef)
+        store = get_typestore(Stores.EMPTY)
+        store.register(typs)
     return store
 
 
@@ -207,7 +215,16 @@ class BagSource:
     def _set_mcap_types(self, scanner: McapScanner) -> None:
         defs = tuple(sorted((s.name, s.encoding, s.data.decode("utf-8", "replace"))
                             for s in scanner.schemas.values() if s.data))
-        self._store = _store_for(defs, str(self.file))
+        with_defs = {d[0] for d in defs}
+        missing = frozenset(
+            scanner.schemas[ch.schema_id].name for ch in scanner.channels.values()
+            if ch.schema_id and scanner.schemas[ch.schema_id].name not in with_defs)
+        try:
+            self._store = _store_for(defs, missing)
+        except DatasetError as exc:
+            raise DatasetError(f"{self.file}: {exc}") from None
+        except Exception as exc:  # rosbags' code generation on odd definitions
+            raise DatasetError(f"{self.file}: cannot build the message types: {exc}") from None
         self.topics = {}
         for ch in scanner.channels.values():
             if ch.message_encoding != "cdr":
