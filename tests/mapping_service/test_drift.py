@@ -427,3 +427,25 @@ def test_adapter_with_the_real_elevation_map():
     r = DriftEstimator().update(0.0, "left", foot(0.0), True, p)
     assert (r.accepted, r.reason) == (False, "invalid_cells")
     assert foot_patch_from_map(emap, np.array([10.0, 10.0])) is None
+
+
+def _jump_run(c: DriftCorrector, jump_m: float, at: int = 15, n: int = 40) -> np.ndarray:
+    """Estimate minus truth when the drift jumps by ``jump_m`` for good at touchdown ``at``."""
+    rng = np.random.default_rng(1)
+    out = []
+    for k in range(n):
+        truth = 0.01 * k + (jump_m if k >= at else 0.0)
+        z = truth + rng.normal(0, 0.003)
+        r = c.update(0.41 * k, "left" if k % 2 == 0 else "right", foot(z), True, flat_patch())
+        out.append(r.offset_m - truth)
+    return np.array(out)
+
+
+def test_smoother_follows_a_persistent_5_cm_jump_the_authors_rule_locks_out():
+    """The Cauchy kernel distrusts one 5 cm disagreement, but consistent ones win within
+    a few steps; the 2.5 cm gate of the authors' rule never accepts again."""
+    err = _jump_run(DriftEstimator(), 0.05)
+    assert abs(err[15]) > 0.03  # the first step after the jump is mostly rejected
+    assert np.all(np.abs(err[20:]) < 0.01)
+    base = _jump_run(StanceFootBaseline(), 0.05)
+    assert np.all(base[16:] < -0.05)
