@@ -46,6 +46,7 @@ True
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Literal
@@ -69,6 +70,8 @@ __all__ = [
 STATE_NAMES = ("x_com_m", "y_com_m", "L_x_kgm2ps", "L_y_kgm2ps")
 
 ResetHold = Literal["foh", "zoh"]
+
+_EYE4 = np.eye(4)
 
 
 def stance_sign(stance_side: str) -> float:
@@ -177,7 +180,7 @@ class AlipModel:
         """Natural frequency ``sqrt(g / H)`` in 1/s."""
         return math.sqrt(self.gravity_mps2 / self.com_height_m)
 
-    @property
+    @functools.cached_property
     def A(self) -> np.ndarray:
         """Continuous state matrix (4, 4) of eq. ``alip``."""
         m, H, g = self.mass_kg, self.com_height_m, self.gravity_mps2
@@ -190,12 +193,12 @@ class AlipModel:
             ]
         )
 
-    @property
+    @functools.cached_property
     def B(self) -> np.ndarray:
         """Ankle-torque input matrix (4, 1): the torque drives ``L_y``."""
         return np.array([[0.0], [0.0], [0.0], [1.0]])
 
-    @property
+    @functools.cached_property
     def B_cop(self) -> np.ndarray:
         """Input matrix (4, 3) of the CoP offset during double stance (eq. ``reset_cont``)."""
         mg = self.mass_kg * self.gravity_mps2
@@ -206,14 +209,20 @@ class AlipModel:
 
     def expm(self, t_s: float | npt.ArrayLike) -> np.ndarray:
         """``expm(A t)``, shape (4, 4), or (..., 4, 4) for an array of times."""
-        t = np.asarray(t_s, dtype=float)
         w = self.omega
+        if isinstance(t_s, float | int):
+            return math.cosh(w * t_s) * _EYE4 + (math.sinh(w * t_s) / w) * self.A
+        t = np.asarray(t_s, dtype=float)
         ch = np.cosh(w * t)[..., None, None]
         sh = (np.sinh(w * t) / w)[..., None, None]
         return ch * np.eye(4) + sh * self.A
 
     def A_inv(self) -> np.ndarray:
         """``A^-1 = A / omega^2`` (4, 4)."""
+        return self._A_inv
+
+    @functools.cached_property
+    def _A_inv(self) -> np.ndarray:
         return self.A / self.omega**2
 
     def discretize(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:

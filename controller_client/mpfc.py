@@ -85,6 +85,7 @@ branch-and-bound. :meth:`MPFC.reset` forgets it.
 from __future__ import annotations
 
 import enum
+import functools
 import logging
 import math
 import time
@@ -109,7 +110,7 @@ __all__ = [
     "MPFCStatus",
     "StanceFoothold",
     "condense",
-    "prune_footholds",
+    "select_footholds",
     "rot_z",
 ]
 
@@ -262,49 +263,150 @@ class StanceFoothold:
         return float((self.offset - self.normal[:2] @ p) / self.normal[2])
 
 
+@dataclass(frozen=True)
+class FootholdArrays:
+    """Footholds in the stance frame, stacked for vectorised use.
+
+    Attributes
+    ----------
+    Fs : (sum m_i, 2) array
+        Unit half-space rows of every foothold; ``Fs p_xy <= cs`` inside.
+    cs : (sum m_i,) array
+    row_start : (nf + 1,) int array
+        Rows of foothold ``i`` are ``row_start[i]:row_start[i + 1]``.
+    normal : (nf, 3) array
+        Plane unit normals (``normal . p = offset``).
+    offset : (nf,) array
+    vertices : (sum k_i, 3) array
+    vert_start : (nf + 1,) int array
+    foothold_id : (nf,) int array
+    source_index : (nf,) int array
+        Index of each foothold in the list given to :meth:`MPFC.solve`.
+    """
+
+    Fs: np.ndarray
+    cs: np.ndarray
+    row_start: np.ndarray
+    normal: np.ndarray
+    offset: np.ndarray
+    vertices: np.ndarray
+    vert_start: np.ndarray
+    foothold_id: np.ndarray
+    source_index: np.ndarray
+
+    @property
+    def n(self) -> int:
+        """Number of footholds."""
+        return int(self.row_start.shape[0] - 1)
+
+    def height_at(self, i: int, xy: np.ndarray) -> float:
+        """Height of foothold ``i``'s plane at stance-frame ``xy`` (2,)."""
+        n = self.normal[i]
+        return float((self.offset[i] - n[:2] @ xy) / n[2])
+
+    def items(self) -> list[StanceFoothold]:
+        """One :class:`StanceFoothold` per foothold (views into the arrays)."""
+        rs, vs = self.row_start.tolist(), self.vert_start.tolist()
+        return [
+            StanceFoothold(F=self.Fs[rs[i]:rs[i + 1]], c=self.cs[rs[i]:rs[i + 1]],
+                           normal=self.normal[i], offset=float(self.offset[i]),
+                           vertices=self.vertices[vs[i]:vs[i + 1]],
+                           foothold_id=int(self.foothold_id[i]),
+                           source_index=int(self.source_index[i]))
+            for i in range(self.n)
+        ]
+
+    @staticmethod
+    def empty() -> FootholdArrays:
+        """No footholds."""
+        z = np.zeros(0)
+        zi = np.zeros(1, dtype=np.intp)
+        return FootholdArrays(np.zeros((0, 2)), z, zi, np.zeros((0, 3)), z, np.zeros((0, 3)),
+                              zi, np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.intp))
+
+
 def rot_z(yaw_rad: float) -> np.ndarray:
     """Rotation matrix (3, 3) about z by ``yaw_rad``."""
     cy, sy = math.cos(yaw_rad), math.sin(yaw_rad)
     return np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
 
 
-def to_stance_frame(
-    f: ConvexFoothold, stance_foot: np.ndarray, R: np.ndarray, source_index: int
-) -> StanceFoothold:
-    """Express an ``odom`` foothold in the stance frame ``p_S = R' (p_W - stance_foot)``."""
-    R2 = R[:2, :2]
-    n_s = R.T @ f.normal
-    off = float(f.offset - f.normal @ stance_foot)
-    F = f.A @ R2
-    c = f.c - f.A @ stance_foot[:2]
-    V = (f.vertices - stance_foot) @ R
-    return StanceFoothold(F=F, c=c, normal=n_s, offset=off, vertices=V,
-                          foothold_id=f.foothold_id, source_index=source_index)
+def select_footholds(
+    footholds: Sequence[ConvexFoothold],
+    stance_foot: np.ndarray,
+    R: np.ndarray,
+    anchor_xy: np.ndarray,
+    radius_m: float,
+    max_count: int,
+) -> tuple[FootholdArrays, np.ndarray]:
+    """Express ``odom`` footholds in the stance frame and prune them (the documented rule).
 
+    The stance frame is ``p_S = R' (p_W - stance_foot)``. A foothold is kept
+    when the xy distance from its polygon to ``anchor_xy`` (stance frame) is
+    at most ``radius_m``; when more than ``max_count`` qualify, the closest
+    are kept (ties in input order). Kept footholds stay in input order.
 
-def _polygon_distance_xy(fh: StanceFoothold, q: np.ndarray) -> float:
-    """xy distance from point ``q`` (2,) to the foothold polygon (0 inside)."""
-    if np.max(fh.F @ q - fh.c) <= 0.0:
-        return 0.0
-    a = fh.vertices[:, :2]
-    b = np.roll(a, -1, axis=0)
-    ab = b - a
-    denom = np.einsum("ij,ij->i", ab, ab)
-    t = np.clip(np.einsum("ij,ij->i", q - a, ab) / np.where(denom > 0, denom, 1.0), 0.0, 1.0)
-    closest = a + t[:, None] * ab
-    return float(np.min(np.linalg.norm(closest - q, axis=1)))
+    Parameters
+    ----------
+    footholds : sequence of ConvexFoothold
+    stance_foot : (3,) array
+        Origin of the stance frame in ``odom`` (m).
+    R : (3, 3) array
+        Rotation of the yaw frame in ``odom`` (about z).
+    anchor_xy : (2,) array
+        Pruning anchor in the stance frame (m).
+    radius_m : float
+    max_count : int
 
-
-def prune_footholds(
-    footholds: Sequence[StanceFoothold], anchor_xy: np.ndarray, radius_m: float, max_count: int
-) -> list[StanceFoothold]:
-    """Keep footholds within ``radius_m`` (xy) of ``anchor_xy``: at most ``max_count``, closest.
-
-    Ties keep the input order, so the result is deterministic.
+    Returns
+    -------
+    kept : FootholdArrays
+    distances_m : (len(footholds),) array
+        Distance of every given foothold to the anchor.
     """
-    d = np.array([_polygon_distance_xy(f, anchor_xy) for f in footholds])
-    order = np.argsort(d, kind="stable")
-    return [footholds[i] for i in order if d[i] <= radius_m][:max_count]
+    if not footholds:
+        return FootholdArrays.empty(), np.zeros(0)
+    nrows = np.array([f.A.shape[0] for f in footholds])
+    nverts = np.array([f.vertices.shape[0] for f in footholds])
+    A = np.vstack([f.A for f in footholds])
+    c = np.concatenate([f.c for f in footholds])
+    V = np.vstack([f.vertices for f in footholds])
+    normals = np.array([f.normal for f in footholds])
+    offsets = np.array([f.offset for f in footholds]) - normals @ stance_foot
+    F_s = A @ R[:2, :2]
+    c_s = c - A @ stance_foot[:2]
+    V_s = (V - stance_foot) @ R
+    n_s = normals @ R
+    rows = np.concatenate([[0], np.cumsum(nrows)])
+    verts = np.concatenate([[0], np.cumsum(nverts)])
+    # Distance from the anchor to each polygon: 0 inside, else to the nearest edge.
+    inside = np.maximum.reduceat(F_s @ anchor_xy - c_s, rows[:-1]) <= 0.0
+    nxt = np.arange(1, V.shape[0] + 1)
+    nxt[verts[1:] - 1] = verts[:-1]
+    a = V_s[:, :2]
+    ab = a[nxt] - a
+    denom = np.einsum("ij,ij->i", ab, ab)
+    t = np.clip(np.einsum("ij,ij->i", anchor_xy - a, ab) / np.where(denom > 0, denom, 1.0),
+                0.0, 1.0)
+    d = np.sqrt(np.sum((a + t[:, None] * ab - anchor_xy) ** 2, axis=1))
+    dist = np.minimum.reduceat(d, verts[:-1])
+    dist[inside] = 0.0
+    within = np.flatnonzero(dist <= radius_m)
+    if within.shape[0] > max_count:
+        within = np.sort(within[np.argsort(dist[within], kind="stable")[:max_count]])
+    mask = np.zeros(len(footholds), dtype=bool)
+    mask[within] = True
+    row_mask = np.repeat(mask, nrows)
+    vert_mask = np.repeat(mask, nverts)
+    kept = FootholdArrays(
+        Fs=F_s[row_mask], cs=c_s[row_mask],
+        row_start=np.concatenate([[0], np.cumsum(nrows[within])]).astype(np.intp),
+        normal=n_s[within], offset=offsets[within], vertices=V_s[vert_mask],
+        vert_start=np.concatenate([[0], np.cumsum(nverts[within])]).astype(np.intp),
+        foothold_id=np.array([footholds[i].foothold_id for i in within], dtype=np.int64),
+        source_index=within.astype(np.intp),
+    )
+    return kept, dist
 
 
 @dataclass
@@ -333,7 +435,8 @@ class MPFCProblem:
     p_ref : (N - 1, 3) array
         Reference footsteps (stance frame; heights 0).
     Q, Qf : (4, 4) arrays
-    footholds : list of StanceFoothold
+    fh : FootholdArrays
+        Footholds after pruning (``footholds`` gives them one by one).
     eos_center : (2,) array or None
         End-of-swing box centre for the next footstep (None: inactive).
     """
@@ -350,8 +453,14 @@ class MPFCProblem:
     p_ref: np.ndarray
     Q: np.ndarray
     Qf: np.ndarray
-    footholds: list[StanceFoothold]
+    fh: FootholdArrays
     eos_center: np.ndarray | None = None
+    sqrt_w: np.ndarray | None = field(default=None, repr=False)
+
+    @functools.cached_property
+    def footholds(self) -> list[StanceFoothold]:
+        """The pruned footholds as objects (index = the solver's foothold index)."""
+        return self.fh.items()
 
     @property
     def N(self) -> int:  # noqa: N802 - the paper's symbol
@@ -369,6 +478,15 @@ class MPFCProblem:
     @property
     def has_slack(self) -> bool:
         return self.params.com_box_slack_weight > 0
+
+    def sqrt_weights(self) -> np.ndarray:
+        """``L`` (N, K, 4, 4) with ``L' L`` the state weight of each knot."""
+        if self.sqrt_w is not None:
+            return self.sqrt_w
+        L = np.zeros((self.N, self.K, 4, 4))
+        L[:, : self.K - 1] = np.linalg.cholesky(self.Q).T
+        L[self.N - 1, self.K - 1] = np.linalg.cholesky(self.Qf).T
+        return L
 
     def knot_weight(self, n: int, k: int) -> np.ndarray:
         """State weight (4, 4) of knot ``(n, k)`` in the cost (0-based)."""
@@ -395,46 +513,156 @@ class Condensed:
     slack_col: int | None
 
 
-def condense(prob: MPFCProblem) -> Condensed:
-    """Condense the dynamics of ``prob`` into a QP in ``z`` (see :class:`Condensed`)."""
-    par = prob.params
+def _propagators(Ad: np.ndarray, Bd: np.ndarray, K: int,
+                 cache: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """Free response ``Phi[k] = Ad^k`` (K, 4, 4) and forced response ``Gam`` (K, 4, K-1).
+
+    ``x_k = Phi[k] x_0 + Gam[k] u`` with ``Gam[k][:, l] = Ad^(k-1-l) Bd`` for ``l < k``.
+    """
+    key = (Ad.tobytes(), Bd.tobytes(), K)
+    hit = _PROPAGATOR_CACHE.get(key) if cache else None
+    if hit is not None:
+        return hit
+    Phi = np.empty((K, 4, 4))
+    Phi[0] = np.eye(4)
+    for k in range(1, K):
+        Phi[k] = Ad @ Phi[k - 1]
+    PB = Phi @ Bd  # (K, 4): Ad^i Bd
+    Gam = np.zeros((K, 4, K - 1))
+    k_idx, l_idx = np.tril_indices(K - 1)
+    Gam[k_idx + 1, :, l_idx] = PB[k_idx - l_idx]
+    if not cache:
+        return Phi, Gam
+    Phi.setflags(write=False)
+    Gam.setflags(write=False)
+    if len(_PROPAGATOR_CACHE) >= 16:
+        _PROPAGATOR_CACHE.pop(next(iter(_PROPAGATOR_CACHE)))
+    _PROPAGATOR_CACHE[key] = (Phi, Gam)
+    return Phi, Gam
+
+
+#: Propagators of recently used (A_d, B_d, K): the single-stance modes repeat every solve.
+_PROPAGATOR_CACHE: dict[tuple[bytes, bytes, int], tuple[np.ndarray, np.ndarray]] = {}
+
+
+@dataclass(frozen=True)
+class TailStructure:
+    """Precomputed response of modes 2..N (they always last ``t_ss_s``).
+
+    ``X[1:] = Mfree @ x_{2,1} + C z`` where ``x_{2,1}`` is the state at the
+    start of mode 2 and ``C`` collects the effect of the inputs of modes
+    2..N and of the footsteps. Built once by :class:`MPFC`; used by
+    :func:`condense` to skip the generic recursion.
+    """
+
+    Mfree: np.ndarray
+    C: np.ndarray
+    A_r: np.ndarray
+    key: tuple[bytes, bytes, bytes, int, int, bool]
+
+
+def _layout(prob: MPFCProblem) -> tuple[int, int, np.ndarray, int | None]:
+    """``(n_u, nz, p_cols, slack_col)`` of the condensed variable ``z``."""
     N, K, S = prob.N, prob.K, prob.n_steps
     n_u = N * (K - 1)
     n_p = 2 * S
     n_s = 1 if prob.has_slack else 0
-    nz = n_u + n_p + n_s
     p_cols = (n_u + np.arange(n_p)).reshape(S, 2) if S else np.zeros((0, 2), dtype=int)
-    slack_col = n_u + n_p if n_s else None
+    return n_u, n_u + n_p + n_s, p_cols, (n_u + n_p if n_s else None)
 
-    X0 = np.zeros((N, K, 4))
+
+def _states_generic(prob: MPFCProblem) -> tuple[np.ndarray, np.ndarray]:
+    """``X0`` (N, K, 4) and ``Gx`` (N, K, 4, nz) with ``X = X0 + Gx z``, by recursion."""
+    N, K = prob.N, prob.K
+    _, nz, p_cols, _ = _layout(prob)
+    X0 = np.empty((N, K, 4))
     Gx = np.zeros((N, K, 4, nz))
-    X0[0, 0] = prob.x0
+    # Mode-start state as an affine function of z: x = c0 + T z.
+    c0 = prob.x0.copy()
+    T = np.zeros((4, nz))
     for n in range(N):
-        Ad, Bd = prob.Ad[n], prob.Bd[n]
-        for k in range(K - 1):
-            X0[n, k + 1] = Ad @ X0[n, k]
-            Gx[n, k + 1] = Ad @ Gx[n, k]
-            Gx[n, k + 1, :, n * (K - 1) + k] += Bd
+        Phi, Gam = _propagators(prob.Ad[n], prob.Bd[n], K)
+        X0[n] = Phi @ c0
+        Gx[n] = Phi @ T
+        Gx[n, :, :, n * (K - 1):(n + 1) * (K - 1)] += Gam
         if n < N - 1:
-            X0[n + 1, 0] = prob.A_r @ X0[n, K - 1]
-            Gx[n + 1, 0] = prob.A_r @ Gx[n, K - 1]
-            Gx[n + 1, 0][:, p_cols[n]] += prob.B_r
+            c0 = prob.A_r @ X0[n, K - 1]
+            T = prob.A_r @ Gx[n, K - 1]
+            T[:, p_cols[n]] += prob.B_r
             if n > 0:
-                Gx[n + 1, 0][:, p_cols[n - 1]] -= prob.B_r
+                T[:, p_cols[n - 1]] -= prob.B_r
+    return X0, Gx
 
-    W = np.zeros((N, K, 4, 4))
-    for n in range(N):
-        for k in range(K):
-            W[n, k] = prob.knot_weight(n, k)
-    E = X0 - prob.x_ref
-    WG = np.einsum("nkij,nkjz->nkiz", W, Gx)
-    P = np.einsum("nkiz,nkiy->zy", Gx, WG)
-    q = np.einsum("nkiz,nki->z", WG, E)
-    r = float(np.einsum("nki,nkij,nkj->", E, W, E))
+
+def tail_structure(prob: MPFCProblem) -> TailStructure:
+    """The :class:`TailStructure` of ``prob``'s modes 2..N."""
+    N, K = prob.N, prob.K
+    if N < 2:
+        raise ValueError("tail_structure needs at least two modes")
+    _, nz, p_cols, _ = _layout(prob)
+    Phi, _ = _propagators(prob.Ad[1], prob.Bd[1], K)
+    Mfree = np.empty((N - 1, K, 4, 4))
+    start = np.eye(4)
+    for n in range(N - 1):
+        Mfree[n] = Phi @ start
+        start = prob.A_r @ Mfree[n, K - 1]
+    # Inputs of mode 1 and the initial state switched off: what is left is C.
+    zero = MPFCProblem(
+        params=prob.params, x0=np.zeros(4), sides=prob.sides, dt=prob.dt,
+        Ad=np.concatenate([np.zeros((1, 4, 4)), prob.Ad[1:]]),
+        Bd=np.concatenate([np.zeros((1, 4)), prob.Bd[1:]]), A_r=prob.A_r, B_r=prob.B_r,
+        x_ref=prob.x_ref, p_ref=prob.p_ref, Q=prob.Q, Qf=prob.Qf, fh=prob.fh,
+    )
+    _, Gx = _states_generic(zero)
+    key = (prob.Ad[1].tobytes(), prob.Bd[1].tobytes(), prob.A_r.tobytes() + prob.B_r.tobytes(),
+           N, K, prob.has_slack)
+    return TailStructure(Mfree=Mfree, C=Gx[1:], A_r=prob.A_r, key=key)
+
+
+def _states_fast(prob: MPFCProblem, tail: TailStructure) -> tuple[np.ndarray, np.ndarray]:
+    """Same as :func:`_states_generic`, using the precomputed tail (modes 2..N)."""
+    N, K = prob.N, prob.K
+    _, nz, _, _ = _layout(prob)
+    Phi0, Gam0 = _propagators(prob.Ad[0], prob.Bd[0], K, cache=False)
+    X0 = np.empty((N, K, 4))
+    Gx = np.empty((N, K, 4, nz))
+    X0[0] = Phi0 @ prob.x0
+    Gx[0] = 0.0
+    Gx[0, :, :, : K - 1] = Gam0
+    X0[1:] = tail.Mfree @ (tail.A_r @ X0[0, K - 1])
+    Gx[1:] = tail.C
+    Gx[1:, :, :, : K - 1] += tail.Mfree @ (tail.A_r @ Gam0[K - 1])
+    return X0, Gx
+
+
+def condense(prob: MPFCProblem, tail: TailStructure | None = None) -> Condensed:
+    """Condense the dynamics of ``prob`` into a QP in ``z`` (see :class:`Condensed`).
+
+    Parameters
+    ----------
+    prob : MPFCProblem
+    tail : TailStructure, optional
+        Precomputed modes 2..N (must come from a problem with the same
+        parameters); without it the generic recursion runs.
+    """
+    par = prob.params
+    N, K, S = prob.N, prob.K, prob.n_steps
+    n_u, nz, p_cols, slack_col = _layout(prob)
+    if tail is not None and N > 1:
+        X0, Gx = _states_fast(prob, tail)
+    else:
+        X0, Gx = _states_generic(prob)
+
+    Lw = prob.sqrt_weights()
+    Y = (Lw @ Gx).reshape(N * K * 4, nz)
+    e = (Lw @ (X0 - prob.x_ref)[..., None]).reshape(-1)
+    P = Y.T @ Y
+    q = Y.T @ e
+    r = float(e @ e)
     P[np.arange(n_u), np.arange(n_u)] += par.r_weight
     if slack_col is not None:
         P[slack_col, slack_col] += par.com_box_slack_weight
-    H = 2.0 * (P + P.T) / 2.0
+    H = P + P.T
     f = 2.0 * q
 
     lb = np.full(nz, -INF)
@@ -448,27 +676,17 @@ def condense(prob: MPFCProblem) -> Condensed:
         ub[p_cols[0]] = prob.eos_center + par.end_of_swing_box_m
 
     # CoM box on every knot except the fixed initial one.
-    Gk = Gx.reshape(N * K, 4, nz)[1:]
-    X0k = X0.reshape(N * K, 4)[1:]
-    rows, lo, hi = [], [], []
-    for dim, lim in ((0, par.com_x_limit_m), (1, par.com_y_limit_m)):
-        g = Gk[:, dim, :]
-        x0d = X0k[:, dim]
-        if slack_col is None:
-            rows.append(g)
-            lo.append(-lim - x0d)
-            hi.append(lim - x0d)
-        else:
-            gs = g.copy()
-            gs[:, slack_col] -= 1.0
-            rows.append(gs)
-            lo.append(np.full(len(x0d), -INF))
-            hi.append(lim - x0d)
-            gs = -g.copy()
-            gs[:, slack_col] -= 1.0
-            rows.append(gs)
-            lo.append(np.full(len(x0d), -INF))
-            hi.append(lim + x0d)
+    g = Gx.reshape(N * K, 4, nz)[1:, :2, :].transpose(1, 0, 2).reshape(-1, nz)
+    x0d = X0.reshape(N * K, 4)[1:, :2].T.reshape(-1)
+    lim = np.repeat([par.com_x_limit_m, par.com_y_limit_m], N * K - 1)
+    if slack_col is None:
+        rows, lo, hi = [g], [-lim - x0d], [lim - x0d]
+    else:
+        box = np.concatenate([g, -g])
+        box[:, slack_col] -= 1.0
+        rows = [box]
+        lo = [np.full(box.shape[0], -INF)]
+        hi = [np.concatenate([lim - x0d, lim + x0d])]
     # No crossing: the step p_{j+1} - p_j lands on the swing foot's side.
     for j in range(S):
         row = np.zeros((1, nz))
@@ -488,9 +706,8 @@ def condense(prob: MPFCProblem) -> Condensed:
     miqp = CondensedMIQP(
         H=H, f=f, r=r, lb=lb, ub=ub, G=G, bl=np.concatenate(lo), bu=np.concatenate(hi),
         p_cols=p_cols,
-        F=[fh.F for fh in prob.footholds], c=[fh.c for fh in prob.footholds],
-        normal=np.array([fh.normal for fh in prob.footholds]).reshape(-1, 3),
-        offset=np.array([fh.offset for fh in prob.footholds], dtype=float),
+        Fs=prob.fh.Fs, cs=prob.fh.cs, row_start=prob.fh.row_start,
+        normal=prob.fh.normal, offset=prob.fh.offset,
         big_m=par.big_m, primal_tol=par.qp_primal_tol_m,
     )
     return Condensed(miqp=miqp, X0=X0, Gx=Gx, n_u=n_u, p_cols=p_cols, slack_col=slack_col)
@@ -631,8 +848,16 @@ class MPFC:
             A_s, B_s, self.Q, p.terminal_step_weight * np.eye(2)
         )
         self.Qf = 0.5 * (self.Qf + self.Qf.T)
+        self._sqrt_w = np.zeros((p.n_modes, p.n_knots, 4, 4))
+        self._sqrt_w[:, : p.n_knots - 1] = np.linalg.cholesky(self.Q).T
+        self._sqrt_w[-1, -1] = np.linalg.cholesky(self.Qf).T
         self._orbit_cache: dict[tuple[float, float], ReferenceOrbit] = {}
+        self._ref_cache: dict[
+            tuple[float, float, str], tuple[tuple[str, ...], np.ndarray, np.ndarray, np.ndarray]
+        ] = {}
+        self._knot_index = np.arange(p.n_knots, dtype=float)
         self._memory: _Memory | None = None
+        self._tail: TailStructure | None = None
 
     def reset(self) -> None:
         """Forget the previous solve (warm start and end-of-swing box)."""
@@ -689,28 +914,23 @@ class MPFC:
             raise TypeError("footholds must be foothold_api.messages.ConvexFoothold objects")
 
         N, K = p.n_modes, p.n_knots
-        other = "right" if stance_side == "left" else "left"
-        sides = tuple(stance_side if n % 2 == 0 else other for n in range(N))
-        orb = self.reference_orbit(v)
+        sides, x_start0, x_ref_tail, p_ref = self._reference(v, stance_side)
         dt0 = t_rem / (K - 1)
         Ad0, Bd0 = self.alip.discretize(dt0)
-        Ad = np.stack([Ad0] + [self.Ad_ss] * (N - 1))
-        Bd = np.stack([Bd0[:, 0]] + [self.Bd_ss] * (N - 1))
-        dt = np.array([dt0] + [self.dt_ss] * (N - 1))
+        Ad = np.empty((N, 4, 4))
+        Ad[0] = Ad0
+        Ad[1:] = self.Ad_ss
+        Bd = np.empty((N, 4))
+        Bd[0] = Bd0[:, 0]
+        Bd[1:] = self.Bd_ss
+        dt = np.full(N, self.dt_ss)
+        dt[0] = dt0
         x_ref = np.empty((N, K, 4))
         tau0 = p.t_ss_s - t_rem
-        x_ref[0] = self.alip.expm(tau0 + dt0 * np.arange(K)) @ orb.start_state(sides[0])
-        phi = self.alip.expm(self.dt_ss * np.arange(K))
-        for n in range(1, N):
-            x_ref[n] = phi @ orb.start_state(sides[n])
-        p_ref = np.zeros((N - 1, 3))
-        acc = np.zeros(3)
-        for j in range(N - 1):
-            acc = acc + orb.step(sides[j])
-            p_ref[j] = acc
+        x_ref[0] = self.alip.expm(tau0 + dt0 * self._knot_index) @ x_start0
+        x_ref[1:] = x_ref_tail
 
         R = rot_z(float(yaw_rad))
-        local = [to_stance_frame(f, foot, R, i) for i, f in enumerate(footholds)]
         mem = self._same_stance_memory(stance_side, foot)
         eos = None
         if mem is not None:
@@ -720,12 +940,38 @@ class MPFC:
                 eos = prev_next[:2].copy()
         else:
             anchor = p_ref[0, :2] if N > 1 else np.zeros(2)
-        kept = prune_footholds(local, anchor, p.reach_radius_m, p.max_footholds)
+        kept, _ = select_footholds(footholds, foot, R, anchor, p.reach_radius_m,
+                                   p.max_footholds)
         return MPFCProblem(
             params=p, x0=x0v, sides=sides, dt=dt, Ad=Ad, Bd=Bd,
             A_r=self.reset_map.A_r, B_r=self.reset_map.B_r[:, :2].copy(),
-            x_ref=x_ref, p_ref=p_ref, Q=self.Q, Qf=self.Qf, footholds=kept, eos_center=eos,
+            x_ref=x_ref, p_ref=p_ref.copy(), Q=self.Q, Qf=self.Qf, fh=kept, eos_center=eos,
+            sqrt_w=self._sqrt_w,
         )
+
+    def _reference(
+        self, v: np.ndarray, stance_side: str
+    ) -> tuple[tuple[str, ...], np.ndarray, np.ndarray, np.ndarray]:
+        """Sides, mode-1 start state, reference of modes 2..N and footsteps (cached)."""
+        key = (float(v[0]), float(v[1]), stance_side)
+        hit = self._ref_cache.get(key)
+        if hit is not None:
+            return hit
+        p = self.params
+        N = p.n_modes
+        orb = self.reference_orbit(v)
+        other = "right" if stance_side == "left" else "left"
+        sides = tuple(stance_side if n % 2 == 0 else other for n in range(N))
+        phi = self.alip.expm(self.dt_ss * self._knot_index)
+        tail = np.stack([phi @ orb.start_state(sides[n]) for n in range(1, N)]) if N > 1 \
+            else np.zeros((0, p.n_knots, 4))
+        p_ref = np.cumsum([orb.step(sides[j]) for j in range(N - 1)], axis=0) if N > 1 \
+            else np.zeros((0, 3))
+        out = (sides, orb.start_state(sides[0]), tail, np.asarray(p_ref, dtype=float))
+        if len(self._ref_cache) > 128:
+            self._ref_cache.clear()
+        self._ref_cache[key] = out
+        return out
 
     def _same_stance_memory(self, stance_side: str, foot: np.ndarray) -> _Memory | None:
         m = self._memory
@@ -744,7 +990,7 @@ class MPFC:
         if self._same_stance_memory(stance_side, foot) is None:
             # The stance has switched: shift the previous plan by one step.
             ids = ids[1:] + ids[-1:]
-        index = {fh.foothold_id: i for i, fh in enumerate(prob.footholds)}
+        index = {int(fid): i for i, fid in enumerate(prob.fh.foothold_id)}
         guess = tuple(index.get(fid, -1) for fid in ids[: prob.n_steps])
         if len(guess) != prob.n_steps or min(guess) < 0:
             return None
@@ -797,7 +1043,9 @@ class MPFC:
                                   t_remaining_s, yaw_rad=yaw_rad)
         foot = np.asarray(stance_foot, dtype=float).reshape(3)
         R = rot_z(float(yaw_rad))
-        cond = condense(prob)
+        if self._tail is None and prob.N > 1:
+            self._tail = tail_structure(prob)
+        cond = condense(prob, self._tail)
         guess = self._first_guess(prob, stance_side, foot)
         deadline = t_start + p.time_budget_s if p.time_budget_s > 0 else None
         out_of_time = (lambda: self._clock() >= deadline) if deadline is not None else None
@@ -806,7 +1054,7 @@ class MPFC:
         N, K, S = prob.N, prob.K, prob.n_steps
         knot_times = self._knot_times(prob)
         if res.z is None:
-            if not prob.footholds and S > 0:
+            if prob.fh.n == 0 and S > 0:
                 reason = (f"no foothold within {p.reach_radius_m} m of the planned next "
                           f"footstep (of {len(footholds)} given)")
             else:
@@ -820,7 +1068,7 @@ class MPFC:
                 knot_times_s=knot_times, chosen_foothold_ids=(), chosen_foothold_indices=(),
                 cost=float("inf"), lower_bound=res.lower_bound,
                 solve_time_s=self._clock() - t_start, qp_count=res.qp_count,
-                node_count=res.node_count, n_footholds_used=len(prob.footholds), problem=prob,
+                node_count=res.node_count, n_footholds_used=prob.fh.n, problem=prob,
             )
         z = res.z
         assert res.assignment is not None
@@ -831,10 +1079,10 @@ class MPFC:
         for j, a in enumerate(res.assignment):
             xy = z[cond.p_cols[j]]
             steps[j, :2] = xy
-            steps[j, 2] = prob.footholds[a].height_at(xy)
+            steps[j, 2] = prob.fh.height_at(a, xy)
         world = foot + steps @ R.T
-        ids = tuple(prob.footholds[a].foothold_id for a in res.assignment)
-        idx = tuple(prob.footholds[a].source_index for a in res.assignment)
+        ids = tuple(int(prob.fh.foothold_id[a]) for a in res.assignment)
+        idx = tuple(int(prob.fh.source_index[a]) for a in res.assignment)
         slack = float(z[cond.slack_col]) if cond.slack_col is not None else 0.0
         status = MPFCStatus.OPTIMAL if res.status == "optimal" else MPFCStatus.BUDGET
         if status is MPFCStatus.BUDGET:
@@ -846,7 +1094,7 @@ class MPFC:
             chosen_foothold_ids=ids, chosen_foothold_indices=idx, cost=res.cost,
             lower_bound=res.lower_bound, solve_time_s=self._clock() - t_start,
             qp_count=res.qp_count, node_count=res.node_count,
-            n_footholds_used=len(prob.footholds), com_slack_m=slack, problem=prob,
+            n_footholds_used=prob.fh.n, com_slack_m=slack, problem=prob,
         )
 
     def _knot_times(self, prob: MPFCProblem) -> np.ndarray:

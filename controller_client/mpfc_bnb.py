@@ -59,6 +59,7 @@ from dataclasses import dataclass, field
 
 import daqp
 import numpy as np
+import scipy.linalg
 
 __all__ = ["CondensedMIQP", "BnBResult", "solve_bnb", "solve_assignment", "INF"]
 
@@ -91,9 +92,11 @@ class CondensedMIQP:
     bl, bu : (mg,) arrays
     p_cols : (S, 2) int array
         Columns of ``z`` holding the xy position of each future step.
-    F : list of (m_i, 2) arrays
-        Foothold half-spaces (unit rows) in the stance frame.
-    c : list of (m_i,) arrays
+    Fs : (sum m_i, 2) array
+        Every foothold's half-spaces (unit rows) stacked, stance frame.
+    cs : (sum m_i,) array
+    row_start : (nf + 1,) int array
+        Rows of foothold ``i`` are ``row_start[i]:row_start[i + 1]``.
     normal : (nf, 3) array
         Foothold plane unit normals (``normal . p = offset``).
     offset : (nf,) array
@@ -112,13 +115,33 @@ class CondensedMIQP:
     bl: np.ndarray
     bu: np.ndarray
     p_cols: np.ndarray
-    F: list[np.ndarray]
-    c: list[np.ndarray]
+    Fs: np.ndarray
+    cs: np.ndarray
+    row_start: np.ndarray
     normal: np.ndarray
     offset: np.ndarray
     big_m: float = 10.0
     primal_tol: float = 1e-9
     _rows: dict[str, np.ndarray] = field(default_factory=dict, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        nf = self.row_start.shape[0] - 1
+        if (self.Fs.shape != (int(self.row_start[-1]), 2) or self.cs.shape != (self.Fs.shape[0],)
+                or self.normal.shape != (nf, 3) or self.offset.shape != (nf,)
+                or np.any(np.diff(self.row_start) < 1)):
+            raise ValueError("CondensedMIQP: foothold arrays do not match")
+
+    @property
+    def F(self) -> list[np.ndarray]:
+        """Half-space rows of each foothold (views)."""
+        rs = self.row_start.tolist()
+        return [self.Fs[rs[i]:rs[i + 1]] for i in range(self.n_footholds)]
+
+    @property
+    def c(self) -> list[np.ndarray]:
+        """Half-space offsets of each foothold (views)."""
+        rs = self.row_start.tolist()
+        return [self.cs[rs[i]:rs[i + 1]] for i in range(self.n_footholds)]
 
     @property
     def n_steps(self) -> int:
@@ -128,42 +151,37 @@ class CondensedMIQP:
     @property
     def n_footholds(self) -> int:
         """Number of footholds (after pruning)."""
-        return len(self.F)
+        return int(self.row_start.shape[0] - 1)
 
     @property
     def nz(self) -> int:
         """Number of condensed decision variables."""
         return int(self.H.shape[0])
 
-    def foothold_row_blocks(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """All foothold rows ``F_i p_j <= c_i`` for every step and foothold.
+    def foothold_row_blocks(self) -> tuple[np.ndarray, np.ndarray]:
+        """All foothold rows ``F_i p_j <= c_i``, step-major then foothold.
 
         Returns
         -------
         rows : (S * sum m_i, nz) array
+            Rows of step ``j``, foothold ``i`` are
+            ``j * sum m + row_start[i] : j * sum m + row_start[i + 1]``.
         rhs : (S * sum m_i,) array
-        owner : (S * sum m_i, 2) int array
-            ``(step j, foothold i)`` of each row.
         """
         if "rows" not in self._rows:
-            nz = self.nz
-            blocks, rhs, owner = [], [], []
+            mt = self.Fs.shape[0]
+            rows = np.zeros((self.n_steps, mt, self.nz))
             for j in range(self.n_steps):
-                for i, (Fi, ci) in enumerate(zip(self.F, self.c, strict=True)):
-                    blk = np.zeros((Fi.shape[0], nz))
-                    blk[:, self.p_cols[j]] = Fi
-                    blocks.append(blk)
-                    rhs.append(ci)
-                    owner.append(np.tile([j, i], (Fi.shape[0], 1)))
-            if blocks:
-                self._rows["rows"] = np.vstack(blocks)
-                self._rows["rhs"] = np.concatenate(rhs)
-                self._rows["owner"] = np.vstack(owner)
-            else:
-                self._rows["rows"] = np.zeros((0, nz))
-                self._rows["rhs"] = np.zeros(0)
-                self._rows["owner"] = np.zeros((0, 2), dtype=int)
-        return self._rows["rows"], self._rows["rhs"], self._rows["owner"]
+                rows[j][:, self.p_cols[j]] = self.Fs
+            self._rows["rows"] = rows.reshape(self.n_steps * mt, self.nz)
+            self._rows["rhs"] = np.tile(self.cs, self.n_steps)
+        return self._rows["rows"], self._rows["rhs"]
+
+    def max_violation(self, p: np.ndarray) -> np.ndarray:
+        """Largest half-space violation (nf,) of xy point ``p`` (2,) per foothold."""
+        if self.n_footholds == 0:
+            return np.zeros(0)
+        return np.maximum.reduceat(self.Fs @ p - self.cs, self.row_start[:-1])
 
     def big_m_rows(self, assignment: Sequence[int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Rows of the unchosen footholds' relaxed constraints for a full assignment.
@@ -175,24 +193,24 @@ class CondensedMIQP:
         nz, M = self.nz, self.big_m
         rows, lo, hi = [], [], []
         for j, a in enumerate(assignment):
+            keep = np.ones(self.Fs.shape[0], dtype=bool)
+            keep[self.row_start[a]:self.row_start[a + 1]] = False
+            blk = np.zeros((int(keep.sum()), nz))
+            blk[:, self.p_cols[j]] = self.Fs[keep]
+            rows.append(blk)
+            lo.append(np.full(blk.shape[0], -INF))
+            hi.append(self.cs[keep] + M)
+            others = np.arange(self.n_footholds) != a
             na, ba = self.normal[a], self.offset[a]
-            for i in range(self.n_footholds):
-                if i == a:
-                    continue
-                blk = np.zeros((self.F[i].shape[0], nz))
-                blk[:, self.p_cols[j]] = self.F[i]
-                rows.append(blk)
-                lo.append(np.full(self.F[i].shape[0], -INF))
-                hi.append(self.c[i] + M)
-                ni, bi = self.normal[i], self.offset[i]
-                # n_i . (p_xy, h_a(p_xy)) with h_a = (b_a - n_a,xy . p_xy) / n_a,z
-                coef = ni[:2] - ni[2] * na[:2] / na[2]
-                const = ni[2] * ba / na[2]
-                row = np.zeros((1, nz))
-                row[0, self.p_cols[j]] = coef
-                rows.append(row)
-                lo.append(np.array([bi - M - const]))
-                hi.append(np.array([bi + M - const]))
+            ni, bi = self.normal[others], self.offset[others]
+            # n_i . (p_xy, h_a(p_xy)) with h_a = (b_a - n_a,xy . p_xy) / n_a,z
+            coef = ni[:, :2] - np.outer(ni[:, 2], na[:2] / na[2])
+            const = ni[:, 2] * ba / na[2]
+            blk = np.zeros((coef.shape[0], nz))
+            blk[:, self.p_cols[j]] = coef
+            rows.append(blk)
+            lo.append(bi - M - const)
+            hi.append(bi + M - const)
         if not rows:
             return np.zeros((0, nz)), np.zeros(0), np.zeros(0)
         return np.vstack(rows), np.concatenate(lo), np.concatenate(hi)
@@ -205,18 +223,23 @@ class CondensedMIQP:
 
     def containing(self, j: int, z: np.ndarray) -> list[int]:
         """Footholds whose half-spaces contain step ``j``'s xy position."""
-        p = z[self.p_cols[j]]
-        tol = self.primal_tol
-        return [i for i in range(self.n_footholds) if np.max(self.F[i] @ p - self.c[i]) <= tol]
+        viol = self.max_violation(z[self.p_cols[j]])
+        return [int(i) for i in np.flatnonzero(viol <= self.primal_tol)]
 
     def big_m_satisfied(self, assignment: Sequence[int], z: np.ndarray) -> bool:
-        """Whether ``z`` satisfies every relaxed row of ``assignment`` (tolerance ``M``-scaled)."""
+        """Whether ``z`` satisfies every relaxed (big-M) row of ``assignment``."""
         if self.n_footholds <= 1:
             return True
-        rows, lo, hi = self.big_m_rows(assignment)
-        v = rows @ z
-        tol = self.primal_tol
-        return bool(np.all(v <= hi + tol) and np.all(v >= lo - tol))
+        M, tol = self.big_m, self.primal_tol
+        for j, a in enumerate(assignment):
+            p = z[self.p_cols[j]]
+            if np.max(self.Fs @ p - self.cs) > M + tol:
+                return False
+            pz = self.step_height(j, a, z)
+            plane = self.normal[:, :2] @ p + self.normal[:, 2] * pz - self.offset
+            if np.max(np.abs(plane)) > M + tol:
+                return False
+        return True
 
     def objective(self, z: np.ndarray) -> float:
         """The paper's cost at ``z``."""
@@ -262,28 +285,25 @@ class _NodeSolver:
 
     def __init__(self, prob: CondensedMIQP) -> None:
         self.prob = prob
-        rows, rhs, owner = prob.foothold_row_blocks()
+        rows, rhs = prob.foothold_row_blocks()
         self.n_gen = prob.G.shape[0]
         self.rhs = rhs
-        self.owner = owner
-        self.A = np.vstack([prob.G, rows]) if rows.shape[0] else prob.G.copy()
+        self.A = np.vstack([prob.G, rows])
         nz = prob.nz
         self.lower = np.concatenate([prob.lb, prob.bl, np.full(rows.shape[0], -INF)])
         self.upper_base = np.concatenate([prob.ub, prob.bu, np.full(rows.shape[0], INF)])
         self.off = nz + self.n_gen
-        # Row index ranges per (step, foothold) in the stacked matrix.
-        self.slices: dict[tuple[int, int], slice] = {}
-        start = 0
-        for j in range(prob.n_steps):
-            for i in range(prob.n_footholds):
-                m = prob.F[i].shape[0]
-                self.slices[(j, i)] = slice(self.off + start, self.off + start + m)
-                start += m
+        self.m_total = prob.Fs.shape[0]
         self.model = daqp.Model()
         sense = np.zeros(self.upper_base.shape[0], dtype=np.int32)
         self.model.setup(prob.H, prob.f, self.A, self.upper_base.copy(), self.lower, sense)
         self.model.settings = {"primal_tol": prob.primal_tol, "eps_prox": 0.0}
         self.qp_count = 0
+
+    def _rows_of(self, j: int, a: int) -> slice:
+        """Slice of the foothold rows of step ``j`` on foothold ``a`` (in ``rhs``)."""
+        base = j * self.m_total
+        return slice(base + int(self.prob.row_start[a]), base + int(self.prob.row_start[a + 1]))
 
     def solve(self, assignment: Sequence[int]) -> tuple[np.ndarray | None, float]:
         """QP of a node; ``assignment[j] < 0`` marks an unassigned step.
@@ -293,8 +313,8 @@ class _NodeSolver:
         upper = self.upper_base.copy()
         for j, a in enumerate(assignment):
             if a >= 0:
-                sl = self.slices[(j, a)]
-                upper[sl] = self.rhs[sl.start - self.off: sl.stop - self.off]
+                sl = self._rows_of(j, a)
+                upper[self.off + sl.start: self.off + sl.stop] = self.rhs[sl]
         self.model.update(bupper=upper)
         self.qp_count += 1
         x, fval, flag, _info = self.model.solve()
@@ -331,14 +351,13 @@ def solve_assignment(
     cost : float
         The paper's cost (``inf`` when infeasible).
     """
-    rows, rhs, _ = prob.foothold_row_blocks()
-    sel = []
+    rows, rhs = prob.foothold_row_blocks()
+    mt = prob.Fs.shape[0]
+    sel: list[int] = []
     for j, a in enumerate(assignment):
         if not 0 <= a < prob.n_footholds:
             raise ValueError(f"assignment[{j}] = {a} is not a foothold index")
-        start = sum(prob.F[i].shape[0] for i in range(prob.n_footholds)) * j
-        start += sum(prob.F[i].shape[0] for i in range(a))
-        sel.extend(range(start, start + prob.F[a].shape[0]))
+        sel.extend(range(j * mt + int(prob.row_start[a]), j * mt + int(prob.row_start[a + 1])))
     mrows, mlo, mhi = prob.big_m_rows(assignment)
     A = np.vstack([prob.G, rows[sel], mrows])
     upper = np.concatenate([prob.ub, prob.bu, rhs[sel], mhi])
@@ -355,23 +374,26 @@ def solve_assignment(
 
 def _step_metric(prob: CondensedMIQP) -> np.ndarray:
     """``S_j = E_j H^-1 E_j'`` for each step, shape (S, 2, 2)."""
-    Hinv = np.linalg.inv(prob.H)
-    return np.stack([Hinv[np.ix_(cols, cols)] for cols in prob.p_cols])
+    cols = prob.p_cols.reshape(-1)
+    E = np.zeros((prob.nz, cols.shape[0]))
+    E[cols, np.arange(cols.shape[0])] = 1.0
+    X = scipy.linalg.cho_solve(scipy.linalg.cho_factor(prob.H), E)[cols]
+    return np.stack([X[2 * j:2 * j + 2, 2 * j:2 * j + 2] for j in range(prob.n_steps)])
 
 
-def _child_deltas(prob: CondensedMIQP, S_j: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """Lower bounds (nf,) on the cost increase of moving step position ``p`` into each foothold."""
-    out = np.empty(prob.n_footholds)
-    for i in range(prob.n_footholds):
-        Fi = prob.F[i]
-        viol = Fi @ p - prob.c[i]
-        pos = viol > 0
-        if not np.any(pos):
-            out[i] = 0.0
-            continue
-        a = Fi[pos]
-        curv = np.einsum("ri,ij,rj->r", a, S_j, a)
-        out[i] = float(np.max(0.5 * viol[pos] ** 2 / curv))
+def _row_curvatures(prob: CondensedMIQP, S_metric: np.ndarray) -> np.ndarray:
+    """``a' S_j a`` for every stacked half-space row ``a`` and step ``j``, shape (S, rows)."""
+    return np.einsum("ri,jik,rk->jr", prob.Fs, S_metric, prob.Fs)
+
+
+def _child_deltas(prob: CondensedMIQP, curv: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """Lower bounds (nf,) on the cost increase of moving step position ``p`` into each foothold.
+
+    ``curv`` holds ``a' S_j a`` of each stacked row for this step.
+    """
+    viol = np.maximum(prob.Fs @ p - prob.cs, 0.0)
+    per_row = 0.5 * viol * viol / curv
+    out = np.maximum.reduceat(per_row, prob.row_start[:-1])
     # Guard the bound against the QP's own tolerance.
     return np.maximum(out * (1.0 - 1e-7) - 1e-12, 0.0)
 
@@ -448,6 +470,8 @@ def solve_bnb(
         return out_of_time is not None and out_of_time()
 
     unassigned = tuple([-1] * S)
+    # Leaves already solved exactly (the warm-start guess); never solved twice.
+    solved_leaves: set[tuple[int, ...]] = set()
     if S == 0:
         z, cost = solver.solve(())
         if z is None:
@@ -469,10 +493,16 @@ def solve_bnb(
         0 <= a < nf for a in first_guess
     ):
         z, cost = solver.solve_exact_leaf(tuple(first_guess))
+        solved_leaves.add(tuple(int(a) for a in first_guess))
         if z is not None:
             best_z, best_a, best = z, tuple(int(a) for a in first_guess), cost
 
-    S_metric = _step_metric(prob)
+    curv_cache: list[np.ndarray] = []
+
+    def curvatures() -> np.ndarray:
+        if not curv_cache:
+            curv_cache.append(_row_curvatures(prob, _step_metric(prob)))
+        return curv_cache[0]
     counter = 0
     # Heap entries: (key, counter, assignment, solved z or None, solved cost)
     heap: list[tuple[float, int, tuple[int, ...], np.ndarray | None, float]] = []
@@ -480,7 +510,8 @@ def solve_bnb(
     def branch(assign: tuple[int, ...], z: np.ndarray, cost: float) -> None:
         nonlocal counter
         free = [j for j in range(S) if assign[j] < 0]
-        deltas = {j: _child_deltas(prob, S_metric[j], z[prob.p_cols[j]]) for j in free}
+        curv = curvatures()
+        deltas = {j: _child_deltas(prob, curv[j], z[prob.p_cols[j]]) for j in free}
         # Branch on the step that is farthest (in cost) from every foothold.
         j = max(free, key=lambda jj: (float(np.min(deltas[jj])), -jj))
         for i in np.argsort(deltas[j], kind="stable"):
@@ -505,6 +536,8 @@ def solve_bnb(
             return result("budget", lower, "budget exhausted; returning the best incumbent")
         nodes += 1
         is_leaf = all(a >= 0 for a in assign)
+        if is_leaf and assign in solved_leaves:
+            continue
         if is_leaf:
             z, cost = solver.solve_exact_leaf(assign)
         else:

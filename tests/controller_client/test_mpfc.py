@@ -1,0 +1,342 @@
+"""MPFC: formulation, exact branch-and-bound, typed results.
+
+Independent references: brute-force enumeration of every foothold
+assignment (each QP solved with every big-M row), the paper's cost and
+dynamics re-evaluated from the returned trajectory, the reference gait of
+the ALIP orbit on flat ground, and Gurobi / cvxpy on the uncondensed model
+in ``test_mpfc_backends.py``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+import shapely.geometry
+
+from benchmarks.bench_mpfc import Instance, random_instance
+from controller_client.mpfc import (
+    MPFC,
+    MPFCParams,
+    MPFCSolution,
+    MPFCStatus,
+    condense,
+    rot_z,
+    select_footholds,
+    tail_structure,
+)
+from controller_client.mpfc_backends import solve_brute_force
+from foothold_api.config import from_mapping
+from foothold_api.errors import ConfigError
+from foothold_api.messages import ConvexFoothold
+
+PARAMS = MPFCParams()
+
+
+def square(cx: float, cy: float, half: float, z: float = 0.0, fid: int = 0) -> ConvexFoothold:
+    xy = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * half + [cx, cy]
+    return ConvexFoothold.from_polygon(xy, normal=(0, 0, 1), offset=z, foothold_id=fid)
+
+
+def solve(mpfc: MPFC, inst: Instance) -> MPFCSolution:
+    return mpfc.solve(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds, inst.v_des,
+                      inst.t_remaining_s, yaw_rad=inst.yaw_rad)
+
+
+def paper_cost(sol: MPFCSolution) -> float:
+    """Eq. (mpc_cost) evaluated directly from the returned plan."""
+    prob = sol.problem
+    assert prob is not None
+    par = prob.params
+    err = sol.states - prob.x_ref
+    K = prob.K
+    run = np.einsum("nki,ij,nkj->", err[:, : K - 1], prob.Q, err[:, : K - 1])
+    term = err[-1, -1] @ prob.Qf @ err[-1, -1]
+    return float(run + term + par.r_weight * np.sum(sol.ankle_torques_nm**2)
+                 + par.com_box_slack_weight * sol.com_slack_m**2)
+
+
+def check_plan(sol: MPFCSolution, inst: Instance) -> None:
+    """Dynamics, resets, limits, no crossing and foothold containment of a plan."""
+    prob = sol.problem
+    assert prob is not None
+    par = prob.params
+    X, U, P = sol.states, sol.ankle_torques_nm, sol.footsteps_stance
+    np.testing.assert_allclose(X[0, 0], inst.x0, atol=1e-12)
+    prev = np.zeros(3)
+    for n in range(prob.N):
+        for k in range(prob.K - 1):
+            np.testing.assert_allclose(X[n, k + 1], prob.Ad[n] @ X[n, k] + prob.Bd[n] * U[n, k],
+                                       atol=1e-8)
+        if n < prob.N - 1:
+            step = P[n] - prev
+            np.testing.assert_allclose(X[n + 1, 0], prob.A_r @ X[n, -1] + prob.B_r @ step[:2],
+                                       atol=1e-8)
+            lateral = step[1]
+            if prob.sides[n] == "left":
+                assert lateral <= -par.no_crossing_margin_m + 1e-7
+            else:
+                assert lateral >= par.no_crossing_margin_m - 1e-7
+            prev = P[n]
+    assert np.all(np.abs(U) <= par.ankle_torque_limit_nm + 1e-7)
+    com = np.abs(X[:, :, :2]).reshape(-1, 2)[1:]
+    assert np.all(com[:, 0] <= par.com_x_limit_m + sol.com_slack_m + 1e-7)
+    assert np.all(com[:, 1] <= par.com_y_limit_m + sol.com_slack_m + 1e-7)
+    for j, idx in enumerate(sol.chosen_foothold_indices):
+        fh = inst.footholds[idx]
+        p = sol.footsteps_world[j]
+        viol = float(np.max(fh.A @ p[:2] - fh.c))
+        assert viol <= 1e-7, f"step {j} leaves foothold {idx} by {viol} m"
+        assert abs(fh.normal @ p - fh.offset) <= 1e-7
+        assert fh.foothold_id == sol.chosen_foothold_ids[j]
+
+
+@pytest.mark.parametrize("side", ["left", "right"])
+@pytest.mark.parametrize("t_rem", [0.32, 0.17, 0.0])
+def test_flat_ground_gives_reference_gait(side: str, t_rem: float) -> None:
+    mpfc = MPFC(PARAMS)
+    v = np.array([0.35, 0.05])
+    yaw = 0.7
+    foot = np.array([1.0, -2.0, 0.3])
+    ground = ConvexFoothold.from_polygon(
+        np.array([[-3, -3], [3, -3], [3, 3], [-3, 3]]) + foot[:2], normal=(0, 0, 1),
+        offset=0.3, foothold_id=9)
+    x0 = mpfc.reference_state(side, v, t_rem)
+    sol = mpfc.solve(x0, foot, side, [ground], v, t_rem, yaw_rad=yaw)
+    assert sol.status is MPFCStatus.OPTIMAL and bool(sol)
+    orb = mpfc.alip.reference_orbit(v, PARAMS.stance_width_m, PARAMS.t_ss_s, PARAMS.t_ds_s)
+    other = "right" if side == "left" else "left"
+    expected = np.array([orb.step(side), orb.step(side) + orb.step(other)])
+    np.testing.assert_allclose(sol.footsteps_stance, expected, atol=1e-7)
+    np.testing.assert_allclose(sol.footsteps_world, foot + expected @ rot_z(yaw).T, atol=1e-7)
+    np.testing.assert_allclose(sol.ankle_torques_nm, 0.0, atol=1e-6)
+    assert sol.cost == pytest.approx(0.0, abs=1e-8)
+    assert sol.chosen_foothold_ids == (9, 9)
+    assert sol.qp_count == 1
+
+
+def random_instances(n_footholds: int, count: int, seed: int) -> list[Instance]:
+    rng = np.random.default_rng([seed, n_footholds])
+    mpfc = MPFC(PARAMS)
+    return [random_instance(rng, mpfc, n_footholds) for _ in range(count)]
+
+
+@pytest.mark.parametrize("n_footholds", [1, 3, 5, pytest.param(10, marks=pytest.mark.slow)])
+def test_optimal_against_brute_force(n_footholds: int) -> None:
+    """>= 200 seeded terrains per count: same optimum as enumerating every assignment."""
+    mpfc = MPFC(PARAMS)
+    n_feasible = 0
+    for inst in random_instances(n_footholds, 200, seed=11):
+        mpfc.reset()
+        sol = solve(mpfc, inst)
+        assert sol.problem is not None
+        ref = solve_brute_force(sol.problem)
+        assert bool(sol) == ref.feasible, sol.reason
+        if not ref.feasible:
+            assert sol.status is MPFCStatus.INFEASIBLE
+            continue
+        n_feasible += 1
+        assert sol.status is MPFCStatus.OPTIMAL
+        assert abs(sol.cost - ref.cost) <= 1e-7 * max(1.0, abs(ref.cost))
+        assert sol.lower_bound <= sol.cost + 1e-9 * max(1.0, abs(sol.cost))
+        assert paper_cost(sol) == pytest.approx(sol.cost, rel=1e-8, abs=1e-8)
+        check_plan(sol, inst)
+    assert n_feasible >= 150
+
+
+def test_warm_start_reuses_previous_assignment() -> None:
+    """Re-solving with the previous assignment as incumbent: same optimum, fewer QPs overall."""
+    mpfc = MPFC(PARAMS)
+    cold_total = warm_total = 0
+    for inst in random_instances(10, 60, seed=5):
+        mpfc.reset()
+        first = solve(mpfc, inst)
+        if not first or first.qp_count < 2:
+            continue
+        again = solve(mpfc, inst)
+        assert again.cost == pytest.approx(first.cost, rel=1e-9, abs=1e-9)
+        assert again.chosen_foothold_ids == first.chosen_foothold_ids
+        cold_total += first.qp_count
+        warm_total += again.qp_count
+    assert cold_total >= 20
+    assert warm_total < cold_total
+
+
+def test_budget_returns_flagged_incumbent() -> None:
+    exact = MPFC(PARAMS)
+    budgeted = MPFC(dataclasses.replace(PARAMS, max_qps=2))
+    hits = 0
+    for inst in random_instances(10, 60, seed=21):
+        full = solve(exact, inst)
+        if not full or full.qp_count <= 3:
+            continue
+        sol = solve(budgeted, inst)
+        assert sol.qp_count <= 3  # the budget is checked before each node
+        if sol.status is MPFCStatus.BUDGET:
+            hits += 1
+            if sol:
+                assert sol.cost >= full.cost - 1e-9 * max(1.0, full.cost)
+                assert sol.lower_bound <= full.cost + 1e-9 * max(1.0, full.cost)
+            else:
+                assert "budget" in sol.reason
+    assert hits >= 3
+
+
+def test_time_budget_uses_injected_clock() -> None:
+    ticks = iter(np.arange(0.0, 100.0, 1.0))
+    mpfc = MPFC(dataclasses.replace(PARAMS, time_budget_s=0.5), clock=lambda: float(next(ticks)))
+    for inst in random_instances(10, 60, seed=21):
+        sol = solve(mpfc, inst)
+        if sol.qp_count >= 2:
+            assert sol.status is MPFCStatus.BUDGET
+            break
+    else:
+        pytest.fail("no instance needed a search")
+
+
+def test_infeasible_terrain_gives_typed_result() -> None:
+    mpfc = MPFC(PARAMS)
+    x0 = mpfc.reference_state("left", (0.3, 0.0), 0.2)
+    far = [square(5.0, 0.0, 0.2, fid=1)]
+    sol = mpfc.solve(x0, np.zeros(3), "left", far, (0.3, 0.0), 0.2)
+    assert not sol and sol.status is MPFCStatus.INFEASIBLE
+    assert "within 1.8 m" in sol.reason
+    assert np.isinf(sol.cost) and np.all(np.isnan(sol.footsteps_world))
+    # Reachable, but only on the stance foot's own side: no crossing forbids every assignment.
+    crossing = [square(0.2, 0.30, 0.1, fid=2), square(0.4, 0.55, 0.1, fid=3)]
+    sol = mpfc.solve(x0, np.zeros(3), "left", crossing, (0.3, 0.0), 0.2)
+    assert not sol and sol.status is MPFCStatus.INFEASIBLE
+    assert "no foothold assignment is feasible" in sol.reason
+    assert sol.problem is not None and not solve_brute_force(sol.problem).feasible
+
+
+def test_end_of_swing_box_holds_the_next_step() -> None:
+    mpfc = MPFC(PARAMS)
+    v = (0.3, 0.0)
+    ground = [square(0.0, 0.0, 3.0)]
+    x0 = mpfc.reference_state("left", v, 0.3)
+    first = mpfc.solve(x0, np.zeros(3), "left", ground, v, 0.3)
+    pushed = mpfc.reference_state("left", v, 0.2) + np.array([0.08, -0.05, 0.0, 4.0])
+    late = mpfc.solve(pushed, np.zeros(3), "left", ground, v, 0.2)
+    box = PARAMS.end_of_swing_box_m
+    d = np.abs(late.footsteps_world[0, :2] - first.footsteps_world[0, :2])
+    assert np.all(d <= box + 1e-9)
+    mpfc.reset()
+    free = mpfc.solve(pushed, np.zeros(3), "left", ground, v, 0.2)
+    assert np.max(np.abs(free.footsteps_world[0, :2] - first.footsteps_world[0, :2])) > box
+    assert late.cost > free.cost
+
+
+def test_three_d_footholds_and_yaw() -> None:
+    """Tilted, raised footholds: the step lies on the plane; yaw rotates the plan."""
+    mpfc = MPFC(PARAMS)
+    checked = 0
+    for inst in random_instances(5, 30, seed=3):
+        mpfc.reset()
+        sol = solve(mpfc, inst)
+        if not sol:
+            continue
+        check_plan(sol, inst)
+        R = rot_z(inst.yaw_rad)
+        np.testing.assert_allclose(sol.footsteps_world,
+                                   inst.stance_foot + sol.footsteps_stance @ R.T, atol=1e-12)
+        checked += 1
+    assert checked >= 20
+
+
+def test_pruning_rule_against_shapely() -> None:
+    rng = np.random.default_rng(4)
+    mpfc = MPFC(PARAMS)
+    inst = random_instances(15, 1, seed=8)[0]
+    extra = [square(*rng.uniform(-6, 6, 2), 0.2, fid=500 + i) for i in range(20)]
+    fhs = inst.footholds + extra
+    R = rot_z(inst.yaw_rad)
+    anchor = np.array([0.2, -0.3])
+    kept, dist = select_footholds(fhs, inst.stance_foot, R, anchor, 1.8, 7)
+    anchor_w = inst.stance_foot[:2] + R[:2, :2] @ anchor
+    ref = np.array([shapely.geometry.Polygon(f.vertices[:, :2]).distance(
+        shapely.geometry.Point(anchor_w)) for f in fhs])
+    np.testing.assert_allclose(dist, ref, atol=1e-9)
+    within = np.flatnonzero(ref <= 1.8)
+    want = sorted(within[np.argsort(ref[within], kind="stable")][:7].tolist())
+    assert kept.source_index.tolist() == want
+    assert kept.n == min(7, len(within))
+    # The solver never uses a foothold it pruned.
+    sol = mpfc.solve(inst.x0, inst.stance_foot, inst.stance_side, fhs, inst.v_des,
+                     inst.t_remaining_s, yaw_rad=inst.yaw_rad)
+    assert sol.n_footholds_used <= PARAMS.max_footholds
+    assert all(i < len(inst.footholds) or ref[i] <= 1.8 for i in sol.chosen_foothold_indices)
+
+
+def test_fast_condensing_matches_generic_recursion() -> None:
+    mpfc = MPFC(PARAMS)
+    for inst in random_instances(5, 10, seed=9):
+        prob = mpfc.build_problem(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
+                                  inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
+        a, b = condense(prob), condense(prob, tail_structure(prob))
+        np.testing.assert_allclose(b.miqp.H, a.miqp.H, rtol=1e-11, atol=1e-9)
+        np.testing.assert_allclose(b.miqp.f, a.miqp.f, rtol=1e-11, atol=1e-9)
+        np.testing.assert_allclose(b.miqp.G, a.miqp.G, atol=1e-12)
+        np.testing.assert_allclose(b.miqp.bu, a.miqp.bu, atol=1e-12)
+        assert b.miqp.r == pytest.approx(a.miqp.r, rel=1e-11, abs=1e-9)
+
+
+def test_same_inputs_same_result() -> None:
+    inst = random_instances(7, 1, seed=2)[0]
+    a, b = solve(MPFC(PARAMS), inst), solve(MPFC(PARAMS), inst)
+    np.testing.assert_array_equal(a.footsteps_world, b.footsteps_world)
+    np.testing.assert_array_equal(a.ankle_torques_nm, b.ankle_torques_nm)
+    assert a.qp_count == b.qp_count
+
+
+def test_hard_com_box_option() -> None:
+    mpfc = MPFC(dataclasses.replace(PARAMS, com_box_slack_weight=0.0))
+    for inst in random_instances(3, 20, seed=6):
+        sol = solve(mpfc, inst)
+        assert sol.com_slack_m == 0.0
+        if sol:
+            assert sol.problem is not None
+            ref = solve_brute_force(sol.problem)
+            assert abs(sol.cost - ref.cost) <= 1e-7 * max(1.0, ref.cost)
+
+
+def test_bad_input_raises() -> None:
+    mpfc = MPFC(PARAMS)
+    ok = dict(x0=np.zeros(4), stance_foot=np.zeros(3), stance_side="left",
+              footholds=[square(0, 0, 1)], v_des=(0.2, 0.0), t_remaining_s=0.2)
+    for key, bad, exc in [("x0", [0.0, np.nan, 0, 0], ValueError), ("x0", np.zeros(3), ValueError),
+                          ("stance_foot", np.zeros(2), ValueError),
+                          ("stance_side", "both", ValueError),
+                          ("v_des", (np.inf, 0.0), ValueError),
+                          ("t_remaining_s", 0.5, ValueError), ("t_remaining_s", -0.1, ValueError),
+                          ("footholds", [object()], TypeError)]:
+        with pytest.raises(exc):
+            mpfc.solve(**{**ok, key: bad})
+
+
+def test_params_validate_and_load() -> None:
+    p = from_mapping(MPFCParams, {"n_modes": 2, "q_diag": [2, 2, 0.02, 0.02]})
+    assert p.n_modes == 2 and p.q_diag == (2.0, 2.0, 0.02, 0.02)
+    with pytest.raises(ConfigError, match="valid keys"):
+        from_mapping(MPFCParams, {"horizon": 3})
+    for bad in ({"big_m": 0.0}, {"n_knots": 1}, {"reset_hold": "x"}, {"q_diag": [1, 1, 1, -1]}):
+        with pytest.raises(ConfigError):
+            from_mapping(MPFCParams, bad)
+
+
+def test_two_mode_horizon_and_zoh_reset() -> None:
+    """Other horizon and reset options still match brute force."""
+    params = dataclasses.replace(PARAMS, n_modes=2, n_knots=5, reset_hold="zoh")
+    mpfc = MPFC(params)
+    rng = np.random.default_rng(12)
+    for _ in range(20):
+        inst = random_instance(rng, mpfc, 6)
+        mpfc.reset()
+        sol = solve(mpfc, inst)
+        assert sol.problem is not None
+        ref = solve_brute_force(sol.problem)
+        assert bool(sol) == ref.feasible
+        if sol:
+            assert abs(sol.cost - ref.cost) <= 1e-7 * max(1.0, ref.cost)
+            check_plan(sol, inst)

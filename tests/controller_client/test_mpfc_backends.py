@@ -1,0 +1,117 @@
+"""The branch-and-bound against Gurobi and cvxpy (SCIP) on the uncondensed MIQP.
+
+Skipped when the solver is absent; Gurobi's pip licence is size-limited and
+N = 3, K = 10 with up to 15 footholds fits.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from benchmarks.bench_mpfc import random_instance
+from controller_client.mpfc import MPFC, MPFCParams
+from controller_client.mpfc_backends import (
+    GurobiMPFC,
+    cvxpy_solver_available,
+    gurobi_available,
+    solve_brute_force,
+    solve_cvxpy,
+)
+
+PARAMS = MPFCParams()
+
+needs_gurobi = pytest.mark.skipif(not gurobi_available(), reason="gurobipy or licence absent")
+
+
+@needs_gurobi
+@pytest.mark.parametrize("n_footholds", [1, 3, 5, 10, 15])
+def test_matches_gurobi(n_footholds: int) -> None:
+    """Gurobi (tolerances 1e-9) on the same formulation: costs agree to 1e-5 relative."""
+    mpfc = MPFC(PARAMS)
+    grb = GurobiMPFC(15, PARAMS.n_modes, PARAMS.n_knots)
+    rng = np.random.default_rng([31, n_footholds])
+    agree = 0
+    try:
+        for _ in range(12):
+            inst = random_instance(rng, mpfc, n_footholds)
+            mpfc.reset()
+            sol = mpfc.solve(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
+                             inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
+            assert sol.problem is not None
+            g = grb.solve(sol.problem)
+            assert g.feasible == bool(sol), (g.status, sol.reason)
+            if g.feasible:
+                assert abs(sol.cost - g.cost) <= 1e-5 * max(1.0, abs(g.cost))
+                # Gurobi's 3D footsteps lie on its chosen planes; heights agree when it
+                # chose the same footholds.
+                if g.assignment == tuple(
+                        int(np.flatnonzero(sol.problem.fh.source_index == i)[0])
+                        for i in sol.chosen_foothold_indices):
+                    assert g.footsteps is not None
+                    np.testing.assert_allclose(g.footsteps, sol.footsteps_stance, atol=2e-3)
+                    agree += 1
+    finally:
+        grb.close()
+    assert agree >= 4
+
+
+@needs_gurobi
+def test_gurobi_model_is_reused_across_shapes() -> None:
+    """One model, footholds of different counts and a hard box: still the brute-force optimum."""
+    import dataclasses
+
+    params = dataclasses.replace(PARAMS, com_box_slack_weight=0.0)
+    mpfc = MPFC(params)
+    grb = GurobiMPFC(8, params.n_modes, params.n_knots)
+    rng = np.random.default_rng(7)
+    try:
+        for nf in (2, 8, 1, 5):
+            inst = random_instance(rng, mpfc, nf)
+            prob = mpfc.build_problem(inst.x0, inst.stance_foot, inst.stance_side,
+                                      inst.footholds, inst.v_des, inst.t_remaining_s,
+                                      yaw_rad=inst.yaw_rad)
+            g, ref = grb.solve(prob), solve_brute_force(prob)
+            assert g.feasible == ref.feasible
+            if ref.feasible:
+                assert abs(g.cost - ref.cost) <= 1e-5 * max(1.0, ref.cost)
+        with pytest.raises(ValueError, match="exceed"):
+            inst = random_instance(rng, mpfc, 12)
+            grb.solve(mpfc.build_problem(inst.x0, inst.stance_foot, inst.stance_side,
+                                         inst.footholds, inst.v_des, 0.3,
+                                         yaw_rad=inst.yaw_rad))
+    finally:
+        grb.close()
+
+
+def _cvxpy_solver() -> str | None:
+    if cvxpy_solver_available("SCIP"):
+        return "SCIP"
+    if cvxpy_solver_available("GUROBI") and gurobi_available():
+        return "GUROBI"
+    return None
+
+
+@pytest.mark.skipif(_cvxpy_solver() is None, reason="no mixed-integer QP solver for cvxpy")
+def test_cvxpy_backend_matches_brute_force() -> None:
+    """The cvxpy model (SCIP when installed, else Gurobi through cvxpy).
+
+    A shorter horizon (N = 2, K = 5) keeps cvxpy's reformulation of the model
+    under the size-limited Gurobi licence.
+    """
+    import dataclasses
+
+    solver = _cvxpy_solver()
+    assert solver is not None
+    mpfc = MPFC(dataclasses.replace(PARAMS, n_modes=2, n_knots=5))
+    rng = np.random.default_rng(17)
+    for nf in (1, 3, 4):
+        inst = random_instance(rng, mpfc, nf)
+        prob = mpfc.build_problem(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
+                                  inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
+        opts = {"MIPGap": 1e-9, "FeasibilityTol": 1e-9, "IntFeasTol": 1e-9} \
+            if solver == "GUROBI" else {}
+        res, ref = solve_cvxpy(prob, solver, **opts), solve_brute_force(prob)
+        assert res.feasible == ref.feasible, res.status
+        if ref.feasible:
+            assert abs(res.cost - ref.cost) <= 1e-5 * max(1.0, ref.cost)
