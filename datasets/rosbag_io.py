@@ -94,27 +94,20 @@ def _parse_types(defs: list[tuple[str, str, str]]) -> dict[str, Any]:
 
 
 @functools.lru_cache(maxsize=16)
-def _store_for(defs: tuple[tuple[str, str, str], ...], missing: frozenset[str]) -> Any:
+def _store_for(defs: tuple[tuple[str, str, str], ...]) -> Any:
     """A typestore of a recording's definitions; cached (building one compiles code).
 
-    ``missing`` are channel types without a definition in the file: for
-    those the ROS 2 Jazzy and footholds types are added as a fallback.
+    The ROS 2 Jazzy and footholds types fill in what the file does not
+    define (schemaless channels, definitions stored without their
+    dependencies); the file's own definitions win.
     """
     from rosbags.typesys import Stores, get_typestore
 
     typs = _parse_types(list(defs))
-    fallback = schema.typestore().fielddefs
-    if missing - set(typs):
-        for name, fdef in fallback.items():
-            typs.setdefault(name, fdef)
+    for name, fdef in schema.typestore().fielddefs.items():
+        typs.setdefault(name, fdef)
     store = get_typestore(Stores.EMPTY)
-    try:
-        store.register(typs)
-    except Exception:  # a definition that refers to types the file does not define
-        for name, fdef in fallback.items():
-            typs.setdefault(name, fdef)
-        store = get_typestore(Stores.EMPTY)
-        store.register(typs)
+    store.register(typs)
     return store
 
 
@@ -215,12 +208,8 @@ class BagSource:
     def _set_mcap_types(self, scanner: McapScanner) -> None:
         defs = tuple(sorted((s.name, s.encoding, s.data.decode("utf-8", "replace"))
                             for s in scanner.schemas.values() if s.data))
-        with_defs = {d[0] for d in defs}
-        missing = frozenset(
-            scanner.schemas[ch.schema_id].name for ch in scanner.channels.values()
-            if ch.schema_id and scanner.schemas[ch.schema_id].name not in with_defs)
         try:
-            self._store = _store_for(defs, missing)
+            self._store = _store_for(defs)
         except DatasetError as exc:
             raise DatasetError(f"{self.file}: {exc}") from None
         except Exception as exc:  # rosbags' code generation on odd definitions
