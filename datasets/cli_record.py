@@ -17,11 +17,12 @@ import sys
 from typing import Any
 
 from datasets.errors import DatasetError
+from datasets.readers import BagReaderConfig
 from datasets.sim_recording import RecordingConfig
 
 __all__ = ["register", "CONFIG_SECTIONS"]
 
-CONFIG_SECTIONS = {"recording": RecordingConfig}
+CONFIG_SECTIONS = {"recording": RecordingConfig, "dataset_reader": BagReaderConfig}
 
 
 class _Bar:
@@ -90,8 +91,20 @@ def _cmd_info(args: argparse.Namespace) -> int:
     import numpy as np
 
     from datasets.readers import RosbagReader, open_dataset
+    from foothold_api.config import from_mapping, load_file
 
-    reader = open_dataset(args.path)
+    path = pathlib.Path(args.path)
+    if path.suffix in (".bag", ".db3", ".mcap") or path.is_dir() and (
+            any(path.glob("*.mcap")) or any(path.glob("*.db3"))):
+        data: dict[str, Any] = {}
+        if args.config:
+            data.update(load_file(args.config).get("dataset_reader") or {})
+        if args.cloud_topic:
+            data.setdefault("topics", {})
+            data["topics"] = {**data["topics"], "cloud": args.cloud_topic}
+        reader: Any = RosbagReader(path, from_mapping(BagReaderConfig, data))
+    else:
+        reader = open_dataset(path)
     n = 0
     first = last = None
     points = 0
@@ -161,6 +174,8 @@ def register(sub: Any) -> None:
     dsub = d.add_subparsers(dest="dataset_command", metavar="ACTION")
     i = dsub.add_parser("info", help="what a rosbag, PCD folder or elevation image holds")
     i.add_argument("path")
+    i.add_argument("--cloud-topic", help="PointCloud2 topic of a rosbag")
+    i.add_argument("--config", help="YAML/TOML; its 'dataset_reader' section configures rosbags")
     i.set_defaults(func=_cmd_info)
     b = dsub.add_parser("builtin", help="path of a built-in recording (generated on first use)")
     b.add_argument("name", nargs="?")

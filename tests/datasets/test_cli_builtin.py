@@ -97,3 +97,24 @@ def test_builtin_stairs_recording(tmp_path: pathlib.Path) -> None:
     drift_z = [f.state.base_pose[2, 3] - f.truth.state.base_pose[2, 3] for f in frames]
     # Upward touchdown jumps dominate the drift over a walk of several steps.
     assert drift_z[-1] > 0.01
+
+
+def test_dataset_info_on_foreign_bag_and_config_sections(
+        tmp_path: pathlib.Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from test_foreign_bags import _Scene, _write_ros2
+
+    bag = tmp_path / "robot"
+    _write_ros2(bag, _Scene(4), "mcap")
+    cfg = tmp_path / "reader.yaml"
+    cfg.write_text("dataset_reader:\n  topics:\n    tf: /robot/tf\n"
+                   "    tf_static: /robot/tf_static\n    odom_frame: map\n")
+    assert main(["dataset", "info", str(bag), "--cloud-topic", "/robot/front/points",
+                 "--config", str(cfg)]) == 0
+    out = capsys.readouterr().out
+    assert "cloud topic: /robot/front/points" in out and "frames: 4 over" in out
+    # Without the TF topic names no pose is found: every cloud is skipped.
+    assert main(["dataset", "info", str(bag)]) == 0
+    assert "clouds skipped for want of a pose: 4" in capsys.readouterr().out
+    assert main(["config", "show", "--format", "json"]) == 0
+    shown = capsys.readouterr().out
+    assert '"dataset_reader"' in shown and '"recording"' in shown
