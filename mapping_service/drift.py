@@ -476,7 +476,9 @@ class DriftEstimator:
         self.config = config if config is not None else DriftEstimatorConfig()
         cfg = self.config
         if cfg.robust_kernel == "cauchy":
-            self._kernel: gtsam.noiseModel.mEstimator.Base | None = (
+            self._kernel: (
+                gtsam.noiseModel.mEstimator.Cauchy | gtsam.noiseModel.mEstimator.Huber | None
+            ) = (
                 gtsam.noiseModel.mEstimator.Cauchy.Create(cfg.robust_k)
             )
         elif cfg.robust_kernel == "huber":
@@ -563,11 +565,10 @@ class DriftEstimator:
         phase = self._checker.phase
 
         reason = self._gate(patch, phase)
-        if reason is not None:
+        if reason is not None or patch is None:
             mean, var = self._predict(t)
-            self._estimate = DriftEstimate(mean, math.sqrt(var), False, reason)
+            self._estimate = DriftEstimate(mean, math.sqrt(var), False, reason or "no_patch")
             return self._estimate
-        assert patch is not None
         z = foot_z - patch.median_map_frame_m
         r_var = cfg.contact_sigma_m**2 + patch.median_variance_m2 + patch.spread_m**2
         pred_mean, _ = self._predict(t)
@@ -1101,11 +1102,13 @@ class TerrainGrid:
 
     def xs(self) -> npt.NDArray[np.float64]:
         """Cell-centre x of each row (m)."""
-        return self.x0_m + self.resolution_m * np.arange(self.height_m.shape[0])
+        return np.asarray(self.x0_m + self.resolution_m * np.arange(self.height_m.shape[0]),
+                          dtype=np.float64)
 
     def ys(self) -> npt.NDArray[np.float64]:
         """Cell-centre y of each column (m)."""
-        return self.y0_m + self.resolution_m * np.arange(self.height_m.shape[1])
+        return np.asarray(self.y0_m + self.resolution_m * np.arange(self.height_m.shape[1]),
+                          dtype=np.float64)
 
     def index_range(self, lo: float, hi: float, axis: int) -> slice:
         """Cells along ``axis`` with centre in [lo, hi] (tolerant of lattice-aligned bounds)."""
