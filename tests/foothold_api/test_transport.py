@@ -60,7 +60,7 @@ def _state(seq: int) -> RobotState:
 def ctx() -> Iterator[zmq.Context]:
     c = zmq.Context()
     yield c
-    c.term()
+    c.destroy(linger=0)  # closes what a failed test left open instead of blocking
 
 
 def _connected_pub_sub(ctx: zmq.Context, **kw: object

@@ -95,10 +95,7 @@ class Rig:
         return codec.decode(self.req.recv())
 
     def close(self) -> None:
-        self.sub.close()
-        self.tx.close()
-        self.req.close(0)
-        self.ctx.term()
+        self.ctx.destroy(linger=0)
         self.svc.close()
 
 
