@@ -88,7 +88,9 @@ class BipedSpec:
     (hip roll/yaw about 4.5 Nm x 25, hip pitch and knee about 12.2 Nm x 16,
     toe 0.9 Nm x 50). ``nominal_com_height_m`` fixes the nominal crouch: the
     knee angle is solved so that the CoM is that high above flat feet
-    (ANCHOR_FACTS: H 0.85 m in the authors' simulation).
+    (ANCHOR_FACTS: H 0.85 m in the authors' simulation). The blade's centre
+    (the foot frame) sits ``foot_offset_x_m`` ahead of the ankle axis, which
+    puts it under the CoM in the nominal crouch (within a few millimetres).
     """
 
     pelvis_mass_kg: float = 15.4
@@ -109,6 +111,7 @@ class BipedSpec:
     foot_length_m: float = 0.18
     foot_width_m: float = 0.04
     ankle_height_m: float = 0.035
+    foot_offset_x_m: float = 0.035
     camera_offset_m: tuple[float, float, float] = (0.14, 0.0, 0.06)
     camera_pitch_deg: float = 35.0
     nominal_com_height_m: float = 0.85
@@ -136,6 +139,8 @@ class BipedSpec:
         if any(not (math.isfinite(s) and s > 0) for s in self.pelvis_size_m):
             raise ConfigError(f"{o}.pelvis_size_m must be three sizes > 0")
         check_range(o, "camera_pitch_deg", self.camera_pitch_deg, 0.0, 89.0)
+        if not math.isfinite(self.foot_offset_x_m):
+            raise ConfigError(f"{o}.foot_offset_x_m must be finite")
         for j in LEG_JOINTS:
             lo, hi = getattr(self, f"{j}_limit_rad")
             if not lo < hi:
@@ -152,7 +157,8 @@ class BipedSpec:
 @dataclass(frozen=True)
 class LinkSpec:
     """One link: mass (kg), CoM (m, in the link frame), diagonal inertia (kg m^2, at the CoM),
-    and an optional shape (``("box", (sx, sy, sz))`` or ``("capsule", (radius, length))``)
+    and an optional shape (``("box", (sx, sy, sz))`` or ``("cylinder", (radius, length))``,
+    standard URDF geometry only, so every URDF parser reads it)
     placed at ``shape_xyz_m``."""
 
     name: str
@@ -350,17 +356,17 @@ def _structure(spec: BipedSpec) -> tuple[list[LinkSpec], list[JointSpec]]:
             # Motors sit near the hip: the thigh's CoM is at a third of its length.
             LinkSpec(th, s.thigh_mass_kg, (0.0, 0.0, -s.thigh_length_m / 3),
                      _rod_inertia(s.thigh_mass_kg, r, s.thigh_length_m),
-                     ("capsule", (r, s.thigh_length_m - 2 * r)),
+                     ("cylinder", (r, s.thigh_length_m - 2 * r)),
                      (0.0, 0.0, -0.5 * s.thigh_length_m)),
             LinkSpec(sh, s.shin_mass_kg, (0.0, 0.0, -0.4 * s.shin_length_m),
                      _rod_inertia(s.shin_mass_kg, 0.75 * r, s.shin_length_m),
-                     ("capsule", (0.75 * r, s.shin_length_m - 1.5 * r)),
+                     ("cylinder", (0.75 * r, s.shin_length_m - 1.5 * r)),
                      (0.0, 0.0, -0.5 * s.shin_length_m)),
-            LinkSpec(ft, s.foot_mass_kg, (0.0, 0.0, -0.5 * s.ankle_height_m),
+            LinkSpec(ft, s.foot_mass_kg, (s.foot_offset_x_m, 0.0, -0.5 * s.ankle_height_m),
                      _box_inertia(s.foot_mass_kg, s.foot_length_m, s.foot_width_m,
                                   s.ankle_height_m),
                      ("box", (s.foot_length_m, s.foot_width_m, s.ankle_height_m)),
-                     (0.0, 0.0, -0.5 * s.ankle_height_m), (0.2, 0.2, 0.2, 1.0)),
+                     (s.foot_offset_x_m, 0.0, -0.5 * s.ankle_height_m), (0.2, 0.2, 0.2, 1.0)),
         ]
         joints += [
             JointSpec(f"{side}_hip_roll", "revolute", "pelvis", hr,
@@ -383,7 +389,7 @@ def _structure(spec: BipedSpec) -> tuple[list[LinkSpec], list[JointSpec]]:
             name = f"{side}_{frame}"
             links.append(LinkSpec(name, _FRAME_MASS_KG, (0.0, 0.0, 0.0), (_FRAME_INERTIA,) * 3))
             joints.append(JointSpec(f"{name}_fixed", "fixed", ft, name,
-                                    (x, 0.0, -s.ankle_height_m)))
+                                    (s.foot_offset_x_m + x, 0.0, -s.ankle_height_m)))
         joints = [
             JointSpec(j.name, j.kind, j.parent, j.child, j.origin_xyz_m, j.origin_rpy_rad,
                       j.axis, j.limit_rad, j.effort_nm,
@@ -493,7 +499,7 @@ def generate_urdf(model: BipedModel | None = None) -> str:
             if kind == "box":
                 geom = f'<box size="{_v(dims)}"/>'
             else:
-                geom = f'<capsule radius="{_f(dims[0])}" length="{_f(dims[1])}"/>'
+                geom = f'<cylinder radius="{_f(dims[0])}" length="{_f(dims[1])}"/>'
             origin = f'<origin xyz="{_v(link.shape_xyz_m)}" rpy="0 0 0"/>'
             out.append(f"    <visual>{origin}<geometry>{geom}</geometry>"
                        f'<material name="{link.name}_mat"><color rgba="{_v(link.rgba)}"/>'
@@ -515,9 +521,9 @@ def generate_urdf(model: BipedModel | None = None) -> str:
 
 
 def default_cache_dir() -> pathlib.Path:
-    """``$FOOTHOLDS_CACHE_DIR`` or ``~/.cache/footholds``."""
-    env = os.environ.get("FOOTHOLDS_CACHE_DIR")
-    return pathlib.Path(env) if env else pathlib.Path.home() / ".cache" / "footholds"
+    """``$FOOTHOLDS_CACHE`` or ``~/.cache/footholds``."""
+    env = os.environ.get("FOOTHOLDS_CACHE")
+    return pathlib.Path(env).expanduser() if env else pathlib.Path.home() / ".cache" / "footholds"
 
 
 def write_urdf(model: BipedModel | None = None,

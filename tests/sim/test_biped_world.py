@@ -79,6 +79,8 @@ def test_pybullet_mass_com_and_frames_match_model_kinematics(cache) -> None:
         np.testing.assert_allclose(foot[:3, :3], np.eye(3), atol=1e-6)  # flat, x forward
         assert foot[2, 3] == pytest.approx(0.0, abs=1e-6)
         assert robot.com_position()[2] - foot[2, 3] == pytest.approx(0.85, abs=1e-6)
+        # The foot frames (ALIP contact points) sit under the CoM, within 5 mm along x.
+        assert abs(robot.com_position()[0] - foot[0, 3]) < 5e-3
         assert T0[2, 3] == pytest.approx(m.nominal_base_height_m, abs=1e-9)
         # Camera: on the pelvis, looking ahead and 30-45 degrees down.
         cam = robot.link_pose("camera")
@@ -87,10 +89,12 @@ def test_pybullet_mass_com_and_frames_match_model_kinematics(cache) -> None:
         np.testing.assert_allclose(cam, T0 @ m.T_base_camera, atol=1e-6)
 
 
-def test_pinocchio_agrees_on_mass_and_com(cache) -> None:
+def test_pinocchio_agrees_on_mass_and_com(capfd) -> None:
     pin = pytest.importorskip("pinocchio")
     m = biped_model()
     model = pin.buildModelFromXML(generate_urdf(m), pin.JointModelFreeFlyer())
+    # Standard URDF only: urdfdom reports no element it cannot parse.
+    assert "Error" not in capfd.readouterr().err
     data = model.createData()
     q = pin.neutral(model)
     # Pinocchio orders joints by the URDF tree (same as JOINT_NAMES here).
