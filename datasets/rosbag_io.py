@@ -4,7 +4,10 @@
 a rosbag2 directory, and yields :class:`RawMessage` s of chosen topics in
 file order, with a ``deserialize`` that knows the recording's types.
 
-- ROS 1 bags and SQLite rosbag2 storage are read with ``rosbags``.
+- ROS 1 bags and SQLite rosbag2 storage are read with ``rosbags``; a ROS 1
+  bag that rosbags cannot open (no index: the recorder was killed; or
+  truncated) is read by :class:`datasets.rosbag1_scan.Rosbag1Scanner` up to
+  its last complete chunk.
 - MCAP storage is read with :class:`datasets.mcap_scan.McapScanner`, which
   follows the record stream from the start, so a file whose writer was
   killed (no summary or footer; a rosbag2 directory without
@@ -26,6 +29,7 @@ from typing import Any
 from datasets import schema
 from datasets.errors import DatasetError
 from datasets.mcap_scan import McapScanner, Truncation
+from datasets.rosbag1_scan import Rosbag1Scanner
 
 __all__ = ["RawMessage", "BagSource", "resolve_bag_path"]
 
@@ -81,7 +85,7 @@ def _parse_types(defs: list[tuple[str, str, str]]) -> dict[str, Any]:
     sep = "=" * 80 + "\n"
     for msgtype, enc, text in defs:
         try:
-            if enc == "ros2msg":
+            if enc in ("ros2msg", "ros1msg"):
                 typs.update(get_types_from_msg(text, msgtype))
             elif enc in ("ros2idl", "omgidl"):
                 parts = text.split(sep)[1:] if text.startswith(sep + "IDL: ") else [text]
@@ -94,21 +98,28 @@ def _parse_types(defs: list[tuple[str, str, str]]) -> dict[str, Any]:
 
 
 @functools.lru_cache(maxsize=16)
-def _store_for(defs: tuple[tuple[str, str, str], ...]) -> Any:
+def _store_for(defs: tuple[tuple[str, str, str], ...], ros1: bool = False) -> Any:
     """A typestore of a recording's definitions; cached (building one compiles code).
 
-    The ROS 2 Jazzy and footholds types fill in what the file does not
-    define (schemaless channels, definitions stored without their
-    dependencies); the file's own definitions win.
+    Fallback types fill in what the file does not define (schemaless
+    channels, definitions stored without their dependencies): ROS 1 Noetic
+    for ROS 1 bags, ROS 2 Jazzy and the footholds types otherwise. The
+    file's own definitions win.
     """
     from rosbags.typesys import Stores, get_typestore
 
     typs = _parse_types(list(defs))
-    for name, fdef in schema.typestore().fielddefs.items():
+    fallback = get_typestore(Stores.ROS1_NOETIC) if ros1 else schema.typestore()
+    for name, fdef in fallback.fielddefs.items():
         typs.setdefault(name, fdef)
     store = get_typestore(Stores.EMPTY)
     store.register(typs)
     return store
+
+
+def scanner_end(path: pathlib.Path) -> int:
+    """Size of a file in bytes (where an unindexed bag ends)."""
+    return path.stat().st_size
 
 
 class BagSource:
@@ -143,8 +154,17 @@ class BagSource:
         if self.kind == "mcap-split":
             raise DatasetError(f"{self.path}: split MCAP recordings (several .mcap files) are "
                                f"not supported; open each file")
+        self._ros1_scan = False
         if self.kind == "mcap":
             self._scan_types()
+        elif self.kind == "rosbag1":
+            try:
+                self._open_rosbags()
+            except DatasetError as exc:
+                # Unindexed (killed recorder) or truncated: read the record stream.
+                log.info("%s; scanning the bag from the start", exc)
+                self._ros1_scan = True
+                self._scan_types_ros1()
         else:
             self._open_rosbags()
 
@@ -187,6 +207,53 @@ class BagSource:
             raise DatasetError(f"{self.file}: {self.kind} recording broke after messages "
                                f"({done}): {exc}") from None
 
+    # -- ROS 1 bags that rosbags cannot open -----------------------------------------
+
+    def _report_truncation(self) -> None:
+        if self.truncation is None:
+            return
+        text = (f"{self.file}: unfinished recording, truncated at byte "
+                f"{self.truncation.offset}: {self.truncation.reason}")
+        if self.strict:
+            raise DatasetError(text)
+        log.warning("%s; reading up to the last complete chunk", text)
+
+    def _scan_types_ros1(self) -> None:
+        from rosbags.typesys.msg import normalize_msgtype
+
+        scanner = Rosbag1Scanner(self.file)
+        for _ in scanner.messages():
+            pass
+        defs = tuple(sorted({(normalize_msgtype(c.msgtype), "ros1msg", c.msgdef)
+                             for c in scanner.connections.values() if c.msgdef}))
+        try:
+            self._store = _store_for(defs, ros1=True)
+        except DatasetError as exc:
+            raise DatasetError(f"{self.file}: {exc}") from None
+        except Exception as exc:  # rosbags' code generation on odd definitions
+            raise DatasetError(f"{self.file}: cannot build the message types: {exc}") from None
+        self.topics = {c.topic: normalize_msgtype(c.msgtype)
+                       for c in scanner.connections.values()}
+        self.truncation = scanner.truncation
+        if self.truncation is None and not scanner.indexed:
+            self.truncation = Truncation(scanner_end(self.file), "bag has no index "
+                                         "(the recorder did not finish)")
+        self._report_truncation()
+
+    def _ros1_messages(self, topics: Collection[str]) -> Iterator[RawMessage]:
+        from rosbags.typesys.msg import normalize_msgtype
+
+        scanner = Rosbag1Scanner(self.file)
+        counts: dict[str, int] = {}
+        for m in scanner.messages():
+            c = scanner.connections[m.conn]
+            if c.topic not in topics:
+                continue
+            n = counts.get(c.topic, 0)
+            counts[c.topic] = n + 1
+            yield RawMessage(c.topic, normalize_msgtype(c.msgtype), m.time_ns, m.data,
+                             f"{self.file}: {c.topic} message {n} (chunk at byte {m.offset})")
+
     # -- MCAP ---------------------------------------------------------------------
 
     def _scan_types(self) -> None:
@@ -198,12 +265,7 @@ class BagSource:
             log.warning("%s: MCAP profile %r, expected 'ros2'", self.file, scanner.profile)
         self._set_mcap_types(scanner)
         self.truncation = scanner.truncation
-        if self.truncation is not None:
-            text = (f"{self.file}: unfinished recording, truncated at byte "
-                    f"{self.truncation.offset}: {self.truncation.reason}")
-            if self.strict:
-                raise DatasetError(text)
-            log.warning("%s; reading up to the last complete chunk", text)
+        self._report_truncation()
 
     def _set_mcap_types(self, scanner: McapScanner) -> None:
         defs = tuple(sorted((s.name, s.encoding, s.data.decode("utf-8", "replace"))
@@ -243,6 +305,8 @@ class BagSource:
         wanted = set(topics)
         if self.kind == "mcap":
             yield from self._mcap_messages(wanted)
+        elif self._ros1_scan:
+            yield from self._ros1_messages(wanted)
         else:
             yield from self._rosbags_messages(wanted)
 

@@ -17,6 +17,7 @@ from conftest import Synthetic, make_recording
 from datasets.errors import DatasetError
 from datasets.mcap_scan import McapScanner
 from datasets.readers import BagReaderConfig, RosbagReader
+from datasets.schema import Topics
 
 
 def _cloud_chunks(mcap: pathlib.Path) -> list[tuple[int, int]]:
@@ -213,3 +214,86 @@ def test_killed_recorder_is_readable(tmp_path: pathlib.Path) -> None:
     assert [f.index for f in frames] == list(range(len(frames)))
     assert all(f.state is not None and f.truth is not None for f in frames)
     assert all(f.cloud.image_shape == (9, 16) for f in frames)
+
+
+def _ros1_bag(path: pathlib.Path, n: int, *, finish: bool) -> list[np.ndarray]:
+    """A ROS 1 bag with one cloud per chunk; ``finish=False`` leaves it unindexed
+    (rosbags' ``abort``: what a killed recorder leaves)."""
+    from rosbags.rosbag1 import Writer
+    from test_foreign_bags import _cloud, _ros1_store, _tf_stamped
+
+    store = _ros1_store()
+    rng = np.random.default_rng(4)
+    clouds = []
+    w = Writer(path)
+    w.chunk_threshold = 1  # every message closes its chunk
+    w.open()
+    c_tf = w.add_connection("/tf", "tf2_msgs/msg/TFMessage", typestore=store)
+    c_pc = w.add_connection("/pts", "sensor_msgs/msg/PointCloud2", typestore=store)
+    for k in range(n):
+        t = k * 10**8
+        T = np.eye(4)
+        T[0, 3] = 0.1 * k
+        msg = store.types["tf2_msgs/msg/TFMessage"](
+            transforms=[_tf_stamped(store, t, "odom", "lidar", T)])
+        w.write(c_tf, t, store.serialize_ros1(msg, "tf2_msgs/msg/TFMessage"))
+        pts = rng.normal(size=(8, 3)).astype(np.float32)
+        w.write(c_pc, t, store.serialize_ros1(_cloud(store, t, "lidar", pts, float64=False),
+                                               "sensor_msgs/msg/PointCloud2"))
+        clouds.append(pts)
+    if finish:
+        w.close()
+    else:
+        w.abort()
+    return clouds
+
+
+def test_unindexed_ros1_bag_is_read(tmp_path: pathlib.Path) -> None:
+    from rosbags.highlevel import AnyReader
+
+    bag = tmp_path / "killed.bag"
+    clouds = _ros1_bag(bag, 6, finish=False)
+    with pytest.raises(Exception, match="not indexed"):
+        AnyReader([bag]).open()  # rosbags needs the index
+    cfg = BagReaderConfig(topics=Topics(cloud="/pts"))
+    reader = RosbagReader(bag, cfg)
+    frames = list(reader)
+    assert len(frames) == 6
+    assert all(np.array_equal(f.cloud.points, c) for f, c in zip(frames, clouds, strict=True))
+    assert [f.cloud.sensor_pose[0, 3] for f in frames] == pytest.approx([0.1 * k for k in range(6)])
+    assert "no index" in reader.source.truncation.reason
+    with pytest.raises(DatasetError, match=r"killed\.bag: unfinished recording"):
+        RosbagReader(bag, BagReaderConfig(topics=Topics(cloud="/pts"), strict=True))
+
+
+def test_truncated_ros1_bag_reads_complete_chunks(tmp_path: pathlib.Path) -> None:
+    import struct
+
+    from rosbags.rosbag1 import Reader
+
+    bag = tmp_path / "full.bag"
+    clouds = _ros1_bag(bag, 6, finish=True)
+    data = bag.read_bytes()
+    # Reference: rosbags' index says which chunk holds each cloud; a chunk record
+    # ends after its two length-prefixed parts (header, data).
+    with Reader(bag) as r:
+        (pc_id,) = [c.id for c in r.connections if c.topic == "/pts"]
+        starts = [ch.pos for ch in r.chunk_infos if ch.connection_counts.get(pc_id)]
+    ends = []
+    for pos in starts:
+        (hlen,) = struct.unpack_from("<I", data, pos)
+        (dlen,) = struct.unpack_from("<I", data, pos + 4 + hlen)
+        ends.append(pos + 8 + hlen + dlen)
+    cfg = BagReaderConfig(topics=Topics(cloud="/pts"))
+    for k, cut in enumerate(sorted({ends[0], ends[0] + 3, ends[2] - 1, ends[4], len(data) - 5})):
+        short = tmp_path / f"cut{k}.bag"
+        short.write_bytes(data[:cut])
+        frames = list(RosbagReader(short, cfg))
+        assert len(frames) == sum(e <= cut for e in ends), cut
+        for f, c in zip(frames, clouds, strict=False):
+            assert np.array_equal(f.cloud.points, c)
+    bad = bytearray(data)
+    bad[:4] = b"#ROZ"
+    (tmp_path / "bad.bag").write_bytes(bytes(bad))
+    with pytest.raises(DatasetError, match=r"bad\.bag: at byte 0: not a ROS 1 bag"):
+        RosbagReader(tmp_path / "bad.bag", cfg)
