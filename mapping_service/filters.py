@@ -10,7 +10,7 @@ dense image. Each stage can be switched off.
 Examples
 --------
 >>> h = np.zeros((20, 20)); h[5, 5] = np.nan; h[10, 10] = 0.3
->>> out = apply_filters(h, FilterConfig(erosion_kernel_cells=0, gaussian_sigma_cells=0.0))
+>>> out = apply_filters(h, FilterConfig())
 >>> bool(np.isfinite(out.filled).all()), float(out.smoothed[10, 10])  # median removes the spike
 (True, 0.0)
 """
@@ -48,17 +48,29 @@ class FilterConfig:
         only these). Authors' value 5 (ANCHOR_FACTS; S3 "5x5 median").
     erosion_kernel_cells : int
         Square kernel of the grey-scale erosion (local minimum) of the
-        heights (0 = off). Authors' value 5 (ANCHOR_FACTS).
+        heights (0 = off). The authors used 5 (ANCHOR_FACTS).
     gaussian_sigma_cells : float
-        Standard deviation of the Gaussian blur in cells (0 = off). The paper
-        gives no value; 1 cell keeps treads of a few cells intact.
+        Standard deviation of the Gaussian blur in cells (0 = off); the
+        paper gives no value.
+
+    Notes
+    -----
+    Erosion and blur are off by default. Both widen the unsafe band at every
+    edge (the paper notes the blur raises the effective margin), and at
+    0.04 m cells that band plus the 5 cm margin erased narrow treads: on
+    ``../shared/data`` the validation found 28 of 28 fitting treads on
+    terrain.png with both off, 24-25 with erosion 3 or 5 or a blur of
+    0.5-1 cell, and lost raised bars of gaps.png and demo_terrain.png with
+    erosion 3 plus a 1-cell blur (tests/mapping_service/test_segment_validation.py).
+    Set ``erosion_kernel_cells=5`` and ``gaussian_sigma_cells`` for the
+    authors' behaviour.
     """
 
     fill_method: str = "inpaint"
     inpaint_radius_cells: int = 3
     median_kernel_cells: int = 5
-    erosion_kernel_cells: int = 5
-    gaussian_sigma_cells: float = 1.0
+    erosion_kernel_cells: int = 0
+    gaussian_sigma_cells: float = 0.0
 
     def __post_init__(self) -> None:
         o = "FilterConfig"

@@ -36,7 +36,7 @@ import numpy as np
 import shapely
 from shapely.geometry import MultiPolygon, Polygon
 
-from foothold_api.config import check_nonnegative, check_positive, check_range
+from foothold_api.config import check_choice, check_nonnegative, check_positive, check_range
 from foothold_api.errors import ConfigError
 from mapping_service.elevation_image import GridGeometry
 
@@ -68,10 +68,18 @@ class SteppabilityConfig:
     max_roughness_m : float
         Plane RMS limit; authors 0.02-0.04 m, ETH 0.02 m.
     max_step_m : float
-        Largest height difference between 4-neighbouring cells of the
-        median-filtered map inside one region (0 = off). 0.04 m keeps 35
-        degree slopes at 5 cm cells (3.5 cm per cell) and splits steps above
-        the 5 cm the validation checks.
+        Largest height difference between 4-neighbouring cells inside one
+        region (0 = off). 0.04 m keeps 35 degree slopes at 5 cm cells (3.5 cm
+        per cell) and splits steps above the 5 cm the validation checks.
+    step_test_on : {"filled", "denoised"}
+        Heights the step test reads: the filled input (default: keeps thin
+        walls and posts that the median filter erases) or the median-filtered
+        map (ignores single-cell outliers of a noisy map).
+    max_normal_change_deg : float
+        Largest angle between the local plane normals of 4-neighbouring
+        cells inside one region (0 = off). Splits a ramp from the ground at
+        its crease, so each region is one plane (ETH's pipeline re-fits
+        non-planar regions with RANSAC instead).
     use_curvature : bool
         Reject cells where the Laplacian of Gaussian is above ``max_curvature_per_m``.
     curvature_sigma_m : float
@@ -89,6 +97,8 @@ class SteppabilityConfig:
     max_inclination_deg: float = 30.0
     max_roughness_m: float = 0.02
     max_step_m: float = 0.04
+    step_test_on: str = "filled"
+    max_normal_change_deg: float = 5.0
     use_curvature: bool = False
     curvature_sigma_m: float = 0.045
     max_curvature_per_m: float = 5.0
@@ -102,6 +112,8 @@ class SteppabilityConfig:
         check_range(o, "max_inclination_deg", self.max_inclination_deg, 0.0, 89.0)
         check_positive(o, "max_roughness_m", self.max_roughness_m)
         check_nonnegative(o, "max_step_m", self.max_step_m)
+        check_choice(o, "step_test_on", self.step_test_on, ("filled", "denoised"))
+        check_range(o, "max_normal_change_deg", self.max_normal_change_deg, 0.0, 90.0)
         check_positive(o, "curvature_sigma_m", self.curvature_sigma_m)
         check_positive(o, "max_curvature_per_m", self.max_curvature_per_m)
         check_range(o, "hysteresis", self.hysteresis, 0.0, 10.0)
@@ -124,17 +136,32 @@ class RegionConfig:
         Polygons (after the margin) smaller than this are dropped; the
         paper's 0.1 m^2 piece filter, applied early because no piece of a
         smaller polygon could pass it.
+    max_plane_error_m : float
+        A component whose cells lie farther than this from its fitted plane
+        is split into planes (ETH's global plane-fit distance threshold,
+        0.025 m, cpd_parameters.yaml): sequentially, the most common local
+        plane (cell normals binned by 0.05, offsets by 2 cm) seeds a plane
+        whose inliers (within this distance, normals within 10 degrees) form
+        new regions, until the rest is too small (a histogram version of
+        ETH's RANSAC refinement).
+    max_planes_per_region : int
+        Planes extracted from one component at most.
     """
 
     margin_m: float = 0.05
     simplify_tolerance_cells: float = 0.5
     min_area_m2: float = 0.1
+    max_plane_error_m: float = 0.025
+    max_planes_per_region: int = 8
 
     def __post_init__(self) -> None:
         o = "RegionConfig"
         check_nonnegative(o, "margin_m", self.margin_m)
         check_range(o, "simplify_tolerance_cells", self.simplify_tolerance_cells, 0.0, 5.0)
         check_nonnegative(o, "min_area_m2", self.min_area_m2)
+        check_positive(o, "max_plane_error_m", self.max_plane_error_m)
+        if not 1 <= self.max_planes_per_region <= 64:
+            raise ConfigError(f"{o}.max_planes_per_region must be in [1, 64]")
 
 
 @dataclass(frozen=True, eq=False)
@@ -144,18 +171,27 @@ class Steppability:
     Attributes
     ----------
     inclination_rad, roughness_m : float arrays
+    normal_uv : (H, W, 3) float array
+        Unit upward normal of each cell's local plane in index space: the
+        first two components along the row and column axes (see
+        :meth:`GridGeometry.matrix`), the third along z.
     curvature_per_m : float array or None
         Positive part of the LoG (only with ``use_curvature``).
     jump : bool array
         Cells next to a height jump above ``max_step_m``.
+    crease : bool array
+        Cells whose normal differs from a neighbour's by more than
+        ``max_normal_change_deg``.
     safe : bool array
         Steppable cells.
     """
 
     inclination_rad: np.ndarray
     roughness_m: np.ndarray
+    normal_uv: np.ndarray
     curvature_per_m: np.ndarray | None
     jump: np.ndarray
+    crease: np.ndarray
     safe: np.ndarray
 
 
@@ -169,8 +205,8 @@ class PlanarRegion:
         Connected-component label in this frame.
     polygon : shapely Polygon
         Outline after simplification and the margin, xy metres.
-    outline : shapely Polygon
-        Exact outline of the component's cells (before the margin).
+    outline : shapely Polygon or MultiPolygon
+        Exact outline of the planar part's cells (before the margin).
     normal : (3,) array
         Unit plane normal, ``normal[2] > 0``.
     offset : float
@@ -182,7 +218,7 @@ class PlanarRegion:
 
     label: int
     polygon: Polygon
-    outline: Polygon
+    outline: Polygon | MultiPolygon
     normal: np.ndarray
     offset: float
     rms_m: float
@@ -212,7 +248,7 @@ def _window_moments(z: np.ndarray, k: int) -> tuple[np.ndarray, ...]:
 
 def steppability(
     smoothed: np.ndarray,
-    denoised: np.ndarray,
+    step_heights: np.ndarray,
     valid: np.ndarray,
     resolution_m: float,
     config: SteppabilityConfig | None = None,
@@ -224,8 +260,8 @@ def steppability(
     ----------
     smoothed : (H, W) array
         Heights after all filters (metres), dense.
-    denoised : (H, W) array
-        Median-filtered heights (metres), dense; used for the jump test.
+    step_heights : (H, W) array
+        Dense heights (metres) for the step (jump) test.
     valid : (H, W) bool
         Observed cells; unobserved cells are never safe.
     resolution_m : float
@@ -240,9 +276,10 @@ def steppability(
     """
     cfg = config or SteppabilityConfig()
     z = np.asarray(smoothed, dtype=np.float64)
-    if z.ndim != 2 or z.shape != np.shape(denoised) or z.shape != np.shape(valid):
-        raise ValueError("steppability: smoothed, denoised and valid must share one (H, W) shape")
-    if not np.isfinite(z).all() or not np.isfinite(denoised).all():
+    if z.ndim != 2 or z.shape != np.shape(step_heights) or z.shape != np.shape(valid):
+        raise ValueError("steppability: smoothed, step_heights and valid must share one (H, W) "
+                         "shape")
+    if not np.isfinite(z).all() or not np.isfinite(step_heights).all():
         raise ValueError("steppability: heights must be dense (fill unobserved cells first)")
     if not resolution_m > 0:
         raise ValueError(f"steppability: resolution_m must be > 0, got {resolution_m}")
@@ -266,6 +303,10 @@ def steppability(
         cos_incl = np.where(nrm > 0, nz / nrm, 0.0)
     incl = np.arccos(np.clip(cos_incl, 0.0, 1.0))
     rough = np.sqrt(lam)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        inv_n = np.where(nrm > 0, 1.0 / nrm, 0.0)
+    # Upward eigenvector: -(a, b, lam - s).
+    normal_uv = np.stack([-a * inv_n, -b * inv_n, nz * inv_n], axis=-1)
 
     curv = None
     relax = 1.0
@@ -295,19 +336,30 @@ def steppability(
 
     jump = np.zeros(z.shape, dtype=bool)
     if cfg.max_step_m > 0:
-        d = np.asarray(denoised, dtype=np.float64)
-        dx = np.abs(np.diff(d, axis=0)) > cfg.max_step_m
-        dy = np.abs(np.diff(d, axis=1)) > cfg.max_step_m
-        jump[:-1] |= dx
-        jump[1:] |= dx
-        jump[:, :-1] |= dy
-        jump[:, 1:] |= dy
-    safe &= ~jump
+        d = np.asarray(step_heights, dtype=np.float64)
+        _mark_pairs(jump, np.abs(np.diff(d, axis=0)) > cfg.max_step_m,
+                    np.abs(np.diff(d, axis=1)) > cfg.max_step_m)
+    crease = np.zeros(z.shape, dtype=bool)
+    if cfg.max_normal_change_deg > 0:
+        nx, ny, nzz = normal_uv[..., 0], normal_uv[..., 1], normal_uv[..., 2]
+        cos_lim = math.cos(math.radians(cfg.max_normal_change_deg))
+        dot_x = nx[1:] * nx[:-1] + ny[1:] * ny[:-1] + nzz[1:] * nzz[:-1]
+        dot_y = nx[:, 1:] * nx[:, :-1] + ny[:, 1:] * ny[:, :-1] + nzz[:, 1:] * nzz[:, :-1]
+        _mark_pairs(crease, dot_x < cos_lim, dot_y < cos_lim)
+    safe &= ~(jump | crease)
     safe &= np.asarray(valid, dtype=bool)
     if cfg.opening_cells >= 2:
         kern = np.ones((cfg.opening_cells, cfg.opening_cells), np.uint8)
         safe = cv2.morphologyEx(safe.astype(np.uint8), cv2.MORPH_OPEN, kern).astype(bool)
-    return Steppability(incl, rough, curv, jump, safe)
+    return Steppability(incl, rough, normal_uv, curv, jump, crease, safe)
+
+
+def _mark_pairs(out: np.ndarray, along_rows: np.ndarray, along_cols: np.ndarray) -> None:
+    """Set both cells of every flagged 4-neighbour pair in ``out`` (H, W)."""
+    out[:-1] |= along_rows
+    out[1:] |= along_rows
+    out[:, :-1] |= along_cols
+    out[:, 1:] |= along_cols
 
 
 def shift_mask(mask: np.ndarray, di: int, dj: int) -> np.ndarray:
@@ -346,34 +398,6 @@ def fit_plane(points: np.ndarray) -> tuple[np.ndarray, float, float]:
     if n[2] < 0:
         n = -n
     return n, float(n @ c), float(math.sqrt(max(w[0], 0.0)))
-
-
-def _region_planes(
-    labels: np.ndarray, n_labels: int, z: np.ndarray, geometry: GridGeometry
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """PCA planes of every label at once from per-label moment sums."""
-    x, y = geometry.cell_centers()
-    x = x - geometry.origin_xy[0]
-    y = y - geometry.origin_xy[1]
-    zr = float(np.median(z))
-    zz = z - zr
-    lab = labels.ravel()
-    cnt = np.bincount(lab, minlength=n_labels).astype(np.float64)
-    cols = (x.ravel(), y.ravel(), zz.ravel())
-    sums = np.stack([np.bincount(lab, weights=q, minlength=n_labels) for q in cols], axis=1)
-    mean = sums / np.maximum(cnt, 1.0)[:, None]
-    cov = np.empty((n_labels, 3, 3))
-    for a in range(3):
-        for b in range(a, 3):
-            m = np.bincount(lab, weights=cols[a] * cols[b], minlength=n_labels)
-            cov[:, a, b] = cov[:, b, a] = m / np.maximum(cnt, 1.0) - mean[:, a] * mean[:, b]
-    w, v = np.linalg.eigh(cov)
-    n = v[:, :, 0]
-    n = np.where(n[:, 2:3] < 0, -n, n)
-    centre = mean + np.array([geometry.origin_xy[0], geometry.origin_xy[1], zr])
-    offset = np.einsum("ij,ij->i", n, centre)
-    rms = np.sqrt(np.maximum(w[:, 0], 0.0))
-    return n, offset, rms
 
 
 def _lattice_ring(cnt: np.ndarray, lat: np.ndarray) -> np.ndarray:
@@ -480,11 +504,68 @@ class Regions:
     regions: list[PlanarRegion] = field(default_factory=list)
 
 
+def _plane_of(p: np.ndarray) -> tuple[np.ndarray, float, float, float]:
+    """PCA plane of points (N, 3): normal (z > 0), offset, RMS and max distance."""
+    n, b, rms = fit_plane(p)
+    return n, b, rms, float(np.abs(p @ n - b).max())
+
+
+def _split_planes(
+    pts: np.ndarray, nrm: np.ndarray, cfg: RegionConfig, min_cells: int
+) -> list[tuple[np.ndarray, np.ndarray, float, float]]:
+    """Sequential plane extraction from a non-planar component.
+
+    Parameters
+    ----------
+    pts : (N, 3) cell centres with heights; nrm : (N, 3) local unit normals (map frame).
+
+    Returns
+    -------
+    list of (inlier indices, normal, offset, rms)
+    """
+    remaining = np.ones(pts.shape[0], dtype=bool)
+    cos_lim = math.cos(math.radians(10.0))
+    out = []
+    for _ in range(4 * cfg.max_planes_per_region):
+        if len(out) >= cfg.max_planes_per_region:
+            break
+        idx = np.flatnonzero(remaining)
+        if idx.size < min_cells:
+            break
+        n_loc = nrm[idx]
+        b_loc = np.einsum("ij,ij->i", n_loc, pts[idx])
+        key = (np.round(n_loc[:, 0] / 0.05).astype(np.int64) * 64
+               + np.round(n_loc[:, 1] / 0.05).astype(np.int64)) * 1_000_003 \
+            + np.round(b_loc / 0.02).astype(np.int64)
+        _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+        seed = idx[inv == int(np.argmax(counts))]
+        if seed.size < 3:
+            remaining[seed] = False
+            continue
+        n, b, _ = fit_plane(pts[seed])
+        inl = idx
+        for _refit in range(2):
+            ok = (np.abs(pts[idx] @ n - b) < cfg.max_plane_error_m) & (nrm[idx] @ n > cos_lim)
+            inl = idx[ok]
+            if inl.size < 3:
+                break
+            n, b, _ = fit_plane(pts[inl])
+        if inl.size < min_cells:
+            remaining[seed] = False
+            continue
+        rms = float(np.sqrt(np.mean((pts[inl] @ n - b) ** 2)))
+        out.append((inl, n, b, rms))
+        remaining[inl] = False
+        remaining[seed] = False
+    return out
+
+
 def extract_regions(
     safe: np.ndarray,
     heights: np.ndarray,
     geometry: GridGeometry,
     config: RegionConfig | None = None,
+    normal_uv: np.ndarray | None = None,
 ) -> Regions:
     """Connected safe components -> planar polygons with holes, shrunk by the margin.
 
@@ -496,12 +577,16 @@ def extract_regions(
         Dense heights used for the plane fits (the median-filtered map).
     geometry : GridGeometry
     config : RegionConfig, optional
+    normal_uv : (H, W, 3) array, optional
+        Local normals (:attr:`Steppability.normal_uv`); without them a
+        non-planar component is kept whole.
 
     Returns
     -------
     Regions
-        One :class:`PlanarRegion` per connected part that survives the margin
+        One :class:`PlanarRegion` per planar part that survives the margin
         and the area filter (a component the margin splits gives several).
+        ``labels`` numbers the planar parts (0 = none).
     """
     cfg = config or RegionConfig()
     m = np.asarray(safe, dtype=np.uint8)
@@ -514,34 +599,60 @@ def extract_regions(
     n_lab, labels, stats, _ = cv2.connectedComponentsWithStats(m, connectivity=4)
     res = geometry.resolution_m
     cell_area = res * res
-    keep = [lab for lab in range(1, n_lab) if stats[lab, cv2.CC_STAT_AREA] * cell_area
-            >= cfg.min_area_m2]
+    min_cells = max(int(math.ceil(cfg.min_area_m2 / cell_area)), 3)
+    out_labels = np.zeros(labels.shape, np.int32)
     out: list[PlanarRegion] = []
-    if not keep:
-        return Regions(labels, out)
-    normals, offsets, rms = _region_planes(labels, n_lab, z, geometry)
     tol = cfg.simplify_tolerance_cells * res
     erode = cfg.margin_m + tol
-    for lab in keep:
+    mat = geometry.matrix
+    org = np.asarray(geometry.origin_xy)
+    next_label = 1
+    for lab in range(1, n_lab):
+        if stats[lab, cv2.CC_STAT_AREA] < min_cells:
+            continue
         x0, y0, w, h = (int(stats[lab, k]) for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP,
                                                      cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
         comp = labels[y0:y0 + h, x0:x0 + w] == lab
-        outline = _component_outline(comp, y0, x0, geometry)
-        if outline is None:
-            continue
-        simple = outline.simplify(tol, preserve_topology=True) if tol > 0 else outline
-        shrunk = simple.buffer(-erode, join_style="mitre", mitre_limit=2.0) if erode > 0 \
-            else simple
-        for part in _polygons_of(shrunk):
-            if part.area < max(cfg.min_area_m2, 1e-12):
-                continue
-            out.append(PlanarRegion(
-                label=int(lab),
-                polygon=shapely.geometry.polygon.orient(part, 1.0),
-                outline=outline if isinstance(outline, Polygon) else part,
-                normal=normals[lab].copy(),
-                offset=float(offsets[lab]),
-                rms_m=float(rms[lab]),
-                n_cells=int(stats[lab, cv2.CC_STAT_AREA]),
-            ))
-    return Regions(labels, out)
+        ii, jj = np.nonzero(comp)
+        xy = org + res * np.column_stack([ii + y0, jj + x0]) @ mat.T
+        pts = np.column_stack([xy, z[ii + y0, jj + x0]])
+        n, b, rms, worst = _plane_of(pts)
+        planes = [(np.arange(ii.size), n, b, rms)]
+        if worst > cfg.max_plane_error_m and normal_uv is not None:
+            nuv = normal_uv[ii + y0, jj + x0]
+            nrm = np.column_stack([nuv[:, :2] @ mat.T, nuv[:, 2]])
+            planes = _split_planes(pts, nrm, cfg, min_cells)
+        for sel, n, b, rms in planes:
+            sub = np.zeros_like(comp)
+            sub[ii[sel], jj[sel]] = True
+            if len(planes) > 1:
+                k, sublab = cv2.connectedComponents(sub.astype(np.uint8), connectivity=4)
+                parts = [sublab == q for q in range(1, k)]
+            else:
+                parts = [sub]
+            for part_mask in parts:
+                n_cells = int(part_mask.sum())
+                if n_cells < min_cells:
+                    continue
+                new_lab = next_label
+                next_label += 1
+                out_labels[y0:y0 + h, x0:x0 + w][part_mask] = new_lab
+                outline = _component_outline(part_mask, y0, x0, geometry)
+                if outline is None:
+                    continue
+                simple = outline.simplify(tol, preserve_topology=True) if tol > 0 else outline
+                shrunk = simple.buffer(-erode, join_style="mitre", mitre_limit=2.0) \
+                    if erode > 0 else simple
+                for part in _polygons_of(shrunk):
+                    if part.area < max(cfg.min_area_m2, 1e-12):
+                        continue
+                    out.append(PlanarRegion(
+                        label=new_lab,
+                        polygon=shapely.geometry.polygon.orient(part, 1.0),
+                        outline=outline,
+                        normal=np.asarray(n, dtype=np.float64).copy(),
+                        offset=float(b),
+                        rms_m=float(rms),
+                        n_cells=n_cells,
+                    ))
+    return Regions(out_labels, out)

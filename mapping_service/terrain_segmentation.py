@@ -131,9 +131,10 @@ def segment_terrain(
     """
     cfg = config or TerrainSegmentationConfig()
     filt = apply_filters(grid.heights, cfg.filters)
-    cls = steppability(filt.smoothed, filt.denoised, filt.valid, grid.geometry.resolution_m,
+    step_h = filt.filled if cfg.steppability.step_test_on == "filled" else filt.denoised
+    cls = steppability(filt.smoothed, step_h, filt.valid, grid.geometry.resolution_m,
                        cfg.steppability, previous_safe)
-    regs = extract_regions(cls.safe, filt.denoised, grid.geometry, cfg.regions)
+    regs = extract_regions(cls.safe, filt.denoised, grid.geometry, cfg.regions, cls.normal_uv)
     polys: list[np.ndarray] = []
     planes: list[tuple[np.ndarray, float]] = []
     pieces: list[list[Polygon]] = []

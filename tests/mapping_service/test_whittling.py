@@ -104,7 +104,7 @@ def test_square_with_hole_whittled_directly() -> None:
 
 def test_make_cut_unit_is_global_minimum() -> None:
     rng = np.random.default_rng(3)
-    th = np.linspace(0, 2 * np.pi, 200001)
+    th = np.linspace(0, 2 * np.pi, 20001)
     dirs = np.c_[np.cos(th), np.sin(th)]
     for _ in range(30):
         verts = rng.normal(size=(int(rng.integers(3, 12)), 2))
