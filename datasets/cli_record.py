@@ -106,7 +106,8 @@ def _cmd_info(args: argparse.Namespace) -> int:
     else:
         reader = open_dataset(path)
     n = 0
-    first = last = None
+    first: int | None = None
+    last: int | None = None
     points = 0
     with_state = with_truth = 0
     for f in reader:
@@ -128,7 +129,7 @@ def _cmd_info(args: argparse.Namespace) -> int:
         if reader.source.truncation is not None:
             t = reader.source.truncation
             print(f"  UNFINISHED: truncated at byte {t.offset}: {t.reason}")
-    span = (last - first) * 1e-9 if n else 0.0
+    span = (last - first) * 1e-9 if first is not None and last is not None else 0.0
     print(f"  frames: {n} over {span:.3f} s, {points} valid points, "
           f"{with_state} with state estimate, {with_truth} with ground truth")
     return 0

@@ -128,7 +128,7 @@ def read_points(path: str | pathlib.Path) -> tuple[np.ndarray, tuple[int, int] |
         raise DatasetError(f"{p}: expected a .pcd or .ply file")
     import open3d as o3d
 
-    pc = o3d.io.read_point_cloud(str(p), remove_nan_points=False, remove_infinite_points=False)
+    pc = o3d.io.read_point_cloud(p, remove_nan_points=False, remove_infinite_points=False)
     pts = np.asarray(pc.points, dtype=np.float64)
     if expected is not None and pts.shape[0] != expected:
         raise DatasetError(f"{p}: open3d read {pts.shape[0]} of the {expected} points the header "

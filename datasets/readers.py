@@ -415,8 +415,10 @@ class ElevationImageReader:
                 self.files = [p]
         else:
             self.files = [pathlib.Path(f) for f in files]
-        self.kwargs = {"resolution_m": resolution_m, "height_scale_m": height_scale_m,
-                       "height_offset_m": height_offset_m, "alpha_as_nan": alpha_as_nan}
+        self.resolution_m = resolution_m
+        self.height_scale_m = height_scale_m
+        self.height_offset_m = height_offset_m
+        self.alpha_as_nan = alpha_as_nan
         self.period_ns = int(round(frame_period_s * 1e9))
 
     def __len__(self) -> int:
@@ -426,7 +428,9 @@ class ElevationImageReader:
         from datasets.elevation import read_elevation_image
 
         for i, path in enumerate(self.files):
-            grid: ElevationGrid = read_elevation_image(path, **self.kwargs)
+            grid: ElevationGrid = read_elevation_image(
+                path, resolution_m=self.resolution_m, height_scale_m=self.height_scale_m,
+                height_offset_m=self.height_offset_m, alpha_as_nan=self.alpha_as_nan)
             cloud = PointCloudFrame(Header(i, i * self.period_ns, "odom"),
                                     grid.points().astype(np.float32), np.eye(4),
                                     grid.heights_m.shape)
