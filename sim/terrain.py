@@ -31,7 +31,8 @@ Conventions
 Built-in terrains (:func:`make_terrain`): ``"flat"``, ``"curb"``,
 ``"stairs"``, ``"stepping_stones"``, ``"slope"``, ``"random"``. Every course
 runs along +x, starts with a flat run-in around the origin at height 0 (the
-robot starts at ``(0, 0)``) and is centred on ``y = 0``.
+robot starts at ``(0, 0)``), is centred on ``y = 0`` and ends with an 8 m
+run-out (by default), so a 20 s walk at 0.4 m/s stays on the course.
 
 Examples
 --------
@@ -713,7 +714,7 @@ class CurbParams:
     top_length_m: float = 1.0
     width_m: float = 4.0
     run_in_m: float = 3.0
-    run_out_m: float = 4.0
+    run_out_m: float = 8.0
     base_depth_m: float = 0.2
     ground_height_m: float | None = None
 
@@ -745,7 +746,7 @@ class StairsParams:
     landing_m: float = 1.0
     width_m: float = 4.0
     run_in_m: float = 3.0
-    run_out_m: float = 4.0
+    run_out_m: float = 8.0
     base_depth_m: float = 0.2
     ground_height_m: float | None = None
 
@@ -783,7 +784,7 @@ class SteppingStonesParams:
     seed: int = 0
     start_x_m: float = 1.5
     run_in_m: float = 3.0
-    run_out_m: float = 3.0
+    run_out_m: float = 8.0
     base_depth_m: float = 1.0
     ground_height_m: float | None = None
 
@@ -821,7 +822,7 @@ class SlopeParams:
     top_length_m: float = 1.0
     width_m: float = 4.0
     run_in_m: float = 3.0
-    run_out_m: float = 4.0
+    run_out_m: float = 8.0
     base_depth_m: float = 0.2
     ground_height_m: float | None = None
 
@@ -862,7 +863,7 @@ class RandomParams:
     gap_m: tuple[float, float] = (0.1, 0.25)
     start_x_m: float = 1.5
     run_in_m: float = 3.0
-    run_out_m: float = 3.0
+    run_out_m: float = 8.0
     base_depth_m: float = 0.2
     ground_height_m: float | None = None
 

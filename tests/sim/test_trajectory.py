@@ -9,7 +9,7 @@ import pytest
 
 from foothold_api.errors import ConfigError
 from sim.biped import biped_model
-from sim.terrain import TerrainError, make_terrain
+from sim.terrain import TERRAIN_NAMES, TerrainError, make_terrain
 from sim.trajectory import ScriptedWalk, WalkConfig, sensor_poses
 
 NO_DRIFT = dict(drift_sigma_xy_m_per_sqrt_s=0.0, drift_sigma_z_m_per_sqrt_s=0.0,
@@ -59,6 +59,15 @@ def test_feet_on_true_surface_and_clear_in_swing(name: str, terrain) -> None:
         assert st.foot_pose(st.stance) is not None and (
             st.left_contact if st.stance == "left" else st.right_contact)
     assert n_contact > 0
+
+
+@pytest.mark.parametrize("name", TERRAIN_NAMES)
+def test_default_courses_hold_a_20_s_walk(name: str) -> None:
+    walk = ScriptedWalk(make_terrain(name), WalkConfig(speed_mps=0.4, time_step_s=0.05,
+                                                       **NO_DRIFT))
+    samples = list(walk.samples(duration_s=20.0))
+    assert len(samples) == 400
+    assert samples[-1].true_state.base_pose[0, 3] > 7.9
 
 
 def test_timing_stance_alternation_and_speed() -> None:
