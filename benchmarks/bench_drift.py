@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from benchmarks.common import BenchReport, versions
+from .common import BenchReport, versions
 from foothold_api.messages import StanceSide
 from mapping_service.drift import (
     DriftConfig,

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from benchmarks.common import BenchReport, versions
+from .common import BenchReport, versions
 from controller_client.mpfc import MPFC, MPFCParams, rot_z
 from foothold_api.messages import ConvexFoothold
 

@@ -9,7 +9,6 @@ import pkgutil
 from types import ModuleType
 from typing import Any
 
-import benchmarks
 
 __all__ = ["register", "discover"]
 
@@ -17,10 +16,10 @@ __all__ = ["register", "discover"]
 def discover() -> dict[str, ModuleType]:
     """Benchmark modules by ``NAME``."""
     out = {}
-    path = [str(pathlib.Path(benchmarks.__file__).parent)]
+    path = [str(pathlib.Path(__file__).parent)]
     for info in sorted(pkgutil.iter_modules(path), key=lambda i: i.name):
         if info.name.startswith("bench_"):
-            mod = importlib.import_module(f"benchmarks.{info.name}")
+            mod = importlib.import_module(f"{__package__}.{info.name}")
             out[mod.NAME] = mod
     return out
 

@@ -26,7 +26,7 @@ from foothold_api.config import from_mapping, load_file, to_dict
 from foothold_api.errors import ConfigError, FootholdsError
 
 #: Packages whose ``cli`` / ``cli_*`` modules contribute subcommands, in help order.
-PACKAGES = ("mapping_service", "controller_client", "sim", "datasets", "benchmarks")
+PACKAGES = ("mapping_service", "controller_client", "sim", "datasets", "footholds_benchmarks")
 
 log = logging.getLogger("footholds")
 

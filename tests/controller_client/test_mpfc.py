@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 import shapely.geometry
 
-from benchmarks.bench_mpfc import Instance, random_instance
+from footholds_benchmarks.bench_mpfc import Instance, random_instance
 from controller_client.mpfc import (
     MPFC,
     MPFCParams,

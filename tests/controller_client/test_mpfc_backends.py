@@ -9,7 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from benchmarks.bench_mpfc import random_instance
+from footholds_benchmarks.bench_mpfc import random_instance
 from controller_client.mpfc import MPFC, MPFCParams
 from controller_client.mpfc_backends import (
     GurobiMPFC,

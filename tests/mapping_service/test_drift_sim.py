@@ -163,7 +163,7 @@ def test_bench_drift_reports_every_method_and_case(tmp_path):
     import argparse
     import json
 
-    from benchmarks import bench_drift
+    from footholds_benchmarks import bench_drift
 
     report = bench_drift.run(argparse.Namespace(seeds=1, steps=20))
     path = tmp_path / "drift.json"
