@@ -20,10 +20,11 @@ from __future__ import annotations
 
 import argparse
 import time
+from collections.abc import Iterator
 
 import numpy as np
 
-from benchmarks.common import BenchReport, time_calls
+from .common import BenchReport, time_calls
 
 NAME = "sim"
 HELP = "depth-camera frames/s at 160x90, 320x180, 848x480; biped physics steps/s"
@@ -64,10 +65,15 @@ def run(args: argparse.Namespace) -> BenchReport:
                               rng=np.random.default_rng(args.seed))
             case = {"resolution": f"{w}x{h}", "pixels": w * h}
             stamp = iter(range(10**9))
-            cap = time_calls(
-                lambda cam=cam, stamp=stamp: cam.capture(world, T_cam, stamp_ns=next(stamp)), n,
-                warmup=2)
-            ren = time_calls(lambda cam=cam: cam.render_depth(world, T_cam), n, warmup=1)
+
+            def capture(cam: DepthCamera = cam, stamp: Iterator[int] = stamp) -> object:
+                return cam.capture(world, T_cam, stamp_ns=next(stamp))
+
+            def render(cam: DepthCamera = cam) -> object:
+                return cam.render_depth(world, T_cam)
+
+            cap = time_calls(capture, n, warmup=2)
+            ren = time_calls(render, n, warmup=1)
             report.add_stats(case, "footholds", "capture_time", "ms", cap)
             row = report.add_stats(case, "footholds", "render_time", "ms", ren)
             report.add_value(case, "footholds", "frames_per_s", "1/s", 1e3 / float(np.median(cap)))

@@ -52,7 +52,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass, replace
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import numpy.typing as npt
@@ -60,6 +60,9 @@ import numpy.typing as npt
 from foothold_api.config import check_nonnegative, check_positive, check_range
 from foothold_api.errors import ConfigError
 from foothold_api.messages import Header, PointCloudFrame
+
+if TYPE_CHECKING:
+    from sim.world import World
 
 __all__ = ["CameraConfig", "DepthCamera", "noise_sigma_m"]
 
@@ -216,7 +219,7 @@ class DepthCamera:
         """(h, w, 3) ray directions in the sensor frame, scaled so that x = 1."""
         return self._rays
 
-    def render_depth(self, world: Any, T_world_sensor: npt.ArrayLike) -> np.ndarray:
+    def render_depth(self, world: World, T_world_sensor: npt.ArrayLike) -> np.ndarray:
         """Noise-free depth image along the optical axis.
 
         Parameters
@@ -293,7 +296,7 @@ class DepthCamera:
         pts[~valid | drop | out] = np.nan
         return pts
 
-    def capture(self, world: Any, T_world_sensor: npt.ArrayLike, stamp_ns: int, seq: int = 0,
+    def capture(self, world: World, T_world_sensor: npt.ArrayLike, stamp_ns: int, seq: int = 0,
                 T_odom_sensor: npt.ArrayLike | None = None, frame_id: str = "camera"
                 ) -> PointCloudFrame:
         """Render one frame and package it as a :class:`PointCloudFrame`.

@@ -59,7 +59,13 @@ from typing import Any, Literal
 import numpy as np
 import numpy.typing as npt
 
-from foothold_api.config import check_choice, check_nonnegative, check_positive, from_mapping
+from foothold_api.config import (
+    check_choice,
+    check_nonnegative,
+    check_positive,
+    from_mapping,
+    to_dict,
+)
 from foothold_api.errors import ConfigError, FootholdsError
 from foothold_api.messages import ConvexFoothold
 
@@ -330,7 +336,7 @@ def polygon_area(xy: np.ndarray) -> float:
     return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
 
 
-def clip_convex_polygon(poly_xy: np.ndarray, lo: Sequence[float], hi: Sequence[float]
+def clip_convex_polygon(poly_xy: npt.ArrayLike, lo: npt.ArrayLike, hi: npt.ArrayLike
                         ) -> np.ndarray:
     """Clip a convex counter-clockwise polygon to the axis-aligned box ``[lo, hi]``.
 
@@ -349,6 +355,8 @@ def clip_convex_polygon(poly_xy: np.ndarray, lo: Sequence[float], hi: Sequence[f
         The clipped polygon, counter-clockwise; ``m`` may be 0. Consecutive
         duplicate corners are removed.
     """
+    lo = np.asarray(lo, dtype=np.float64)
+    hi = np.asarray(hi, dtype=np.float64)
     pts = [tuple(p) for p in np.asarray(poly_xy, np.float64)]
     # Each clip keeps s * p[axis] <= s * bound.
     for axis, bound, s in ((0, lo[0], -1.0), (0, hi[0], 1.0), (1, lo[1], -1.0), (1, hi[1], 1.0)):
@@ -1097,9 +1105,8 @@ stairs, stepping_stones, slope, random
     if name not in _GENERATORS:
         raise ConfigError(f"unknown terrain {name!r}; valid names: {', '.join(TERRAIN_NAMES)}")
     cls, gen = _GENERATORS[name]
-    cfg = from_mapping(cls, params)
+    cfg: Any = from_mapping(cls, params)
     prims = gen(cfg)
-    from foothold_api.config import to_dict
 
     log.debug("make_terrain %s: %d primitives", name, len(prims))
     return Terrain(prims, ground_height_m=cfg.ground_height_m, name=name, params=to_dict(cfg))

@@ -344,8 +344,8 @@ class ScriptedWalk:
              - cfg.bob_amplitude_m * math.cos(2 * math.pi * t / T))
         return np.array([xy[0], xy[1], z])
 
-    def true_poses(self, t_s: float) -> tuple[np.ndarray, dict[str, np.ndarray], StanceSide,
-                                              dict[str, bool]]:
+    def true_poses(self, t_s: float) -> tuple[np.ndarray, dict[StanceSide, np.ndarray],
+                                              StanceSide, dict[StanceSide, bool]]:
         """True pelvis pose, foot poses by side, stance side and contacts at time ``t_s``."""
         cfg = self.config
         T = cfg.step_period_s

@@ -403,7 +403,7 @@ class SimBiped:
         q = model.nominal_joint_positions_rad
         T_base = np.eye(4)
         c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-        T_base[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+        T_base[:3, :3] = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
         T_base[:2, 3] = xy
         frames = model.frame_poses(q, T_base)
         pts = np.array([frames[f"{sd}_{k}"][:2, 3] for sd in SIDES for k in ("toe", "heel")])
