@@ -10,7 +10,9 @@ the same loop runs on any source.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -50,6 +52,26 @@ class GroundTruth:
             raise DatasetError("GroundTruth.state: expected a RobotState")
         if self.terrain_json is not None and not isinstance(self.terrain_json, str):
             raise DatasetError("GroundTruth.terrain_json: expected a str")
+
+    def terrain(self) -> Any:
+        """The :class:`sim.terrain.Terrain` of ``terrain_json`` (parsed once per JSON text).
+
+        Raises
+        ------
+        DatasetError
+            If the recording carries no terrain.
+        """
+        if self.terrain_json is None:
+            raise DatasetError("GroundTruth.terrain: this recording carries no terrain")
+        return _parse_terrain(self.terrain_json)
+
+
+@functools.lru_cache(maxsize=8)
+def _parse_terrain(text: str) -> Any:
+    # sim is imported here only: reading recordings needs no simulator.
+    from sim.terrain import Terrain
+
+    return Terrain.from_json(text)
 
 
 @dataclass(frozen=True, eq=False)

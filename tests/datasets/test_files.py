@@ -190,3 +190,18 @@ def test_shared_stairs_image(validation_data: pathlib.Path) -> None:
     levels = sorted({round(float(v), 3) for v in np.unique(g.heights_m)})
     for want in (0.221, 0.421, 0.6):
         assert any(abs(v - want) < 2e-3 for v in levels), levels
+
+
+@pytest.mark.validation
+def test_ocs2_terrain_image_with_explicit_scale(validation_data: pathlib.Path) -> None:
+    """ocs2's step.png: 200x100 at 0.04 m; its specs file gives scale and resolution
+    only as prose, so both must be passed."""
+    path = validation_data / "ocs2_terrains" / "step.png"
+    with pytest.raises(DatasetError, match="height scale unknown"):
+        read_elevation_image(path)
+    with pytest.raises(DatasetError, match="resolution unknown"):
+        read_elevation_image(path, height_scale_m=0.35)
+    g = read_elevation_image(path, height_scale_m=0.35, resolution_m=0.04)
+    assert g.heights_m.shape == (200, 100) and g.resolution_m == 0.04
+    assert 0.0 <= np.nanmin(g.heights_m) and np.nanmax(g.heights_m) <= 0.35 + 1e-12
+    assert np.ptp(g.heights_m) > 0.05  # a raised step band

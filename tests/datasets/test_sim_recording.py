@@ -24,7 +24,9 @@ def test_noise_free_points_lie_on_the_recorded_terrain(tmp_path: pathlib.Path) -
     frames = list(reader)
     assert len(frames) == rec.frames_written == 20  # 0.6 s, a frame every 0.03 s
     assert reader.info is not None and reader.info["recording"]["terrain"] == "stairs"
-    terrain = Terrain.from_json(frames[0].truth.terrain_json)
+    terrain = frames[0].truth.terrain()
+    assert terrain == Terrain.from_json(frames[0].truth.terrain_json)
+    assert frames[-1].truth.terrain() is terrain  # parsed once
     n_checked = 0
     for f in frames:
         assert f.truth is not None and f.truth.sensor_pose is not None and f.state is not None
