@@ -120,7 +120,7 @@ class BenchReport:
         samples: Iterable[float],
     ) -> dict[str, Any]:
         """Add a statistics row computed from ``samples``; returns it."""
-        row = {"case": dict(case), "method": method, "metric": metric, "unit": unit}
+        row: dict[str, Any] = {"case": dict(case), "method": method, "metric": metric, "unit": unit}
         row.update(stats(samples))
         self.results.append(row)
         return row
