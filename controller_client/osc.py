@@ -110,7 +110,24 @@ class OscConfig:
     Parameters
     ----------
     pelvis_yaw_rate : TaskGains
-        Only ``kd`` acts (a rate task).
+        Yaw-rate task with heading feedback: ``kd`` on the rate error, ``kp``
+        on the error from the integrated heading command. The authors' code
+        uses weight 0.02, Kp 0, Kd 4 (rate only); on this biped heading
+        drifted by tens of degrees in 10 s with those, hence the defaults.
+    com_xy : TaskGains
+        Horizontal CoM task, used only while standing before the first step
+        (the ALIP leaves the CoM to the footsteps once walking).
+    ds_split_weight : float
+        Weight (1/N^2) of the double-stance load-transfer term that makes the
+        share of vertical force on the new stance foot grow linearly over
+        double stance: the CoP profile the MPFC's first-order-hold reset map
+        assumes (paper eq. ``cop_input``).
+    alip_com_weight : float
+        Weight of the single-stance task asking the horizontal CoM
+        acceleration to be the ALIP's, ``g / H (c - p)_xy`` plus the ankle
+        torque's share (paper eq. ``alip``). Without it the horizontal CoM
+        acceleration is left to the regularisation, and a flat sole lets the
+        QP trade it for centroidal angular momentum the MPFC does not model.
     friction_coefficient : float
         mu of the friction pyramids.
     contact_weight : float
@@ -128,30 +145,36 @@ class OscConfig:
     com_z: TaskGains = field(default_factory=lambda: _g((10.0,), (100.0,), (6.0,)))
     pelvis_roll_pitch: TaskGains = field(
         default_factory=lambda: _g((2.0, 4.0), (200.0, 200.0), (10.0, 10.0)))
-    pelvis_yaw_rate: TaskGains = field(default_factory=lambda: _g((0.02,), (0.0,), (4.0,)))
+    pelvis_yaw_rate: TaskGains = field(default_factory=lambda: _g((1.0,), (30.0,), (8.0,)))
     swing_foot: TaskGains = field(
         default_factory=lambda: _g((4.0, 4.0, 2.0), (220.0, 180.0, 180.0), (4.0, 3.5, 3.5)))
     swing_toe: TaskGains = field(default_factory=lambda: _g((1.0,), (1500.0,), (10.0,)))
     hip_yaw: TaskGains = field(default_factory=lambda: _g((2.0,), (40.0,), (2.0,)))
-    friction_coefficient: float = 1.0
-    contact_weight: float = 8000.0
+    com_xy: TaskGains = field(
+        default_factory=lambda: _g((10.0, 10.0), (60.0, 60.0), (15.0, 15.0)))
+    ds_split_weight: float = 0.01
+    alip_com_weight: float = 5.0
+    friction_coefficient: float = 0.5
+    contact_weight: float = 1e5
     ankle_ff_weight: float = 1e-3
     stance_ankle_torque_limit_nm: float = 5.0
     qdd_reg: float = 1e-4
-    force_reg: float = 1e-7
+    force_reg: float = 1e-6
     torque_reg: float = 1e-6
     solver: str = "daqp"
 
     def __post_init__(self) -> None:
         o = "OscConfig"
         for name, n in (("com_z", 1), ("pelvis_roll_pitch", 2), ("pelvis_yaw_rate", 1),
-                        ("swing_foot", 3), ("swing_toe", 1), ("hip_yaw", 1)):
+                        ("swing_foot", 3), ("swing_toe", 1), ("hip_yaw", 1), ("com_xy", 2)):
             g = getattr(self, name)
             if not isinstance(g, TaskGains) or len(g.weight) != n:
                 raise ConfigError(f"{o}.{name}: expected TaskGains with {n} axes")
         check_positive(o, "friction_coefficient", self.friction_coefficient)
         check_positive(o, "contact_weight", self.contact_weight)
         check_nonnegative(o, "ankle_ff_weight", self.ankle_ff_weight)
+        check_nonnegative(o, "ds_split_weight", self.ds_split_weight)
+        check_nonnegative(o, "alip_com_weight", self.alip_com_weight)
         check_positive(o, "stance_ankle_torque_limit_nm", self.stance_ankle_torque_limit_nm)
         for name in ("qdd_reg", "force_reg", "torque_reg"):
             check_positive(o, name, getattr(self, name))
@@ -174,11 +197,29 @@ class TaskTerm:
 
 @dataclass
 class ContactTerm:
-    """An active point contact: world-frame linear Jacobian (3, nv) and ``Jdot v`` (3,)."""
+    """An active contact.
+
+    A *point* contact has a world-frame linear Jacobian (3, nv), ``Jdot v``
+    (3,) and a force (3,) in a friction pyramid. A *flat-foot* contact
+    (``half_length_m > 0``) has the world-aligned 6D Jacobian (6, nv) of the
+    sole-centre frame, ``Jdot v`` (6,), and a wrench ``[f; m]`` (6,, world
+    axes, moment about the frame origin) with the force in a friction
+    pyramid, the centre of pressure inside the ``2 half_length x 2
+    half_width`` sole and the yaw moment bounded by ``mu half_width f_z``;
+    ``rotation`` (3, 3) is the sole frame's orientation.
+    """
 
     name: str
     jacobian: np.ndarray
     jdot_v: np.ndarray
+    half_length_m: float = 0.0
+    half_width_m: float = 0.0
+    rotation: np.ndarray | None = None
+
+    @property
+    def dim(self) -> int:
+        """Number of force variables (3 or 6)."""
+        return 6 if self.half_length_m > 0 else 3
 
 
 @dataclass
@@ -186,7 +227,8 @@ class OscResult:
     """Outcome of one OSC tick.
 
     ``torques`` (na,) in actuated-joint order, N m; ``qdd`` (nv,);
-    ``forces`` (nc, 3) world-frame contact forces, N; ``status`` is "ok" or
+    ``forces`` (sum of contact dims,) world-frame contact forces and
+    moments in contact order (3 per point, 6 per flat foot); ``status`` is "ok" or
     the solver's failure reason (torques are then the gravity-free fallback
     of the last good solve, see :class:`OscQP`).
     """
@@ -277,7 +319,8 @@ class OscQP:
 
     def solve(self, mass: np.ndarray, bias: np.ndarray, contacts: Sequence[ContactTerm],
               tasks: Sequence[TaskTerm], torque_target: Mapping[int, float] | None = None,
-              torque_limits_nm: np.ndarray | None = None) -> OscResult:
+              torque_limits_nm: np.ndarray | None = None,
+              force_split: tuple[Sequence[int], float] | None = None) -> OscResult:
         """Solve one tick.
 
         Parameters
@@ -293,10 +336,15 @@ class OscQP:
             Feed-forward torques pulled towards with ``ankle_ff_weight``.
         torque_limits_nm : (na,) array, optional
             Limits for this tick (defaults to the constructor's).
+        force_split : (contact indices, alpha), optional
+            Pull the vertical force on those contacts to ``alpha`` times the
+            total vertical force (weight ``ds_split_weight``).
         """
         cfg = self.config
         nv, nc = self.nv, len(contacts)
-        n = nv + 3 * nc
+        offs = np.cumsum([0] + [c.dim for c in contacts])
+        nf = int(offs[-1])
+        n = nv + nf
         tau_max = self.tau_max if torque_limits_nm is None else torque_limits_nm
         jc = np.vstack([c.jacobian for c in contacts]) if nc else np.zeros((0, nv))
         jcdv = np.concatenate([c.jdot_v for c in contacts]) if nc else np.zeros(0)
@@ -314,7 +362,7 @@ class OscQP:
             hq[:nv, :nv] += cfg.contact_weight * jc.T @ jc
             fq[:nv] += cfg.contact_weight * jc.T @ jcdv
         hq[:nv, :nv] += cfg.qdd_reg * np.eye(nv)
-        hq[nv:, nv:] += cfg.force_reg * np.eye(3 * nc)
+        hq[nv:, nv:] += cfg.force_reg * np.eye(nf)
         hq += cfg.torque_reg * t_mat.T @ t_mat
         fq += cfg.torque_reg * t_mat.T @ t0
         if torque_target:
@@ -322,6 +370,14 @@ class OscQP:
                 row = t_mat[i]
                 hq += cfg.ankle_ff_weight * np.outer(row, row)
                 fq += cfg.ankle_ff_weight * row * (t0[i] - target)
+        fz_cols = [nv + int(offs[k]) + 2 for k in range(nc)]
+        if force_split is not None and nc:
+            idx, alpha = force_split
+            row = np.zeros(n)
+            row[fz_cols] = -alpha
+            for k in idx:
+                row[fz_cols[k]] += 1.0
+            hq += cfg.ds_split_weight * np.outer(row, row)
         hq = 2.0 * hq
         fq = 2.0 * fq
         rows, lo, hi = [], [], []
@@ -333,22 +389,28 @@ class OscQP:
             hi.append(-bias[:6])
             n_eq = 6
         mu = cfg.friction_coefficient
-        if nc:
-            fr = np.zeros((5 * nc, n))
-            for k in range(nc):
-                c = nv + 3 * k
-                fr[5 * k, c + 2] = 1.0  # lambda_z >= 0
-                fr[5 * k + 1, [c, c + 2]] = (1.0, -mu)
-                fr[5 * k + 2, [c, c + 2]] = (-1.0, -mu)
-                fr[5 * k + 3, [c + 1, c + 2]] = (1.0, -mu)
-                fr[5 * k + 4, [c + 1, c + 2]] = (-1.0, -mu)
-            rows.append(fr)
-            flo = np.full(5 * nc, -np.inf)
-            fhi = np.zeros(5 * nc)
-            flo[0::5] = 0.0
-            fhi[0::5] = np.inf
-            lo.append(flo)
-            hi.append(fhi)
+        for k, c in enumerate(contacts):
+            o = nv + int(offs[k])
+            r = np.eye(3) if c.rotation is None else np.asarray(c.rotation)
+            # Local (sole-frame) force and moment rows: f_l = R^T f, m_l = R^T m.
+            fl = np.zeros((3, n))
+            fl[:, o:o + 3] = r.T
+            cr = [fl[2], fl[0] - mu * fl[2], -fl[0] - mu * fl[2], fl[1] - mu * fl[2],
+                  -fl[1] - mu * fl[2]]
+            if c.dim == 6:
+                ml = np.zeros((3, n))
+                ml[:, o + 3:o + 6] = r.T
+                lx, wy = c.half_length_m, c.half_width_m
+                cr += [ml[0] - wy * fl[2], -ml[0] - wy * fl[2],  # roll: CoP across the sole
+                       ml[1] - lx * fl[2], -ml[1] - lx * fl[2],  # pitch: CoP along the sole
+                       ml[2] - mu * wy * fl[2], -ml[2] - mu * wy * fl[2]]
+            block = np.array(cr)
+            rows.append(block)
+            blo = np.full(len(cr), -np.inf)
+            bhi = np.zeros(len(cr))
+            blo[0], bhi[0] = 0.0, np.inf
+            lo.append(blo)
+            hi.append(bhi)
         rows.append(t_mat)
         lo.append(-tau_max - t0)
         hi.append(tau_max - t0)
@@ -361,12 +423,12 @@ class OscQP:
         x, status = solve_qp(hq, fq, a, lo_v, hi_v, n_eq, cfg.solver, self._osqp)
         if x is None:
             logger.warning("OSC QP failed (%s): holding the last torques", status)
-            return OscResult(self.last_torques.copy(), np.zeros(nv), np.zeros((nc, 3)), status,
+            return OscResult(self.last_torques.copy(), np.zeros(nv), np.zeros(nf), status,
                              math.nan)
         tau = np.clip(t_mat @ x + t0, -tau_max, tau_max)
         self.last_torques = tau
         cost = float(0.5 * x @ hq @ x + fq @ x)
-        return OscResult(tau, x[:nv], x[nv:].reshape(nc, 3), status, cost)
+        return OscResult(tau, x[:nv], x[nv:], status, cost)
 
 
 class WholeBodyModel:
@@ -534,6 +596,14 @@ class OscReference:
         Time since the swing started.
     stance_ankle_torque_nm : float
         The MPFC's ankle torque u (acts on L_y); applied as ``-u`` at the ankle joint.
+    heading_rad : float
+        Commanded pelvis heading (the integral of the yaw-rate command).
+    com_xy_target : (2,) array or None
+        Horizontal CoM target (world), tracked only when given (standing).
+    ds_new_side : {"left", "right"} or None
+        In double stance, the foot taking over the load...
+    ds_alpha : float
+        ...and the share of the vertical load it should carry now (0..1).
     """
 
     stance_side: str
@@ -547,6 +617,10 @@ class OscReference:
     swing: SwingTrajectory | None = None
     swing_time_s: float = 0.0
     stance_ankle_torque_nm: float = 0.0
+    heading_rad: float = 0.0
+    com_xy_target: np.ndarray | None = None
+    ds_new_side: str | None = None
+    ds_alpha: float = 0.0
 
 
 class BipedOsc:
@@ -562,6 +636,10 @@ class BipedOsc:
     config : OscConfig
     pelvis_frame : str
     foot_frames, toe_frames, heel_frames : mapping side -> frame name
+    sole_half_length_m, sole_half_width_m : float
+        When both are > 0 each stance foot is one flat-sole wrench contact
+        at its foot frame (CoP inside the sole); otherwise toe and heel
+        point contacts (the authors' model of Cassie's line foot).
     """
 
     def __init__(self, urdf_xml: str, joint_names: Sequence[str],
@@ -569,7 +647,8 @@ class BipedOsc:
                  pelvis_frame: str = "pelvis",
                  foot_frames: Mapping[str, str] | None = None,
                  toe_frames: Mapping[str, str] | None = None,
-                 heel_frames: Mapping[str, str] | None = None) -> None:
+                 heel_frames: Mapping[str, str] | None = None,
+                 sole_half_length_m: float = 0.0, sole_half_width_m: float = 0.0) -> None:
         self.config = config or OscConfig()
         self.wbm = WholeBodyModel(urdf_xml, joint_names, floating_base=True)
         self.joint_names = tuple(joint_names)
@@ -582,6 +661,12 @@ class BipedOsc:
         self.f_foot = {s: w.frame_id(foot_frames[s]) for s in sides}
         self.f_points = {s: (w.frame_id(toe_frames[s]), w.frame_id(heel_frames[s]))
                          for s in sides}
+        check_nonnegative("BipedOsc", "sole_half_width_m", sole_half_width_m)
+        check_nonnegative("BipedOsc", "sole_half_length_m", sole_half_length_m)
+        # A flat sole of non-zero width cannot roll about the toe-heel line in the
+        # simulator; toe and heel points alone would leave that roll free in the QP.
+        self.flat_foot = sole_half_width_m > 0 and sole_half_length_m > 0
+        self.sole_half = (sole_half_length_m, sole_half_width_m)
         self.jidx = {n: i for i, n in enumerate(self.joint_names)}
         for s in sides:
             for j in ("hip_yaw", "ankle_pitch"):
@@ -614,6 +699,18 @@ class BipedOsc:
         acc = cfg.com_z.accel(np.array([ref.com_height_m - y]), np.array([-yd]))
         tasks.append(TaskTerm("com_z", jc[None, :], np.array([c_dir @ w.com_jdot_v]), acc,
                               cfg.com_z.w))
+        if ref.com_xy_target is None and not ref.double_stance and cfg.alip_com_weight > 0:
+            g = 9.81
+            a_s = g / ref.com_height_m * (r_y.T @ rel)[:2]
+            a_s[0] += ref.stance_ankle_torque_nm / (w.total_mass_kg * ref.com_height_m)
+            acc = (r_y @ np.array([a_s[0], a_s[1], 0.0]))[:2]
+            tasks.append(TaskTerm("com_xy_alip", w.com_jacobian[:2], w.com_jdot_v[:2], acc,
+                                  np.full(2, cfg.alip_com_weight)))
+        if ref.com_xy_target is not None:
+            acc = cfg.com_xy.accel(np.asarray(ref.com_xy_target) - w.com[:2],
+                                   -w.com_velocity[:2])
+            tasks.append(TaskTerm("com_xy", w.com_jacobian[:2], w.com_jdot_v[:2], acc,
+                                  cfg.com_xy.w))
         # Pelvis roll and pitch to zero in the yaw frame; yaw rate.
         r_p = w.frame_pose(self.f_pelvis)[:3, :3]
         err = pin.log3(r_y @ r_p.T)  # world-frame rotation vector taking R_p to R_des
@@ -627,7 +724,10 @@ class BipedOsc:
         acc = cfg.pelvis_roll_pitch.accel(err_y[:2], -om_y[:2])
         tasks.append(TaskTerm("pelvis_roll_pitch", jp_y[:2], jdv_y[:2], acc,
                               cfg.pelvis_roll_pitch.w))
-        acc = cfg.pelvis_yaw_rate.accel(np.zeros(1), np.array([ref.yaw_rate_radps - om[2]]))
+        yaw_p = math.atan2(r_p[1, 0], r_p[0, 0])
+        yaw_err = math.remainder(ref.heading_rad - yaw_p, 2 * math.pi)
+        acc = cfg.pelvis_yaw_rate.accel(np.array([yaw_err]),
+                                        np.array([ref.yaw_rate_radps - om[2]]))
         tasks.append(TaskTerm("pelvis_yaw_rate", jp[2:3], jdv[2:3], acc,
                               cfg.pelvis_yaw_rate.w))
         sides = ("left", "right")
@@ -636,6 +736,12 @@ class BipedOsc:
         active = sides if ref.double_stance else (stance,)
         contacts = []
         for s in active:
+            if self.flat_foot:
+                fid = self.f_foot[s]
+                contacts.append(ContactTerm(f"{s}_sole", w.frame_jacobian(fid),
+                                            w.frame_jdot_v(fid), self.sole_half[0],
+                                            self.sole_half[1], w.frame_pose(fid)[:3, :3]))
+                continue
             for k, fid in enumerate(self.f_points[s]):
                 jac = w.frame_jacobian(fid)[:3]
                 contacts.append(ContactTerm(f"{s}_{'toe' if k == 0 else 'heel'}", jac,
@@ -668,6 +774,11 @@ class BipedOsc:
         """Joint torques (``joint_names`` order) for one control tick."""
         self.wbm.set_from_sample(sample)
         tasks, contacts = self.tasks_and_contacts(ref)
+        return self.solve_terms(ref, tasks, contacts)
+
+    def solve_terms(self, ref: OscReference, tasks: Sequence[TaskTerm],
+                    contacts: Sequence[ContactTerm]) -> OscResult:
+        """Solve the QP for terms built by :meth:`tasks_and_contacts` at the current state."""
         limits = self.tau_max.copy()
         target: dict[int, float] = {}
         i_ank = self.jidx[f"{ref.stance_side}_ankle_pitch"]
@@ -677,5 +788,9 @@ class BipedOsc:
             # ALIP: L_y' = m g x + u, and the ground moment on the robot is minus the
             # ankle joint torque on the (fixed) foot, so tau_ankle = -u.
             target[i_ank] = float(np.clip(-ref.stance_ankle_torque_nm, -lim, lim))
+        split = None
+        if ref.double_stance and ref.ds_new_side is not None:
+            idx = [k for k, c in enumerate(contacts) if c.name.startswith(ref.ds_new_side)]
+            split = (idx, float(np.clip(ref.ds_alpha, 0.0, 1.0)))
         return self.qp.solve(self.wbm.mass_matrix, self.wbm.bias, contacts, tasks, target,
-                             limits)
+                             limits, split)

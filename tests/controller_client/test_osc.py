@@ -106,13 +106,16 @@ def _standing_sample(model: object, rng: np.random.Generator, swing_lift_m: floa
         joint_velocities=rng.normal(scale=0.2, size=len(names)))
 
 
+@pytest.mark.parametrize("sole", [(0.0, 0.0), (0.09, 0.02)])
 @pytest.mark.parametrize("double", [True, False])
-def test_biped_osc_satisfies_dynamics_friction_and_limits(biped: tuple, double: bool) -> None:
-    """Residual of M qdd + h = S^T tau + Jc^T f (checked with pinocchio RNEA), cones, limits;
-    DAQP and OSQP agree."""
+def test_biped_osc_satisfies_dynamics_friction_and_limits(biped: tuple, double: bool,
+                                                          sole: tuple[float, float]) -> None:
+    """Residual of M qdd + h = S^T tau + Jc^T f (checked with pinocchio RNEA), cones, CoP,
+    limits; DAQP and OSQP agree. Toe/heel points and the flat-sole wrench model."""
     model, urdf = biped
     rng = np.random.default_rng(11)
-    osc = {s: BipedOsc(urdf, model.joint_names, model.torque_limits_nm, OscConfig(solver=s))
+    osc = {s: BipedOsc(urdf, model.joint_names, model.torque_limits_nm, OscConfig(solver=s),
+                       sole_half_length_m=sole[0], sole_half_width_m=sole[1])
            for s in ("daqp", "osqp")}
     for _ in range(5):
         s = _standing_sample(model, rng)
@@ -131,18 +134,28 @@ def test_biped_osc_satisfies_dynamics_friction_and_limits(biped: tuple, double: 
             rnea = pin.rnea(w.model, w.data, w.q, w.v, r.qdd)
             gen = np.zeros(w.nv)
             gen[w.v_index] = r.torques
-            for c, f in zip(contacts, r.forces, strict=True):
-                gen += c.jacobian.T @ f
-            np.testing.assert_allclose(rnea, gen, atol=1e-4 * max(1.0, np.abs(rnea).max()))
             mu = osc[k].config.friction_coefficient
-            fz = r.forces[:, 2]
-            assert np.all(fz >= -1e-5)
-            assert np.all(np.abs(r.forces[:, :2]) <= mu * fz[:, None] + 1e-4)
+            o = 0
+            for c in contacts:
+                f = r.forces[o:o + c.dim]
+                o += c.dim
+                gen += c.jacobian.T @ f
+                rot = np.eye(3) if c.rotation is None else c.rotation
+                fl = rot.T @ f[:3]
+                assert fl[2] >= -1e-5
+                assert np.all(np.abs(fl[:2]) <= mu * fl[2] + 1e-4)
+                if c.dim == 6:
+                    ml = rot.T @ f[3:]
+                    assert abs(ml[0]) <= sole[1] * fl[2] + 1e-4  # CoP across the sole
+                    assert abs(ml[1]) <= sole[0] * fl[2] + 1e-4  # CoP along the sole
+            assert o == len(r.forces)
+            np.testing.assert_allclose(rnea, gen, atol=1e-4 * max(1.0, np.abs(rnea).max()))
             lim = np.array([model.torque_limits_nm[n] for n in model.joint_names])
             if not double:
                 lim[model.joint_names.index("left_ankle_pitch")] = 5.0
             assert np.all(np.abs(r.torques) <= lim + 1e-6)
-            assert len(contacts) == (4 if double else 2)
+            n_per_foot = 1 if sole[0] > 0 else 2
+            assert len(contacts) == n_per_foot * (2 if double else 1)
         # Double stance leaves internal forces nearly free, so compare optimal costs, not
         # torques: the second solver must reach the same optimum.
         assert res["osqp"].cost == pytest.approx(res["daqp"].cost, rel=1e-4)

@@ -1,0 +1,525 @@
+"""The walking client loop: robot state -> ALIP state -> MPFC -> swing and OSC -> torques.
+
+One :class:`Walker` object holds the controller's explicit state (stance
+side, phase, timers in control ticks, the latest MPFC plan, the swing
+trajectory, the foothold set in use). :meth:`Walker.tick` is called once per
+control tick (1 kHz) with the latest :class:`~controller_client.robot.RobotSample`
+and returns joint torques; time is the sample's, counted by the caller in
+physics steps. :func:`run_walk` drives a :class:`SimulatedRobot` with it.
+
+Gait (Acosta & Posa 2023): single stance of ``t_ss_s``, then double stance
+of ``t_ds_s``. The stance switches when the swing foot touches down (a toe or
+heel contact after ``touchdown_min_fraction`` of the swing), with a time
+fallback ``touchdown_late_s`` after the planned end of swing. The MPFC runs
+every ``control_rate_hz / mpfc_rate_hz`` ticks during single stance; the
+swing spline is re-planned from its fixed start through the raised waypoint
+to the latest footstep; the CoM height follows the least-inclined plane
+through the stance foot and that footstep.
+
+Footholds come from a :class:`FootholdSource`: :class:`TerrainFootholds`
+(in-process ground truth, for tests), or :class:`ServiceFootholds` (the
+mapping service over ``foothold_api``). The stale-footholds policy
+(:func:`foothold_policy`): a set older than ``stale_after_s`` (200 ms) is
+kept up to ``stale_limit_s`` (1 s); older than that the MPFC plans on the
+plane under the stance foot and the commanded speed ramps to zero.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from controller_client.mpfc import MPFC, MPFCParams, MPFCSolution
+from controller_client.osc import BipedOsc, OscConfig, OscReference, yaw_rotation
+from controller_client.robot import RobotSample, SimulatedRobot
+from controller_client.swing import SwingConfig, SwingTrajectory
+from foothold_api.config import check_nonnegative, check_positive, check_range
+from foothold_api.errors import ConfigError
+from foothold_api.messages import ConvexFoothold, FootholdSet
+
+__all__ = [
+    "WalkerConfig",
+    "Walker",
+    "FootholdSource",
+    "TerrainFootholds",
+    "ServiceFootholds",
+    "foothold_policy",
+    "flat_foothold_under",
+    "Touchdown",
+    "WalkLog",
+    "run_walk",
+    "least_inclined_plane",
+    "make_walker",
+]
+
+logger = logging.getLogger(__name__)
+
+SIDES = ("left", "right")
+
+
+def _other(side: str) -> str:
+    return "right" if side == "left" else "left"
+
+
+@dataclass(frozen=True)
+class WalkerConfig:
+    """Client-loop settings.
+
+    Parameters
+    ----------
+    control_rate_hz : float
+        OSC rate (1 kHz, ANCHOR_FACTS); must equal the physics rate / an
+        integer (checked by :func:`run_walk`).
+    mpfc_rate_hz : float
+        MPFC rate (issue: default 100 Hz); ``control_rate_hz`` must be an
+        integer multiple.
+    com_height_m : float
+        H of the CoM reference plane (authors' simulation: 0.85 m).
+    stand_time_s : float
+        Double stance before the first step.
+    weight_shift_fraction : float
+        While standing, the CoM moves this fraction of the way from between
+        the feet to the first stance foot (left).
+    speed_ramp_mps2 : float
+        Rate at which the commanded speed is approached.
+    touchdown_min_fraction : float
+        Contact in the swing foot before this fraction of ``t_ss_s`` is ignored.
+    touchdown_late_s : float
+        Time fallback: switch stance this long after the planned touchdown.
+    foothold_window_half_m : float
+        Half side of the window of true footholds around the robot (in-process source).
+    stale_after_s, stale_limit_s : float
+        Stale-footholds policy (200 ms, 1 s).
+    fall_height_m : float
+        Pelvis height above the stance foot below which the robot has fallen.
+    fall_tilt_rad : float
+        Pelvis tilt beyond which the robot has fallen.
+    """
+
+    control_rate_hz: float = 1000.0
+    mpfc_rate_hz: float = 100.0
+    com_height_m: float = 0.85
+    stand_time_s: float = 0.6
+    weight_shift_fraction: float = 0.8
+    speed_ramp_mps2: float = 1.0
+    touchdown_min_fraction: float = 0.5
+    touchdown_late_s: float = 0.05
+    foothold_window_half_m: float = 2.5
+    stale_after_s: float = 0.2
+    stale_limit_s: float = 1.0
+    fall_height_m: float = 0.45
+    fall_tilt_rad: float = 0.8
+
+    def __post_init__(self) -> None:
+        o = "WalkerConfig"
+        for name in ("control_rate_hz", "mpfc_rate_hz", "com_height_m", "speed_ramp_mps2",
+                     "foothold_window_half_m", "stale_after_s", "stale_limit_s",
+                     "fall_height_m", "fall_tilt_rad"):
+            check_positive(o, name, getattr(self, name))
+        check_nonnegative(o, "stand_time_s", self.stand_time_s)
+        check_nonnegative(o, "touchdown_late_s", self.touchdown_late_s)
+        check_range(o, "touchdown_min_fraction", self.touchdown_min_fraction, 0.0, 1.0)
+        check_range(o, "weight_shift_fraction", self.weight_shift_fraction, 0.0, 1.0)
+        ratio = self.control_rate_hz / self.mpfc_rate_hz
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise ConfigError(f"{o}: control_rate_hz {self.control_rate_hz} must be an integer "
+                              f"multiple of mpfc_rate_hz {self.mpfc_rate_hz}")
+        if self.stale_limit_s < self.stale_after_s:
+            raise ConfigError(f"{o}: stale_limit_s must be >= stale_after_s")
+
+
+def foothold_policy(age_s: float, config: WalkerConfig) -> str:
+    """``"fresh"`` (age <= 200 ms), ``"stale"`` (keep the last set, up to 1 s) or ``"stop"``.
+
+    >>> cfg = WalkerConfig()
+    >>> foothold_policy(0.1, cfg), foothold_policy(0.5, cfg), foothold_policy(1.5, cfg)
+    ('fresh', 'stale', 'stop')
+    """
+    if not age_s <= config.stale_limit_s:  # NaN or inf counts as too old
+        return "stop"
+    return "fresh" if age_s <= config.stale_after_s else "stale"
+
+
+def flat_foothold_under(point: np.ndarray, half_size_m: float = 2.0) -> ConvexFoothold:
+    """A square horizontal foothold at the height of ``point`` (3,), centred under it."""
+    x, y, z = (float(v) for v in point)
+    h = half_size_m
+    sq = np.array([[x - h, y - h], [x + h, y - h], [x + h, y + h], [x - h, y + h]])
+    return ConvexFoothold.from_polygon(sq, normal=(0.0, 0.0, 1.0), offset=z, foothold_id=0)
+
+
+class FootholdSource(Protocol):
+    """Where the walker gets footholds from."""
+
+    def latest(self, now_s: float, robot_xy: np.ndarray
+               ) -> tuple[Sequence[ConvexFoothold], float] | None:
+        """The newest footholds and their age in seconds, or None when none have arrived."""
+
+
+class TerrainFootholds:
+    """True footholds of a terrain, in-process (always fresh): the faces in a window.
+
+    ``terrain`` needs ``footholds_in_window(center_xy, half_size_m)`` (``sim.terrain.Terrain``).
+    """
+
+    def __init__(self, terrain: object, half_size_m: float = 2.5) -> None:
+        self.terrain = terrain
+        self.half_size_m = half_size_m
+        self._cache_key: tuple[float, float] | None = None
+        self._cache: list[ConvexFoothold] = []
+
+    def latest(self, now_s: float, robot_xy: np.ndarray
+               ) -> tuple[Sequence[ConvexFoothold], float]:
+        # Re-window on a 0.25 m grid so the set (and the MPFC warm start) is stable.
+        key = (round(float(robot_xy[0]) * 4) / 4, round(float(robot_xy[1]) * 4) / 4)
+        if key != self._cache_key:
+            self._cache = list(self.terrain.footholds_in_window(  # type: ignore[attr-defined]
+                np.array(key), self.half_size_m))
+            self._cache_key = key
+        return self._cache, 0.0
+
+
+class ServiceFootholds:
+    """Footholds from the mapping service over ``foothold_api``.
+
+    Parameters
+    ----------
+    receive : callable
+        ``receive(timeout_s) -> FootholdSet | None``, e.g. a
+        ``foothold_api.transport.FootholdSubscriber.receive_latest``.
+
+    The age of a set is the time since it arrived (walker time) plus its
+    ``source_age_s``.
+    """
+
+    def __init__(self, receive: Callable[[float], FootholdSet | None]) -> None:
+        self._receive = receive
+        self._last: FootholdSet | None = None
+        self._arrived_s = 0.0
+        self.sets_received = 0
+
+    def latest(self, now_s: float, robot_xy: np.ndarray
+               ) -> tuple[Sequence[ConvexFoothold], float] | None:
+        fs = self._receive(0.0)
+        if fs is not None:
+            self._last = fs
+            self._arrived_s = now_s
+            self.sets_received += 1
+        if self._last is None:
+            return None
+        return self._last.footholds, (now_s - self._arrived_s) + self._last.source_age_s
+
+
+def least_inclined_plane(step_s: np.ndarray) -> tuple[float, float]:
+    """Slopes ``(k_x, k_y)`` of the least-inclined plane through the origin and ``step_s`` (3,).
+
+    Paper section "Center of Mass Reference": ``[[px, py], [-py, px]] k = [pz, 0]``.
+
+    >>> least_inclined_plane(np.array([0.4, 0.0, 0.1]))
+    (0.25, 0.0)
+    """
+    px, py, pz = (float(v) for v in step_s)
+    d = px * px + py * py
+    if d < 1e-6:
+        return 0.0, 0.0
+    return pz * px / d, pz * py / d
+
+
+@dataclass
+class Touchdown:
+    """A recorded touchdown: time (s), side, foot-frame position (3,) and the MPFC target (3,)."""
+
+    time_s: float
+    side: str
+    position: np.ndarray
+    target: np.ndarray
+
+
+@dataclass
+class WalkLog:
+    """What a walk recorded (arrays grow per control tick / per event)."""
+
+    times_s: list[float] = field(default_factory=list)
+    base_xyz: list[np.ndarray] = field(default_factory=list)
+    com_velocity: list[np.ndarray] = field(default_factory=list)
+    touchdowns: list[Touchdown] = field(default_factory=list)
+    mpfc_times_ms: list[float] = field(default_factory=list)
+    osc_times_ms: list[float] = field(default_factory=list)
+    mpfc_failures: int = 0
+    osc_failures: int = 0
+    fell: bool = False
+    fall_time_s: float = math.nan
+    policy_counts: dict[str, int] = field(default_factory=dict)
+    footholds_seen: dict[int, ConvexFoothold] = field(default_factory=dict)
+
+    def path(self) -> np.ndarray:
+        """(n, 3) base positions."""
+        return np.array(self.base_xyz) if self.base_xyz else np.zeros((0, 3))
+
+
+class Walker:
+    """The walking controller's state machine (see the module docstring).
+
+    Parameters
+    ----------
+    osc : BipedOsc
+    mpfc : MPFC
+    footholds : FootholdSource
+    config : WalkerConfig
+    swing_config : SwingConfig
+    speed_command : callable
+        ``speed_command(t_s) -> (vx, vy)`` desired velocity in the yaw frame.
+    clock : callable
+        Wall clock for the timing statistics only (``time.perf_counter``).
+    """
+
+    def __init__(self, osc: BipedOsc, mpfc: MPFC, footholds: FootholdSource,
+                 config: WalkerConfig | None = None, swing_config: SwingConfig | None = None,
+                 speed_command: Callable[[float], tuple[float, float]] | None = None,
+                 clock: Callable[[], float] = time.perf_counter,
+                 log: WalkLog | None = None) -> None:
+        self.osc = osc
+        self.mpfc = mpfc
+        self.source = footholds
+        self.config = config or WalkerConfig()
+        self.swing_config = swing_config or SwingConfig()
+        self.speed_command = speed_command or (lambda t: (0.0, 0.0))
+        self.clock = clock
+        self.log = log if log is not None else WalkLog()
+        p = mpfc.params
+        self.t_ss, self.t_ds = p.t_ss_s, p.t_ds_s
+        self.dt = 1.0 / self.config.control_rate_hz
+        self.mpfc_every = round(self.config.control_rate_hz / self.config.mpfc_rate_hz)
+        self.phase = "stand"  # "stand" | "single" | "double"
+        self.stance = "left"
+        self.ticks_in_phase = 0
+        self.tick_count = 0
+        self.stance_foot = np.zeros(3)
+        self.target: np.ndarray | None = None
+        self.swing: SwingTrajectory | None = None
+        self.swing_start = np.zeros(3)
+        self.swing_t0 = 0.0
+        self.ankle_u = 0.0
+        self.kx = self.ky = 0.0
+        self.yaw = 0.0
+        self.heading = 0.0
+        self.v_cmd = np.zeros(2)
+        self.stopping = False
+        self.last_solution: MPFCSolution | None = None
+        self.last_footholds: Sequence[ConvexFoothold] = ()
+
+    # ------------------------------------------------------------------ helpers
+    def _foot(self, side: str) -> np.ndarray:
+        w = self.osc.wbm
+        return w.frame_pose(self.osc.f_foot[side])[:3, 3].copy()
+
+    def _pelvis_yaw(self) -> float:
+        r = self.osc.wbm.frame_pose(self.osc.f_pelvis)[:3, :3]
+        return math.atan2(r[1, 0], r[0, 0])
+
+    def alip_state(self) -> np.ndarray:
+        """ALIP state ``[x, y, L_x, L_y]`` about the stance foot, in the stance (yaw) frame."""
+        w = self.osc.wbm
+        r_y = yaw_rotation(self.yaw)
+        rel = r_y.T @ (w.com - self.stance_foot)
+        lam = r_y.T @ w.angular_momentum_about(self.stance_foot)
+        return np.array([rel[0], rel[1], lam[0], lam[1]])
+
+    def _update_speed(self, t_s: float) -> None:
+        want = np.zeros(2) if self.stopping else np.asarray(self.speed_command(t_s), float)
+        dv = want - self.v_cmd
+        step = self.config.speed_ramp_mps2 * self.dt
+        n = float(np.linalg.norm(dv))
+        self.v_cmd = want if n <= step else self.v_cmd + dv * (step / n)
+
+    def _footholds(self, t_s: float) -> Sequence[ConvexFoothold]:
+        got = self.source.latest(t_s, self.stance_foot[:2])
+        if got is None:
+            mode, fhs = "stop", ()
+        else:
+            fhs, age = got
+            mode = foothold_policy(age, self.config)
+        self.log.policy_counts[mode] = self.log.policy_counts.get(mode, 0) + 1
+        if mode == "stop" or not fhs:
+            if not self.stopping:
+                logger.warning("footholds older than %.2f s or missing: planning on the plane "
+                               "under the stance foot and stopping", self.config.stale_limit_s)
+            self.stopping = True
+            return [flat_foothold_under(self.stance_foot)]
+        self.stopping = False
+        for f in fhs:
+            self.log.footholds_seen.setdefault(f.foothold_id, f)
+        return fhs
+
+    def _solve_mpfc(self, t_s: float) -> None:
+        t_rem = min(max(self.t_ss - self.ticks_in_phase * self.dt, 0.0), self.t_ss)
+        fhs = self._footholds(t_s)
+        x0 = self.alip_state()
+        t0 = self.clock()
+        try:
+            sol = self.mpfc.solve(x0, self.stance_foot, self.stance, fhs, self.v_cmd, t_rem,
+                                  yaw_rad=self.yaw)
+        except ValueError as exc:
+            logger.warning("MPFC rejected its input: %s", exc)
+            sol = None
+        self.log.mpfc_times_ms.append((self.clock() - t0) * 1e3)
+        if not sol:
+            self.log.mpfc_failures += 1
+            if sol is not None:
+                logger.debug("MPFC infeasible: %s", sol.reason)
+            return
+        self.last_solution = sol
+        self.target = np.asarray(sol.next_footstep_world, dtype=np.float64)
+        self.ankle_u = sol.ankle_torque_now_nm
+        step = yaw_rotation(self.yaw).T @ (self.target - self.stance_foot)
+        self.kx, self.ky = least_inclined_plane(step)
+        self.swing = SwingTrajectory.plan(self.swing_start, self.target,
+                                          self.t_ss - self.swing_t0, self.swing_config)
+
+    def _start_single(self, stance: str, t_s: float, elapsed_s: float = 0.0) -> None:
+        self.phase = "single"
+        self.stance = stance
+        self.ticks_in_phase = round(elapsed_s / self.dt)
+        self.swing_t0 = self.ticks_in_phase * self.dt
+        self.stance_foot = self._foot(stance)
+        self.swing_start = self._foot(_other(stance))
+        self.yaw = self._pelvis_yaw()
+        self.target = None
+        self.swing = None
+        self._solve_mpfc(t_s)
+        if self.target is None:  # no plan at all: a reference step in place
+            self.target = self.swing_start.copy()
+            self.swing = SwingTrajectory.plan(self.swing_start, self.target,
+                                              self.t_ss - self.swing_t0, self.swing_config)
+
+    def _stand_com_target(self) -> np.ndarray:
+        """CoM target while standing: shift from between the feet towards the first stance
+        foot, so the first step starts near the ALIP's balance point over that foot."""
+        mid = 0.5 * (self._foot("left") + self._foot("right"))[:2]
+        frac = min(1.0, self.ticks_in_phase * self.dt / max(self.config.stand_time_s, 1e-9))
+        shift = self.config.weight_shift_fraction * (self._foot("left")[:2] - mid)
+        return mid + frac * shift
+
+    def _check_fall(self, s: RobotSample) -> bool:
+        r = s.base_rotation
+        tilt = math.acos(max(-1.0, min(1.0, r[2, 2])))
+        low = s.base_position[2] - min(self.stance_foot[2], s.base_position[2])
+        return tilt > self.config.fall_tilt_rad or low < self.config.fall_height_m
+
+    # --------------------------------------------------------------------- tick
+    def tick(self, s: RobotSample) -> dict[str, float]:
+        """One control tick: torques by joint name for the state ``s``."""
+        t = s.time_s
+        self.osc.wbm.set_from_sample(s)
+        self._update_speed(t)
+        if self.tick_count == 0:
+            self.stance_foot = self._foot(self.stance)
+            self.yaw = self._pelvis_yaw()
+            self.heading = self.yaw
+        if self.phase == "stand" and self.ticks_in_phase * self.dt >= self.config.stand_time_s:
+            self._start_single("left", t)
+        elif self.phase == "single":
+            swing_side = _other(self.stance)
+            t_sw = self.ticks_in_phase * self.dt
+            touched = (s.in_contact(f"{swing_side}_toe") or s.in_contact(f"{swing_side}_heel"))
+            late = t_sw >= self.t_ss + self.config.touchdown_late_s
+            if (touched and t_sw >= self.config.touchdown_min_fraction * self.t_ss) or late:
+                pos = self._foot(swing_side)
+                tgt = self.target if self.target is not None else pos
+                self.log.touchdowns.append(Touchdown(t, swing_side, pos, tgt.copy()))
+                self.phase = "double"
+                self.ticks_in_phase = 0
+            elif self.ticks_in_phase % self.mpfc_every == 0 and self.ticks_in_phase > 0:
+                self._solve_mpfc(t)
+        elif self.phase == "double" and self.ticks_in_phase * self.dt >= self.t_ds:
+            self._start_single(_other(self.stance), t)
+        ref = OscReference(
+            stance_side=self.stance, double_stance=self.phase != "single",
+            stance_foot=self.stance_foot, com_height_m=self.config.com_height_m,
+            plane_kx=self.kx, plane_ky=self.ky, yaw_rad=self.yaw, yaw_rate_radps=0.0,
+            heading_rad=self.heading,
+            swing=self.swing, swing_time_s=self.ticks_in_phase * self.dt - self.swing_t0,
+            stance_ankle_torque_nm=self.ankle_u,
+            com_xy_target=self._stand_com_target() if self.phase == "stand" else None,
+            ds_new_side=_other(self.stance) if self.phase == "double" else None,
+            ds_alpha=self.ticks_in_phase * self.dt / self.t_ds)
+        t0 = self.clock()
+        tasks, contacts = self.osc.tasks_and_contacts(ref)
+        res = self.osc.solve_terms(ref, tasks, contacts)
+        self.log.osc_times_ms.append((self.clock() - t0) * 1e3)
+        if res.status != "ok":
+            self.log.osc_failures += 1
+        self.ticks_in_phase += 1
+        self.tick_count += 1
+        self.log.times_s.append(t)
+        self.log.base_xyz.append(s.base_position.copy())
+        self.log.com_velocity.append(self.osc.wbm.com_velocity)
+        if not self.log.fell and self._check_fall(s):
+            self.log.fell = True
+            self.log.fall_time_s = t
+            logger.info("fall detected at t = %.3f s", t)
+        return dict(zip(self.osc.joint_names, res.torques.tolist(), strict=True))
+
+
+def run_walk(robot: SimulatedRobot, walker: Walker, duration_s: float,
+             events: Sequence[tuple[float, Callable[[SimulatedRobot], None]]] = (),
+             stop_on_fall: bool = True) -> WalkLog:
+    """Run ``walker`` on ``robot`` for ``duration_s`` of simulated time.
+
+    Parameters
+    ----------
+    robot : SimulatedRobot
+    walker : Walker
+    duration_s : float
+    events : sequence of (time_s, callable(robot))
+        Applied once when simulated time reaches ``time_s`` (pushes).
+    stop_on_fall : bool
+
+    Raises
+    ------
+    ConfigError
+        If the control period is not an integer multiple of the physics step.
+    """
+    dt_phys = robot.time_step_s
+    ratio = (1.0 / walker.config.control_rate_hz) / dt_phys
+    if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+        raise ConfigError(f"control period {1 / walker.config.control_rate_hz} s is not an "
+                          f"integer multiple of the physics step {dt_phys} s")
+    per = round(ratio)
+    n_ticks = round(duration_s * walker.config.control_rate_hz)
+    pending = sorted(events, key=lambda e: e[0])
+    for _ in range(n_ticks):
+        s = robot.read_state()
+        while pending and s.time_s + 1e-12 >= pending[0][0]:
+            pending.pop(0)[1](robot)
+        robot.send_torques(walker.tick(s))
+        robot.step(per)
+        if stop_on_fall and walker.log.fell:
+            break
+    return walker.log
+
+
+def make_walker(robot: SimulatedRobot, urdf_xml: str, footholds: FootholdSource, *,
+                mass_kg: float, speed_command: Callable[[float], tuple[float, float]],
+                config: WalkerConfig | None = None, osc_config: OscConfig | None = None,
+                mpfc_params: MPFCParams | None = None, swing_config: SwingConfig | None = None,
+                sole_half_size_m: tuple[float, float] = (0.0, 0.0),
+                clock: Callable[[], float] = time.perf_counter) -> Walker:
+    """Build the OSC, the MPFC and the walker for ``robot`` (a biped with ``sim.biped`` names).
+
+    ``sole_half_size_m``: half length and half width of the sole; both > 0 model
+    each stance foot as a flat sole (see :class:`~controller_client.osc.BipedOsc`).
+    """
+    cfg = config or WalkerConfig()
+    params = mpfc_params or MPFCParams(mass_kg=mass_kg, com_height_m=cfg.com_height_m)
+    osc = BipedOsc(urdf_xml, robot.joint_names, robot.torque_limits(), osc_config,
+                   sole_half_length_m=sole_half_size_m[0],
+                   sole_half_width_m=sole_half_size_m[1])
+    mpfc = MPFC(params, clock=clock)
+    return Walker(osc, mpfc, footholds, cfg, swing_config, speed_command, clock)

@@ -1,0 +1,164 @@
+"""The PyBullet backend of :class:`controller_client.robot.SimulatedRobot` on the project's biped.
+
+Wraps a :class:`sim.world.World` and its :class:`sim.world.SimBiped`: state
+by name (base pose and world-frame twist of the pelvis frame, joints,
+toe / heel contact flags), torques by name, time counted in physics steps.
+
+Contact flags: a PyBullet contact point on a foot link counts for the toe
+when it lies ahead of the foot frame's origin along the foot's x axis,
+otherwise for the heel; a point is in contact when its normal force exceeds
+``contact_threshold_n``.
+
+Examples
+--------
+>>> from sim.terrain import make_terrain
+>>> from sim.world import World
+>>> robot = PyBulletRobot(World(make_terrain("flat")))
+>>> robot.reset_standing()
+>>> robot.step(5)
+>>> s = robot.read_state()
+>>> round(s.time_s, 3), len(s.joint_names), sorted(s.contacts)[:2]
+(0.005, 10, ['left_heel', 'left_toe'])
+>>> robot.close()
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Mapping
+
+import numpy as np
+
+from controller_client.robot import (
+    RobotError,
+    RobotSample,
+    SimulatedRobot,
+    matrix_to_quat_wxyz,
+    torque_vector,
+)
+from sim.biped import SIDES, BipedModel
+from sim.world import SimBiped, World
+
+__all__ = ["PyBulletRobot"]
+
+log = logging.getLogger(__name__)
+
+
+class PyBulletRobot(SimulatedRobot):
+    """The biped in a PyBullet world behind the robot interface.
+
+    Parameters
+    ----------
+    world : World
+        Owns the physics client; closed by :meth:`close`.
+    model : BipedModel, optional
+        Biped to load (default model).
+    contact_threshold_n : float
+        Normal force above which a toe or heel counts as in contact.
+    """
+
+    def __init__(self, world: World, model: BipedModel | None = None,
+                 contact_threshold_n: float = 5.0) -> None:
+        self.world = world
+        self.biped: SimBiped = world.add_biped(model)
+        self.model = self.biped.model
+        self._pb = world._pb
+        self._threshold = contact_threshold_n
+        self._joints = tuple(self.biped.joint_names)
+        self._contacts = tuple(f"{s}_{k}" for s in SIDES for k in ("toe", "heel"))
+        self._foot_links = {s: self.biped.link_index(f"{s}_foot_link") for s in SIDES}
+        self._foot_frames = {s: f"{s}_foot" for s in SIDES}
+        self._tau = np.zeros(len(self._joints))
+        self._applied = np.zeros(len(self._joints))
+        self._pending_force: np.ndarray | None = None
+        self._step0 = world.step_count
+
+    @property
+    def joint_names(self) -> tuple[str, ...]:
+        return self._joints
+
+    @property
+    def contact_names(self) -> tuple[str, ...]:
+        return self._contacts
+
+    @property
+    def time_step_s(self) -> float:
+        return self.world.time_step_s
+
+    @property
+    def step_count(self) -> int:
+        return self.world.step_count - self._step0
+
+    def torque_limits(self) -> Mapping[str, float]:
+        return dict(self.model.torque_limits_nm)
+
+    def reset_standing(self, xy: tuple[float, float] = (0.0, 0.0), yaw_rad: float = 0.0,
+                       clearance_m: float = 0.002) -> None:
+        """Place the robot in its nominal crouch above the terrain at ``xy``."""
+        self.biped.stand_at(xy, yaw_rad, clearance_m)
+        self._tau[:] = 0.0
+
+    def send_torques(self, torques: Mapping[str, float]) -> None:
+        self._tau = torque_vector(self._joints, torques)
+
+    def apply_base_impulse(self, impulse_ns: np.ndarray) -> None:
+        """Apply a world-frame impulse (N s) at the pelvis CoM during the next physics step."""
+        imp = np.asarray(impulse_ns, dtype=np.float64)
+        if imp.shape != (3,) or not np.all(np.isfinite(imp)):
+            raise RobotError("impulse_ns must be 3 finite numbers")
+        self._pending_force = imp / self.time_step_s
+
+    def step(self, n: int = 1) -> None:
+        pb, c, body = self._pb, self.world.client, self.biped.body_id
+        for _ in range(n):
+            self._applied = self.biped.set_torques(self._tau)
+            if self._pending_force is not None:
+                pos, _ = pb.getBasePositionAndOrientation(body, physicsClientId=c)
+                pb.applyExternalForce(body, -1, self._pending_force.tolist(), list(pos),
+                                      pb.WORLD_FRAME, physicsClientId=c)
+                self._pending_force = None
+            self.world.step(1)
+
+    def _contact_flags(self) -> dict[str, bool]:
+        pb, c, body = self._pb, self.world.client, self.biped.body_id
+        out = {}
+        for s in SIDES:
+            pts = pb.getContactPoints(bodyA=body, linkIndexA=self._foot_links[s],
+                                      physicsClientId=c)
+            toe = heel = 0.0
+            if pts:
+                t_foot = self.biped.link_pose(self._foot_frames[s])
+                for p in pts:
+                    if p[2] == body:
+                        continue
+                    x_local = (np.asarray(p[5]) - t_foot[:3, 3]) @ t_foot[:3, 0]
+                    if x_local >= 0.0:
+                        toe += p[9]
+                    else:
+                        heel += p[9]
+            out[f"{s}_toe"] = toe > self._threshold
+            out[f"{s}_heel"] = heel > self._threshold
+        return out
+
+    def read_state(self) -> RobotSample:
+        q, qd = self.biped.joint_state()
+        pose = self.biped.base_pose()
+        tw = self.biped.base_twist()
+        return RobotSample(
+            time_s=self.step_count * self.time_step_s, base_position=pose[:3, 3],
+            base_quat_wxyz=matrix_to_quat_wxyz(pose[:3, :3]), base_linear_velocity=tw[:3],
+            base_angular_velocity=tw[3:], joint_names=self._joints, joint_positions=q,
+            joint_velocities=qd, contacts=self._contact_flags(),
+            applied_torques=self._applied)
+
+    def foot_position(self, side: str) -> np.ndarray:
+        """(3,) world position of the ``side`` foot frame (contact midpoint), for evaluation."""
+        return self.biped.link_pose(self._foot_frames[side])[:3, 3].copy()
+
+    def com_position(self) -> np.ndarray:
+        """(3,) whole-body CoM from PyBullet, for evaluation."""
+        return self.biped.com_position()
+
+    def close(self) -> None:
+        """Disconnect the physics client."""
+        self.world.close()

@@ -1,0 +1,66 @@
+"""Walker pieces without simulation: plane, stale-footholds policy, sources, config."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from controller_client.walker import (
+    ServiceFootholds,
+    WalkerConfig,
+    flat_foothold_under,
+    foothold_policy,
+    least_inclined_plane,
+)
+from foothold_api.errors import ConfigError
+from foothold_api.messages import FootholdSet, Header
+
+
+def test_least_inclined_plane_against_brute_force() -> None:
+    """The slope (k_x, k_y) of smallest norm with k . p_xy = p_z (grid search reference)."""
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        p = rng.uniform(-0.6, 0.6, 3)
+        kx, ky = least_inclined_plane(p)
+        assert kx * p[0] + ky * p[1] == pytest.approx(p[2], abs=1e-12)
+        # brute force along the line of valid slopes: k = k0 + s * perp
+        perp = np.array([-p[1], p[0]]) / np.hypot(p[0], p[1])
+        k0 = np.array([kx, ky])
+        norms = [np.linalg.norm(k0 + s * perp) for s in np.linspace(-1, 1, 2001)]
+        assert np.linalg.norm(k0) <= min(norms) + 1e-12
+    assert least_inclined_plane(np.array([0.0, 0.0, 0.1])) == (0.0, 0.0)
+
+
+def test_stale_policy_thresholds() -> None:
+    cfg = WalkerConfig()
+    assert foothold_policy(0.0, cfg) == "fresh"
+    assert foothold_policy(0.2, cfg) == "fresh"
+    assert foothold_policy(0.2001, cfg) == "stale"
+    assert foothold_policy(1.0, cfg) == "stale"
+    assert foothold_policy(1.0001, cfg) == "stop"
+    assert foothold_policy(float("nan"), cfg) == "stop"
+
+
+def test_service_source_age_grows_without_new_sets() -> None:
+    fs = FootholdSet(Header(seq=0, stamp_ns=0), (flat_foothold_under(np.zeros(3)),),
+                     source_age_s=0.05)
+    queue = [fs]
+    src = ServiceFootholds(lambda timeout: queue.pop() if queue else None)
+    assert src.latest(0.0, np.zeros(2)) is not None
+    got = src.latest(0.5, np.zeros(2))
+    assert got is not None
+    assert got[1] == pytest.approx(0.55)
+    assert ServiceFootholds(lambda t: None).latest(0.0, np.zeros(2)) is None
+
+
+def test_flat_foothold_contains_point() -> None:
+    f = flat_foothold_under(np.array([1.0, -2.0, 0.3]), 0.5)
+    assert bool(f.contains_xy(np.array([1.2, -2.1])))
+    assert float(f.height_at(np.array([1.0, -2.0]))) == pytest.approx(0.3)
+
+
+@pytest.mark.parametrize("bad", [dict(mpfc_rate_hz=300.0), dict(stale_limit_s=0.1),
+                                 dict(touchdown_min_fraction=1.5), dict(com_height_m=-1.0)])
+def test_config_validation(bad: dict[str, float]) -> None:
+    with pytest.raises(ConfigError):
+        WalkerConfig(**bad)
