@@ -103,6 +103,10 @@ class Recorder:
         self.path = pathlib.Path(path)
         if self.path.exists():
             raise DatasetError(f"{self.path}: exists already; recordings are never overwritten")
+        if self.path.suffix.lower() in (".mcap", ".db3", ".bag"):
+            raise DatasetError(
+                f"{self.path}: a rosbag2 recording is a folder; give a folder name (the MCAP "
+                f"file inside is named after it: {self.path.stem}/{self.path.stem}.mcap)")
         T = np.asarray(T_base_sensor, dtype=np.float64)
         if T.shape != (4, 4) or not np.all(np.isfinite(T)):
             raise DatasetError("Recorder.T_base_sensor: expected a finite 4x4 matrix")

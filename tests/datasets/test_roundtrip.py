@@ -113,6 +113,8 @@ def test_recorder_refuses_bad_use(tmp_path: pathlib.Path) -> None:
     out.mkdir()
     with pytest.raises(DatasetError, match="exists already"):
         Recorder(out, T_base_sensor=np.eye(4))
+    with pytest.raises(DatasetError, match="a rosbag2 recording is a folder"):
+        Recorder(tmp_path / "walk.mcap", T_base_sensor=np.eye(4))
     cloud = PointCloudFrame(Header(0, 5, "camera"), np.zeros((3, 3), np.float32), np.eye(4))
     with Recorder(tmp_path / "s", T_base_sensor=np.eye(4)) as rec:
         rec.write_cloud(cloud)
