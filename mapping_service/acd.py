@@ -38,7 +38,6 @@ import math
 
 import numpy as np
 import shapely
-from scipy.spatial import ConvexHull, QhullError
 from shapely.geometry import LineString, MultiLineString, Polygon
 from shapely.geometry.polygon import orient
 
@@ -47,9 +46,20 @@ __all__ = [
     "vertex_concavity",
     "ring_of",
     "is_tau_convex",
+    "hull_indices",
 ]
 
 log = logging.getLogger(__name__)
+
+
+def _nxt(a: np.ndarray) -> np.ndarray:
+    """``a`` rotated by one element: ``a[1], ..., a[-1], a[0]`` (faster than np.roll)."""
+    return np.concatenate((a[1:], a[:1]))
+
+
+def _prv(a: np.ndarray) -> np.ndarray:
+    """``a[-1], a[0], ..., a[-2]``."""
+    return np.concatenate((a[-1:], a[:-1]))
 
 _MAX_CUTS = 512
 _N_HOLE_DIRECTIONS = 8
@@ -64,8 +74,8 @@ def ring_of(poly: Polygon) -> np.ndarray:
 
 def _turn(v: np.ndarray) -> np.ndarray:
     """Cross product of the incoming and outgoing edge at every vertex of ring v (n, 2)."""
-    e_in = v - np.roll(v, 1, axis=0)
-    e_out = np.roll(v, -1, axis=0) - v
+    e_in = v - _prv(v)
+    e_out = _nxt(v) - v
     return e_in[:, 0] * e_out[:, 1] - e_in[:, 1] * e_out[:, 0]
 
 
@@ -79,6 +89,25 @@ def _seg_dist(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.sqrt(np.einsum("ij,ij->i", d, d))
 
 
+def hull_indices(v: np.ndarray) -> np.ndarray | None:
+    """Indices into v (n, 2) of its convex hull's corners, counter-clockwise; None if flat.
+
+    GEOS computes the hull (much faster than Qhull for a few dozen points,
+    whose set-up dominates); its corners are input points, looked up exactly.
+    """
+    hull = shapely.convex_hull(shapely.multipoints(v))
+    if not isinstance(hull, Polygon) or hull.is_empty:
+        return None
+    hc = shapely.get_coordinates(hull.exterior)[:-1]
+    lookup = {pt: i for i, pt in enumerate(map(tuple, v.tolist()))}
+    idx = np.fromiter((lookup[pt] for pt in map(tuple, hc.tolist())), dtype=np.int64,
+                      count=hc.shape[0])
+    x, y = hc[:, 0], hc[:, 1]
+    if float(np.dot(x, _nxt(y)) - np.dot(y, _nxt(x))) < 0:
+        idx = idx[::-1]
+    return idx
+
+
 def vertex_concavity(v: np.ndarray) -> np.ndarray:
     """SL-concavity of every vertex of a simple CCW ring ``v`` (n, 2), metres.
 
@@ -88,9 +117,8 @@ def vertex_concavity(v: np.ndarray) -> np.ndarray:
     n = v.shape[0]
     if n < 4:
         return np.zeros(n)
-    try:
-        hull = ConvexHull(v).vertices
-    except QhullError:
+    hull = hull_indices(v)
+    if hull is None:
         return np.zeros(n)
     hv = np.roll(hull, -int(np.argmin(hull)))
     if np.any(np.diff(hv) <= 0):
@@ -136,7 +164,7 @@ def _segments_clear(v: np.ndarray, i: int, j: int) -> bool:
     n = v.shape[0]
     p, q = v[i], v[j]
     a = v
-    b = np.roll(v, -1, axis=0)
+    b = _nxt(v)
     idx = np.arange(n)
     # Edge k joins v[k] and v[k+1]; skip edges touching i or j.
     skip = (idx == i) | ((idx + 1) % n == i) | (idx == j) | ((idx + 1) % n == j)
@@ -181,7 +209,7 @@ def _bisector_cut(v: np.ndarray, i: int) -> tuple[np.ndarray, float] | None:
         d = -u_in
     d = d / np.linalg.norm(d)
     a = v
-    b = np.roll(v, -1, axis=0)
+    b = _nxt(v)
     t, s = _ray_hits(v[i], d, a, b)
     ks = np.arange(n)
     t[(ks == i) | (ks == (i - 1) % n)] = np.nan
@@ -372,11 +400,11 @@ def approximate_convex_decomposition(
 
 def _ring_area(v: np.ndarray) -> float:
     x, y = v[:, 0], v[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+    return 0.5 * float(np.dot(x, _nxt(y)) - np.dot(y, _nxt(x)))
 
 
 def _drop_duplicates(v: np.ndarray) -> np.ndarray:
     """Remove consecutive duplicate vertices of ring v."""
-    d = np.linalg.norm(v - np.roll(v, -1, axis=0), axis=1)
+    d = np.linalg.norm(v - _nxt(v), axis=1)
     scale = max(float(np.ptp(v[:, 0])), float(np.ptp(v[:, 1])), 1e-12)
     return v[d > 1e-12 * scale]

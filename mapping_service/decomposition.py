@@ -61,6 +61,16 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 
+def _nxt(a: np.ndarray) -> np.ndarray:
+    """``a`` rotated by one element: ``a[1], ..., a[-1], a[0]`` (faster than np.roll)."""
+    return np.concatenate((a[1:], a[:1]))
+
+
+def _prv(a: np.ndarray) -> np.ndarray:
+    """``a[-1], a[0], ..., a[-2]``."""
+    return np.concatenate((a[-1:], a[:-1]))
+
+
 @dataclass(frozen=True)
 class DecompositionConfig:
     """ACD, area filter and whittling.
@@ -150,13 +160,13 @@ def clean_convex(v: np.ndarray, max_vertices: int = ConvexFoothold.MAX_VERTICES)
         return np.zeros((0, 2))
     tol = 1e-9 * scale
     # Repeated corners first (keep the first of a run), then straight ones.
-    step = np.linalg.norm(np.roll(v, -1, axis=0) - v, axis=1)
+    step = np.linalg.norm(_nxt(v) - v, axis=1)
     v = v[step > tol]
     for _ in range(v.shape[0] + 1):
         if v.shape[0] < 3:
             return np.zeros((0, 2))
-        e1 = v - np.roll(v, 1, axis=0)
-        e2 = np.roll(v, -1, axis=0) - v
+        e1 = v - _prv(v)
+        e2 = _nxt(v) - v
         cross = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
         norms = np.linalg.norm(e1, axis=1) + np.linalg.norm(e2, axis=1)
         straight = np.abs(cross) <= tol * norms
@@ -210,7 +220,7 @@ def decompose_polygon(poly: Polygon, config: DecompositionConfig | None = None) 
 
 def _area(v: np.ndarray) -> float:
     x, y = v[:, 0], v[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+    return 0.5 * float(np.dot(x, _nxt(y)) - np.dot(y, _nxt(x)))
 
 
 # --------------------------------------------------------------------------- exact partition

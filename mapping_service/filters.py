@@ -38,9 +38,13 @@ class FilterConfig:
     Parameters
     ----------
     fill_method : {"inpaint", "nearest", "none"}
-        How unobserved cells are filled before filtering: OpenCV
-        (Navier-Stokes) inpainting (S3 follow-up: "inpaint holes"), nearest
-        valid cell, or not at all (then every cell must be valid).
+        How unobserved cells are filled before filtering: the nearest valid
+        cell (default), OpenCV Navier-Stokes inpainting (S3 follow-up:
+        "inpaint holes"), or not at all (then every cell must be valid).
+        Filled cells are never safe, so the fill only shapes the filters near
+        them; inpainting took 15 ms on a 160 x 160 map with large
+        unobserved gaps (``footholds bench decomposition``, stones), the
+        nearest fill well under 1 ms.
     inpaint_radius_cells : int
         Neighbourhood radius of the inpainting.
     median_kernel_cells : int
@@ -66,7 +70,7 @@ class FilterConfig:
     authors' behaviour.
     """
 
-    fill_method: str = "inpaint"
+    fill_method: str = "nearest"
     inpaint_radius_cells: int = 3
     median_kernel_cells: int = 5
     erosion_kernel_cells: int = 0

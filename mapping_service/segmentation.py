@@ -54,6 +54,16 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 
+def _nxt(a: np.ndarray) -> np.ndarray:
+    """``a`` rotated by one element: ``a[1], ..., a[-1], a[0]`` (faster than np.roll)."""
+    return np.concatenate((a[1:], a[:1]))
+
+
+def _prv(a: np.ndarray) -> np.ndarray:
+    """``a[-1], a[0], ..., a[-2]``."""
+    return np.concatenate((a[-1:], a[:-1]))
+
+
 @dataclass(frozen=True)
 class SteppabilityConfig:
     """Thresholds of the per-cell classification.
@@ -412,8 +422,8 @@ def _lattice_ring(cnt: np.ndarray, lat: np.ndarray) -> np.ndarray:
     """
     p = cnt[:, 0, 1].astype(np.int64)
     q = cnt[:, 0, 0].astype(np.int64)
-    dp = np.roll(p, -1) - p
-    dq = np.roll(q, -1) - q
+    dp = _nxt(p) - p
+    dq = _nxt(q) - q
     diag = (dp != 0) & (dq != 0)
     if diag.any():
         k = np.flatnonzero(diag)
@@ -422,9 +432,9 @@ def _lattice_ring(cnt: np.ndarray, lat: np.ndarray) -> np.ndarray:
         ins_q = np.where(first, q[k], q[k] + dq[k])
         p = np.insert(p, k + 1, ins_p)
         q = np.insert(q, k + 1, ins_q)
-    dp = np.roll(p, -1) - p
-    dq = np.roll(q, -1) - q
-    turn = dp * np.roll(dq, 1) - dq * np.roll(dp, 1)
+    dp = _nxt(p) - p
+    dq = _nxt(q) - q
+    turn = dp * _prv(dq) - dq * _prv(dp)
     keep = turn != 0
     return np.column_stack([p[keep], q[keep]]).astype(np.float64)
 
@@ -607,11 +617,12 @@ def extract_regions(
     mat = geometry.matrix
     org = np.asarray(geometry.origin_xy)
     next_label = 1
-    for lab in range(1, n_lab):
-        if stats[lab, cv2.CC_STAT_AREA] < min_cells:
+    keep = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= min_cells)
+    boxes = stats[:, :4].tolist()
+    for lab in keep.tolist():
+        if lab == 0:
             continue
-        x0, y0, w, h = (int(stats[lab, k]) for k in (cv2.CC_STAT_LEFT, cv2.CC_STAT_TOP,
-                                                     cv2.CC_STAT_WIDTH, cv2.CC_STAT_HEIGHT))
+        x0, y0, w, h = boxes[lab]
         comp = labels[y0:y0 + h, x0:x0 + w] == lab
         ii, jj = np.nonzero(comp)
         xy = org + res * np.column_stack([ii + y0, jj + x0]) @ mat.T
@@ -622,16 +633,17 @@ def extract_regions(
             nuv = normal_uv[ii + y0, jj + x0]
             nrm = np.column_stack([nuv[:, :2] @ mat.T, nuv[:, 2]])
             planes = _split_planes(pts, nrm, cfg, min_cells)
+        single = len(planes) == 1 and planes[0][0].size == ii.size
         for sel, n, b, rms in planes:
-            sub = np.zeros_like(comp)
-            sub[ii[sel], jj[sel]] = True
-            if len(planes) > 1:
-                k, sublab = cv2.connectedComponents(sub.astype(np.uint8), connectivity=4)
-                parts = [sublab == q for q in range(1, k)]
+            if single:
+                parts = [comp]
             else:
-                parts = [sub]
+                sub = np.zeros(comp.shape, np.uint8)
+                sub[ii[sel], jj[sel]] = 1
+                k, sublab = cv2.connectedComponents(sub, connectivity=4)
+                parts = [sublab == q for q in range(1, k)]
             for part_mask in parts:
-                n_cells = int(part_mask.sum())
+                n_cells = int(ii.size) if single else int(np.count_nonzero(part_mask))
                 if n_cells < min_cells:
                     continue
                 new_lab = next_label

@@ -50,9 +50,9 @@ from dataclasses import dataclass
 
 import numpy as np
 import shapely
-from scipy.spatial import ConvexHull, QhullError
 from shapely.geometry import Polygon
-from shapely.geometry.polygon import orient
+
+from mapping_service.acd import hull_indices
 
 __all__ = [
     "WhittleResult",
@@ -66,6 +66,16 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
+
+
+def _nxt(a: np.ndarray) -> np.ndarray:
+    """``a`` rotated by one element: ``a[1], ..., a[-1], a[0]`` (faster than np.roll)."""
+    return np.concatenate((a[1:], a[:1]))
+
+
+def _prv(a: np.ndarray) -> np.ndarray:
+    """``a[-1], a[0], ..., a[-2]``."""
+    return np.concatenate((a[-1:], a[:-1]))
 
 
 def squared_hinge_loss(a: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -166,7 +176,7 @@ def make_cut(v: np.ndarray, verts: np.ndarray, normalisation: str = "linear") ->
 
 def _centroid(v: np.ndarray) -> np.ndarray:
     x, y = v[:, 0], v[:, 1]
-    xn, yn = np.roll(x, -1), np.roll(y, -1)
+    xn, yn = _nxt(x), _nxt(y)
     cr = x * yn - xn * y
     a = cr.sum() * 0.5
     if abs(a) <= 1e-300:
@@ -176,7 +186,7 @@ def _centroid(v: np.ndarray) -> np.ndarray:
 
 def halfspaces_of(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Unit outward normals A (k, 2) and offsets c (k,) of a CCW convex polygon v (k, 2)."""
-    e = np.roll(v, -1, axis=0) - v
+    e = _nxt(v) - v
     n = np.stack([e[:, 1], -e[:, 0]], axis=1)
     ln = np.linalg.norm(n, axis=1)
     keep = ln > 0
@@ -188,8 +198,8 @@ def clip_convex(v: np.ndarray, a: np.ndarray, b: float) -> np.ndarray:
     """Intersection of the convex CCW polygon v (k, 2) with ``{x : a . x <= b}``; (m, 2)."""
     s = v @ a - b
     keep = s <= 0
-    s2 = np.roll(s, -1)
-    v2 = np.roll(v, -1, axis=0)
+    s2 = _nxt(s)
+    v2 = _nxt(v)
     cross = (s * s2) < 0
     with np.errstate(divide="ignore", invalid="ignore"):
         t = np.where(cross, s / (s - s2), 0.0)
@@ -203,7 +213,7 @@ def _area(v: np.ndarray) -> float:
     if v.shape[0] < 3:
         return 0.0
     x, y = v[:, 0], v[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+    return 0.5 * float(np.dot(x, _nxt(y)) - np.dot(y, _nxt(x)))
 
 
 @dataclass(frozen=True, eq=False)
@@ -256,9 +266,24 @@ def _ring_vertices(poly: Polygon) -> np.ndarray:
 
 def _edges(poly: Polygon) -> tuple[np.ndarray, np.ndarray]:
     """Start and end points of every edge, rings oriented so the inside is on the left."""
-    p = orient(poly, 1.0)
-    rings = [np.asarray(p.exterior.coords)] + [np.asarray(r.coords) for r in p.interiors]
+    rings = []
+    for k, r in enumerate([poly.exterior, *poly.interiors]):
+        c = np.asarray(r.coords)
+        x, y = c[:-1, 0], c[:-1, 1]
+        ccw = float(np.dot(x, _nxt(y)) - np.dot(y, _nxt(x))) > 0
+        if ccw != (k == 0):
+            c = c[::-1]
+        rings.append(c)
     return (np.concatenate([r[:-1] for r in rings]), np.concatenate([r[1:] for r in rings]))
+
+
+def _point_inside(ea: np.ndarray, eb: np.ndarray, pt: np.ndarray) -> bool:
+    """Crossing-number test of ``pt`` against the closed rings given by edges ea-eb (m, 2)."""
+    y0, y1 = ea[:, 1], eb[:, 1]
+    straddle = (y0 > pt[1]) != (y1 > pt[1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xc = ea[:, 0] + (pt[1] - y0) * (eb[:, 0] - ea[:, 0]) / (y1 - y0)
+    return bool(np.count_nonzero(straddle & (xc > pt[0])) % 2 == 1)
 
 
 def _chord_lengths(a: np.ndarray, b: np.ndarray, hs_a: np.ndarray, hs_c: np.ndarray):
@@ -338,13 +363,22 @@ def whittle(
         raise ValueError(f"whittle: normalisation {normalisation!r} is not one of "
                          "['linear', 'unit']")
     ext = np.asarray(poly.exterior.coords)[:-1]
-    try:
-        hull = ext[ConvexHull(ext).vertices]
-    except QhullError as exc:
-        raise ValueError(f"whittle: degenerate polygon: {exc}") from exc
-    verts = _ring_vertices(poly)
+    hidx = hull_indices(ext)
+    if hidx is None or hidx.size < 3:
+        raise ValueError("whittle: degenerate polygon")
+    hull = ext[hidx]
     scale = float(np.ptp(ext, axis=0).max())
     eps = 1e-9 * scale
+    if len(poly.interiors) == 0:
+        # A convex input is its own hull: nothing to whittle, trivially contained.
+        e_in = ext - _prv(ext)
+        e_out = _nxt(ext) - ext
+        turn = e_in[:, 0] * e_out[:, 1] - e_in[:, 1] * e_out[:, 0]
+        sgn = 1.0 if float(np.dot(ext[:, 0], _nxt(ext[:, 1])) -
+                           np.dot(ext[:, 1], _nxt(ext[:, 0]))) > 0 else -1.0
+        if np.all(sgn * turn >= -1e-12 * scale * scale):
+            return WhittleResult(hull, hull.copy(), True, 0.0, 0.0, 0, 0)
+    verts = _ring_vertices(poly)
     p = hull
     cuts = 0
     done = np.zeros(verts.shape[0], dtype=bool)
@@ -391,11 +425,11 @@ def whittle(
                 best = (ar, q)
         p = best[1]
         repair_cuts += 1
-    if contained and raw.shape[0] >= 3 and not poly.covers(shapely.geometry.Point(_centroid(raw))):
+    if contained and raw.shape[0] >= 3 and not _point_inside(ea, eb, _centroid(raw)):
         contained = False
         p = np.zeros((0, 2))
     if repair and p.shape[0] >= 3 and repair_cuts:
-        if not poly.covers(shapely.geometry.Point(_centroid(p))):
+        if not _point_inside(ea, eb, _centroid(p)):
             p = np.zeros((0, 2))
     out_area, out_dist = _outside(raw, poly) if (measure and not contained) else (0.0, 0.0)
     if p.shape[0] >= 3 and _area(p) <= 0:
