@@ -332,53 +332,126 @@ _UNIT_TOL = 1e-6
 _NEXT_INDEX = {k: np.r_[1:k, 0] for k in range(3, _MAXV + 1)}
 
 
-def _dec_foothold(where: str, v: Any) -> ConvexFoothold:
-    """Decode one foothold, checking every invariant of ``ConvexFoothold``.
+def _raw_rows(where: str, v: Any, dtype: str, ncols: int | None, lo: int, hi: int
+              ) -> tuple[bytes, int]:
+    """Check an array map of shape ``(rows,)`` or ``(rows, ncols)``; return (data, rows).
 
-    The checks mirror ``ConvexFoothold.__post_init__`` exactly (same
-    tolerances, same order of evaluation where it matters) and the object is
-    then assembled without re-running them: the constructor's generic
-    validation costs about three times as much as these checks on the
-    zero-copy, read-only arrays, and a FootholdSet carries up to 256
-    footholds. ``tests/foothold_api/test_codec.py`` checks, on random and
-    corrupted footholds, that this path accepts exactly what the constructor
-    accepts and yields equal objects.
+    ``lo <= rows <= hi``. Makes no ndarray (the caller batches the data); on
+    any problem :func:`_array` produces the detailed reason.
     """
-    m = _expect_map(where, v, _FOOTHOLD_KEYS)
-    normal = _array(f"{where}.normal", m["normal"], "<f8", (3,), 3)
-    A = _array(f"{where}.A", m["A"], "<f8", (None, 2), _MAXV)
-    c = _array(f"{where}.c", m["c"], "<f8", (None,), _MAXV)
-    V = _array(f"{where}.vertices", m["vertices"], "<f8", (None, 3), _MAXV)
-    offset = _float(f"{where}.offset", m["offset"])
-    area = _float(f"{where}.area_m2", m["area_m2"])
-    fid = _int(f"{where}.id", m["id"], 0, 2**63 - 1)
-    nx, ny, nz = (float(x) for x in normal)
-    if not (math.isfinite(nx) and math.isfinite(ny) and math.isfinite(nz)):
-        raise _fail(f"{where}.normal", "contains NaN or inf")
-    if abs(float(np.linalg.norm(normal)) - 1.0) > _UNIT_TOL or nz <= 0.0:
-        raise _fail(f"{where}.normal", "must be a unit vector with positive z")
-    mA = A.shape[0]
-    if c.shape[0] != mA:
-        raise _fail(f"{where}.c", f"has {c.shape[0]} rows, A has {mA}")
-    if not 3 <= mA <= _MAXV:
-        raise _fail(f"{where}.A", f"need 3..{_MAXV} half-spaces, got {mA}")
-    if not (np.isfinite(A).all() and np.isfinite(c).all() and np.isfinite(V).all()):
-        raise _fail(where, "A, c or vertices contain NaN or inf")
-    if np.any(np.abs(np.linalg.norm(A, axis=1) - 1.0) > _UNIT_TOL):
-        raise _fail(f"{where}.A", "rows must have unit norm")
-    k = V.shape[0]
-    if not 3 <= k <= _MAXV:
-        raise _fail(f"{where}.vertices", f"need 3..{_MAXV}, got {k}")
-    x, y = V[:, 0], V[:, 1]
-    nxt = _NEXT_INDEX[k]  # same element order as np.roll(., -1), so bit-identical sums
-    twice_area = float(np.dot(x, y[nxt]) - np.dot(x[nxt], y))
-    if not twice_area > 0.0:
-        raise _fail(f"{where}.vertices", "must be counter-clockwise with positive area")
-    f = object.__new__(ConvexFoothold)
-    for name, value in (("normal", normal), ("offset", offset), ("A", A), ("c", c),
-                        ("vertices", V), ("foothold_id", fid), ("area_m2", area)):
-        object.__setattr__(f, name, value)
-    return f
+    ndim = 1 if ncols is None else 2
+    if type(v) is dict and len(v) == 3 and v.keys() == _ARRAY_KEYS and v["dtype"] == dtype:
+        sh, data = v["shape"], v["data"]
+        if (type(sh) is list and len(sh) == ndim and type(sh[0]) is int and lo <= sh[0] <= hi
+                and (ncols is None or (type(sh[1]) is int and sh[1] == ncols))
+                and type(data) is bytes and len(data) == sh[0] * (ncols or 1) * 8):
+            return data, sh[0]
+    arr = _array(where, v, dtype, (None,) if ncols is None else (None, ncols), hi)
+    raise _fail(where, f"need {lo}..{hi} rows, got {arr.shape[0]}")
+
+
+def _first_bad_foothold(bad_rows: np.ndarray, starts: np.ndarray) -> int:
+    """Index of the foothold that owns the first True row of ``bad_rows``."""
+    row = int(np.flatnonzero(bad_rows)[0])
+    return int(np.searchsorted(starts, row, side="right") - 1)
+
+
+def _dec_footholds(fl: list[Any]) -> tuple[ConvexFoothold, ...]:
+    """Decode the footholds of a set, checking every invariant of ``ConvexFoothold``.
+
+    The checks are those of ``ConvexFoothold.__post_init__`` with the same
+    tolerances, evaluated for all footholds of the set at once on zero-copy,
+    read-only arrays; the objects are then assembled without re-running the
+    constructor, whose per-object validation costs several times more (a
+    set carries up to 256 footholds). Where a batched sum could round
+    differently from the constructor's (a polygon area near zero), the
+    constructor's own formula decides. ``tests/foothold_api/test_codec.py``
+    checks on random and corrupted footholds that this path accepts exactly
+    what the constructor accepts and yields equal objects.
+    """
+    F = len(fl)
+    if F == 0:
+        return ()
+    ids: list[int] = []
+    offsets: list[float] = []
+    areas: list[float] = []
+    nb: list[bytes] = []
+    ab: list[bytes] = []
+    cb: list[bytes] = []
+    vb: list[bytes] = []
+    m_rows: list[int] = []
+    k_rows: list[int] = []
+    for i, v in enumerate(fl):
+        w = f"FootholdSet.footholds[{i}]"
+        if type(v) is not dict or v.keys() != _FOOTHOLD_KEYS:
+            _expect_map(w, v, _FOOTHOLD_KEYS)
+        d, _ = _raw_rows(f"{w}.normal", v["normal"], "<f8", None, 3, 3)
+        nb.append(d)
+        d, m = _raw_rows(f"{w}.A", v["A"], "<f8", 2, 3, _MAXV)
+        ab.append(d)
+        d, mc = _raw_rows(f"{w}.c", v["c"], "<f8", None, 0, _MAXV)
+        if mc != m:
+            raise _fail(f"{w}.c", f"has {mc} rows, A has {m}")
+        cb.append(d)
+        d, k = _raw_rows(f"{w}.vertices", v["vertices"], "<f8", 3, 3, _MAXV)
+        vb.append(d)
+        m_rows.append(m)
+        k_rows.append(k)
+        offsets.append(_float(f"{w}.offset", v["offset"]))
+        areas.append(_float(f"{w}.area_m2", v["area_m2"]))
+        ids.append(_int(f"{w}.id", v["id"], 0, 2**63 - 1))
+    normals = np.frombuffer(b"".join(nb), dtype="<f8").reshape(F, 3)
+    A_all = np.frombuffer(b"".join(ab), dtype="<f8").reshape(-1, 2)
+    c_all = np.frombuffer(b"".join(cb), dtype="<f8")
+    V_all = np.frombuffer(b"".join(vb), dtype="<f8").reshape(-1, 3)
+    a_start = np.zeros(F + 1, dtype=np.intp)
+    np.cumsum(m_rows, out=a_start[1:])
+    v_start = np.zeros(F + 1, dtype=np.intp)
+    np.cumsum(k_rows, out=v_start[1:])
+
+    def bad(field: str, j: int, what: str) -> DecodeError:
+        return _fail(f"FootholdSet.footholds[{j}].{field}", what)
+
+    fin = np.isfinite(normals).all(axis=1)
+    if not fin.all():
+        raise bad("normal", int(np.flatnonzero(~fin)[0]), "contains NaN or inf")
+    nn = np.linalg.norm(normals, axis=1)
+    badn = (np.abs(nn - 1.0) > _UNIT_TOL) | (normals[:, 2] <= 0.0)
+    if badn.any():
+        raise bad("normal", int(np.flatnonzero(badn)[0]), "must be a unit vector with positive z")
+    for arr, field, starts in ((A_all, "A", a_start), (c_all, "c", a_start),
+                               (V_all, "vertices", v_start)):
+        fin = np.isfinite(arr)
+        if fin.ndim == 2:
+            fin = fin.all(axis=1)
+        if not fin.all():
+            raise bad(field, _first_bad_foothold(~fin, starts), "contains NaN or inf")
+    badr = np.abs(np.linalg.norm(A_all, axis=1) - 1.0) > _UNIT_TOL
+    if badr.any():
+        raise bad("A", _first_bad_foothold(badr, a_start), "rows must have unit norm")
+    # Twice the signed xy area per polygon: sum x_i y_{i+1} - sum x_{i+1} y_i.
+    nxt = np.concatenate([_NEXT_INDEX[k] + s for k, s in zip(k_rows, v_start[:-1], strict=True)])
+    x, y = V_all[:, 0], V_all[:, 1]
+    s1 = np.add.reduceat(x * y[nxt], v_start[:-1])
+    s2 = np.add.reduceat(x[nxt] * y, v_start[:-1])
+    twice = s1 - s2
+    unsure = ~(np.abs(twice) > 1e-9 * (np.abs(s1) + np.abs(s2)))  # also non-finite sums
+    for j in np.flatnonzero(unsure | (twice <= 0.0)):
+        xs, ys = x[v_start[j]:v_start[j + 1]], y[v_start[j]:v_start[j + 1]]
+        nx = _NEXT_INDEX[k_rows[j]]
+        exact = float(np.dot(xs, ys[nx]) - np.dot(xs[nx], ys))  # the constructor's formula
+        if not exact > 0.0:
+            raise bad("vertices", int(j), "must be counter-clockwise with positive area")
+    out = []
+    new = object.__new__
+    for j in range(F):
+        f = new(ConvexFoothold)
+        a0, a1, v0, v1 = a_start[j], a_start[j + 1], v_start[j], v_start[j + 1]
+        f.__dict__.update(normal=normals[j], offset=offsets[j], A=A_all[a0:a1],
+                          c=c_all[a0:a1], vertices=V_all[v0:v1], foothold_id=ids[j],
+                          area_m2=areas[j])
+        out.append(f)
+    return tuple(out)
 
 
 _FS_KEYS = frozenset({"footholds", "map_stamp_ns", "drift_offset_m", "drift_sigma_m",
@@ -395,7 +468,7 @@ def _dec_foothold_set(h: Header, body: Any) -> FootholdSet:
                     f"{len(fl)} footholds exceed the cap of {FootholdSet.MAX_FOOTHOLDS}")
     return FootholdSet(
         header=h,
-        footholds=tuple(_dec_foothold(f"FootholdSet.footholds[{i}]", f) for i, f in enumerate(fl)),
+        footholds=_dec_footholds(fl),
         map_stamp_ns=_int("FootholdSet.map_stamp_ns", m["map_stamp_ns"], 0, 2**63 - 1),
         drift_offset_m=_float("FootholdSet.drift_offset_m", m["drift_offset_m"]),
         drift_sigma_m=_float("FootholdSet.drift_sigma_m", m["drift_sigma_m"]),

@@ -422,15 +422,21 @@ def test_foothold_decoding_accepts_exactly_what_the_constructor_accepts(
                              area_m2=f.area_m2)
     except MessageError:
         ref = None
+    # The mutated foothold sits among valid ones (the codec validates a set in one batch).
+    others = [_square_body(id=j) for j in range(int(rng.integers(0, 4)))]
+    pos = int(rng.integers(0, len(others) + 1))
+    bodies = others[:pos] + [body] + others[pos:]
     try:
-        got = codec.decode(_frame("FootholdSet", _set_body([body])))
+        got = codec.decode(_frame("FootholdSet", _set_body(bodies)))
     except DecodeError as exc:
         assert ref is None, f"codec rejected what the constructor accepts: {exc}"
         assert "internal" not in str(exc)
+        assert f"footholds[{pos}]" in str(exc), exc
     else:
         assert ref is not None, f"codec accepted what the constructor rejects ({mutation})"
-        assert isinstance(got, FootholdSet) and got.footholds[0] == ref
-        assert not got.footholds[0].vertices.flags.writeable
+        assert isinstance(got, FootholdSet) and got.footholds[pos] == ref
+        assert len(got.footholds) == len(bodies)
+        assert not got.footholds[pos].vertices.flags.writeable
 
 
 # ----------------------------------------------------------------------------- fuzz
