@@ -1,0 +1,315 @@
+"""``footholds bench protocol``: codec speed, loopback round trip, sustained publish rate.
+
+The message is a ``FootholdSet`` of 20 footholds with 8 vertices each
+(issue 2). Figures:
+
+- ``encode`` / ``decode``: :func:`foothold_api.codec.encode` / ``decode``
+  (decode validates everything);
+- ``round_trip``: a ``latest_footholds`` request over loopback TCP to a server
+  in another process, until the decoded reply is in hand
+  (``RequestClient`` -> ``RequestServer``);
+- ``max_sustained_rate_hz``: the highest publish rate (of the ones tried) at
+  which a subscriber in another process that decodes every set loses none
+  and keeps up (receives at >= 95 % of the publish rate over the trial),
+  with the default queue bounds (HWM 100).
+
+Anchor (same run, same object): plain ``pickle`` (``dumps`` + ``loads``, no
+validation), and pickle bytes over a bare ZeroMQ REQ/REP pair for the round
+trip. Ratios are anchor / footholds, so a ratio below 1 means the validated
+codec is slower than pickle. Targets: round trip p99 < 1 ms; >= 1 kHz
+sustained.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import pathlib
+import pickle
+import subprocess
+import sys
+import time
+from typing import Any
+
+import numpy as np
+import zmq
+
+from foothold_api import codec
+from foothold_api.messages import ConvexFoothold, FootholdSet, Header
+from foothold_api.transport import (
+    FootholdPublisher,
+    FootholdSubscriber,
+    RequestClient,
+    RequestServer,
+)
+
+from .common import BenchReport, stats, time_calls
+
+NAME = "protocol"
+#: A subscriber keeps up when it receives at least this fraction of the publish rate.
+_KEEP_UP = 0.95
+HELP = "codec encode/decode, loopback round trip and sustained publish rate (vs pickle)"
+
+__all__ = ["NAME", "HELP", "add_arguments", "run", "make_foothold_set"]
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--footholds", type=int, default=20, help="footholds per set")
+    parser.add_argument("--vertices", type=int, default=8, help="vertices per foothold")
+    parser.add_argument("--n", type=int, default=2000, help="samples per timing")
+    parser.add_argument("--rates", default="250,500,1000,1500,2000,3000,4000",
+                        help="publish rates to try, Hz (comma-separated, ascending)")
+    parser.add_argument("--trial-s", type=float, default=1.0,
+                        help="seconds of publishing per rate")
+    parser.add_argument("--seed", type=int, default=0)
+
+
+def make_foothold_set(n_footholds: int, n_vertices: int, seed: int) -> FootholdSet:
+    """A seeded set of convex polygons (jittered regular ``n_vertices``-gons, tilted planes)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(n_footholds):
+        ang = (np.arange(n_vertices) + rng.uniform(0, 0.4, n_vertices)) * 2 * np.pi / n_vertices
+        r = rng.uniform(0.15, 0.5)
+        c = rng.uniform(-1.5, 1.5, 2)
+        xy = c + r * np.column_stack([np.cos(ang), np.sin(ang)])
+        normal = np.array([*rng.normal(0, 0.1, 2), 1.0])
+        out.append(ConvexFoothold.from_polygon(xy, normal, float(rng.uniform(-0.3, 0.3)),
+                                               foothold_id=i))
+    return FootholdSet(Header(seq=1, stamp_ns=123, frame_id="odom"), tuple(out),
+                       map_stamp_ns=100, stage_latency_s={"segment": 0.004, "decompose": 0.01})
+
+
+# ----------------------------------------------------------------------------- child processes
+
+
+def _spawn(func: str, *args: object) -> subprocess.Popen[bytes]:
+    """Run ``benchmarks.bench_protocol.<func>(*args)`` in a fresh interpreter."""
+    root = pathlib.Path(__file__).resolve().parents[1]
+    env = dict(os.environ)
+    # The repository first: another distribution (dash) installs a top-level "benchmarks".
+    env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
+    code = f"from benchmarks.bench_protocol import {func}; {func}(*{args!r})"
+    return subprocess.Popen([sys.executable, "-c", code], cwd=root, env=env)
+
+
+def _stop(proc: subprocess.Popen[bytes]) -> None:
+    try:
+        proc.wait(30)
+    except subprocess.TimeoutExpired:
+        proc.terminate()
+        proc.wait(10)
+
+
+def _reply_server(ep_codec: str, ep_pickle: str, n_f: int, n_v: int, seed: int,
+                  max_s: float) -> None:
+    """Serves ``latest_footholds`` (codec) on one socket and pickle bytes on a bare REP."""
+    fs = make_foothold_set(n_f, n_v, seed)
+    ctx = zmq.Context()
+    srv = RequestServer(lambda req: fs, ep_codec, context=ctx)
+    raw = ctx.socket(zmq.REP)
+    raw.setsockopt(zmq.LINGER, 0)
+    raw.bind(ep_pickle)
+    poller = zmq.Poller()
+    poller.register(srv.socket, zmq.POLLIN)
+    poller.register(raw, zmq.POLLIN)
+    end = time.monotonic() + max_s
+    try:
+        while time.monotonic() < end:
+            ev = dict(poller.poll(100))
+            if srv.socket in ev:
+                srv.handle_once(0.0)
+            if raw in ev:
+                msg = raw.recv()
+                if msg == b"quit":
+                    raw.send(b"bye")
+                    break
+                raw.send(pickle.dumps(fs, protocol=pickle.HIGHEST_PROTOCOL))
+    finally:
+        srv.close()
+        raw.close(0)
+        ctx.term()
+
+
+def _publisher(ep_pub: str, ep_ctl: str, n_f: int, n_v: int, seed: int, max_s: float) -> None:
+    """Publishes warm-up sets until told ``run RATE N``, then N sets paced at RATE."""
+    fs = make_foothold_set(n_f, n_v, seed)
+    ctx = zmq.Context()
+    pub = FootholdPublisher(ep_pub, context=ctx)  # the service's default queue bound
+    ctl = ctx.socket(zmq.REP)
+    ctl.setsockopt(zmq.LINGER, 0)
+    ctl.bind(ep_ctl)
+    warm = codec.encode(FootholdSet(Header(seq=0, frame_id="warmup"), ()))
+    end = time.monotonic() + max_s
+    try:
+        while time.monotonic() < end:
+            if not ctl.poll(10):
+                pub.publish_bytes(warm)
+                continue
+            cmd = ctl.recv_string().split()
+            if cmd[0] == "quit":
+                ctl.send_string("bye")
+                break
+            rate, n, trial = float(cmd[1]), int(cmd[2]), int(cmd[3])
+            # Frames are encoded in advance: encoding must not limit the publish rate.
+            # map_stamp_ns carries the trial number, so late markers of a trial are ignored.
+            frames = [codec.encode(FootholdSet(Header(seq=i, stamp_ns=i, frame_id="trial"),
+                                               fs.footholds, map_stamp_ns=trial))
+                      for i in range(n)]
+            ctl.send_string("go")
+            t0 = time.perf_counter()
+            for i, data in enumerate(frames):
+                target = t0 + i / rate
+                while time.perf_counter() < target:
+                    pass
+                pub.publish_bytes(data)
+            done = codec.encode(FootholdSet(Header(seq=n, frame_id="done"), (),
+                                            map_stamp_ns=trial))
+            for _ in range(20):
+                pub.publish_bytes(done)
+                time.sleep(0.005)
+    finally:
+        pub.close()
+        ctl.close(0)
+        ctx.term()
+
+
+# ----------------------------------------------------------------------------- measurements
+
+
+def _bound(ctx: zmq.Context[Any]) -> str:
+    s = ctx.socket(zmq.REP)
+    port = s.bind_to_random_port("tcp://127.0.0.1")
+    s.close(0)
+    return f"tcp://127.0.0.1:{port}"
+
+
+def _round_trips(args: argparse.Namespace, report: BenchReport, case: dict[str, Any]) -> None:
+    ctx = zmq.Context()
+    ep_codec, ep_pickle = _bound(ctx), _bound(ctx)
+    proc = _spawn("_reply_server", ep_codec, ep_pickle, args.footholds, args.vertices,
+                  args.seed, 300.0)
+    try:
+        cli = RequestClient(ep_codec, context=ctx)
+        raw = ctx.socket(zmq.REQ)
+        raw.setsockopt(zmq.LINGER, 0)
+        raw.connect(ep_pickle)
+        ref = make_foothold_set(args.footholds, args.vertices, args.seed)
+        got = cli.request("latest_footholds", timeout_s=1.0, retries=60)  # start-up
+        if got != ref:
+            raise RuntimeError("round trip returned a different FootholdSet")
+
+        def codec_rt() -> None:
+            cli.request("latest_footholds", timeout_s=5.0)
+
+        def pickle_rt() -> None:
+            raw.send(b"get")
+            pickle.loads(raw.recv())
+
+        rt = time_calls(codec_rt, args.n, warmup=50)
+        rt_p = time_calls(pickle_rt, args.n, warmup=50)
+        report.add_stats(case, "footholds", "round_trip", "ms", rt)
+        report.add_stats(case, "pickle+zmq", "round_trip", "ms", rt_p)
+        report.add_ratio(case, "pickle+zmq/footholds median round_trip",
+                         float(np.median(rt_p) / np.median(rt)))
+        report.add_ratio(case, "pickle+zmq/footholds p99 round_trip",
+                         float(np.percentile(rt_p, 99) / np.percentile(rt, 99)))
+        raw.send(b"quit")
+        raw.poll(5000)
+        cli.close()
+        raw.close(0)
+    finally:
+        _stop(proc)
+        ctx.destroy(linger=0)
+
+
+def _sustained(args: argparse.Namespace, report: BenchReport, case: dict[str, Any]) -> None:
+    rates = [float(r) for r in args.rates.split(",") if r.strip()]
+    ctx = zmq.Context()
+    ep_pub, ep_ctl = _bound(ctx), _bound(ctx)
+    proc = _spawn("_publisher", ep_pub, ep_ctl, args.footholds, args.vertices, args.seed,
+                  600.0)
+    best = 0.0
+    try:
+        sub = FootholdSubscriber(ep_pub, context=ctx)
+        ctl = ctx.socket(zmq.REQ)
+        ctl.setsockopt(zmq.LINGER, 0)
+        ctl.connect(ep_ctl)
+        for _ in range(1200):  # start-up and join: wait for warm-up sets
+            if sub.receive(0.05) is not None:
+                break
+        else:
+            raise RuntimeError("subscriber never received the publisher")
+        for trial, rate in enumerate(rates, start=1):
+            n = max(200, int(rate * args.trial_s))
+            while sub.receive(0.0) is not None:
+                pass
+            ctl.send_string(f"run {rate} {n} {trial}")
+            if not ctl.poll(60_000):
+                raise RuntimeError("publisher did not answer")
+            ctl.recv_string()
+            seqs: list[int] = []
+            t_first = t_last = 0.0
+            deadline = time.monotonic() + 30.0 + 2 * n / rate
+            while time.monotonic() < deadline:
+                fs = sub.receive(0.5)
+                if fs is None or fs.map_stamp_ns != trial:
+                    continue
+                if fs.header.frame_id == "done":
+                    break
+                t_last = time.perf_counter()
+                if not seqs:
+                    t_first = t_last
+                seqs.append(fs.header.seq)
+            lost = n - len(set(seqs))
+            in_order = seqs == sorted(seqs)
+            got_hz = (len(seqs) - 1) / max(t_last - t_first, 1e-9) if len(seqs) > 1 else 0.0
+            c = {**case, "rate_hz": rate}
+            report.add_value(c, "footholds", "lost_messages", "1", lost)
+            report.add_value(c, "footholds", "received_rate_hz", "Hz", got_hz)
+            # Kept up: nothing lost, in order, and received as fast as published (queues
+            # can hide a slow subscriber for a short trial, not the arrival rate).
+            if lost == 0 and in_order and got_hz >= _KEEP_UP * rate:
+                best = max(best, rate)
+            else:
+                break  # higher rates only fall further behind
+        ctl.send_string("quit")
+        ctl.poll(5000)
+        sub.close()
+        ctl.close(0)
+    finally:
+        _stop(proc)
+        ctx.destroy(linger=0)
+    report.add_value(case, "footholds", "max_sustained_rate_hz", "Hz", best)
+
+
+def run(args: argparse.Namespace) -> BenchReport:
+    """Run every measurement; see the module docstring."""
+    fs = make_foothold_set(args.footholds, args.vertices, args.seed)
+    data = codec.encode(fs)
+    blob = pickle.dumps(fs, protocol=pickle.HIGHEST_PROTOCOL)
+    case = {"footholds": args.footholds, "vertices": args.vertices}
+    report = BenchReport(NAME, params={
+        "footholds": args.footholds, "vertices": args.vertices, "n": args.n,
+        "rates_hz": args.rates, "trial_s": args.trial_s, "seed": args.seed,
+        "codec_bytes": len(data), "pickle_bytes": len(blob),
+        "protocol_version": codec.PROTOCOL_VERSION,
+        "note": "shared 2-core machine: figures are noisy",
+    })
+    enc = time_calls(lambda: codec.encode(fs), args.n, warmup=20)
+    dec = time_calls(lambda: codec.decode(data), args.n, warmup=20)
+    p_enc = time_calls(lambda: pickle.dumps(fs, protocol=pickle.HIGHEST_PROTOCOL), args.n, 20)
+    p_dec = time_calls(lambda: pickle.loads(blob), args.n, warmup=20)
+    both = [a + b for a, b in zip(enc, dec, strict=True)]
+    p_both = [a + b for a, b in zip(p_enc, p_dec, strict=True)]
+    report.add_stats(case, "footholds", "encode", "ms", enc)
+    report.add_stats(case, "footholds", "decode", "ms", dec)
+    report.add_stats(case, "footholds", "encode+decode", "ms", both)
+    report.add_stats(case, "pickle", "encode", "ms", p_enc)
+    report.add_stats(case, "pickle", "decode", "ms", p_dec)
+    report.add_stats(case, "pickle", "encode+decode", "ms", p_both)
+    report.add_ratio(case, "pickle/footholds median encode+decode",
+                     stats(p_both)["median"] / stats(both)["median"])
+    _round_trips(args, report, case)
+    _sustained(args, report, case)
+    return report
