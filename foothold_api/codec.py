@@ -444,12 +444,13 @@ def _dec_footholds(fl: list[Any]) -> tuple[ConvexFoothold, ...]:
             raise bad("vertices", int(j), "must be counter-clockwise with positive area")
     out = []
     new = object.__new__
-    for j in range(F):
+    a_idx, v_idx = a_start.tolist(), v_start.tolist()
+    for i in range(F):
         f = new(ConvexFoothold)
-        a0, a1, v0, v1 = a_start[j], a_start[j + 1], v_start[j], v_start[j + 1]
-        f.__dict__.update(normal=normals[j], offset=offsets[j], A=A_all[a0:a1],
-                          c=c_all[a0:a1], vertices=V_all[v0:v1], foothold_id=ids[j],
-                          area_m2=areas[j])
+        a0, a1, v0, v1 = a_idx[i], a_idx[i + 1], v_idx[i], v_idx[i + 1]
+        f.__dict__.update(normal=normals[i], offset=offsets[i], A=A_all[a0:a1],
+                          c=c_all[a0:a1], vertices=V_all[v0:v1], foothold_id=ids[i],
+                          area_m2=areas[i])
         out.append(f)
     return tuple(out)
 
