@@ -15,7 +15,7 @@ from typing import Any
 
 from controller_client.client import ClientConfig, FootholdClient
 from foothold_api.config import from_mapping, load_file
-from foothold_api.errors import FootholdsError, TransportError
+from foothold_api.errors import ConfigError, FootholdsError, TransportError
 from foothold_api.messages import ErrorReply, ServiceStatus
 from foothold_api.transport import ChannelEndpoints, CurveClientKeys, RequestTimeout
 
@@ -23,7 +23,7 @@ __all__ = ["register", "add_client_arguments", "run_client", "CONFIG_SECTIONS",
            "load_client_keys"]
 
 #: Configuration sections of ``footholds config show``.
-CONFIG_SECTIONS = {"client": ClientConfig}
+CONFIG_SECTIONS: dict[str, type] = {"client": ClientConfig}
 
 log = logging.getLogger(__name__)
 
@@ -41,6 +41,24 @@ def add_client_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.add_argument("--curve-secret", metavar="FILE", help="client secret certificate")
     p.add_argument("--curve-server", metavar="FILE", help="server public certificate")
+
+
+def _load_sections(path: str | None, mine: dict[str, type]) -> dict[str, Any]:
+    """This command's config sections from FILE; other sections must be known ones.
+
+    A misspelled section is an error, as in ``footholds config show``; the
+    full section list is only imported when the file has foreign sections.
+    """
+    data = load_file(path) if path else {}
+    foreign = set(data) - set(mine)
+    if foreign:
+        from footholds.cli import config_sections
+
+        unknown = sorted(foreign - set(config_sections()))
+        if unknown:
+            raise ConfigError(f"{path}: unknown section(s) {unknown}; this command reads "
+                              f"{sorted(mine)}")
+    return {name: from_mapping(cls, data.get(name)) for name, cls in mine.items()}
 
 
 def load_client_keys(secret_file: str | None, server_file: str | None) -> CurveClientKeys | None:
@@ -63,8 +81,7 @@ def load_client_keys(secret_file: str | None, server_file: str | None) -> CurveC
 
 def run_client(args: argparse.Namespace) -> int:
     """Walk, print the summary; exit status 1 when the service never answered or sent nothing."""
-    data = load_file(args.config) if args.config else {}
-    cfg = from_mapping(ClientConfig, data.get("client"))
+    cfg = _load_sections(args.config, CONFIG_SECTIONS)["client"]
     keys = load_client_keys(args.curve_secret, args.curve_server)
     with FootholdClient(ChannelEndpoints.from_base(args.connect), cfg, client_keys=keys) as cl:
         if not cl.wait_for_service(args.wait_s):

@@ -25,7 +25,7 @@ from mapping_service.truth_source import TruthSource, TruthSourceConfig, terrain
 __all__ = ["register", "add_map_arguments", "run_map", "CONFIG_SECTIONS", "load_server_keys"]
 
 #: Configuration sections of ``footholds config show``.
-CONFIG_SECTIONS = {"service": ServiceConfig, "truth_source": TruthSourceConfig}
+CONFIG_SECTIONS: dict[str, type] = {"service": ServiceConfig, "truth_source": TruthSourceConfig}
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +61,24 @@ def _parse_params(items: list[str]) -> dict[str, Any]:
     return out
 
 
+def _load_sections(path: str | None, mine: dict[str, type]) -> dict[str, Any]:
+    """This command's config sections from FILE; other sections must be known ones.
+
+    A misspelled section is an error, as in ``footholds config show``; the
+    full section list is only imported when the file has foreign sections.
+    """
+    data = load_file(path) if path else {}
+    foreign = set(data) - set(mine)
+    if foreign:
+        from footholds.cli import config_sections
+
+        unknown = sorted(foreign - set(config_sections()))
+        if unknown:
+            raise ConfigError(f"{path}: unknown section(s) {unknown}; this command reads "
+                              f"{sorted(mine)}")
+    return {name: from_mapping(cls, data.get(name)) for name, cls in mine.items()}
+
+
 def load_server_keys(secret_file: str | None, allow_dir: str | None) -> CurveServerKeys | None:
     """CurveZMQ server keys from a secret certificate and a directory of client certificates."""
     if secret_file is None and allow_dir is None:
@@ -84,9 +102,8 @@ def load_server_keys(secret_file: str | None, allow_dir: str | None) -> CurveSer
 
 def run_map(args: argparse.Namespace) -> int:
     """Run the service until ``--duration-s`` passes or SIGINT/SIGTERM."""
-    data = load_file(args.config) if args.config else {}
-    service_cfg = from_mapping(ServiceConfig, data.get("service"))
-    truth_cfg = from_mapping(TruthSourceConfig, data.get("truth_source"))
+    cfgs = _load_sections(args.config, CONFIG_SECTIONS)
+    service_cfg, truth_cfg = cfgs["service"], cfgs["truth_source"]
     terrain = terrain_from_spec(args.source, _parse_params(args.terrain_param))
     keys = load_server_keys(args.curve_secret, args.curve_allow)
     source = TruthSource(terrain, truth_cfg)

@@ -285,3 +285,16 @@ def test_demo_command_prints_the_summary() -> None:
     for words in ("FootholdSets received", "footholds per set", "foothold heights seen (m): "
                   "0.000, 0.150", "latency state -> footholds (ms): p50"):
         assert words in out.stdout, out.stdout
+
+
+def test_map_rejects_a_misspelled_config_section(tmp_path: pathlib.Path) -> None:
+    cfg = tmp_path / "cfg.yaml"
+    cfg.write_text("servce:\n  max_publish_rate_hz: 50.0\n")
+    out = subprocess.run([PY, "-m", "mapping_service", "--config", str(cfg), "--duration-s", "1"],
+                         capture_output=True, text=True, timeout=60, cwd=REPO, env=_env())
+    assert out.returncode == 2
+    assert "unknown section(s) ['servce']" in out.stderr
+    cfg.write_text("truth_source:\n  window_half_m: 1.0\n")
+    out = subprocess.run([PY, "-m", "mapping_service", "--config", str(cfg), "--duration-s", "1"],
+                         capture_output=True, text=True, timeout=60, cwd=REPO, env=_env())
+    assert out.returncode == 2 and "valid keys" in out.stderr
