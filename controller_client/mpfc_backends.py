@@ -17,6 +17,8 @@ Solving the uncondensed form checks the condensing as well as the search.
   mixed-integer QP solver (SCIP by default).
 * :func:`solve_brute_force` enumerates every assignment and solves each QP
   with all rows (DAQP); exponential, for tests.
+* :func:`random_instance` draws seeded MPFC queries on random stepping
+  stones and stairs (shared by the tests and ``footholds bench mpfc``).
 
 None of these is needed at run time.
 """
@@ -25,13 +27,15 @@ from __future__ import annotations
 
 import itertools
 import logging
+import math
 import time
 from dataclasses import dataclass
 
 import numpy as np
 
-from controller_client.mpfc import MPFCProblem, condense
+from controller_client.mpfc import MPFC, MPFCProblem, condense, rot_z
 from controller_client.mpfc_bnb import solve_assignment
+from foothold_api.messages import ConvexFoothold
 
 __all__ = [
     "BackendResult",
@@ -40,6 +44,9 @@ __all__ = [
     "cvxpy_solver_available",
     "solve_cvxpy",
     "solve_brute_force",
+    "Instance",
+    "random_instance",
+    "random_terrain",
 ]
 
 log = logging.getLogger(__name__)
@@ -339,3 +346,105 @@ def solve_brute_force(prob: MPFCProblem) -> BackendResult:
         steps[j, :2] = best_z[cond.p_cols[j]]
         steps[j, 2] = prob.footholds[a].height_at(steps[j, :2])
     return BackendResult(True, best, steps, tuple(best_a), elapsed, "enumerated")
+
+
+@dataclass(frozen=True)
+class Instance:
+    """One seeded MPFC query (world frame)."""
+
+    x0: np.ndarray
+    stance_foot: np.ndarray
+    stance_side: str
+    footholds: list[ConvexFoothold]
+    v_des: np.ndarray
+    t_remaining_s: float
+    yaw_rad: float
+
+
+def _tilted(xy: np.ndarray, centre_z: float, tilt: np.ndarray, fid: int) -> ConvexFoothold:
+    n = np.array([-tilt[0], -tilt[1], 1.0])
+    n /= np.linalg.norm(n)
+    c = xy.mean(axis=0)
+    offset = float(n @ np.array([c[0], c[1], centre_z]))
+    return ConvexFoothold.from_polygon(xy, normal=n, offset=offset, foothold_id=fid)
+
+
+def random_terrain(
+    rng: np.random.Generator,
+    n_footholds: int,
+    path_points: np.ndarray,
+    *,
+    kind: str = "stones",
+    yaw_rad: float = 0.0,
+) -> list[ConvexFoothold]:
+    """Seeded random footholds around a walking path.
+
+    Parameters
+    ----------
+    rng : numpy.random.Generator
+    n_footholds : int
+    path_points : (k, 2) array
+        World xy points the footholds scatter around (the reference steps).
+    kind : {"stones", "stairs"}
+        ``"stones"``: convex stepping stones (random rotated rectangles or
+        pentagons, 0.15-0.5 m, heights +-0.15 m, tilt up to ~6 degrees)
+        scattered within 0.6 m of the path. ``"stairs"``: treads 0.25-0.4 m
+        deep across the walking direction, rising 0-0.15 m each, split
+        laterally into pieces, plus stones when there are more footholds
+        than treads.
+    yaw_rad : float
+        Walking direction (the stairs are perpendicular to it).
+    """
+    out: list[ConvexFoothold] = []
+    R2 = rot_z(yaw_rad)[:2, :2]
+    if kind == "stairs":
+        n_treads = max(1, min(n_footholds, int(rng.integers(2, 6))))
+        start = path_points[0] + R2 @ np.array([-0.3, 0.0])
+        s, z = 0.0, 0.0
+        for t in range(n_treads):
+            depth = rng.uniform(0.25, 0.4)
+            width = rng.uniform(0.8, 1.4)
+            y0 = rng.uniform(-0.2, 0.2)
+            local = np.array([[s, y0 - width / 2], [s + depth, y0 - width / 2],
+                              [s + depth, y0 + width / 2], [s, y0 + width / 2]])
+            xy = start + local @ R2.T
+            out.append(_tilted(xy, z, np.zeros(2), fid=100 + t))
+            s += depth + rng.uniform(0.0, 0.06)
+            z += rng.uniform(0.0, 0.15)
+    while len(out) < n_footholds:
+        centre = path_points[rng.integers(len(path_points))] + rng.uniform(-0.6, 0.6, 2)
+        size = rng.uniform(0.15, 0.5, 2)
+        ang = rng.uniform(0, math.pi)
+        if rng.random() < 0.5:
+            local = np.array([[-1, -1], [1, -1], [1, 1], [-1, 1]]) * size / 2
+        else:
+            th = np.sort(rng.uniform(0, 2 * math.pi, 5))
+            local = np.column_stack([np.cos(th), np.sin(th)]) * size / 2
+        xy = centre + local @ rot_z(ang)[:2, :2].T
+        area = 0.5 * abs(np.dot(xy[:, 0], np.roll(xy[:, 1], -1))
+                         - np.dot(xy[:, 1], np.roll(xy[:, 0], -1)))
+        if area < 1e-3:
+            continue
+        out.append(_tilted(xy, rng.uniform(-0.15, 0.15), rng.uniform(-0.1, 0.1, 2),
+                           fid=len(out)))
+    return out[:n_footholds]
+
+
+def random_instance(rng: np.random.Generator, mpfc: MPFC, n_footholds: int,
+                    kind: str | None = None) -> Instance:
+    """A seeded random query for ``mpfc`` with ``n_footholds`` footholds."""
+    p = mpfc.params
+    side = "left" if rng.random() < 0.5 else "right"
+    v = np.array([rng.uniform(0.0, 0.6), rng.uniform(-0.2, 0.2)])
+    t_rem = float(rng.uniform(0.02, p.t_ss_s))
+    yaw = float(rng.uniform(-math.pi, math.pi))
+    foot = np.array([*rng.uniform(-3, 3, 2), rng.uniform(-0.1, 0.1)])
+    x0 = mpfc.reference_state(side, v, t_rem)
+    x0 = x0 + rng.normal(0, 1, 4) * np.array([0.03, 0.03, 1.5, 1.5])
+    R = rot_z(yaw)
+    prob_ref = mpfc.build_problem(x0, foot, side, [], v, t_rem, yaw_rad=yaw)
+    path = foot[:2] + prob_ref.p_ref[:, :2] @ R[:2, :2].T
+    path = np.vstack([foot[:2], path])
+    kind = kind if kind is not None else ("stairs" if rng.random() < 0.4 else "stones")
+    fhs = random_terrain(rng, n_footholds, path, kind=kind, yaw_rad=yaw)
+    return Instance(x0, foot, side, fhs, v, t_rem, yaw)

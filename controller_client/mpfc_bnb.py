@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import heapq
 import logging
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -231,8 +232,18 @@ class CondensedMIQP:
         if self.n_footholds <= 1:
             return True
         M, tol = self.big_m, self.primal_tol
+        ball = self._corner_ball()
         for j, a in enumerate(assignment):
             p = z[self.p_cols[j]]
+            if ball is not None:
+                # Every relaxed row is at most the distance from the step to a corner of
+                # that foothold (unit rows, unit normals): a ball test settles most cases.
+                c = ball[0]
+                px, py = float(p[0]), float(p[1])
+                n = self.normal[a]
+                pz = (float(self.offset[a]) - float(n[0]) * px - float(n[1]) * py) / float(n[2])
+                if math.sqrt((px - c[0]) ** 2 + (py - c[1]) ** 2 + (pz - c[2]) ** 2) + ball[1] <= M:
+                    continue
             if np.max(self.Fs @ p - self.cs) > M + tol:
                 return False
             pz = self.step_height(j, a, z)
@@ -240,6 +251,56 @@ class CondensedMIQP:
             if np.max(np.abs(plane)) > M + tol:
                 return False
         return True
+
+    def corners(self) -> tuple[np.ndarray, np.ndarray]:
+        """Polygon corners recomputed from the half-spaces, and which footholds allow it.
+
+        Corner ``r`` is the intersection of row ``r`` with the next row of the
+        same foothold. ``ok[i]`` is False when foothold ``i``'s rows are not a
+        cycle of edges (then its corners are meaningless and unused).
+
+        Returns
+        -------
+        V : (sum m_i, 2) array
+        ok : (nf,) bool array
+        """
+        if "corners" not in self._rows:
+            nf, mt = self.n_footholds, self.Fs.shape[0]
+            owner = np.repeat(np.arange(nf), np.diff(self.row_start))
+            nxt = np.arange(1, mt + 1)
+            nxt[self.row_start[1:] - 1] = self.row_start[:-1]
+            a, b = self.Fs, self.Fs[nxt]
+            det = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+            safe = np.where(np.abs(det) > 1e-9, det, 1.0)
+            ca, cb = self.cs, self.cs[nxt]
+            V = np.column_stack([(b[:, 1] * ca - a[:, 1] * cb) / safe,
+                                 (-b[:, 0] * ca + a[:, 0] * cb) / safe])
+            same = owner[:, None] == owner[None, :]
+            slack = np.where(same, self.Fs @ V.T - self.cs[:, None], -np.inf).max(axis=0)
+            good_v = (np.abs(det) > 1e-9) & (slack <= 1e-9)
+            ok = (np.logical_and.reduceat(good_v, self.row_start[:-1]) if nf
+                  else np.zeros(0, dtype=bool))
+            self._rows["corners"] = V
+            self._rows["corners_ok"] = ok
+            self._rows["next_row"] = nxt
+        return self._rows["corners"], self._rows["corners_ok"]
+
+    def _corner_ball(self) -> tuple[list[float], float] | None:
+        """Centre and radius of a ball holding every foothold's 3D corners (None if unknown)."""
+        if "ball" not in self._rows:
+            V, ok = self.corners()
+            if not np.all(ok):
+                self._rows["ball"] = np.zeros(0)
+            else:
+                owner = np.repeat(np.arange(self.n_footholds), np.diff(self.row_start))
+                n = self.normal[owner]
+                h = (self.offset[owner] - np.einsum("ij,ij->i", n[:, :2], V)) / n[:, 2]
+                P = np.column_stack([V, h])
+                centre = 0.5 * (P.min(axis=0) + P.max(axis=0))
+                radius = float(np.max(np.linalg.norm(P - centre, axis=1)))
+                self._rows["ball"] = np.append(centre, radius)
+        b = self._rows["ball"]
+        return None if b.shape[0] == 0 else (b[:3].tolist(), float(b[3]))
 
     def objective(self, z: np.ndarray) -> float:
         """The paper's cost at ``z``."""
@@ -299,34 +360,53 @@ class _NodeSolver:
         self.model.setup(prob.H, prob.f, self.A, self.upper_base.copy(), self.lower, sense)
         self.model.settings = {"primal_tol": prob.primal_tol, "eps_prox": 0.0}
         self.qp_count = 0
+        self._lam: np.ndarray | None = None
+        rs = prob.row_start.tolist()
+        mt = self.m_total
+        # Stacked-row range (in the DAQP row order) of step j on foothold a.
+        self.ranges = [[(self.off + j * mt + rs[a], self.off + j * mt + rs[a + 1])
+                        for a in range(prob.n_footholds)] for j in range(prob.n_steps)]
+        self.rhs_full = np.concatenate([np.zeros(self.off), rhs])
 
-    def _rows_of(self, j: int, a: int) -> slice:
-        """Slice of the foothold rows of step ``j`` on foothold ``a`` (in ``rhs``)."""
-        base = j * self.m_total
-        return slice(base + int(self.prob.row_start[a]), base + int(self.prob.row_start[a + 1]))
+    @property
+    def last_working_set(self) -> np.ndarray | None:
+        """DAQP sense flags of the last successful solve (1 active, +2 at the lower bound)."""
+        lam = self._lam
+        if lam is None:
+            return None
+        return np.where(lam != 0.0, np.where(lam < 0.0, 3, 1), 0).astype(np.int32)
 
-    def solve(self, assignment: Sequence[int]) -> tuple[np.ndarray | None, float]:
+    def solve(self, assignment: Sequence[int],
+              warm: np.ndarray | None = None) -> tuple[np.ndarray | None, float]:
         """QP of a node; ``assignment[j] < 0`` marks an unassigned step.
 
-        Returns ``(z, objective)``; ``(None, inf)`` when infeasible.
+        ``warm`` is a DAQP working set (``sense`` flags) to start from, usually
+        the parent's (:attr:`last_working_set`); without it DAQP starts from the
+        previous solve's. Returns ``(z, objective)``; ``(None, inf)`` when
+        infeasible.
         """
         upper = self.upper_base.copy()
         for j, a in enumerate(assignment):
             if a >= 0:
-                sl = self._rows_of(j, a)
-                upper[self.off + sl.start: self.off + sl.stop] = self.rhs[sl]
-        self.model.update(bupper=upper)
+                lo, hi = self.ranges[j][a]
+                upper[lo:hi] = self.rhs_full[lo:hi]
+        if warm is None:
+            self.model.update(bupper=upper)
+        else:
+            self.model.update(bupper=upper, sense=warm)
         self.qp_count += 1
-        x, fval, flag, _info = self.model.solve()
+        x, fval, flag, info = self.model.solve()
         if flag in _DAQP_OK:
+            self._lam = info["lam"]
             return np.array(x, dtype=float), float(fval) + self.prob.r
         if flag != _DAQP_INFEASIBLE:
             log.warning("DAQP exit flag %d on a node QP; treating the node as infeasible", flag)
         return None, float("inf")
 
-    def solve_exact_leaf(self, assignment: Sequence[int]) -> tuple[np.ndarray | None, float]:
-        """Leaf QP with every big-M row of the unchosen footholds (cold start)."""
-        z, cost = self.solve(assignment)
+    def solve_exact_leaf(self, assignment: Sequence[int],
+                         warm: np.ndarray | None = None) -> tuple[np.ndarray | None, float]:
+        """Leaf QP, exact: re-solved with every big-M row when the first solve violates one."""
+        z, cost = self.solve(assignment, warm)
         if z is None or self.prob.big_m_satisfied(assignment, z):
             return z, cost
         log.debug("leaf %s violates a big-M row; solving again with all of them", assignment)
@@ -389,13 +469,108 @@ def _row_curvatures(prob: CondensedMIQP, S_metric: np.ndarray) -> np.ndarray:
 def _child_deltas(prob: CondensedMIQP, curv: np.ndarray, p: np.ndarray) -> np.ndarray:
     """Lower bounds (nf,) on the cost increase of moving step position ``p`` into each foothold.
 
-    ``curv`` holds ``a' S_j a`` of each stacked row for this step.
+    ``curv`` holds ``a' S_j a`` of each stacked row for this step (the
+    one-half-space bound of the module docstring, maximised over the rows).
     """
     viol = np.maximum(prob.Fs @ p - prob.cs, 0.0)
     per_row = 0.5 * viol * viol / curv
-    out = np.maximum.reduceat(per_row, prob.row_start[:-1])
-    # Guard the bound against the QP's own tolerance.
-    return np.maximum(out * (1.0 - 1e-7) - 1e-12, 0.0)
+    return np.maximum.reduceat(per_row, prob.row_start[:-1])
+
+
+class _Geometry:
+    """Per-solve geometry for child bounds and cheap infeasibility tests.
+
+    * Polygon corners are recomputed from the half-spaces (intersections of
+      consecutive rows) so the bounds never depend on a vertex list that
+      might disagree with the rows; a foothold whose rows do not form such a
+      cycle (``ok`` False) falls back to the half-space bound and is never
+      filtered.
+    * ``delta(j, p)``: ``1/2`` the squared ``S_j^-1``-distance from ``p`` to
+      each polygon, the exact minimum of the quadratic lower model over the
+      polygon (at least the one-half-space bound).
+    * ``feasible(assign, j)``: which footholds can host step ``j`` given the
+      other assigned steps, by the rows of ``G`` that involve footsteps only
+      (no crossing) and the simple bounds on footsteps (end-of-swing box),
+      each tested on the polygons' extreme values. Only provably infeasible
+      children are removed.
+    """
+
+    def __init__(self, prob: CondensedMIQP, S_metric: np.ndarray) -> None:
+        self.prob = prob
+        nf = prob.n_footholds
+        V, self.ok = prob.corners()
+        self.V = V
+        self.nxt = prob._rows["next_row"]
+        self.starts = prob.row_start[:-1]
+        self.curv = _row_curvatures(prob, S_metric)
+        # S_j^-1 = L_j L_j'; the metric distance is |(q - p) L_j|.
+        self.L = np.stack([np.linalg.cholesky(np.linalg.inv(Sj)) for Sj in S_metric])
+        # Footstep-only rows of G and their per-step coefficients.
+        pc = prob.p_cols.reshape(-1)
+        other = np.ones(prob.nz, dtype=bool)
+        other[pc] = False
+        rows = np.flatnonzero(~np.any(prob.G[:, other] != 0.0, axis=1)
+                              & np.any(prob.G[:, pc] != 0.0, axis=1))
+        self.fs_bl, self.fs_bu = prob.bl[rows], prob.bu[rows]
+        # mn/mx[r, j, i]: extremes of row r's step-j term over polygon i.
+        S = prob.n_steps
+        self.uses = np.zeros((rows.shape[0], S), dtype=bool)
+        self.mn = np.zeros((rows.shape[0], S, nf))
+        self.mx = np.zeros((rows.shape[0], S, nf))
+        for j in range(S):
+            w = prob.G[np.ix_(rows, prob.p_cols[j])]  # (R, 2)
+            self.uses[:, j] = np.any(w != 0.0, axis=1)
+            vals = w @ V.T  # (R, mt)
+            self.mn[:, j] = np.minimum.reduceat(vals, self.starts, axis=1)
+            self.mx[:, j] = np.maximum.reduceat(vals, self.starts, axis=1)
+        self.mn[:, :, ~self.ok] = -np.inf
+        self.mx[:, :, ~self.ok] = np.inf
+        self.ext_min = np.minimum.reduceat(V, self.starts, axis=0)  # (nf, 2)
+        self.ext_max = np.maximum.reduceat(V, self.starts, axis=0)
+        self.ext_min[~self.ok] = -np.inf
+        self.ext_max[~self.ok] = np.inf
+
+    def delta(self, j: int, p: np.ndarray) -> np.ndarray:
+        """Lower bounds (nf,) on the cost increase of putting step ``j`` (now at ``p``) in each."""
+        prob = self.prob
+        half = _child_deltas(prob, self.curv[j], p)
+        w = (self.V - p) @ self.L[j]
+        ab = w[self.nxt] - w
+        den = np.einsum("ij,ij->i", ab, ab)
+        t = np.clip(-np.einsum("ij,ij->i", w, ab) / np.where(den > 0, den, 1.0), 0.0, 1.0)
+        d2 = np.sum((w + t[:, None] * ab) ** 2, axis=1)
+        proj = 0.5 * np.minimum.reduceat(d2, self.starts)
+        inside = half <= 0.0
+        proj[inside] = 0.0
+        out = np.where(self.ok, np.maximum(proj, half), half)
+        # Guard the bound against the QP's own tolerance.
+        return np.maximum(out * (1.0 - 1e-7) - 1e-12, 0.0)
+
+    def feasible(self, assign: Sequence[int], j: int) -> np.ndarray:
+        """Footholds (nf,) bool that step ``j`` may use given the assigned steps."""
+        prob = self.prob
+        tol = 1e-9
+        ok = np.ones(prob.n_footholds, dtype=bool)
+        cols = prob.p_cols[j]
+        lb, ub = prob.lb[cols], prob.ub[cols]
+        ok &= np.all(self.ext_min <= ub + tol, axis=1) & np.all(self.ext_max >= lb - tol, axis=1)
+        if self.fs_bl.shape[0]:
+            lo = np.zeros(self.fs_bl.shape[0])
+            hi = np.zeros(self.fs_bl.shape[0])
+            for jj, a in enumerate(assign):
+                if jj == j:
+                    continue
+                if a >= 0:
+                    lo += self.mn[:, jj, a]
+                    hi += self.mx[:, jj, a]
+                else:
+                    lo[self.uses[:, jj]] = -np.inf
+                    hi[self.uses[:, jj]] = np.inf
+            lo_i = lo[:, None] + self.mn[:, j]
+            hi_i = hi[:, None] + self.mx[:, j]
+            ok &= np.all((lo_i <= self.fs_bu[:, None] + tol)
+                         & (hi_i >= self.fs_bl[:, None] - tol), axis=0)
+        return ok
 
 
 def solve_bnb(
@@ -438,8 +613,9 @@ def solve_bnb(
     best = float("inf")
     nodes = 0
 
-    def tol() -> float:
-        return rel_tol * max(1.0, abs(best))
+    def cutoff() -> float:
+        """Bounds at or above this cannot improve the incumbent."""
+        return best - rel_tol * max(1.0, abs(best))
 
     def result(status: str, lower: float, reason: str) -> BnBResult:
         return BnBResult(status, best_z, best_a, best, lower, solver.qp_count, nodes, reason)
@@ -463,6 +639,8 @@ def solve_bnb(
             if prob.big_m_satisfied(full, z):
                 return full
         return None
+
+    has_budget = max_qps is not None or out_of_time is not None
 
     def budget_hit() -> bool:
         if max_qps is not None and solver.qp_count >= max_qps:
@@ -497,56 +675,64 @@ def solve_bnb(
         if z is not None:
             best_z, best_a, best = z, tuple(int(a) for a in first_guess), cost
 
-    curv_cache: list[np.ndarray] = []
+    geo_cache: list[_Geometry] = []
 
-    def curvatures() -> np.ndarray:
-        if not curv_cache:
-            curv_cache.append(_row_curvatures(prob, _step_metric(prob)))
-        return curv_cache[0]
+    def geometry() -> _Geometry:
+        if not geo_cache:
+            geo_cache.append(_Geometry(prob, _step_metric(prob)))
+        return geo_cache[0]
+
     counter = 0
     # Heap entries: (key, counter, assignment, solved z or None, solved cost)
     heap: list[tuple[float, int, tuple[int, ...], np.ndarray | None, float]] = []
 
     def branch(assign: tuple[int, ...], z: np.ndarray, cost: float) -> None:
+        # Children start DAQP from this node's working set (it stays valid: a child only
+        # adds rows).
+        warm = solver.last_working_set
+        limit = cutoff()
         nonlocal counter
         free = [j for j in range(S) if assign[j] < 0]
-        curv = curvatures()
-        deltas = {j: _child_deltas(prob, curv[j], z[prob.p_cols[j]]) for j in free}
+        geo = geometry()
+        deltas = {j: geo.delta(j, z[prob.p_cols[j]]) for j in free}
         # Branch on the step that is farthest (in cost) from every foothold.
         j = max(free, key=lambda jj: (float(np.min(deltas[jj])), -jj))
+        can = geo.feasible(assign, j)
         for i in np.argsort(deltas[j], kind="stable"):
             key = cost + float(deltas[j][i])
-            if key >= best - tol():
+            if key >= limit or not can[i]:
                 continue
             child = assign[:j] + (int(i),) + assign[j + 1:]
             counter += 1
-            heapq.heappush(heap, (key, counter, child, None, key))
+            heapq.heappush(heap, (key, counter, child, warm, key))
 
     branch(unassigned, z_root, root_cost)
+    limit = cutoff()
     while heap:
-        key, _, assign, _, _ = heapq.heappop(heap)
-        if key >= best - tol():
+        key, _, assign, warm, _ = heapq.heappop(heap)
+        if key >= limit:
             heap.clear()
             break
-        if budget_hit():
-            heapq.heappush(heap, (key, 0, assign, None, key))
+        if has_budget and budget_hit():
+            heapq.heappush(heap, (key, 0, assign, warm, key))
             lower = min(heap[0][0], best)
             if best_z is None:
                 return result("budget", lower, "budget exhausted before a feasible assignment")
             return result("budget", lower, "budget exhausted; returning the best incumbent")
         nodes += 1
-        is_leaf = all(a >= 0 for a in assign)
+        is_leaf = -1 not in assign
         if is_leaf and assign in solved_leaves:
             continue
         if is_leaf:
-            z, cost = solver.solve_exact_leaf(assign)
+            z, cost = solver.solve_exact_leaf(assign, warm)
         else:
-            z, cost = solver.solve(assign)
-        if z is None or cost >= best - tol():
+            z, cost = solver.solve(assign, warm)
+        if z is None or cost >= limit:
             continue
         full = assign if is_leaf else completion(assign, z)
         if full is not None:
             best_z, best_a, best = z, tuple(full), cost
+            limit = cutoff()
             continue
         branch(assign, z, cost)
 

@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 import shapely.geometry
 
-from footholds_benchmarks.bench_mpfc import Instance, random_instance
 from controller_client.mpfc import (
     MPFC,
     MPFCParams,
@@ -26,7 +25,7 @@ from controller_client.mpfc import (
     select_footholds,
     tail_structure,
 )
-from controller_client.mpfc_backends import solve_brute_force
+from controller_client.mpfc_backends import Instance, random_instance, solve_brute_force
 from foothold_api.config import from_mapping
 from foothold_api.errors import ConfigError
 from foothold_api.messages import ConvexFoothold

@@ -9,12 +9,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from footholds_benchmarks.bench_mpfc import random_instance
 from controller_client.mpfc import MPFC, MPFCParams
 from controller_client.mpfc_backends import (
     GurobiMPFC,
     cvxpy_solver_available,
     gurobi_available,
+    random_instance,
     solve_brute_force,
     solve_cvxpy,
 )
