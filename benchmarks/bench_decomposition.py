@@ -165,7 +165,8 @@ def run(args: argparse.Namespace) -> BenchReport:
         "repeats": args.repeats, "concavity_tau_m": cfg.decomposition.concavity_tau_m,
         "min_piece_area_m2": cfg.decomposition.min_piece_area_m2,
         "margin_m": cfg.regions.margin_m, "seed": args.seed,
-        "note": "shared 2-core machine: timings are noisy",
+        "note": "shared 2-core machine: wall times depend on the load; cpu time is "
+                "process CPU time",
     })
     cases = {
         "stairs": [_stairs(rng) for _ in range(args.frames)],
@@ -174,20 +175,24 @@ def run(args: argparse.Namespace) -> BenchReport:
     crops = _terrain_crops(_data_dir(args.data), rng, args.frames)
     if crops:
         cases["terrain_crops"] = crops
+    tot_exact = tot_ours = 0
     all_pieces: list[Polygon] = []
     coacd_polys: list[Polygon] = []
     for name, maps in cases.items():
         times, n_fh, cov_in, cov_safe, n_exact, t_exact, ratio = [], [], [], [], [], [], []
-        small_times = []
+        small_times, cpu_times, small_cpu = [], [], []
         for h in maps:
             grid = HeightGrid.from_array(h, RES)
             res = segment_terrain(grid, cfg)  # warm-up and the figures
             for _ in range(args.repeats):
+                c0 = time.process_time()
                 t0 = time.perf_counter()
                 r2 = segment_terrain(grid, cfg)
                 times.append((time.perf_counter() - t0) * 1e3)
+                cpu_times.append((time.process_time() - c0) * 1e3)
                 if len(r2.footholds) <= 20:
                     small_times.append(times[-1])
+                    small_cpu.append(cpu_times[-1])
             polys = [v for conv in res.convex for v in conv]
             n_fh.append(len(polys))
             inputs = shapely.union_all([r.polygon for r in res.regions]) if res.regions \
@@ -198,6 +203,8 @@ def run(args: argparse.Namespace) -> BenchReport:
             exact = [q for r in res.regions for q in exact_convex_partition(r.polygon)]
             t_exact.append((time.perf_counter() - t0) * 1e3)
             n_exact.append(len(exact))
+            tot_exact += len(exact)
+            tot_ours += len(polys)
             if polys:
                 ratio.append(len(exact) / len(polys))
             for pcs in res.pieces:
@@ -206,9 +213,12 @@ def run(args: argparse.Namespace) -> BenchReport:
                                or r.polygon.area > 1.0)
         case = {"map": name}
         report.add_stats(case, "footholds", "frame_time", "ms", times)
+        report.add_stats(case, "footholds", "frame_cpu_time", "ms", cpu_times)
         if small_times:
             report.add_stats({**case, "footholds_max": 20}, "footholds", "frame_time", "ms",
                              small_times)
+            report.add_stats({**case, "footholds_max": 20}, "footholds", "frame_cpu_time", "ms",
+                             small_cpu)
         report.add_stats(case, "footholds", "footholds_per_frame", "1", n_fh)
         report.add_stats(case, "footholds", "coverage_of_margin_polygons", "1", cov_in)
         report.add_stats(case, "footholds", "coverage_of_safe_cells", "1", cov_safe)
@@ -218,10 +228,21 @@ def run(args: argparse.Namespace) -> BenchReport:
         if ratio:
             report.add_ratio(case, "exact/footholds pieces per frame (median)",
                              float(np.median(ratio)))
+    if tot_ours:
+        report.add_ratio({"map": "all"}, "exact/footholds pieces, all frames", tot_exact / tot_ours)
+    report.params["load_average_1min"] = _load_average()
     if args.coacd_polygons > 0:
         _coacd_study(report, coacd_polys[: args.coacd_polygons])
     _whittle_study(report, rng, [p for p in all_pieces if p.area > 1e-3][:400])
     return report
+
+
+def _load_average() -> float:
+    """1-minute load average (the machine is shared: timings depend on it)."""
+    try:
+        return float(pathlib.Path("/proc/loadavg").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return float("nan")
 
 
 def _coacd_study(report: BenchReport, polys: list[Polygon]) -> None:

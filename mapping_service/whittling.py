@@ -114,6 +114,40 @@ def make_cut_linear(v: np.ndarray, verts: np.ndarray, centre: np.ndarray) -> np.
     d = np.asarray(verts, float) - v
     alpha = d @ a0
     beta = d @ w
+    s = _newton_hinge(alpha, beta)
+    if s is None:
+        s = _enumerate_hinge(alpha, beta)
+    a = a0 + s * w
+    return a / math.hypot(float(a[0]), float(a[1]))
+
+
+def _newton_hinge(alpha: np.ndarray, beta: np.ndarray) -> float | None:
+    """Minimiser of ``sum max(alpha + s beta, 0)^2`` by Newton steps on its active set.
+
+    The derivative is piecewise linear and non-decreasing, so Newton's method
+    stops at the minimiser once the active set repeats (usually in 2-4
+    steps). Returns None when it has not settled (then the caller
+    enumerates all intervals).
+    """
+    s = 0.0
+    prev = None
+    for _ in range(16):
+        act = alpha + s * beta > 0
+        key = act.tobytes()
+        if key == prev:
+            return s
+        ab = alpha[act]
+        bb = beta[act]
+        den = float(bb @ bb)
+        if den <= 0:
+            return None
+        s = -float(ab @ bb) / den
+        prev = key
+    return None
+
+
+def _enumerate_hinge(alpha: np.ndarray, beta: np.ndarray) -> float:
+    """Exact minimiser of ``sum max(alpha + s beta, 0)^2`` over every breakpoint interval."""
     nz = np.abs(beta) > 1e-15 * (np.abs(alpha) + 1.0)
     bp = np.sort(-alpha[nz] / beta[nz])
     # One probe per interval (including the two unbounded ones).
@@ -131,9 +165,7 @@ def make_cut_linear(v: np.ndarray, verts: np.ndarray, centre: np.ndarray) -> np.
     root = np.clip(root, lo, hi)
     cand = np.concatenate([root[np.isfinite(root)], bp])
     vals = np.sum(np.maximum(alpha[None, :] + cand[:, None] * beta[None, :], 0.0) ** 2, axis=1)
-    s = float(cand[int(np.argmin(vals))])
-    a = a0 + s * w
-    return a / np.linalg.norm(a)
+    return float(cand[int(np.argmin(vals))])
 
 
 def make_cut_unit(v: np.ndarray, verts: np.ndarray) -> np.ndarray:
@@ -168,8 +200,8 @@ def make_cut(v: np.ndarray, verts: np.ndarray, normalisation: str = "linear") ->
                          "['linear', 'unit']")
     c = _centroid(verts)
     g = v - c
-    scale = float(np.ptp(verts, axis=0).max()) if verts.size else 1.0
-    if float(np.hypot(g[0], g[1])) <= 1e-9 * max(scale, 1e-12):
+    scale = float((verts.max(axis=0) - verts.min(axis=0)).max()) if verts.size else 1.0
+    if math.hypot(float(g[0]), float(g[1])) <= 1e-9 * max(scale, 1e-12):
         return make_cut_unit(v, verts)
     return make_cut_linear(v, verts, c)
 
@@ -187,11 +219,14 @@ def _centroid(v: np.ndarray) -> np.ndarray:
 def halfspaces_of(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Unit outward normals A (k, 2) and offsets c (k,) of a CCW convex polygon v (k, 2)."""
     e = _nxt(v) - v
-    n = np.stack([e[:, 1], -e[:, 0]], axis=1)
-    ln = np.linalg.norm(n, axis=1)
-    keep = ln > 0
-    n = n[keep] / ln[keep, None]
-    return n, np.einsum("ij,ij->i", n, v[keep])
+    ln = np.hypot(e[:, 0], e[:, 1])
+    if not ln.all():
+        keep = ln > 0
+        e, v, ln = e[keep], v[keep], ln[keep]
+    n = np.empty_like(e)
+    n[:, 0] = e[:, 1] / ln
+    n[:, 1] = -e[:, 0] / ln
+    return n, n[:, 0] * v[:, 0] + n[:, 1] * v[:, 1]
 
 
 def clip_convex(v: np.ndarray, a: np.ndarray, b: float) -> np.ndarray:

@@ -137,6 +137,30 @@ def test_make_cut_linear_matches_scalar_minimiser() -> None:
         assert f(float((a_scaled - a0) @ w)) <= ref.fun * (1 + 1e-7) + 1e-15
 
 
+def test_newton_and_enumeration_agree() -> None:
+    from mapping_service.whittling import _enumerate_hinge, _newton_hinge
+
+    rng = np.random.default_rng(8)
+    n_newton = 0
+    for _ in range(300):
+        k = int(rng.integers(3, 30))
+        alpha = rng.normal(size=k)
+        beta = rng.normal(size=k)
+        # Bounded below on both sides: some beta of each sign (as for an interior vertex).
+        beta[0], beta[1] = abs(beta[0]), -abs(beta[1])
+        alpha[0] = alpha[1] = 0.5
+
+        def f(s: float, alpha: np.ndarray = alpha, beta: np.ndarray = beta) -> float:
+            return float(np.sum(np.maximum(alpha + s * beta, 0) ** 2))
+
+        se = _enumerate_hinge(alpha, beta)
+        sn = _newton_hinge(alpha, beta)
+        if sn is not None:
+            n_newton += 1
+            assert f(sn) <= f(se) + 1e-12 * (1 + f(se))
+    assert n_newton > 250
+
+
 def test_clip_convex_against_shapely() -> None:
     rng = np.random.default_rng(9)
     sq = np.array([[0, 0], [1, 0], [1, 1], [0, 1]], float)
