@@ -101,7 +101,9 @@ def test_client_process_receives_the_exact_terrain_geometry(service: Service,
     assert out.returncode == 0, out.stderr
     report = json.loads(out.stdout)
     summary = report["summary"]
-    assert summary["states_sent"] == 250 and summary["sets_received"] > 0
+    # 2.5 s at 100 Hz; a send is dropped (not queued) only while the connection forms.
+    assert summary["states_sent"] + summary["states_dropped"] == 250
+    assert summary["states_sent"] >= 200 and summary["sets_received"] > 0
     # Walking from x = 0 at 0.5 m/s with a 1.5 m window: the run-in and the first two steps.
     assert summary["heights_m"] == [0.0, 0.15, 0.3]
     assert report["service_status"]["counters"]["robot_states"] == summary["states_sent"]
