@@ -587,6 +587,35 @@ def _check_preamble(data: Any, max_bytes: int) -> None:
         )
 
 
+def _check_type_cap(data: bytes | bytearray | memoryview, expect: Collection[str] | None
+                    ) -> None:
+    """Find the type before parsing and apply its byte cap (and ``expect``).
+
+    The frame array header is the one-byte fixarray ``0x95`` and the type name
+    a fixstr (``0xa0 | length``), as msgpack writes them (PROTOCOL.md, section 2),
+    so only ``PointCloudFrame`` frames may be large enough to cost much to parse.
+    """
+    if len(data) < PREAMBLE_BYTES + 2 or data[PREAMBLE_BYTES] != 0x95 \
+            or not 0xa0 <= data[PREAMBLE_BYTES + 1] <= 0xbf:
+        raise DecodeError("frame: expected a msgpack fixarray of 5 starting with the type "
+                          "as a fixstr")
+    n = data[PREAMBLE_BYTES + 1] - 0xa0
+    raw = bytes(data[PREAMBLE_BYTES + 2:PREAMBLE_BYTES + 2 + n])
+    try:
+        name = raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise DecodeError(f"frame: type name {raw!r} is not UTF-8") from None
+    if name not in MAX_BYTES_BY_TYPE:
+        raise DecodeError(f"frame: unknown message type {name!r}; valid: "
+                          f"{sorted(MAX_BYTES_BY_TYPE)}")
+    if expect is not None and name not in expect:
+        raise DecodeError(f"frame: unexpected message type {name!r} here; accepted: "
+                          f"{sorted(expect)}")
+    if len(data) > MAX_BYTES_BY_TYPE[name]:
+        raise DecodeError(f"frame: {len(data)} bytes exceed the {name} cap of "
+                          f"{MAX_BYTES_BY_TYPE[name]} bytes")
+
+
 def decode(
     data: bytes | bytearray | memoryview,
     *,
@@ -621,6 +650,7 @@ def decode(
     """
     cap = MAX_MESSAGE_BYTES if max_bytes is None else min(int(max_bytes), MAX_MESSAGE_BYTES)
     _check_preamble(data, cap)
+    _check_type_cap(data, expect)
     try:
         frame = msgpack.unpackb(
             memoryview(data)[PREAMBLE_BYTES:],

@@ -266,6 +266,11 @@ def test_oversized_frames_are_rejected_before_parsing_and_per_type() -> None:
     _rejects(b"FH\x01\x00" + b"\x00" * codec.MAX_MESSAGE_BYTES, "exceed the cap")
     # A Request frame is tiny; 3 kB of it is over the Request cap even if well formed.
     _rejects(_frame("Request", {"kind": "s" * 3000}), "Request cap")
+    # The type's cap applies before the body is parsed.
+    _rejects(b"FH\x01\x00\x95\xabFootholdSet" + b"\xc0" * (3 * 1024 * 1024), "FootholdSet cap")
+    # Only the canonical one-byte array header and fixstr type let a decoder find the type.
+    _rejects(b"FH\x01\x00\xdc\x00\x05\xa7Request", "fixarray")
+    _rejects(b"FH\x01\x00\x95\xd9\x07Request", "fixstr")
     # A tighter cap from the caller.
     data = codec.encode(Request(Header()))
     with pytest.raises(DecodeError, match="exceed the cap"):
@@ -290,7 +295,10 @@ def test_caps_on_counts_and_strings() -> None:
 
 
 def test_deep_nesting_is_rejected() -> None:
-    _rejects(b"FH\x01\x00" + b"\x91" * 100_000 + b"\xc0")
+    _rejects(b"FH\x01\x00" + b"\x91" * 100_000 + b"\xc0", "fixarray")
+    # Behind a valid start (a type whose cap allows 100 kB), the parser's depth limit acts.
+    head = b"FH\x01\x00\x95\xafPointCloudFrame\x00\x00\xa4odom"
+    _rejects(head + b"\x91" * 100_000 + b"\xc0", "malformed msgpack")
     _rejects(_frame("Request", {"kind": [[[[[["status"]]]]]]}), "Request.kind")
 
 
