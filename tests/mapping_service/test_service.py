@@ -249,3 +249,22 @@ def test_configs_and_specs_are_validated(tmp_path: object) -> None:
     p.write_text(t.to_json())
     assert terrain_from_spec(f"truth:{p}") == t
     assert terrain_from_spec("truth:stairs", {"rise_m": 0.1}).params["rise_m"] == 0.1
+
+
+@pytest.mark.parametrize("name", ["flat", "curb", "stairs", "stepping_stones", "slope", "random"])
+def test_truth_source_serves_every_built_in_terrain_exactly(name: str) -> None:
+    t = make_terrain(name)
+    src = TruthSource(t, TruthSourceConfig(window_half_size_m=1.2))
+    rng = np.random.default_rng(11)
+    lo, hi = t.bounds_xy
+    for stamp, c in enumerate(rng.uniform(lo, hi, size=(5, 2)), start=1):
+        src.on_robot_state(_state(*c, stamp_ns=stamp))
+        upd = src.update(stamp)
+        assert upd is not None and upd.map_stamp_ns == stamp
+        assert list(upd.footholds) == t.footholds_in_window(c, 1.2)
+        for f in upd.footholds:
+            inside = f.vertices[:, :2].mean(axis=0)
+            assert float(f.height_at(inside)) == pytest.approx(float(t.height(inside)),
+                                                               abs=1e-9)
+    src.reset()
+    assert src.update(99) is None and src.newest_data_ns() is None
