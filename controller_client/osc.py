@@ -100,12 +100,19 @@ def _g(w: tuple[float, ...], kp: tuple[float, ...], kd: tuple[float, ...]) -> Ta
 class OscConfig:
     """OSC tasks, contact model and solver.
 
-    Defaults: the authors' simulation gains (issue 9, ANCHOR_FACTS):
+    Starting point: the authors' simulation gains (issue 9, ANCHOR_FACTS):
     CoM z (10, 100, 6); pelvis roll / pitch weights 2 / 4, Kp 200, Kd 10;
-    pelvis yaw rate (weight 0.02 in the authors' code, Kd 4); swing foot
-    weights (4, 4, 2), Kp (220, 180, 180), Kd (4, 3.5, 3.5); swing toe
-    (1, 1500, 10); swing hip yaw (2, 40, 2); soft contact weight 8000;
-    friction 1.0 in simulation.
+    pelvis yaw rate (weight 0.02, Kd 4); swing foot weights (4, 4, 2),
+    Kp (220, 180, 180), Kd (4, 3.5, 3.5); swing toe (1, 1500, 10); swing hip
+    yaw (2, 40, 2); soft contact weight 8000; friction 1.0 in simulation.
+    The weights and proportional gains are kept except where noted; the
+    derivative gains are raised to near critical damping (Kd ~ 2 sqrt(Kp))
+    because this rigid biped has no leaf springs to damp the tasks: with the
+    authors' Kd (damping ratio 0.13-0.3) the swing foot overshot laterally
+    by 1-2 cm at touchdown, and the lateral ALIP gait widened step after
+    step. The swing-foot Kp is raised to 400 so the foot lands within ~1 cm
+    of the MPFC footstep. Contacts: weight 1e5 and friction 0.5 (see
+    ``contact_weight`` and ``friction_coefficient``).
 
     Parameters
     ----------
@@ -129,9 +136,13 @@ class OscConfig:
         acceleration is left to the regularisation, and a flat sole lets the
         QP trade it for centroidal angular momentum the MPFC does not model.
     friction_coefficient : float
-        mu of the friction pyramids.
+        mu of the friction pyramids: 0.5, half the simulator's 1.0, as margin
+        for PyBullet's pyramid approximation and the few contact points of a
+        blade foot (with 1.0 the stance foot slipped in yaw).
     contact_weight : float
-        Weight of the soft contact-acceleration penalty.
+        Weight of the soft contact-acceleration penalty (the authors' 8000
+        let the QP trade a sliding stance foot for task tracking here; 1e5
+        keeps the foot planted while still never making the QP infeasible).
     ankle_ff_weight : float
         Weight pulling the stance ankle torque to the MPFC's feed-forward.
     stance_ankle_torque_limit_nm : float
@@ -142,13 +153,13 @@ class OscConfig:
     solver : {"daqp", "osqp"}
     """
 
-    com_z: TaskGains = field(default_factory=lambda: _g((10.0,), (100.0,), (6.0,)))
+    com_z: TaskGains = field(default_factory=lambda: _g((10.0,), (100.0,), (20.0,)))
     pelvis_roll_pitch: TaskGains = field(
-        default_factory=lambda: _g((2.0, 4.0), (200.0, 200.0), (10.0, 10.0)))
+        default_factory=lambda: _g((2.0, 4.0), (200.0, 200.0), (25.0, 25.0)))
     pelvis_yaw_rate: TaskGains = field(default_factory=lambda: _g((1.0,), (30.0,), (8.0,)))
     swing_foot: TaskGains = field(
-        default_factory=lambda: _g((4.0, 4.0, 2.0), (220.0, 180.0, 180.0), (4.0, 3.5, 3.5)))
-    swing_toe: TaskGains = field(default_factory=lambda: _g((1.0,), (1500.0,), (10.0,)))
+        default_factory=lambda: _g((4.0, 4.0, 2.0), (400.0, 400.0, 400.0), (35.0, 35.0, 35.0)))
+    swing_toe: TaskGains = field(default_factory=lambda: _g((1.0,), (1500.0,), (70.0,)))
     hip_yaw: TaskGains = field(default_factory=lambda: _g((2.0,), (40.0,), (2.0,)))
     com_xy: TaskGains = field(
         default_factory=lambda: _g((10.0, 10.0), (60.0, 60.0), (15.0, 15.0)))

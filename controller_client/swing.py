@@ -56,7 +56,9 @@ class SwingConfig:
     step_height_threshold_m : float
         |h| below which no extra raise is added (2.5 cm, ANCHOR_FACTS).
     end_velocity_z_mps : float
-        Vertical velocity at the end of swing (negative: downward).
+        Vertical velocity at the end of swing (negative: downward). -0.2 m/s:
+        faster impacts cost the lateral ALIP momentum a few per cent per step
+        (measured), slower ones made touchdowns late.
     target_offset_z_m : float
         Offset added to the target height (negative aims slightly into the
         ground so touchdown happens on time on rigid contact).
@@ -66,7 +68,7 @@ class SwingConfig:
     step_up_gain: float = 0.4
     step_down_gain: float = 0.2
     step_height_threshold_m: float = 0.025
-    end_velocity_z_mps: float = -0.3
+    end_velocity_z_mps: float = -0.2
     target_offset_z_m: float = -0.01
 
     def __post_init__(self) -> None:

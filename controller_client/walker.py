@@ -41,7 +41,7 @@ from controller_client.robot import RobotSample, SimulatedRobot
 from controller_client.swing import SwingConfig, SwingTrajectory
 from foothold_api.config import check_nonnegative, check_positive, check_range
 from foothold_api.errors import ConfigError
-from foothold_api.messages import ConvexFoothold, FootholdSet
+from foothold_api.messages import ConvexFoothold, FootholdSet, Header, RobotState
 
 __all__ = [
     "WalkerConfig",
@@ -83,6 +83,11 @@ class WalkerConfig:
         H of the CoM reference plane (authors' simulation: 0.85 m).
     stand_time_s : float
         Double stance before the first step.
+    contact_edge_offset_m : float
+        Offset of the ALIP contact point from the sole's centre line towards
+        its inner edge. A blade foot of non-zero width balances on its inner
+        edge in single stance (the stance leg leans in), so its contact line
+        is half the sole width inside the foot frame; 0 for a line foot.
     weight_shift_fraction : float
         While standing, the CoM moves this fraction of the way from between
         the feet to the first stance foot (left).
@@ -107,7 +112,8 @@ class WalkerConfig:
     com_height_m: float = 0.85
     stand_time_s: float = 0.6
     weight_shift_fraction: float = 0.8
-    speed_ramp_mps2: float = 1.0
+    contact_edge_offset_m: float = 0.0
+    speed_ramp_mps2: float = 0.5
     touchdown_min_fraction: float = 0.5
     touchdown_late_s: float = 0.05
     foothold_window_half_m: float = 2.5
@@ -124,6 +130,7 @@ class WalkerConfig:
             check_positive(o, name, getattr(self, name))
         check_nonnegative(o, "stand_time_s", self.stand_time_s)
         check_nonnegative(o, "touchdown_late_s", self.touchdown_late_s)
+        check_range(o, "contact_edge_offset_m", self.contact_edge_offset_m, 0.0, 0.1)
         check_range(o, "touchdown_min_fraction", self.touchdown_min_fraction, 0.0, 1.0)
         check_range(o, "weight_shift_fraction", self.weight_shift_fraction, 0.0, 1.0)
         ratio = self.control_rate_hz / self.mpfc_rate_hz
@@ -161,6 +168,9 @@ class FootholdSource(Protocol):
                ) -> tuple[Sequence[ConvexFoothold], float] | None:
         """The newest footholds and their age in seconds, or None when none have arrived."""
 
+    def send_state(self, state: RobotState) -> None:
+        """Tell the source where the robot is (the mapping service crops around it)."""
+
 
 class TerrainFootholds:
     """True footholds of a terrain, in-process (always fresh): the faces in a window.
@@ -184,6 +194,9 @@ class TerrainFootholds:
             self._cache_key = key
         return self._cache, 0.0
 
+    def send_state(self, state: RobotState) -> None:
+        """Nothing to tell: the terrain is known in full."""
+
 
 class ServiceFootholds:
     """Footholds from the mapping service over ``foothold_api``.
@@ -193,13 +206,17 @@ class ServiceFootholds:
     receive : callable
         ``receive(timeout_s) -> FootholdSet | None``, e.g. a
         ``foothold_api.transport.FootholdSubscriber.receive_latest``.
+    send : callable, optional
+        ``send(RobotState)``, e.g. ``foothold_api.transport.StateSender.send``.
 
     The age of a set is the time since it arrived (walker time) plus its
     ``source_age_s``.
     """
 
-    def __init__(self, receive: Callable[[float], FootholdSet | None]) -> None:
+    def __init__(self, receive: Callable[[float], FootholdSet | None],
+                 send: Callable[[RobotState], object] | None = None) -> None:
         self._receive = receive
+        self._send = send
         self._last: FootholdSet | None = None
         self._arrived_s = 0.0
         self.sets_received = 0
@@ -214,6 +231,11 @@ class ServiceFootholds:
         if self._last is None:
             return None
         return self._last.footholds, (now_s - self._arrived_s) + self._last.source_age_s
+
+    def send_state(self, state: RobotState) -> None:
+        """Send ``state`` to the service (when a sender was given)."""
+        if self._send is not None:
+            self._send(state)
 
 
 def least_inclined_plane(step_s: np.ndarray) -> tuple[float, float]:
@@ -313,11 +335,23 @@ class Walker:
         self.stopping = False
         self.last_solution: MPFCSolution | None = None
         self.last_footholds: Sequence[ConvexFoothold] = ()
+        self._state_seq = 0
 
     # ------------------------------------------------------------------ helpers
     def _foot(self, side: str) -> np.ndarray:
         w = self.osc.wbm
         return w.frame_pose(self.osc.f_foot[side])[:3, 3].copy()
+
+    def _inward(self, side: str) -> np.ndarray:
+        """Unit vector (3,) from the ``side`` sole's centre line to its inner edge."""
+        r = self.osc.wbm.frame_pose(self.osc.f_foot[side])[:3, :3]
+        y = np.array([r[0, 1], r[1, 1], 0.0])
+        y /= max(np.linalg.norm(y), 1e-9)
+        return -y if side == "left" else y
+
+    def _contact_point(self, side: str) -> np.ndarray:
+        """ALIP contact point of a stance foot: see ``contact_edge_offset_m``."""
+        return self._foot(side) + self.config.contact_edge_offset_m * self._inward(side)
 
     def _pelvis_yaw(self) -> float:
         r = self.osc.wbm.frame_pose(self.osc.f_pelvis)[:3, :3]
@@ -332,13 +366,29 @@ class Walker:
         return np.array([rel[0], rel[1], lam[0], lam[1]])
 
     def _update_speed(self, t_s: float) -> None:
-        want = np.zeros(2) if self.stopping else np.asarray(self.speed_command(t_s), float)
+        standing = self.phase == "stand"
+        want = (np.zeros(2) if self.stopping or standing
+                else np.asarray(self.speed_command(t_s), float))
         dv = want - self.v_cmd
         step = self.config.speed_ramp_mps2 * self.dt
         n = float(np.linalg.norm(dv))
         self.v_cmd = want if n <= step else self.v_cmd + dv * (step / n)
 
+    def robot_state_message(self, t_s: float) -> RobotState:
+        """The ``foothold_api.RobotState`` of the current estimate (stamp: robot time)."""
+        w = self.osc.wbm
+        feet = {s: w.frame_pose(self.osc.f_foot[s]) for s in SIDES}
+        base = w.frame_pose(self.osc.f_pelvis)
+        v = w.frame_velocity(self.osc.f_pelvis)
+        twist = np.concatenate([v[:3], base[:3, :3].T @ v[3:]])
+        self._state_seq += 1
+        return RobotState(Header(seq=self._state_seq, stamp_ns=max(0, round(t_s * 1e9))),
+                          base, twist, feet["left"], feet["right"], stance=self.stance,  # type: ignore[arg-type]
+                          left_contact=self.phase != "single" or self.stance == "left",
+                          right_contact=self.phase != "single" or self.stance == "right")
+
     def _footholds(self, t_s: float) -> Sequence[ConvexFoothold]:
+        self.source.send_state(self.robot_state_message(t_s))
         got = self.source.latest(t_s, self.stance_foot[:2])
         if got is None:
             mode, fhs = "stop", ()
@@ -375,9 +425,14 @@ class Walker:
                 logger.debug("MPFC infeasible: %s", sol.reason)
             return
         self.last_solution = sol
-        self.target = np.asarray(sol.next_footstep_world, dtype=np.float64)
+        contact = np.asarray(sol.next_footstep_world, dtype=np.float64)
         self.ankle_u = sol.ankle_torque_now_nm
-        step = yaw_rotation(self.yaw).T @ (self.target - self.stance_foot)
+        step = yaw_rotation(self.yaw).T @ (contact - self.stance_foot)
+        # The swing target is the foot frame: the planned contact point minus the edge offset.
+        r_y = yaw_rotation(self.yaw)
+        swing = _other(self.stance)
+        inward = r_y @ np.array([0.0, -1.0 if swing == "left" else 1.0, 0.0])
+        self.target = contact - self.config.contact_edge_offset_m * inward
         self.kx, self.ky = least_inclined_plane(step)
         self.swing = SwingTrajectory.plan(self.swing_start, self.target,
                                           self.t_ss - self.swing_t0, self.swing_config)
@@ -387,7 +442,7 @@ class Walker:
         self.stance = stance
         self.ticks_in_phase = round(elapsed_s / self.dt)
         self.swing_t0 = self.ticks_in_phase * self.dt
-        self.stance_foot = self._foot(stance)
+        self.stance_foot = self._contact_point(stance)
         self.swing_start = self._foot(_other(stance))
         self.yaw = self._pelvis_yaw()
         self.target = None
@@ -419,7 +474,7 @@ class Walker:
         self.osc.wbm.set_from_sample(s)
         self._update_speed(t)
         if self.tick_count == 0:
-            self.stance_foot = self._foot(self.stance)
+            self.stance_foot = self._contact_point(self.stance)
             self.yaw = self._pelvis_yaw()
             self.heading = self.yaw
         if self.phase == "stand" and self.ticks_in_phase * self.dt >= self.config.stand_time_s:
