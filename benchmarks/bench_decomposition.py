@@ -57,7 +57,7 @@ N = 160
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--frames", type=int, default=12, help="maps per case")
     parser.add_argument("--repeats", type=int, default=5, help="timed runs per map")
-    parser.add_argument("--coacd-polygons", type=int, default=4,
+    parser.add_argument("--coacd-polygons", type=int, default=6,
                         help="polygons decomposed with CoACD (0 = skip)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--data", default=None,
@@ -209,8 +209,7 @@ def run(args: argparse.Namespace) -> BenchReport:
                 ratio.append(len(exact) / len(polys))
             for pcs in res.pieces:
                 all_pieces.extend(pcs)
-            coacd_polys.extend(r.polygon for r in res.regions if len(r.polygon.interiors) > 0
-                               or r.polygon.area > 1.0)
+            coacd_polys.extend(r.polygon for r in res.regions if r.polygon.area > 0.5)
         case = {"map": name}
         report.add_stats(case, "footholds", "frame_time", "ms", times)
         report.add_stats(case, "footholds", "frame_cpu_time", "ms", cpu_times)
@@ -232,6 +231,8 @@ def run(args: argparse.Namespace) -> BenchReport:
         report.add_ratio({"map": "all"}, "exact/footholds pieces, all frames", tot_exact / tot_ours)
     report.params["load_average_1min"] = _load_average()
     if args.coacd_polygons > 0:
+        # Polygons with holes first (where ACD has work to do), then the largest.
+        coacd_polys.sort(key=lambda p: (len(p.interiors), p.area), reverse=True)
         _coacd_study(report, coacd_polys[: args.coacd_polygons])
     _whittle_study(report, rng, [p for p in all_pieces if p.area > 1e-3][:400])
     return report
@@ -246,21 +247,32 @@ def _load_average() -> float:
 
 
 def _coacd_study(report: BenchReport, polys: list[Polygon]) -> None:
+    """CoACD vs the project's ACD on the same polygons: time, pieces, concavity, coverage."""
     try:
         import coacd  # noqa: F401
     except ImportError:
         log.warning("coacd not installed: skipping its comparison")
         return
-    case = {"polygons": len(polys)}
-    for method, cfg in (("footholds", DecompositionConfig()),
-                        ("coacd", DecompositionConfig(acd_method="coacd"))):
-        times, pieces, cover = [], [], []
+    from mapping_service.acd import approximate_convex_decomposition, ring_of, vertex_concavity
+    from mapping_service.decomposition import coacd_pieces
+
+    case = {"polygons": len(polys), "with_holes": sum(len(p.interiors) > 0 for p in polys)}
+    tau = DecompositionConfig().concavity_tau_m
+    for method in ("footholds", "coacd"):
+        times, n_pieces, conc, cover = [], [], [], []
         for p in polys:
             t0 = time.perf_counter()
-            out = decompose_polygon(p, cfg)
+            if method == "coacd":
+                pieces = coacd_pieces(p)
+            else:
+                pieces = approximate_convex_decomposition(p, tau)
             times.append((time.perf_counter() - t0) * 1e3)
-            pieces.append(len(out))
-            cover.append(_coverage(out, p))
-        report.add_stats(case, method, "acd_whittle_time_per_polygon", "ms", times)
-        report.add_stats(case, method, "footholds_per_polygon", "1", pieces)
-        report.add_stats(case, method, "coverage_of_polygon", "1", cover)
+            n_pieces.append(len(pieces))
+            conc.append(max((float(vertex_concavity(ring_of(q)).max()) for q in pieces),
+                            default=0.0))
+            cfg = DecompositionConfig(acd_method="acd" if method == "footholds" else "coacd")
+            cover.append(_coverage(decompose_polygon(p, cfg), p))
+        report.add_stats(case, method, "acd_time_per_polygon", "ms", times)
+        report.add_stats(case, method, "acd_pieces_per_polygon", "1", n_pieces)
+        report.add_stats(case, method, "acd_max_piece_concavity", "m", conc)
+        report.add_stats(case, method, "coverage_after_whittling", "1", cover)

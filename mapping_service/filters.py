@@ -62,10 +62,10 @@ class FilterConfig:
     Erosion and blur are off by default. Both widen the unsafe band at every
     edge (the paper notes the blur raises the effective margin), and at
     0.04 m cells that band plus the 5 cm margin erased narrow treads: on
-    ``../shared/data`` the validation found 28 of 28 fitting treads on
-    terrain.png with both off, 24-25 with erosion 3 or 5 or a blur of
-    0.5-1 cell, and lost raised bars of gaps.png and demo_terrain.png with
-    erosion 3 plus a 1-cell blur (tests/mapping_service/test_segment_validation.py).
+    ``../shared/data`` a sweep found 28 of 28 fitting treads on terrain.png
+    with both off, 24-25 with erosion 3 or 5 or a blur of 0.5-1 cell, and
+    lost raised bars of gaps.png and demo_terrain.png with erosion 3 plus a
+    1-cell blur (docs/segmentation.md).
     Set ``erosion_kernel_cells=5`` and ``gaussian_sigma_cells`` for the
     authors' behaviour.
     """

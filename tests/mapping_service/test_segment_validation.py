@@ -8,12 +8,12 @@ themselves:
 * Treads: the image has +-1..2 grey levels of noise, so a tread (stair
   tread, block or stone top, ground) is a 4-connected component of cells
   whose 3x3 neighbourhood spans at most 3 grey levels, of at least 0.1 m^2.
-  A tread *fits* when some of it lies farther than the margin, the
-  simplification tolerance and the classification window from its edge
-  (narrower treads cannot hold a foothold with a 5 cm margin; they are
-  counted and reported). Every fitting tread must appear: some foothold
-  covers its cells with the foothold's plane within 2 cm of the image
-  height (median over the covered cells).
+  A tread *fits* when its usable part (cells farther than the margin, the
+  simplification tolerance and the one-cell edge band from its edge) has at
+  least the paper's 0.1 m^2 piece filter: smaller ones cannot pass
+  that filter after the 5 cm margin; they are counted and reported. Every
+  fitting tread must appear: footholds cover its cells with their planes
+  within 2 cm of the image height (median over the covered cells).
 * No foothold straddles a height jump: no two 4-neighbouring cells whose
   centres both lie in one foothold differ by more than 5 cm in the image.
 
@@ -23,7 +23,6 @@ Counts and runtimes are logged (``-o log_cli=true`` shows them).
 from __future__ import annotations
 
 import logging
-import math
 import pathlib
 import time
 
@@ -40,6 +39,9 @@ log = logging.getLogger(__name__)
 pytestmark = pytest.mark.validation
 
 RES = 0.04
+#: A tread must appear when its usable area is at least this many times the
+#: paper's 0.1 m^2 piece filter.
+USABLE_FACTOR = 1.0
 
 
 def _treads(img: np.ndarray, res: float) -> list[np.ndarray]:
@@ -75,16 +77,18 @@ def _evaluate(path: pathlib.Path, scale: float) -> dict[str, float]:
         jc = (np.abs(np.diff(h, axis=1)) > 0.05) & m[:, 1:] & m[:, :-1]
         straddles += bool(jr.any() or jc.any())
     err = err.reshape(h.shape)
+    # Usable part of a tread: farther than the margin, the simplification
+    # tolerance and the one-cell edge band (the step test marks the cells on
+    # both sides of a jump) from its edge.
     reach = cfg.regions.margin_m + cfg.regions.simplify_tolerance_cells * RES + \
-        (cfg.steppability.window_cells // 2 + 1) * RES
-    r_cells = int(math.ceil(reach / RES))
-    disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * r_cells + 1, 2 * r_cells + 1))
+        (cfg.steppability.window_cells // 2) * RES
     n_fit = n_narrow = n_found = 0
     missing = []
     for tread in _treads(img, RES):
-        core = cv2.erode(tread.astype(np.uint8), disk, borderType=cv2.BORDER_CONSTANT,
-                         borderValue=0).astype(bool)
-        if not core.any():
+        dist = cv2.distanceTransform(np.pad(tread.astype(np.uint8), 1), cv2.DIST_L2,
+                                     cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+        core = (dist - 0.5) * RES >= reach
+        if core.sum() * RES * RES < USABLE_FACTOR * cfg.decomposition.min_piece_area_m2:
             n_narrow += 1
             continue
         n_fit += 1
