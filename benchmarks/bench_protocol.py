@@ -10,8 +10,10 @@ The message is a ``FootholdSet`` of 20 footholds with 8 vertices each
   (``RequestClient`` -> ``RequestServer``);
 - ``max_sustained_rate_hz``: the highest publish rate (of the ones tried) at
   which a subscriber in another process that decodes every set loses none
-  and keeps up (receives at >= 95 % of the publish rate over the trial),
-  with the default queue bounds (HWM 100).
+  and keeps up over a ``--trial-s`` trial (its publish-to-decoded delay grows
+  by less than 5 % of the trial from the first to the last quarter), with
+  the default queue bounds (HWM 100 per end). Each trial also reports the
+  received rate and the delay statistics.
 
 Anchor (same run, same object): plain ``pickle`` (``dumps`` + ``loads``, no
 validation), and pickle bytes over a bare ZeroMQ REQ/REP pair for the round
@@ -23,6 +25,7 @@ sustained.
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import pathlib
 import pickle
@@ -46,8 +49,9 @@ from foothold_api.transport import (
 from .common import BenchReport, stats, time_calls
 
 NAME = "protocol"
-#: A subscriber keeps up when it receives at least this fraction of the publish rate.
-_KEEP_UP = 0.95
+#: Largest growth of the publish-to-decode delay over a trial, as a fraction of its length,
+#: for the subscriber to count as keeping up.
+_KEEP_UP_GROWTH = 0.05
 HELP = "codec encode/decode, loopback round trip and sustained publish rate (vs pickle)"
 
 __all__ = ["NAME", "HELP", "add_arguments", "run", "make_foothold_set"]
@@ -57,9 +61,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--footholds", type=int, default=20, help="footholds per set")
     parser.add_argument("--vertices", type=int, default=8, help="vertices per foothold")
     parser.add_argument("--n", type=int, default=2000, help="samples per timing")
-    parser.add_argument("--rates", default="250,500,1000,1500,2000,3000,4000",
+    parser.add_argument("--rates", default="250,500,750,1000,1250,1500,2000,3000,4000",
                         help="publish rates to try, Hz (comma-separated, ascending)")
-    parser.add_argument("--trial-s", type=float, default=1.0,
+    parser.add_argument("--trial-s", type=float, default=2.0,
                         help="seconds of publishing per rate")
     parser.add_argument("--seed", type=int, default=0)
 
@@ -157,13 +161,20 @@ def _publisher(ep_pub: str, ep_ctl: str, n_f: int, n_v: int, seed: int, max_s: f
                                                fs.footholds, map_stamp_ns=trial))
                       for i in range(n)]
             ctl.send_string("go")
-            t0 = time.perf_counter()
+            # Send times follow a fixed schedule from t0 (a late send is followed by a
+            # burst that catches up), on the machine-wide monotonic clock, so the
+            # subscriber can compute each set's delay from its scheduled send time.
+            t0 = time.monotonic_ns()
+            period_ns = 1e9 / rate
             for i, data in enumerate(frames):
-                target = t0 + i / rate
-                while time.perf_counter() < target:
+                target = t0 + int(i * period_ns)
+                wait_s = (target - time.monotonic_ns()) * 1e-9
+                if wait_s > 2e-4:  # sleep, not spin: the subscriber shares the cores
+                    time.sleep(wait_s - 1e-4)
+                while time.monotonic_ns() < target:
                     pass
                 pub.publish_bytes(data)
-            done = codec.encode(FootholdSet(Header(seq=n, frame_id="done"), (),
+            done = codec.encode(FootholdSet(Header(seq=n, stamp_ns=t0, frame_id="done"), (),
                                             map_stamp_ns=trial))
             for _ in range(20):
                 pub.publish_bytes(done)
@@ -249,27 +260,39 @@ def _sustained(args: argparse.Namespace, report: BenchReport, case: dict[str, An
                 raise RuntimeError("publisher did not answer")
             ctl.recv_string()
             seqs: list[int] = []
-            t_first = t_last = 0.0
+            recv_ns: list[int] = []
+            t0_ns = None
             deadline = time.monotonic() + 30.0 + 2 * n / rate
             while time.monotonic() < deadline:
                 fs = sub.receive(0.5)
                 if fs is None or fs.map_stamp_ns != trial:
                     continue
                 if fs.header.frame_id == "done":
+                    t0_ns = fs.header.stamp_ns
                     break
-                t_last = time.perf_counter()
-                if not seqs:
-                    t_first = t_last
+                recv_ns.append(time.monotonic_ns())
                 seqs.append(fs.header.seq)
             lost = n - len(set(seqs))
             in_order = seqs == sorted(seqs)
-            got_hz = (len(seqs) - 1) / max(t_last - t_first, 1e-9) if len(seqs) > 1 else 0.0
             c = {**case, "rate_hz": rate}
             report.add_value(c, "footholds", "lost_messages", "1", lost)
-            report.add_value(c, "footholds", "received_rate_hz", "Hz", got_hz)
-            # Kept up: nothing lost, in order, and received as fast as published (queues
-            # can hide a slow subscriber for a short trial, not the arrival rate).
-            if lost == 0 and in_order and got_hz >= _KEEP_UP * rate:
+            if len(seqs) > 1:
+                span_s = (recv_ns[-1] - recv_ns[0]) * 1e-9
+                report.add_value(c, "footholds", "received_rate_hz", "Hz",
+                                 (len(seqs) - 1) / max(span_s, 1e-9))
+            growth_ms = math.inf
+            if t0_ns is not None and len(seqs) >= 8:
+                delay_ms = [(r - t0_ns - s_ * 1e9 / rate) * 1e-6
+                            for r, s_ in zip(recv_ns, seqs, strict=True)]
+                report.add_stats(c, "footholds", "publish_to_decoded_delay", "ms", delay_ms)
+                q = len(delay_ms) // 4
+                growth_ms = float(np.median(delay_ms[-q:]) - np.median(delay_ms[:q]))
+                report.add_value(c, "footholds", "delay_growth", "ms", growth_ms)
+            # Sustained: nothing lost, in order, and the subscriber keeps up: its backlog
+            # (the delay) grows by less than 5 % of the trial from the first to the last
+            # quarter, i.e. it decodes at >= ~95 % of the publish rate. Loss-free alone is
+            # not enough: socket buffers can hold hundreds of sets during a short trial.
+            if lost == 0 and in_order and growth_ms <= _KEEP_UP_GROWTH * args.trial_s * 1e3:
                 best = max(best, rate)
             else:
                 break  # higher rates only fall further behind
