@@ -83,6 +83,8 @@ log = logging.getLogger(__name__)
 
 #: Default high-water mark (messages queued per socket and peer before dropping).
 DEFAULT_HWM = 100
+#: Rejections logged at WARNING before only every 1000th is (the rest at DEBUG).
+_LOG_FIRST_REJECTS = 20
 
 
 class RequestTimeout(TransportError):
@@ -368,8 +370,11 @@ class _Endpoint:
     def _reject(self, reason: str, nbytes: int) -> None:
         self.stats.rejected += 1
         self.stats.last_reject_reason = reason
-        log.warning("%s on %s: rejected a %d-byte message: %s",
-                    type(self).__name__, self.endpoint, nbytes, reason)
+        n = self.stats.rejected
+        # A flood of bad frames must not flood the log: the first few, then every 1000th.
+        level = logging.WARNING if n <= _LOG_FIRST_REJECTS or n % 1000 == 0 else logging.DEBUG
+        log.log(level, "%s on %s: rejected a %d-byte message (%d rejected so far): %s",
+                type(self).__name__, self.endpoint, nbytes, n, reason)
 
     def _recv_frames(self, timeout_s: float | None) -> list[bytes] | None:
         sock = self.socket
