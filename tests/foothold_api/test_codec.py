@@ -494,3 +494,14 @@ def test_mutated_valid_frames_raise_only_decode_error_or_decode() -> None:
             outcomes["ok"] += 1
     # Most mutations must be caught; a few (a flipped bit in a float) are valid messages.
     assert outcomes["rejected"] > 3000
+
+
+def test_the_example_frame_in_protocol_md_is_what_the_codec_writes() -> None:
+    import pathlib
+
+    text = (pathlib.Path(codec.__file__).parent / "PROTOCOL.md").read_text()
+    block = text.split("<!-- example-frame -->", 1)[1].split("```")[1]
+    data = bytes.fromhex(block.strip())
+    msg = Request(Header(seq=7, stamp_ns=10, frame_id="odom"), kind="status")
+    assert codec.encode(msg) == data
+    assert codec.decode(data) == msg
