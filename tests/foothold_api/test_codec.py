@@ -451,9 +451,10 @@ def test_foothold_decoding_accepts_exactly_what_the_constructor_accepts(
 
 
 @settings(max_examples=1500, deadline=None)
-@given(st.binary(max_size=512))
-def test_random_bytes_raise_only_decode_error(data: bytes) -> None:
-    for d in (data, b"FH\x01\x00" + data):
+@given(st.binary(max_size=512), st.sampled_from(sorted(MESSAGE_TYPES)))
+def test_random_bytes_raise_only_decode_error(data: bytes, name: str) -> None:
+    typed = b"FH\x01\x00\x95" + bytes([0xa0 | len(name)]) + name.encode()
+    for d in (data, b"FH\x01\x00" + data, typed + data):
         try:
             codec.decode(d)
         except DecodeError as exc:
