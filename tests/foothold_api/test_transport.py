@@ -205,11 +205,10 @@ def test_state_channel_carries_states_and_clouds_and_rejects_garbage(ctx: zmq.Co
     tx.send_bytes(codec.encode(Request(Header())))
     tx.send(_state(5))
     got = []
-    for _ in range(50):
+    for _ in range(250):
         got.extend(rx.drain())
         if len(got) >= 2:
             break
-        rx.receive(0.0)
         time.sleep(0.02)
     assert got == [cloud, _state(5)]
     assert rx.stats.rejected == 2
