@@ -12,6 +12,7 @@ import os
 import pathlib
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import time
@@ -57,6 +58,7 @@ class Service:
     def __init__(self, port: int, *extra: str, log_path: pathlib.Path) -> None:
         self.base = f"tcp://127.0.0.1:{port}"
         self.endpoints = ChannelEndpoints.from_base(self.base)
+        self.log_path = log_path
         self._log = open(log_path, "ab")  # noqa: SIM115 - closed in close()
         self.proc = subprocess.Popen(
             [PY, "-m", "mapping_service", "--bind", self.base, "--duration-s", "120", *extra],
@@ -166,6 +168,53 @@ def test_service_restarted_under_a_running_client(tmp_path: pathlib.Path) -> Non
     finally:
         client.close()
         svc.close()
+
+
+def _bad_frames() -> dict[str, tuple[bytes, str]]:
+    """One frame per class of bad message, with a word its rejection reason must contain."""
+    good = codec.encode(Request(Header(), kind="status"))
+    T = np.eye(4)
+    nan_state = RobotState(Header(), T, np.zeros(6), T, T)
+    nan_frame = bytearray(codec.encode(nan_state))
+    twist_at = nan_frame.find(np.zeros(6).tobytes())
+    nan_frame[twist_at:twist_at + 8] = struct.pack("<d", float("nan"))
+    return {
+        "malformed": (b"FH\x01\x00\x95\xa7Request\xc1", "malformed msgpack"),
+        "truncated": (good[:-3], "malformed msgpack"),
+        "oversized": (good[:4] + b"\x95\xa7Request" + b"\xc0" * 5000, "Request cap"),
+        "wrong_version": (good[:2] + b"\x02\x00" + good[4:], "unsupported protocol version 2"),
+        "nan": (bytes(nan_frame), "NaN"),
+        "wrong_type": (codec.encode(nan_state), "unexpected message type"),
+    }
+
+
+def test_each_class_of_bad_message_is_rejected_logged_and_answered(service: Service) -> None:
+    bad = _bad_frames()
+    with RequestClient(service.endpoints.request) as rc:
+        for name, (data, word) in bad.items():
+            r = rc.request_bytes(data, timeout_s=5.0)
+            assert isinstance(r, ErrorReply) and r.code == "decode_error", name
+            if name != "nan":  # a NaN RobotState is first of all not a Request here
+                assert word in r.reason, (name, r.reason)
+            assert isinstance(rc.request("status", timeout_s=5.0), ServiceStatus)
+    with StateSender(service.endpoints.state, hwm=100) as tx:
+        for _ in range(500):
+            if tx.send_bytes(bad["nan"][0]):
+                break
+            time.sleep(0.01)
+        for name in ("malformed", "truncated", "wrong_version"):
+            assert tx.send_bytes(bad[name][0])
+        for _ in range(100):
+            st = service.status()
+            if st.counters["state_rejected"] >= 4:
+                break
+            time.sleep(0.05)
+    assert st.counters["state_rejected"] == 4 and st.counters["robot_states"] == 0
+    assert st.counters["request_rejected"] == len(bad)
+    log = service.log_path.read_text()
+    for word in ("unsupported protocol version 2", "contains NaN", "Request cap",
+                 "malformed msgpack"):
+        assert word in log, word
 
 
 def _mutations(rng: np.random.Generator, seeds: list[bytes], n: int) -> Iterator[bytes]:
