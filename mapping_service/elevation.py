@@ -40,12 +40,18 @@ coefficients). For a cell with prior ``(h, P)``:
 2. **Fuse** the accepted points in information form, all at once:
    ``P+ = 1 / (1/P + sum w_i)``, ``h+ = h + P+ sum w_i (z_i - h)`` with
    ``w_i = 1 / r_i``.
-3. If the rejected points carry more information than the accepted ones
-   (``sum_rej w > sum_acc w``: most of the frame disagrees with the map,
-   so the surface changed), or the cell is empty, the cell is **re-seeded**
-   from this frame alone: the reference is the per-cell median of the
-   frame's heights, points within ``g sqrt(2 r_i)`` of it are fused in
-   information form from no prior (``P = 1 / sum w``).
+3. If the cell is empty, or its rejected points have outnumbered its
+   accepted ones in ``reseed_frames`` consecutive frames and add up to
+   ``reseed_min_points`` (the map persistently disagrees with the sensor:
+   the surface changed),
+   the cell is **re-seeded** from this frame alone: the reference is the
+   per-cell median of the frame's heights, and the points within
+   ``g sqrt(2 r_i)`` of it are fused in information form from no prior
+   (``P = 1 / sum w``). Otherwise rejected points are discarded. Requiring
+   persistence keeps a noise tail or an outlier from replacing a good cell
+   (and from biasing cells toward their tails), while a cell seeded by an
+   outlier is corrected within a few frames even when it sees one point per
+   frame.
 
 Why the batch form and not sequential per-point updates (ANYbotics): without
 the gate the two are the same estimator (both give ``P = 1 / (1/P0 + sum
@@ -71,7 +77,7 @@ Visibility clearing: up to ``visibility_rays`` rays per frame (a fixed
 stride over the pixels, offset by the update count, so successive frames
 cover all pixels) are marched through the grid from the sensor to their end
 point at steps of at most one cell. A cell whose stored surface lies more
-than ``visibility_margin_m + g sqrt(P)`` above the ray everywhere in the cell
+than ``visibility_margin_m`` above the ray everywhere in the cell
 (the ray's highest point in the cell is bounded using the ray's slope) has
 been seen through: it loses confidence (``P += visibility_variance_m2``),
 and once ``P > max_variance_m2`` it is dropped. Cells within one cell of the
@@ -189,10 +195,17 @@ class ElevationMapConfig:
     visibility_rays : int
         Rays marched per frame (the cost is rays x cells per ray).
     visibility_margin_m : float
-        A ray must pass at least this far (plus ``g sqrt(P)``) below a cell's
-        surface to count against it.
+        A ray must pass at least this far below a cell's surface to count
+        against it (5 cm: several sigma of the sensor noise within 2 m).
     visibility_variance_m2 : float
         Variance added to a cell that a ray passed below in this frame.
+    reseed_frames, reseed_min_points : int
+        A valid cell is re-seeded from the current frame once its rejected
+        points have outnumbered its accepted ones in ``reseed_frames``
+        consecutive frames and add up to ``reseed_min_points`` (our choice, 3
+        and 5: with 5 % outliers a cell seeing one point per frame is
+        replaced by an outlier with probability 3e-7, and a real change shows
+        within 0.1-0.17 s at 30 Hz).
     noise : StructuredLightNoise
         Sensor noise model.
     preprocess : PreprocessConfig
@@ -211,6 +224,8 @@ class ElevationMapConfig:
     visibility_rays: int = 1024
     visibility_margin_m: float = 0.05
     visibility_variance_m2: float = 0.0025
+    reseed_frames: int = 3
+    reseed_min_points: int = 5
     noise: StructuredLightNoise = field(default_factory=StructuredLightNoise)
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
 
@@ -238,6 +253,10 @@ class ElevationMapConfig:
             raise ConfigError(f"{o}.visibility_rays must be an int in [1, 1000000]")
         check_nonnegative(o, "visibility_margin_m", self.visibility_margin_m)
         check_nonnegative(o, "visibility_variance_m2", self.visibility_variance_m2)
+        for name in ("reseed_frames", "reseed_min_points"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+                raise ConfigError(f"{o}.{name} must be an int >= 1, got {v!r}")
         if not isinstance(self.noise, StructuredLightNoise):
             raise ConfigError(f"{o}.noise: expected StructuredLightNoise")
         if not isinstance(self.preprocess, PreprocessConfig):
@@ -382,6 +401,9 @@ class ElevationMap:
         self._p = torch.full((c1,), math.inf, dtype=self._dtype, **kw)  # inf: invalid
         self._count = torch.zeros(c1, dtype=torch.int32, **kw)
         self._t_cell = torch.full((c1,), math.nan, dtype=torch.float64, **kw)
+        # Rejected points over consecutive disagreeing frames (see reseed_min_points).
+        self._rej = torch.zeros(c1, dtype=self._dtype, **kw)
+        self._rej_frames = torch.zeros(c1, dtype=torch.int32, **kw)
         half = self._n // 2
         self._origin_idx = (-half, -half)
         self._t_last: float | None = None
@@ -495,6 +517,8 @@ class ElevationMap:
             self._shift(self._p, dx, dy, math.inf)
             self._shift(self._count, dx, dy, 0)
             self._shift(self._t_cell, dx, dy, math.nan)
+            self._shift(self._rej, dx, dy, 0.0)
+            self._shift(self._rej_frames, dx, dy, 0)
             self._origin_idx = new
         return dx, dy
 
@@ -522,6 +546,8 @@ class ElevationMap:
             self._h.masked_fill_(bad, 0.0)
             self._count.masked_fill_(bad, 0)
             self._t_cell.masked_fill_(bad, math.nan)
+            self._rej.masked_fill_(bad, 0.0)
+            self._rej_frames.masked_fill_(bad, 0)
         return n_bad
 
     def update(self, frame: PointCloudFrame, robot_state: RobotState, t_s: float) -> UpdateStats:
@@ -609,7 +635,7 @@ class ElevationMap:
 
         n_vis = 0
         if cfg.visibility_clearing:
-            n_vis = self._clear_visibility(gx, gy, zr, keep, sgx, sgy, tz)
+            n_vis = self._clear_visibility(gx, gy, zr, cell, sgx, sgy, tz)
             n_dropped += self._drop_uncertain()
 
         r = cfg.noise.height_variance_m2(pts[:, 0], float(rot[2, 0]))
@@ -658,14 +684,23 @@ class ElevationMap:
         cell[drop] = self._c
 
     def _clear_visibility(self, gx: torch.Tensor, gy: torch.Tensor, zr: torch.Tensor,
-                          keep: torch.Tensor, sgx: float, sgy: float, tz: float) -> int:
-        """March a strided subset of rays; inflate the variance of cells seen through."""
+                          cell: torch.Tensor, sgx: float, sgy: float, tz: float) -> int:
+        """March a strided subset of rays; inflate the variance of cells seen through.
+
+        A ray whose end point lies far below the stored surface of its own
+        cell is not used: it is more likely an outlier (multipath) than a
+        view through the map, and a changed cell is re-seeded by the fusion.
+        """
         cfg = self._cfg
-        n_pts = keep.shape[0]
+        n_pts = cell.shape[0]
         stride = max(1, -(-n_pts // cfg.visibility_rays))
         offset = (self._n_updates - 1) % stride
         cand = torch.arange(offset, n_pts, stride, device=self._device)
-        cand = cand[keep[cand]]
+        end = cell[cand]
+        floor = self._h[end] - (tz + cfg.visibility_margin_m)
+        floor -= cfg.mahalanobis_gate * torch.sqrt(self._p[end])
+        usable = (end < self._c) & (zr[cand] >= floor)
+        cand = cand[usable]
         if cand.numel() == 0:
             return 0
         dx = gx[cand] - sgx
@@ -685,8 +720,10 @@ class ElevationMap:
         inside &= ((1.0 - t)[None, :] * length[:, None]) >= 1.0
         ci = px.to(torch.int64) * n + py.to(torch.int64)
         ci = torch.where(inside, ci, self._c)
+        # The tolerance is a fixed margin, not a multiple of sqrt(P): the variance of a cell
+        # grows with each conflict, and a tolerance that grew with it would stop the clearing.
         limit = self._h[ci] - (tz + cfg.visibility_margin_m)
-        limit -= cfg.mahalanobis_gate * torch.sqrt(self._p[ci])
+        limit.masked_fill_(~torch.isfinite(self._p[ci]), -math.inf)
         conflict = ztop < limit
         hit = torch.zeros(self._c + 1, dtype=torch.bool, device=self._device)
         hit[ci[conflict]] = True
@@ -713,17 +750,30 @@ class ElevationMap:
         acc = (ne * ne) <= gate
         w_acc = w * acc
         n_acc = acc.to(self._dtype) if weights is None else weights * acc
-        w_all_c = torch.zeros(c1, dtype=self._dtype, device=self._device)
-        w_all_c.scatter_add_(0, cell, w)
-        w_acc_c = torch.zeros_like(w_all_c).scatter_add_(0, cell, w_acc)
+        n_all_c = torch.zeros(c1, dtype=self._dtype, device=self._device)
+        if weights is None:
+            n_all_c.scatter_add_(0, cell, torch.ones_like(w))
+        else:
+            n_all_c.scatter_add_(0, cell, weights)
+        n_acc_c = torch.zeros_like(n_all_c).scatter_add_(0, cell, n_acc)
+        w_acc_c = torch.zeros_like(n_all_c).scatter_add_(0, cell, w_acc)
         w_acc *= ne
-        wne_c = torch.zeros_like(w_all_c).scatter_add_(0, cell, w_acc)
-        n_acc_c = torch.zeros_like(w_all_c).scatter_add_(0, cell, n_acc)
+        wne_c = torch.zeros_like(n_all_c).scatter_add_(0, cell, w_acc)
         valid = torch.isfinite(self._p)
-        fuse = valid & (w_acc_c > 0) & (2.0 * w_acc_c >= w_all_c)
-        fuse[self._c] = False
-        reseed = (w_all_c > 0) & ~fuse
+        n_rej_c = n_all_c - n_acc_c
+        # Frames in a row in which the rejected points outnumbered the accepted ones, and
+        # the rejected points of those frames.
+        disagree = n_rej_c > n_acc_c
+        seen = n_all_c > 0
+        self._rej = torch.where(seen, torch.where(disagree, self._rej + n_rej_c, 0.0),
+                                self._rej)
+        self._rej_frames = torch.where(
+            seen, torch.where(disagree, self._rej_frames + 1, 0), self._rej_frames)
+        changed = (self._rej_frames >= cfg.reseed_frames) & (self._rej >= cfg.reseed_min_points)
+        reseed = seen & (~valid | changed)
         reseed[self._c] = False
+        fuse = valid & (n_acc_c > 0) & ~reseed
+        fuse[self._c] = False
         info = torch.reciprocal(self._p) + w_acc_c
         p_new = torch.reciprocal(info).clamp_min_(cfg.min_variance_m2)
         self._h = torch.where(fuse, self._h - wne_c / info, self._h)
@@ -764,6 +814,8 @@ class ElevationMap:
         self._p[cells] = torch.reciprocal(w_sum).clamp_min_(cfg.min_variance_m2)
         self._count[cells] = n_sum.round().to(torch.int32)
         self._t_cell[cells] = t
+        self._rej[cells] = 0.0
+        self._rej_frames[cells] = 0
         return int(n_sum.sum().round())
 
     # ---------------------------------------------------------------- readout
