@@ -74,6 +74,13 @@ ResetHold = Literal["foh", "zoh"]
 _EYE4 = np.eye(4)
 
 
+def _frozen(a: npt.ArrayLike) -> np.ndarray:
+    """A read-only float array (cached model matrices are shared)."""
+    out = np.array(a, dtype=float)
+    out.setflags(write=False)
+    return out
+
+
 def stance_sign(stance_side: str) -> float:
     """The paper's ``sigma_n``: -1 in left stance, +1 in right stance.
 
@@ -184,7 +191,7 @@ class AlipModel:
     def A(self) -> np.ndarray:
         """Continuous state matrix (4, 4) of eq. ``alip``."""
         m, H, g = self.mass_kg, self.com_height_m, self.gravity_mps2
-        return np.array(
+        return _frozen(
             [
                 [0.0, 0.0, 0.0, 1.0 / (m * H)],
                 [0.0, 0.0, -1.0 / (m * H), 0.0],
@@ -196,7 +203,7 @@ class AlipModel:
     @functools.cached_property
     def B(self) -> np.ndarray:
         """Ankle-torque input matrix (4, 1): the torque drives ``L_y``."""
-        return np.array([[0.0], [0.0], [0.0], [1.0]])
+        return _frozen([[0.0], [0.0], [0.0], [1.0]])
 
     @functools.cached_property
     def B_cop(self) -> np.ndarray:
@@ -205,7 +212,7 @@ class AlipModel:
         out = np.zeros((4, 3))
         out[2, 1] = mg
         out[3, 0] = -mg
-        return out
+        return _frozen(out)
 
     def expm(self, t_s: float | npt.ArrayLike) -> np.ndarray:
         """``expm(A t)``, shape (4, 4), or (..., 4, 4) for an array of times."""
@@ -223,7 +230,7 @@ class AlipModel:
 
     @functools.cached_property
     def _A_inv(self) -> np.ndarray:
-        return self.A / self.omega**2
+        return _frozen(self.A / self.omega**2)
 
     def discretize(self, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
         """Exact zero-order-hold discretisation over ``dt_s`` seconds.

@@ -54,7 +54,6 @@ from __future__ import annotations
 
 import heapq
 import logging
-import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -227,30 +226,32 @@ class CondensedMIQP:
         viol = self.max_violation(z[self.p_cols[j]])
         return [int(i) for i in np.flatnonzero(viol <= self.primal_tol)]
 
-    def big_m_satisfied(self, assignment: Sequence[int], z: np.ndarray) -> bool:
-        """Whether ``z`` satisfies every relaxed (big-M) row of ``assignment``."""
-        if self.n_footholds <= 1:
+    def big_m_satisfied(self, assignment: Sequence[int], z: np.ndarray,
+                        ball: tuple[np.ndarray, float] | None = None) -> bool:
+        """Whether ``z`` satisfies every relaxed (big-M) row of ``assignment``.
+
+        The chosen foothold's own rows hold at ``z`` already, so checking all
+        rows against ``M`` is the same as checking the unchosen ones.
+        ``ball`` (centre (3,), radius) must contain every foothold's corners:
+        each relaxed row is at most the distance from the step to a corner of
+        its foothold (unit rows and normals), so a step within ``M - radius``
+        of the centre satisfies them all without the full test.
+        """
+        if self.n_footholds <= 1 or self.n_steps == 0:
             return True
         M, tol = self.big_m, self.primal_tol
-        ball = self._corner_ball()
-        for j, a in enumerate(assignment):
-            p = z[self.p_cols[j]]
-            if ball is not None:
-                # Every relaxed row is at most the distance from the step to a corner of
-                # that foothold (unit rows, unit normals): a ball test settles most cases.
-                c = ball[0]
-                px, py = float(p[0]), float(p[1])
-                n = self.normal[a]
-                pz = (float(self.offset[a]) - float(n[0]) * px - float(n[1]) * py) / float(n[2])
-                if math.sqrt((px - c[0]) ** 2 + (py - c[1]) ** 2 + (pz - c[2]) ** 2) + ball[1] <= M:
-                    continue
-            if np.max(self.Fs @ p - self.cs) > M + tol:
-                return False
-            pz = self.step_height(j, a, z)
-            plane = self.normal[:, :2] @ p + self.normal[:, 2] * pz - self.offset
-            if np.max(np.abs(plane)) > M + tol:
-                return False
-        return True
+        P = z[self.p_cols]  # (S, 2)
+        a = np.asarray(assignment)
+        na = self.normal[a]
+        pz = (self.offset[a] - np.einsum("ij,ij->i", na[:, :2], P)) / na[:, 2]
+        if ball is not None:
+            d = np.column_stack([P, pz]) - ball[0]
+            if float(np.max(np.einsum("ij,ij->i", d, d))) <= (M - ball[1]) ** 2 and ball[1] <= M:
+                return True
+        if float(np.max(self.Fs @ P.T - self.cs[:, None])) > M + tol:
+            return False
+        plane = self.normal[:, :2] @ P.T + np.outer(self.normal[:, 2], pz) - self.offset[:, None]
+        return bool(np.max(np.abs(plane)) <= M + tol)
 
     def corners(self) -> tuple[np.ndarray, np.ndarray]:
         """Polygon corners recomputed from the half-spaces, and which footholds allow it.
@@ -284,23 +285,6 @@ class CondensedMIQP:
             self._rows["corners_ok"] = ok
             self._rows["next_row"] = nxt
         return self._rows["corners"], self._rows["corners_ok"]
-
-    def _corner_ball(self) -> tuple[list[float], float] | None:
-        """Centre and radius of a ball holding every foothold's 3D corners (None if unknown)."""
-        if "ball" not in self._rows:
-            V, ok = self.corners()
-            if not np.all(ok):
-                self._rows["ball"] = np.zeros(0)
-            else:
-                owner = np.repeat(np.arange(self.n_footholds), np.diff(self.row_start))
-                n = self.normal[owner]
-                h = (self.offset[owner] - np.einsum("ij,ij->i", n[:, :2], V)) / n[:, 2]
-                P = np.column_stack([V, h])
-                centre = 0.5 * (P.min(axis=0) + P.max(axis=0))
-                radius = float(np.max(np.linalg.norm(P - centre, axis=1)))
-                self._rows["ball"] = np.append(centre, radius)
-        b = self._rows["ball"]
-        return None if b.shape[0] == 0 else (b[:3].tolist(), float(b[3]))
 
     def objective(self, z: np.ndarray) -> float:
         """The paper's cost at ``z``."""
@@ -403,11 +387,12 @@ class _NodeSolver:
             log.warning("DAQP exit flag %d on a node QP; treating the node as infeasible", flag)
         return None, float("inf")
 
-    def solve_exact_leaf(self, assignment: Sequence[int],
-                         warm: np.ndarray | None = None) -> tuple[np.ndarray | None, float]:
+    def solve_exact_leaf(self, assignment: Sequence[int], warm: np.ndarray | None = None,
+                         ball: tuple[np.ndarray, float] | None = None,
+                         ) -> tuple[np.ndarray | None, float]:
         """Leaf QP, exact: re-solved with every big-M row when the first solve violates one."""
         z, cost = self.solve(assignment, warm)
-        if z is None or self.prob.big_m_satisfied(assignment, z):
+        if z is None or self.prob.big_m_satisfied(assignment, z, ball):
             return z, cost
         log.debug("leaf %s violates a big-M row; solving again with all of them", assignment)
         return solve_assignment(self.prob, assignment, count=self)
@@ -499,6 +484,14 @@ class _Geometry:
         self.prob = prob
         nf = prob.n_footholds
         V, self.ok = prob.corners()
+        self.ball: tuple[np.ndarray, float] | None = None
+        if np.all(self.ok) and nf:
+            owner = np.repeat(np.arange(nf), np.diff(prob.row_start))
+            n = prob.normal[owner]
+            h = (prob.offset[owner] - np.einsum("ij,ij->i", n[:, :2], V)) / n[:, 2]
+            P3 = np.column_stack([V, h])
+            centre = 0.5 * (P3.min(axis=0) + P3.max(axis=0))
+            self.ball = (centre, float(np.sqrt(np.max(np.sum((P3 - centre) ** 2, axis=1)))))
         self.V = V
         self.nxt = prob._rows["next_row"]
         self.starts = prob.row_start[:-1]
@@ -657,6 +650,19 @@ def solve_bnb(
         best_z, best_a, best = z, (), cost
         return result("optimal", cost, "no future footsteps")
 
+    if nf == 1:
+        # One foothold: a single assignment, and its QP is the whole problem.
+        only = tuple([0] * S)
+        z, cost = solver.solve_exact_leaf(only)
+        nodes = 1
+        if z is None:
+            return result("infeasible", float("inf"),
+                          "no foothold assignment is feasible (the only foothold cannot host "
+                          "every step under the no-crossing, CoM-box, ankle and end-of-swing "
+                          "constraints)")
+        best_z, best_a, best = z, only, cost
+        return result("optimal", cost, "single assignment")
+
     z_root, root_cost = solver.solve(unassigned)
     if z_root is None:
         return result("infeasible", float("inf"),
@@ -724,7 +730,7 @@ def solve_bnb(
         if is_leaf and assign in solved_leaves:
             continue
         if is_leaf:
-            z, cost = solver.solve_exact_leaf(assign, warm)
+            z, cost = solver.solve_exact_leaf(assign, warm, geometry().ball)
         else:
             z, cost = solver.solve(assign, warm)
         if z is None or cost >= limit:
