@@ -11,13 +11,15 @@ Stages (paper, "Planar Segmentation"; parameters in ANCHOR_FACTS):
    part of a Laplacian of Gaussian as a curvature term, and hysteresis
    against the previous frame's mask (both from the S3 follow-up). Also, a
    cell next to a height jump larger than ``max_step_m`` between 4-neighbours
-   (on the median-filtered heights) is unsafe, so no region spans a step
-   that the smoothed roughness would hide.
-2. :func:`extract_regions` -- 4-connected components of the safe mask; per
-   component the exact outline of its cells (a polygon with holes, traced on
-   a doubled lattice so cell corners are vertices), simplified, then shrunk
-   inward by the safety margin (default 5 cm); and a plane fitted (PCA) to
-   the component's median-filtered heights.
+   (on the filled input heights by default) is unsafe, so no region spans a
+   step that the window would hide, and so is a cell whose local normal
+   turns by more than ``max_normal_change_deg`` from a neighbour's (a crease).
+2. :func:`extract_regions` -- 4-connected components of the safe mask, a
+   non-planar component split into planes; per planar part the exact
+   outline of its cells (a polygon with holes, traced on a doubled lattice
+   so cell corners are vertices), simplified, then shrunk inward by the
+   safety margin (default 5 cm); and a plane fitted (PCA) to its
+   median-filtered heights.
 
 Every polygon returned is contained in the union of the safe cells eroded
 by ``margin_m``: simplification moves edges by at most ``tolerance`` and the
@@ -46,6 +48,7 @@ __all__ = [
     "Steppability",
     "PlanarRegion",
     "steppability",
+    "Regions",
     "extract_regions",
     "fit_plane",
     "shift_mask",

@@ -15,8 +15,12 @@ Two normalisations are offered, both solved exactly in closed form:
   ``w`` orthogonal to ``v - c`` turns it into the one-dimensional convex
   piecewise-quadratic ``f(s) = sum max(alpha_i + s beta_i, 0)^2``; on each
   interval between the breakpoints ``-alpha_i / beta_i`` its derivative is
-  linear, so the minimiser is the clipped stationary point of one interval.
-  All intervals are evaluated at once (O(n^2) for n <= 64 vertices).
+  linear, so the minimiser is the stationary point of the piece that is
+  active there. It is found by Newton steps on the active set, which stop
+  once the set repeats (the finite Newton method for squared-hinge losses,
+  Keerthi & DeCoste, JMLR 6 (2005) 341-361, in one variable); if they have
+  not settled after 16 steps every breakpoint interval is evaluated at once
+  (exact, O(n^2) for n <= 64 vertices).
 * ``"unit"`` -- ``|a| = 1``, the authors' later variant (they ran gradient
   descent on the unit circle). Here the global minimum is exact: between the
   angles where some ``a^T (p_i - v)`` changes sign the loss is the quadratic

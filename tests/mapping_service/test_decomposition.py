@@ -143,3 +143,11 @@ def test_coacd_pieces_inside_and_covering() -> None:
     for v in out:
         assert is_convex_ccw(v)
         assert Polygon(v).difference(poly).area <= 1e-9
+
+
+def test_acd_method_none_whittles_the_polygon() -> None:
+    poly = Polygon([(0, 0), (2, 0), (2, 1), (1, 1), (1, 2), (0, 2)])
+    out = decompose_polygon(poly, DecompositionConfig(acd_method="none"))
+    assert len(out) == 1
+    assert Polygon(out[0]).difference(poly).area <= 1e-12
+    assert Polygon(out[0]).area >= 2.0 - 1e-9

@@ -267,3 +267,35 @@ def test_cli_segment_npy(tmp_path) -> None:
     zs = sorted(np.mean(np.asarray(f["vertices"])[:, 2]) for f in data["footholds"])
     assert abs(zs[0]) < 0.01 and abs(zs[1] - 0.2) < 0.01
     assert (tmp_path / "f.png").stat().st_size > 1000
+
+
+def test_previous_mask_is_moved_with_the_map() -> None:
+    # The previous safe mask must land on the same world cells after recentring.
+    rng = np.random.default_rng(6)
+    world = _blocks(rng, 160)
+    seg = TerrainSegmenter()
+    g1 = HeightGrid.from_array(world[20:140, 20:140], RES, center_xy=(0.0, 0.0))
+    r1 = seg.process(g1)
+    # The map moves by 3 cells along +x and 2 along -y.
+    g2 = HeightGrid.from_array(world[17:137, 22:142], RES, center_xy=(3 * RES, -2 * RES))
+    prev = seg._previous_on(g2.geometry)
+    assert prev is not None
+    x1, y1 = g1.geometry.cell_centers()
+    idx = g2.geometry.index_of(np.c_[x1[r1.safe], y1[r1.safe]])
+    ok = (idx >= 0).all(axis=1) & (idx < 120).all(axis=1)
+    assert ok.sum() > 0.9 * r1.safe.sum()
+    assert prev[idx[ok, 0], idx[ok, 1]].all()
+    assert prev.sum() == ok.sum()
+    # The world did not change: the same cells are safe again.
+    r2 = seg.process(g2)
+    assert (r2.safe[idx[ok, 0], idx[ok, 1]]).mean() > 0.99
+
+
+def test_hysteresis_through_the_segmenter() -> None:
+    cfg = TerrainSegmentationConfig(steppability=SteppabilityConfig(hysteresis=0.2))
+    seg = TerrainSegmenter(cfg)
+    assert len(seg.process(_grid(_slope(25.0, 60))).footholds) == 1
+    # Steeper than 30 degrees: kept only because the previous frame was safe.
+    assert len(seg.process(_grid(_slope(33.0, 60))).footholds) == 1
+    seg.reset()
+    assert len(seg.process(_grid(_slope(33.0, 60))).footholds) == 0
