@@ -454,16 +454,28 @@ def coverage_metrics(
     T_world_odom: npt.ArrayLike,
     *,
     margin_m: float = COVERAGE_MARGIN_M,
+    shrink_observed: bool = True,
 ) -> CoverageMetrics:
     """Share of the observed, margin-shrunk true steppable area that footholds cover.
 
     Sampled at the map's cell centres: a cell is a target when it is observed
     (``valid``) and its centre, in world, lies in a face shrunk by
     ``margin_m``; it is covered when a foothold (odom) contains its centre.
+
+    With ``shrink_observed`` (default) a target must also lie ``margin_m``
+    inside the observed window (its centre that far from every unobserved
+    cell and from the grid border): the pipeline keeps the margin from every
+    boundary of its safe region, the border of what it has seen included, so
+    a cell nearer than that to the unseen is not a foothold it could give.
     """
     ok = np.asarray(valid, dtype=bool)
     if ok.shape != grid.shape:
         raise DatasetError(f"coverage_metrics: valid must have the grid's shape {grid.shape}")
+    if shrink_observed and margin_m > 0 and ok.any():
+        from scipy.ndimage import distance_transform_edt
+
+        dist = distance_transform_edt(np.pad(ok, 1))[1:-1, 1:-1] * grid.resolution_m
+        ok = ok & (dist - 0.5 * grid.resolution_m >= margin_m - 1e-9)
     T = np.asarray(T_world_odom, dtype=np.float64)
     X, Y = grid.centres()
     xo, yo = X[ok], Y[ok]

@@ -227,3 +227,16 @@ def test_latency_stats() -> None:
     assert s["max_ms"] == pytest.approx(100.0)
     assert s["p99_ms"] == pytest.approx(np.percentile(np.arange(1, 101), 99))
     assert math.isnan(latency_stats([])["median_ms"])
+
+
+def test_coverage_keeps_the_margin_from_the_unobserved() -> None:
+    """A 1 x 1 m observed window inside one face: targets are the cells 5 cm inside it."""
+    t = Terrain([Box((0.0, 0.0), (4.0, 4.0), z_top_m=0.0)])
+    grid = _grid_for(-1.0, -1.0, (40, 40))
+    valid = np.zeros(grid.shape, bool)
+    valid[10:30, 10:30] = True  # x, y in [-0.5, 0.5]
+    fl = [_square(-0.45, -0.45, 0.45, 0.45)]
+    c = coverage_metrics(fl, valid, grid, t, np.eye(4))
+    assert c.n_target == 18 * 18 and c.recall == pytest.approx(1.0)
+    loose = coverage_metrics(fl, valid, grid, t, np.eye(4), shrink_observed=False)
+    assert loose.n_target == 20 * 20 and loose.recall == pytest.approx(18 * 18 / 400)
