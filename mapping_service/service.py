@@ -249,12 +249,17 @@ class MappingService:
             for msg in self.state_rx.drain(self.config.max_state_batch):
                 n += 1
                 self._new_data = True
-                if isinstance(msg, RobotState):
-                    self.counters["robot_states"] += 1
-                    self.source.on_robot_state(msg)
-                else:
-                    self.counters["point_clouds"] += 1
-                    self.source.on_point_cloud(msg)
+                try:
+                    if isinstance(msg, RobotState):
+                        self.counters["robot_states"] += 1
+                        self.source.on_robot_state(msg)
+                    else:
+                        self.counters["point_clouds"] += 1
+                        self.source.on_point_cloud(msg)
+                except Exception:  # a faulty source must not take the service down
+                    self.counters["source_errors"] += 1
+                    log.exception("source %s failed on a %s", self.source.name,
+                                  type(msg).__name__)
         for _ in range(self.config.max_state_batch):
             if not self.requests.handle_once(0.0):
                 break

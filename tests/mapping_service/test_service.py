@@ -185,6 +185,8 @@ class _BrokenSource:
         self.calls = 0
 
     def on_robot_state(self, state: RobotState) -> None:
+        if state.base_pose[0, 3] < 0:
+            raise RuntimeError("source defect on input")
         self.stamp = state.header.stamp_ns
 
     def on_point_cloud(self, frame: object) -> None:
@@ -212,6 +214,9 @@ def test_a_failing_source_is_counted_and_does_not_stop_the_service() -> None:
         fs = r.next_set()
         assert fs.footholds == ()
         assert r.ask("status").counters["source_errors"] == 1  # type: ignore[attr-defined]
+        r.send_state(-1.0, 0.0)  # the source raises on this input
+        assert r.until(lambda: r.svc.counters["source_errors"] == 2)
+        assert r.ask("status").counters["robot_states"] == 3  # type: ignore[attr-defined]
     finally:
         r.close()
 
