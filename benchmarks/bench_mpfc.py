@@ -105,7 +105,9 @@ def run(args: argparse.Namespace) -> BenchReport:
             "n_knots": params.n_knots, "gurobi": use_gurobi, "scip": use_scip,
             "gurobi_settings": "1 thread, presolve off, MIPGap 1e-9, model reused",
             "versions": versions("daqp", "gurobipy", "cvxpy", "numpy", "scipy"),
-            "timing": "footholds: whole MPFC.solve call; gurobi/scip: solver call only",
+            "timing": "footholds solve_time: whole MPFC.solve call (frame change, pruning, "
+                      "condensing, search); footholds search_time: the branch-and-bound part; "
+                      "gurobi/scip: the solver call only (model updates excluded)",
         },
     )
     grb = GurobiMPFC(max(counts), params.n_modes, params.n_knots) if use_gurobi else None
@@ -114,7 +116,7 @@ def run(args: argparse.Namespace) -> BenchReport:
         for nf in counts:
             rng = np.random.default_rng([args.seed, nf])
             mpfc = MPFC(params)
-            times, qps, g_times, diffs, s_times, s_diffs = [], [], [], [], [], []
+            times, search, qps, g_times, diffs, s_times, s_diffs = [], [], [], [], [], [], []
             n_infeasible = 0
             for it in range(args.instances):
                 inst = random_instance(rng, mpfc, nf)
@@ -122,6 +124,7 @@ def run(args: argparse.Namespace) -> BenchReport:
                 sol = mpfc.solve(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
                                  inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
                 times.append(sol.solve_time_s * 1e3)
+                search.append(sol.search_time_s * 1e3)
                 qps.append(sol.qp_count)
                 n_infeasible += not sol
                 prob = sol.problem
@@ -141,6 +144,7 @@ def run(args: argparse.Namespace) -> BenchReport:
                         s_diffs.append(abs(sol.cost - sres.cost) / max(1.0, abs(sres.cost)))
             case = {"footholds": nf}
             report.add_stats(case, "footholds", "solve_time", "ms", times)
+            report.add_stats(case, "footholds", "search_time", "ms", search)
             report.add_stats(case, "footholds", "qps_per_solve", "1", qps)
             report.add_value(case, "footholds", "mean_qps_per_solve", "1", float(np.mean(qps)))
             report.add_value(case, "footholds", "infeasible_instances", "1", n_infeasible)

@@ -715,13 +715,16 @@ def condense(prob: MPFCProblem, tail: TailStructure | None = None) -> Condensed:
 
 @dataclass(frozen=True)
 class MPFCSolution:
-    """Typed result of :meth:`MPFC.solve`; falsy when infeasible.
+    """Typed result of :meth:`MPFC.solve`; falsy when it holds no plan.
 
     Attributes
     ----------
     status : MPFCStatus
-        ``OPTIMAL``; ``BUDGET`` (time/QP budget hit: best incumbent, not
-        proven optimal); ``INFEASIBLE`` (no plan; see ``reason``).
+        ``OPTIMAL``; ``BUDGET`` (time/QP budget hit: the best incumbent, not
+        proven optimal, or no plan at all when none was found yet);
+        ``INFEASIBLE`` (no plan exists; see ``reason``). ``bool(result)``
+        (:attr:`has_plan`) says whether the arrays hold a plan; without one
+        they are NaN.
     reason : str
         Human-readable cause of the status.
     footsteps_stance : (N-1, 3) array
@@ -743,7 +746,10 @@ class MPFCSolution:
     lower_bound : float
         Proven lower bound (equals ``cost`` within tolerance when optimal).
     solve_time_s : float
-        Wall time of the whole ``solve`` call (injected clock).
+        Wall time of the whole ``solve`` call (injected clock): frame change,
+        pruning, condensing and search.
+    search_time_s : float
+        The part spent in the branch-and-bound (QP set-up and solves).
     qp_count : int
         QPs solved by the branch-and-bound.
     node_count : int
@@ -766,6 +772,7 @@ class MPFCSolution:
     cost: float
     lower_bound: float
     solve_time_s: float
+    search_time_s: float
     qp_count: int
     node_count: int
     n_footholds_used: int
@@ -773,7 +780,12 @@ class MPFCSolution:
     problem: MPFCProblem | None = field(default=None, repr=False, compare=False)
 
     def __bool__(self) -> bool:
-        return self.status is not MPFCStatus.INFEASIBLE
+        return self.has_plan
+
+    @property
+    def has_plan(self) -> bool:
+        """True when the result holds a plan (optimal, or the best incumbent of a budget stop)."""
+        return math.isfinite(self.cost)
 
     @property
     def next_footstep_world(self) -> np.ndarray:
@@ -1049,8 +1061,10 @@ class MPFC:
         guess = self._first_guess(prob, stance_side, foot)
         deadline = t_start + p.time_budget_s if p.time_budget_s > 0 else None
         out_of_time = (lambda: self._clock() >= deadline) if deadline is not None else None
+        t_search = self._clock()
         res = solve_bnb(cond.miqp, first_guess=guess, rel_tol=p.bnb_rel_tol,
                         max_qps=p.max_qps or None, out_of_time=out_of_time)
+        search_s = self._clock() - t_search
         N, K, S = prob.N, prob.K, prob.n_steps
         knot_times = self._knot_times(prob)
         if res.z is None:
@@ -1059,15 +1073,20 @@ class MPFC:
                           f"footstep (of {len(footholds)} given)")
             else:
                 reason = res.reason
-            log.info("MPFC infeasible: %s", reason)
-            status = MPFCStatus.INFEASIBLE
+            if res.status == "budget":
+                status = MPFCStatus.BUDGET
+                log.warning("MPFC budget hit without a plan after %d QPs", res.qp_count)
+            else:
+                status = MPFCStatus.INFEASIBLE
+                log.info("MPFC infeasible: %s", reason)
             return MPFCSolution(
                 status=status, reason=reason,
                 footsteps_stance=np.full((S, 3), np.nan), footsteps_world=np.full((S, 3), np.nan),
                 ankle_torques_nm=np.full((N, K - 1), np.nan), states=np.full((N, K, 4), np.nan),
                 knot_times_s=knot_times, chosen_foothold_ids=(), chosen_foothold_indices=(),
                 cost=float("inf"), lower_bound=res.lower_bound,
-                solve_time_s=self._clock() - t_start, qp_count=res.qp_count,
+                solve_time_s=self._clock() - t_start, search_time_s=search_s,
+                qp_count=res.qp_count,
                 node_count=res.node_count, n_footholds_used=prob.fh.n, problem=prob,
             )
         z = res.z
@@ -1093,6 +1112,7 @@ class MPFC:
             ankle_torques_nm=torques, states=states, knot_times_s=knot_times,
             chosen_foothold_ids=ids, chosen_foothold_indices=idx, cost=res.cost,
             lower_bound=res.lower_bound, solve_time_s=self._clock() - t_start,
+            search_time_s=search_s,
             qp_count=res.qp_count, node_count=res.node_count,
             n_footholds_used=prob.fh.n, com_slack_m=slack, problem=prob,
         )

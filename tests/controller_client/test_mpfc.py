@@ -183,13 +183,19 @@ def test_budget_returns_flagged_incumbent() -> None:
 
 
 def test_time_budget_uses_injected_clock() -> None:
-    ticks = iter(np.arange(0.0, 100.0, 1.0))
-    mpfc = MPFC(dataclasses.replace(PARAMS, time_budget_s=0.5), clock=lambda: float(next(ticks)))
+    """A fake clock that advances 1 s per reading exhausts a 0.5 s budget at once."""
+    ticks = iter(np.arange(0.0, 1e6, 1.0))
+    exact = MPFC(PARAMS)
+    budgeted = MPFC(dataclasses.replace(PARAMS, time_budget_s=0.5),
+                    clock=lambda: float(next(ticks)))
     for inst in random_instances(10, 60, seed=21):
-        sol = solve(mpfc, inst)
-        if sol.qp_count >= 2:
-            assert sol.status is MPFCStatus.BUDGET
-            break
+        if solve(exact, inst).qp_count < 3:
+            continue
+        sol = solve(budgeted, inst)
+        assert sol.status is MPFCStatus.BUDGET
+        assert sol.qp_count < 3
+        assert sol.solve_time_s >= 1.0  # measured with the injected clock
+        break
     else:
         pytest.fail("no instance needed a search")
 
