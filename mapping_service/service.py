@@ -174,6 +174,10 @@ class MappingService:
         must match the senders' stamps for ``source_age_s`` to mean
         anything (``time.monotonic_ns`` is shared by the processes of one
         machine).
+    on_publish : callable (FootholdSet) -> None, optional
+        Called with every set before it is published (``footholds map
+        --record-out`` writes them to a file); its failures are logged and
+        counted (``record_errors``), never fatal.
     """
 
     def __init__(
@@ -184,12 +188,14 @@ class MappingService:
         *,
         server_keys: CurveServerKeys | None = None,
         clock_ns: Callable[[], int] = time.monotonic_ns,
+        on_publish: Callable[[FootholdSet], None] | None = None,
     ) -> None:
         if not isinstance(source, FootholdSource):
             raise ConfigError(f"MappingService: {source!r} does not implement FootholdSource")
         self.source = source
         self.config = config or ServiceConfig()
         self._clock_ns = clock_ns
+        self._on_publish = on_publish
         self._start_ns = clock_ns()
         cfg = self.config
         self._ctx: zmq.Context[Any] = zmq.Context()
@@ -316,6 +322,12 @@ class MappingService:
             self._latencies.setdefault(k, deque(maxlen=self.config.latency_window)).append(v)
         self._pub_seq += 1
         self._latest = fs
+        if self._on_publish is not None:
+            try:  # a failing recorder must not stop the publication
+                self._on_publish(fs)
+            except Exception:
+                self.counters["record_errors"] = self.counters.get("record_errors", 0) + 1
+                log.exception("on_publish hook failed")
         if self.publisher.publish(fs):
             self.counters["sets_published"] += 1
         else:
@@ -363,6 +375,10 @@ class MappingService:
         counters.update(self.state_rx.stats.as_dict("state"))
         counters.update(self.requests.stats.as_dict("request"))
         counters.update(self.publisher.stats.as_dict("footholds"))
+        # A source may expose its own counters (frames dropped, resets...): prefixed.
+        src_counters = getattr(self.source, "counters", None)
+        if isinstance(src_counters, Mapping):
+            counters.update({f"source_{k}": int(v) for k, v in src_counters.items()})
         lat = {k: 1e3 * statistics.median(v) for k, v in self._latencies.items() if v}
         last = self._latest
         return ServiceStatus(
