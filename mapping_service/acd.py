@@ -117,6 +117,10 @@ def vertex_concavity(v: np.ndarray) -> np.ndarray:
     n = v.shape[0]
     if n < 4:
         return np.zeros(n)
+    e_in = v - _prv(v)
+    e_out = _nxt(v) - v
+    if np.all(e_in[:, 0] * e_out[:, 1] - e_in[:, 1] * e_out[:, 0] >= 0):
+        return np.zeros(n)  # convex: every vertex is on the hull
     hull = hull_indices(v)
     if hull is None:
         return np.zeros(n)
@@ -277,33 +281,128 @@ def _cut_notch(v: np.ndarray, conc: np.ndarray, reflex: np.ndarray, r: int) -> l
     return [r1, r2]
 
 
+def _cyclic(ring: np.ndarray, i: int, j: int) -> np.ndarray:
+    """Vertices i, i+1, ..., j of a ring (n, 2), wrapping around, both ends included."""
+    if i <= j:
+        return ring[i:j + 1]
+    return np.concatenate([ring[i:], ring[:j + 1]])
+
+
+def _insert_points(ring: np.ndarray, hits: list[tuple[int, float, np.ndarray]]
+                   ) -> tuple[np.ndarray, list[int]] | None:
+    """Insert points lying on ring edges; returns the new ring and each point's index.
+
+    ``hits`` holds (edge k from vertex k to k+1, parameter s in [0, 1], point).
+    A point at an edge end reuses that vertex. Returns None if two points
+    fall on one edge or on one vertex.
+    """
+    n = ring.shape[0]
+    if len({h[0] for h in hits}) != len(hits):
+        return None
+    vertex_of: dict[int, int] = {}
+    inserted: dict[int, tuple[int, np.ndarray]] = {}
+    for k, (e, sk, q) in enumerate(hits):
+        if sk <= 1e-9:
+            vertex_of[k] = e
+        elif sk >= 1 - 1e-9:
+            vertex_of[k] = (e + 1) % n
+        else:
+            inserted[e] = (k, q)
+    pts: list[np.ndarray] = []
+    new_index = np.empty(n, dtype=np.int64)
+    idx = [0] * len(hits)
+    for e in range(n):
+        new_index[e] = len(pts)
+        pts.append(ring[e])
+        if e in inserted:
+            k, q = inserted[e]
+            idx[k] = len(pts)
+            pts.append(q)
+    for k, v in vertex_of.items():
+        idx[k] = int(new_index[v])
+    if len(set(idx)) != len(idx):
+        return None
+    return np.asarray(pts), idx
+
+
+def _splice_hole_cut(poly: Polygon, hole_k: int, hit_pairs) -> list[Polygon] | None:
+    """Split ``poly`` by two chords from hole ``hole_k`` to the exterior, splicing rings.
+
+    ``hit_pairs`` is [((hole edge, s, q), (exterior edge, s, p)) for the two
+    chords], on the CCW-exterior / CW-hole orientation of ``poly``.
+    Returns None when the splice does not apply (the caller falls back).
+    """
+    ext = np.asarray(poly.exterior.coords)[:-1]
+    holes = [np.asarray(h.coords)[:-1] for h in poly.interiors]
+    hole = holes[hole_k]
+    o = _insert_points(ext, [hit_pairs[0][1], hit_pairs[1][1]])
+    h = _insert_points(hole, [hit_pairs[0][0], hit_pairs[1][0]])
+    if o is None or h is None:
+        return None
+    o_ring, (a1, a2) = o
+    h_ring, (b1, b2) = h
+    ring_a = np.concatenate([_cyclic(o_ring, a1, a2), _cyclic(h_ring, b2, b1)])
+    ring_b = np.concatenate([_cyclic(o_ring, a2, a1), _cyclic(h_ring, b1, b2)])
+    pa, pb = Polygon(ring_a), Polygon(ring_b)
+    others = [holes[k] for k in range(len(holes)) if k != hole_k]
+    ha, hb = [], []
+    for other in others:
+        (ha if shapely.contains_xy(pa, other[0, 0], other[0, 1]) else hb).append(other)
+    pa = Polygon(ring_a, ha)
+    pb = Polygon(ring_b, hb)
+    if not (pa.is_valid and pb.is_valid) or pa.area <= 0 or pb.area <= 0:
+        return None
+    if abs(pa.area + pb.area - poly.area) > 1e-9 * poly.area:
+        return None
+    return [orient(pa, 1.0), orient(pb, 1.0)]
+
+
 def _hole_cut(poly: Polygon) -> list[Polygon]:
     """Split a polygon with holes through its largest hole by two collinear chords."""
+    poly = orient(poly, 1.0)
     holes = [Polygon(h) for h in poly.interiors]
-    hole = max(holes, key=lambda h: h.area)
+    hole_k = max(range(len(holes)), key=lambda k: holes[k].area)
+    hole = holes[hole_k]
     c = np.asarray(hole.centroid.coords[0])
     if not hole.contains(shapely.geometry.Point(c)):
         c = np.asarray(hole.representative_point().coords[0])
     rings = [np.asarray(poly.exterior.coords)] + [np.asarray(h.coords) for h in poly.interiors]
     a = np.concatenate([r[:-1] for r in rings])
     b = np.concatenate([r[1:] for r in rings])
+    # Ring of each edge, and the edge's index within its ring.
+    sizes = [r.shape[0] - 1 for r in rings]
+    ring_of_edge = np.repeat(np.arange(len(rings)), sizes)
+    local = np.concatenate([np.arange(m) for m in sizes])
     scale = math.sqrt(max(poly.area, 1e-18))
     options = []
     for k in range(_N_HOLE_DIRECTIONS):
         th = math.pi * k / _N_HOLE_DIRECTIONS
         d = np.array([math.cos(th), math.sin(th)])
         chords = []
+        hits = []
         for sgn in (1.0, -1.0):
-            t, _ = _ray_hits(c, sgn * d, a, b)
-            t = np.sort(t[np.isfinite(t) & (t > 0)])
-            if t.size < 2:
+            t, sp = _ray_hits(c, sgn * d, a, b)
+            ok = np.flatnonzero(np.isfinite(t) & (t > 0))
+            if ok.size < 2:
                 break
-            chords.append((c + sgn * t[0] * d, c + sgn * t[1] * d))
+            first, second = ok[np.argsort(t[ok])[:2]]
+            chords.append((c + sgn * t[first] * d, c + sgn * t[second] * d))
+            hits.append((first, second, sp))
         if len(chords) == 2:
             length = sum(float(np.linalg.norm(q - p)) for p, q in chords)
-            options.append((length, chords))
-    options.sort(key=lambda o: o[0])
-    for _, chords in options:
+            options.append((length, chords, hits))
+    # Two chords split the polygon only if they end on one ring; ending on the
+    # exterior (the usual case) allows the fast ring splice.
+    options = [o for o in options if ring_of_edge[o[2][0][1]] == ring_of_edge[o[2][1][1]]]
+    options.sort(key=lambda o: (ring_of_edge[o[2][0][1]] != 0, o[0]))
+    for _, chords, hits in options:
+        if all(ring_of_edge[f] == hole_k + 1 and ring_of_edge[g] == 0 for f, g, _ in hits):
+            pairs = [((int(local[f]), float(np.clip(sp[f], 0, 1)), q),
+                      (int(local[g]), float(np.clip(sp[g], 0, 1)), p2))
+                     for (f, g, sp), (q, p2) in zip(hits, chords, strict=True)]
+            out = _splice_hole_cut(poly, hole_k, pairs)
+            if out is not None:
+                return out
         ext = 1e-7 * scale
         lines = []
         for p, q in chords:
