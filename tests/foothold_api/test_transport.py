@@ -160,6 +160,10 @@ def test_bad_frames_on_pub_sub_are_counted_and_skipped(ctx: zmq.Context) -> None
     pub.socket.send_multipart([b"a", b"b"])
     pub.publish(_set(9))
     m = sub.receive(2.0)
+    for _ in range(200):  # a late join probe (seq 0) may still be in flight on a busy machine
+        if m is None or m.header.seq != 0:
+            break
+        m = sub.receive(2.0)
     assert m == _set(9)
     assert sub.stats.rejected == 3
     assert "unexpected message type 'RobotState'" in sub.stats.last_reject_reason or \
