@@ -32,7 +32,7 @@ import numpy as np
 from controller_client.walker import TerrainFootholds, WalkerConfig, WalkLog, make_walker, run_walk
 
 __all__ = ["WalkSetup", "WalkResult", "simulate_walk", "summarize", "register",
-           "BLADE_FOOT_WIDTH_M", "TERRAIN_CHOICES"]
+           "BLADE_FOOT_WIDTH_M", "TERRAIN_CHOICES", "course_end_x", "terrain_params"]
 
 logger = logging.getLogger(__name__)
 
@@ -43,6 +43,16 @@ logger = logging.getLogger(__name__)
 BLADE_FOOT_WIDTH_M = 0.01
 
 TERRAIN_CHOICES = ("flat", "stairs", "stairs_short", "curb", "stepping_stones")
+
+
+def course_end_x(terrain: Any, default_m: float = 6.0) -> float:
+    """x (m) of the last height change along y = 0 (the end of the course), or ``default_m``."""
+    lo, hi = terrain.bounds_xy
+    xs = np.arange(0.0, float(hi[0]), 0.01)
+    h = np.asarray(terrain.height(np.column_stack([xs, np.zeros_like(xs)])), dtype=float)
+    h = np.where(np.isnan(h), -10.0, h)
+    change = np.nonzero(np.abs(np.diff(h)) > 0.01)[0]
+    return float(xs[change[-1] + 1]) if len(change) else default_m
 
 
 def terrain_params(name: str) -> tuple[str, dict[str, Any]]:
@@ -67,6 +77,7 @@ class WalkSetup:
 
     ``push`` is ``(time_s, impulse_ns (3,))`` applied to the pelvis.
     ``seed`` draws the initial perturbation (joint angles +-``init_noise_rad``).
+    ``goal_x_m`` ends the walk when the pelvis passes that x.
     """
 
     terrain: str = "flat"
@@ -79,6 +90,7 @@ class WalkSetup:
     footholds: str = "truth"
     terrain_overrides: dict[str, Any] = field(default_factory=dict)
     walker: WalkerConfig = field(default_factory=WalkerConfig)
+    goal_x_m: float | None = None
 
 
 @dataclass
@@ -143,7 +155,8 @@ def simulate_walk(setup: WalkSetup, clock: Callable[[], float] = time.perf_count
     if setup.footholds == "truth":
         source = TerrainFootholds(terrain)
     else:
-        source, closers = _service_source(terrain)
+        source, closers = _service_source(
+            terrain, lambda: round(robot.step_count * robot.time_step_s * 1e9))
     walker = make_walker(
         robot, generate_urdf(model), source, mass_kg=model.total_mass_kg,
         speed_command=lambda t: (setup.speed_mps, 0.0), config=setup.walker, clock=clock)
@@ -153,21 +166,30 @@ def simulate_walk(setup: WalkSetup, clock: Callable[[], float] = time.perf_count
         events.append((t_push, lambda r: r.apply_base_impulse(np.asarray(imp, dtype=float))))
     t0 = clock()
     try:
-        log = run_walk(robot, walker, setup.duration_s, events)
+        goal = setup.goal_x_m
+        log = run_walk(robot, walker, setup.duration_s, events,
+                       stop_when=None if goal is None else (lambda s: s.base_position[0] >= goal))
     finally:
         for c in closers:
             c()
         robot.close()
     wall = clock() - t0
-    return WalkResult(log, summarize(log, terrain, wall, setup.speed_mps), terrain)
+    summary = summarize(log, terrain, wall, setup.speed_mps)
+    path = log.path()
+    summary["reached_goal"] = bool(goal is not None and len(path) and not log.fell
+                                   and path[-1, 0] >= goal - 0.01)
+    return WalkResult(log, summary, terrain)
 
 
-def _service_source(terrain: Any) -> tuple[Any, list[Callable[[], None]]]:
+def _service_source(terrain: Any, clock_ns: Callable[[], int]
+                    ) -> tuple[Any, list[Callable[[], None]]]:
     """Footholds from the mapping service's ground-truth mode over foothold_api.
 
     The service runs on a thread of this process with its own sockets on
-    loopback (random ports); the walker sends it ``RobotState`` and
-    subscribes to its ``FootholdSet``s.
+    loopback (random ports); the walker sends it ``RobotState`` stamped in
+    simulated time and subscribes to its ``FootholdSet``s. The service's
+    clock is the simulation's (``clock_ns``), so ``source_age_s`` is measured
+    in the same time base as the stamps.
     """
     import threading
 
@@ -176,7 +198,8 @@ def _service_source(terrain: Any) -> tuple[Any, list[Callable[[], None]]]:
     from mapping_service.service import MappingService
     from mapping_service.truth_source import TruthSource
 
-    svc = MappingService(TruthSource(terrain), ChannelEndpoints.from_base("tcp://127.0.0.1:0"))
+    svc = MappingService(TruthSource(terrain), ChannelEndpoints.from_base("tcp://127.0.0.1:0"),
+                         clock_ns=clock_ns)
     stop = threading.Event()
     thread = threading.Thread(target=svc.run, kwargs={"should_stop": stop.is_set},
                               name="mapping-service", daemon=True)
@@ -185,6 +208,7 @@ def _service_source(terrain: Any) -> tuple[Any, list[Callable[[], None]]]:
     sender = StateSender(svc.endpoints.state)
 
     def close() -> None:
+        logger.info("mapping service counters: %s; subscriber: %s", svc.counters, sub.stats)
         stop.set()
         thread.join(timeout=5.0)
         sub.close()

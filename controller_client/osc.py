@@ -289,7 +289,7 @@ def solve_qp(h: np.ndarray, f: np.ndarray, a: np.ndarray, lo: np.ndarray, hi: np
         a_csc.data[:] = ax
         solver_obj = osqp.OSQP()
         solver_obj.setup(p, f, a_csc, lo, hi, rho=1e-4, eps_abs=1e-6, eps_rel=1e-6,
-                         warm_starting=True, polishing=True, verbose=False, max_iter=4000)
+                         warm_starting=True, polishing=True, verbose=False, max_iter=50000)
         st.update(shape=(n, m), solver=solver_obj)
     else:
         solver_obj = st["solver"]
@@ -615,6 +615,9 @@ class OscReference:
         In double stance, the foot taking over the load...
     ds_alpha : float
         ...and the share of the vertical load it should carry now (0..1).
+    ds_next_foot : (3,) array or None
+        In double stance, the new stance contact point (the virtual CoP of
+        the ALIP CoM task moves to it linearly with ``ds_alpha``).
     """
 
     stance_side: str
@@ -632,6 +635,7 @@ class OscReference:
     com_xy_target: np.ndarray | None = None
     ds_new_side: str | None = None
     ds_alpha: float = 0.0
+    ds_next_foot: np.ndarray | None = None
 
 
 class BipedOsc:
@@ -710,10 +714,18 @@ class BipedOsc:
         acc = cfg.com_z.accel(np.array([ref.com_height_m - y]), np.array([-yd]))
         tasks.append(TaskTerm("com_z", jc[None, :], np.array([c_dir @ w.com_jdot_v]), acc,
                               cfg.com_z.w))
-        if ref.com_xy_target is None and not ref.double_stance and cfg.alip_com_weight > 0:
+        if ref.com_xy_target is None and cfg.alip_com_weight > 0 and (
+                not ref.double_stance or ref.ds_next_foot is not None):
+            # ALIP horizontal CoM acceleration about the stance point; in double stance
+            # about the virtual CoP moving linearly to the new foot (paper eq. cop_input).
+            p = np.asarray(ref.stance_foot, dtype=np.float64)
+            if ref.double_stance and ref.ds_next_foot is not None:
+                a = float(np.clip(ref.ds_alpha, 0.0, 1.0))
+                p = (1 - a) * p + a * np.asarray(ref.ds_next_foot, dtype=np.float64)
             g = 9.81
-            a_s = g / ref.com_height_m * (r_y.T @ rel)[:2]
-            a_s[0] += ref.stance_ankle_torque_nm / (w.total_mass_kg * ref.com_height_m)
+            a_s = g / ref.com_height_m * (r_y.T @ (w.com - p))[:2]
+            if not ref.double_stance:
+                a_s[0] += ref.stance_ankle_torque_nm / (w.total_mass_kg * ref.com_height_m)
             acc = (r_y @ np.array([a_s[0], a_s[1], 0.0]))[:2]
             tasks.append(TaskTerm("com_xy_alip", w.com_jacobian[:2], w.com_jdot_v[:2], acc,
                                   np.full(2, cfg.alip_com_weight)))

@@ -39,7 +39,7 @@ from controller_client.mpfc import MPFC, MPFCParams, MPFCSolution
 from controller_client.osc import BipedOsc, OscConfig, OscReference, yaw_rotation
 from controller_client.robot import RobotSample, SimulatedRobot
 from controller_client.swing import SwingConfig, SwingTrajectory
-from foothold_api.config import check_nonnegative, check_positive, check_range
+from foothold_api.config import check_choice, check_nonnegative, check_positive, check_range
 from foothold_api.errors import ConfigError
 from foothold_api.messages import ConvexFoothold, FootholdSet, Header, RobotState
 
@@ -83,6 +83,17 @@ class WalkerConfig:
         H of the CoM reference plane (authors' simulation: 0.85 m).
     stand_time_s : float
         Double stance before the first step.
+    alip_momentum : {"com", "contact"}
+        The ALIP's ``L``: ``"contact"`` is the whole-body angular momentum
+        about the contact point (the paper's definition); ``"com"`` leaves out
+        the centroidal part, ``m (c - p) x v_c``, so that ``L`` and the CoM
+        velocity obey the ALIP relation exactly. Measured here: with
+        ``"contact"`` the lateral momentum at touchdown fell 15-20 % short of
+        the MPFC's prediction every step (the swing leg and pelvis carry
+        centroidal momentum), and the gait widened until it fell.
+    ds_alip_task : bool
+        In double stance, also ask the OSC for the ALIP CoM acceleration about
+        the virtual CoP moving to the new foot (the MPFC's reset model).
     contact_edge_offset_m : float
         Offset of the ALIP contact point from the sole's centre line towards
         its inner edge. A blade foot of non-zero width balances on its inner
@@ -113,6 +124,8 @@ class WalkerConfig:
     stand_time_s: float = 0.6
     weight_shift_fraction: float = 0.8
     contact_edge_offset_m: float = 0.0
+    alip_momentum: str = "com"
+    ds_alip_task: bool = True
     speed_ramp_mps2: float = 0.5
     touchdown_min_fraction: float = 0.5
     touchdown_late_s: float = 0.05
@@ -131,6 +144,7 @@ class WalkerConfig:
         check_nonnegative(o, "stand_time_s", self.stand_time_s)
         check_nonnegative(o, "touchdown_late_s", self.touchdown_late_s)
         check_range(o, "contact_edge_offset_m", self.contact_edge_offset_m, 0.0, 0.1)
+        check_choice(o, "alip_momentum", self.alip_momentum, ("com", "contact"))
         check_range(o, "touchdown_min_fraction", self.touchdown_min_fraction, 0.0, 1.0)
         check_range(o, "weight_shift_fraction", self.weight_shift_fraction, 0.0, 1.0)
         ratio = self.control_rate_hz / self.mpfc_rate_hz
@@ -361,8 +375,12 @@ class Walker:
         """ALIP state ``[x, y, L_x, L_y]`` about the stance foot, in the stance (yaw) frame."""
         w = self.osc.wbm
         r_y = yaw_rotation(self.yaw)
-        rel = r_y.T @ (w.com - self.stance_foot)
-        lam = r_y.T @ w.angular_momentum_about(self.stance_foot)
+        rel_w = w.com - self.stance_foot
+        rel = r_y.T @ rel_w
+        if self.config.alip_momentum == "contact":
+            lam = r_y.T @ w.angular_momentum_about(self.stance_foot)
+        else:
+            lam = r_y.T @ (w.total_mass_kg * np.cross(rel_w, w.com_velocity))
         return np.array([rel[0], rel[1], lam[0], lam[1]])
 
     def _update_speed(self, t_s: float) -> None:
@@ -503,7 +521,9 @@ class Walker:
             stance_ankle_torque_nm=self.ankle_u,
             com_xy_target=self._stand_com_target() if self.phase == "stand" else None,
             ds_new_side=_other(self.stance) if self.phase == "double" else None,
-            ds_alpha=self.ticks_in_phase * self.dt / self.t_ds)
+            ds_alpha=self.ticks_in_phase * self.dt / self.t_ds,
+            ds_next_foot=(self._contact_point(_other(self.stance))
+                          if self.phase == "double" and self.config.ds_alip_task else None))
         t0 = self.clock()
         tasks, contacts = self.osc.tasks_and_contacts(ref)
         res = self.osc.solve_terms(ref, tasks, contacts)
@@ -524,7 +544,8 @@ class Walker:
 
 def run_walk(robot: SimulatedRobot, walker: Walker, duration_s: float,
              events: Sequence[tuple[float, Callable[[SimulatedRobot], None]]] = (),
-             stop_on_fall: bool = True) -> WalkLog:
+             stop_on_fall: bool = True,
+             stop_when: Callable[[RobotSample], bool] | None = None) -> WalkLog:
     """Run ``walker`` on ``robot`` for ``duration_s`` of simulated time.
 
     Parameters
@@ -535,6 +556,8 @@ def run_walk(robot: SimulatedRobot, walker: Walker, duration_s: float,
     events : sequence of (time_s, callable(robot))
         Applied once when simulated time reaches ``time_s`` (pushes).
     stop_on_fall : bool
+    stop_when : callable(RobotSample) -> bool, optional
+        End the walk early when it returns True (a goal reached).
 
     Raises
     ------
@@ -551,6 +574,8 @@ def run_walk(robot: SimulatedRobot, walker: Walker, duration_s: float,
     pending = sorted(events, key=lambda e: e[0])
     for _ in range(n_ticks):
         s = robot.read_state()
+        if stop_when is not None and stop_when(s):
+            break
         while pending and s.time_s + 1e-12 >= pending[0][0]:
             pending.pop(0)[1](robot)
         robot.send_torques(walker.tick(s))

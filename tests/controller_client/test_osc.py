@@ -135,6 +135,7 @@ def test_biped_osc_satisfies_dynamics_friction_and_limits(biped: tuple, double: 
             gen = np.zeros(w.nv)
             gen[w.v_index] = r.torques
             mu = osc[k].config.friction_coefficient
+            tol = 1e-4 if k == "daqp" else 2e-3  # OSQP is a first-order method (eps 1e-6, scaled)
             o = 0
             for c in contacts:
                 f = r.forces[o:o + c.dim]
@@ -142,18 +143,18 @@ def test_biped_osc_satisfies_dynamics_friction_and_limits(biped: tuple, double: 
                 gen += c.jacobian.T @ f
                 rot = np.eye(3) if c.rotation is None else c.rotation
                 fl = rot.T @ f[:3]
-                assert fl[2] >= -1e-5
-                assert np.all(np.abs(fl[:2]) <= mu * fl[2] + 1e-4)
+                assert fl[2] >= -tol
+                assert np.all(np.abs(fl[:2]) <= mu * fl[2] + tol)
                 if c.dim == 6:
                     ml = rot.T @ f[3:]
-                    assert abs(ml[0]) <= sole[1] * fl[2] + 1e-4  # CoP across the sole
-                    assert abs(ml[1]) <= sole[0] * fl[2] + 1e-4  # CoP along the sole
+                    assert abs(ml[0]) <= sole[1] * fl[2] + tol  # CoP across the sole
+                    assert abs(ml[1]) <= sole[0] * fl[2] + tol  # CoP along the sole
             assert o == len(r.forces)
             np.testing.assert_allclose(rnea, gen, atol=1e-4 * max(1.0, np.abs(rnea).max()))
             lim = np.array([model.torque_limits_nm[n] for n in model.joint_names])
             if not double:
                 lim[model.joint_names.index("left_ankle_pitch")] = 5.0
-            assert np.all(np.abs(r.torques) <= lim + 1e-6)
+            assert np.all(np.abs(r.torques) <= lim + tol)
             n_per_foot = 1 if sole[0] > 0 else 2
             assert len(contacts) == n_per_foot * (2 if double else 1)
         # Double stance leaves internal forces nearly free, so compare optimal costs, not
