@@ -2,7 +2,11 @@
 
 ``footholds map --source truth:stairs [--bind tcp://127.0.0.1:5555]`` serves
 the exact footholds of a built-in (or JSON) terrain around the robot position
-it receives (the paper's ideal-terrain mode). ``python -m mapping_service``
+it receives (the paper's ideal-terrain mode); ``--source pipeline`` runs the
+perception pipeline on the ``PointCloudFrame`` s and ``RobotState`` s a sensor
+process sends (``footholds stream``), ``--source replay:PATH`` plays a
+recording into it, and ``--record-out FILE`` writes every published set
+(JSON Lines, :mod:`mapping_service.record_out`). ``python -m mapping_service``
 runs the same command. A non-loopback ``--bind`` needs ``--curve-secret``
 and ``--curve-allow`` (see ``foothold_api/PROTOCOL.md``, "Security").
 """
@@ -19,13 +23,21 @@ from typing import Any
 from foothold_api.config import from_mapping, load_file
 from foothold_api.errors import ConfigError, TransportError
 from foothold_api.transport import ChannelEndpoints, CurveServerKeys
+from mapping_service.pipeline import PipelineConfig
+from mapping_service.pipeline_source import (
+    PipelineSource,
+    PipelineSourceConfig,
+    replay_into_service,
+)
+from mapping_service.record_out import SetWriter
 from mapping_service.service import MappingService, ServiceConfig
 from mapping_service.truth_source import TruthSource, TruthSourceConfig, terrain_from_spec
 
 __all__ = ["register", "add_map_arguments", "run_map", "CONFIG_SECTIONS", "load_server_keys"]
 
 #: Configuration sections of ``footholds config show``.
-CONFIG_SECTIONS: dict[str, type] = {"service": ServiceConfig, "truth_source": TruthSourceConfig}
+CONFIG_SECTIONS: dict[str, type] = {"service": ServiceConfig, "truth_source": TruthSourceConfig,
+                                    "pipeline_source": PipelineSourceConfig}
 
 log = logging.getLogger(__name__)
 
@@ -34,7 +46,16 @@ def add_map_arguments(p: argparse.ArgumentParser) -> None:
     """Options of the service command (shared by ``footholds map`` and ``python -m``)."""
     p.add_argument("--source", default="truth:stairs",
                    help="foothold source: truth:NAME (flat, curb, stairs, stepping_stones, "
-                        "slope, random) or truth:FILE.json (default: %(default)s)")
+                        "slope, random) or truth:FILE.json; 'pipeline' (perception on the "
+                        "PointCloudFrame and RobotState a sensor process sends to the state "
+                        "socket); replay:PATH or replay:builtin:NAME (a recording played "
+                        "into the pipeline) (default: %(default)s)")
+    p.add_argument("--rate", type=float, default=1.0,
+                   help="replay speed: 1 = recorded rate, 0 = as fast as possible "
+                        "(default: %(default)s)")
+    p.add_argument("--record-out", metavar="FILE",
+                   help="write every published FootholdSet to FILE (JSON Lines, one set a "
+                        "line; see mapping_service/record_out.py)")
     p.add_argument("--terrain-param", action="append", default=[], metavar="KEY=VALUE",
                    help="built-in terrain parameter, e.g. rise_m=0.1 (repeatable)")
     p.add_argument("--bind", default="tcp://127.0.0.1:5555",
@@ -42,7 +63,8 @@ def add_map_arguments(p: argparse.ArgumentParser) -> None:
                         "PORT 0 picks free ports (default: %(default)s)")
     p.add_argument("--duration-s", type=float, default=None,
                    help="stop after this many seconds (default: run until SIGINT/SIGTERM)")
-    p.add_argument("--config", help="YAML/TOML file; sections 'service' and 'truth_source'")
+    p.add_argument("--config", help="YAML/TOML file; sections 'service', 'truth_source', "
+                                    "'pipeline_source' and 'pipeline'")
     p.add_argument("--curve-secret", metavar="FILE",
                    help="server secret certificate (footholds keygen); enables CurveZMQ")
     p.add_argument("--curve-allow", metavar="DIR",
@@ -102,11 +124,20 @@ def load_server_keys(secret_file: str | None, allow_dir: str | None) -> CurveSer
 
 def run_map(args: argparse.Namespace) -> int:
     """Run the service until ``--duration-s`` passes or SIGINT/SIGTERM."""
-    cfgs = _load_sections(args.config, CONFIG_SECTIONS)
+    cfgs = _load_sections(args.config, {**CONFIG_SECTIONS, "pipeline": PipelineConfig})
     service_cfg, truth_cfg = cfgs["service"], cfgs["truth_source"]
-    terrain = terrain_from_spec(args.source, _parse_params(args.terrain_param))
     keys = load_server_keys(args.curve_secret, args.curve_allow)
-    source = TruthSource(terrain, truth_cfg)
+    source: TruthSource | PipelineSource
+    replay: str | None = None
+    if args.source == "pipeline" or args.source.startswith("replay:"):
+        source = PipelineSource(cfgs["pipeline_source"], cfgs["pipeline"])
+        replay = args.source.split(":", 1)[1] if args.source.startswith("replay:") else None
+        label = args.source
+    else:
+        terrain = terrain_from_spec(args.source, _parse_params(args.terrain_param))
+        source = TruthSource(terrain, truth_cfg)
+        label = f"{args.source} ({terrain.name})"
+    writer = SetWriter(args.record_out) if args.record_out else None
     stop = {"flag": False}
 
     def _stop(signum: int, frame: object) -> None:
@@ -115,18 +146,36 @@ def run_map(args: argparse.Namespace) -> int:
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
         with MappingService(source, ChannelEndpoints.from_base(args.bind), service_cfg,
-                            server_keys=keys) as svc:
+                            server_keys=keys, on_publish=writer) as svc:
             e = svc.endpoints
-            print(f"footholds map: serving {args.source} ({terrain.name}) "
+            print(f"footholds map: serving {label} "
                   f"footholds={e.footholds} state={e.state} request={e.request}", flush=True)
-            svc.run(args.duration_s, should_stop=lambda: stop["flag"])
+            if replay is not None and isinstance(source, PipelineSource):
+                from datasets.evaluate import resolve_dataset
+
+                _, reader = resolve_dataset(replay)
+                n = replay_into_service(svc, source, ((fr.cloud, fr.state) for fr in reader),
+                                        rate=args.rate, should_stop=lambda: stop["flag"])
+                print(f"footholds map: replayed {n} frames of {replay}", flush=True)
+            else:
+                svc.run(args.duration_s, should_stop=lambda: stop["flag"])
             c = svc.status().counters
             print(f"footholds map: stopped; states {c['robot_states']}, sets published "
                   f"{c['sets_published']}, rejected state {c['state_rejected']} / request "
                   f"{c['request_rejected']}", flush=True)
+            if isinstance(source, PipelineSource):
+                sc = source.counters
+                print(f"footholds map: point clouds received {sc['frames_received']}, processed "
+                      f"{sc['frames_processed']}, dropped {sc['frames_dropped']}, failed "
+                      f"{sc['frames_failed']}, map resets {sc['pose_resets'] + sc['time_resets']}",
+                      flush=True)
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+        if writer is not None:
+            writer.close()
+            print(f"footholds map: {writer.n_written} sets written to {args.record_out}",
+                  flush=True)
     return 0
 
 
