@@ -148,6 +148,8 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 _SQRT2 = math.sqrt(2.0)
+#: Interleaved accumulators per cell in the scatter-adds (see ElevationMap._fuse).
+_LANES = 4
 
 
 class MapInputError(FootholdsError, ValueError):
@@ -408,6 +410,8 @@ class ElevationMap:
         self._origin_idx = (-half, -half)
         self._t_last: float | None = None
         self._n_updates = 0
+        self._lane_cache = torch.zeros(0, dtype=torch.int64, device=self._device)
+        self._ones_cache = torch.zeros(0, dtype=self._dtype, device=self._device)
 
     @property
     def config(self) -> ElevationMapConfig:
@@ -444,6 +448,18 @@ class ElevationMap:
     def stamp_s(self) -> float | None:
         """Time of the newest update, or None before the first."""
         return self._t_last
+
+    def _lanes(self, n: int) -> torch.Tensor:
+        """``arange(n) % _LANES``, cached (it grows to the largest frame seen, no further)."""
+        if self._lane_cache.shape[0] < n:
+            self._lane_cache = torch.arange(n, device=self._device) % _LANES
+        return self._lane_cache[:n]
+
+    def _ones(self, n: int) -> torch.Tensor:
+        """``n`` ones of the map's dtype, cached like :meth:`_lanes`."""
+        if self._ones_cache.shape[0] < n:
+            self._ones_cache = torch.ones(n, dtype=self._dtype, device=self._device)
+        return self._ones_cache[:n]
 
     def _grid(self, flat: torch.Tensor) -> torch.Tensor:
         return flat[: self._c].view(self._n, self._n)
@@ -616,8 +632,9 @@ class ElevationMap:
         lin = torch.as_tensor(np.column_stack([rot[0] / res, rot[1] / res, rot[2]]),
                               dtype=dtype, device=dev)
         rows = torch.mm(pts, lin)
-        rows += torch.tensor([sgx, sgy, 0.0], dtype=dtype, device=dev)
         gx, gy, zr = rows.unbind(1)
+        gx += sgx  # per column: a broadcast add over (N, 3) is several times slower
+        gy += sgy
         n = self._n
         # Comparisons with NaN are false, and R is invertible, so a NaN in any coordinate
         # makes gx, gy or zr NaN and fails one of these tests.
@@ -629,7 +646,7 @@ class ElevationMap:
         cell = gx.to(torch.int64)
         cell *= n
         cell += gy.to(torch.int64)
-        cell.masked_fill_(~keep, self._c)
+        cell = torch.where(keep, cell, self._c)
         if crop_feet:
             self._crop_feet(pts, cell, keep, pose, robot_state)
 
@@ -642,8 +659,7 @@ class ElevationMap:
         w = torch.reciprocal(r)
         if weights is not None:
             w *= weights
-        n_acc, n_fused, n_reseed = self._fuse(cell, zr, r, w, weights, t, tz)
-        n_kept = int(keep.sum())
+        n_acc, n_fused, n_reseed, n_kept = self._fuse(cell, zr, r, w, weights, t, tz)
         return UpdateStats(n_input=n_input, n_kept=n_kept, n_accepted=n_acc,
                            n_rejected=n_kept - n_acc, n_fused_cells=n_fused,
                            n_reseeded_cells=n_reseed, n_visibility_cells=n_vis,
@@ -734,7 +750,7 @@ class ElevationMap:
         return n_hit
 
     def _fuse(self, cell: torch.Tensor, zr: torch.Tensor, r: torch.Tensor, w: torch.Tensor,
-              weights: torch.Tensor | None, t: float, tz: float) -> tuple[int, int, int]:
+              weights: torch.Tensor | None, t: float, tz: float) -> tuple[int, int, int, int]:
         """Gate against the prior, fuse in information form, re-seed changed or empty cells.
 
         ``zr`` are point heights relative to the sensor height ``tz``.
@@ -748,17 +764,24 @@ class ElevationMap:
         gate += r
         gate *= g2
         acc = (ne * ne) <= gate
-        w_acc = w * acc
-        n_acc = acc.to(self._dtype) if weights is None else weights * acc
-        n_all_c = torch.zeros(c1, dtype=self._dtype, device=self._device)
-        if weights is None:
-            n_all_c.scatter_add_(0, cell, torch.ones_like(w))
-        else:
-            n_all_c.scatter_add_(0, cell, weights)
-        n_acc_c = torch.zeros_like(n_all_c).scatter_add_(0, cell, n_acc)
-        w_acc_c = torch.zeros_like(n_all_c).scatter_add_(0, cell, w_acc)
+        w_acc = torch.where(acc, w, 0.0)
+        n_acc = acc.to(self._dtype) if weights is None else torch.where(acc, weights, 0.0)
+        # Scatter-adds into _LANES interleaved copies of the grid, summed afterwards:
+        # consecutive points mostly share a cell, and adding them into one slot is a chain
+        # of dependent read-modify-writes that runs ~2.5x slower on a CPU.
+        lanes = self._lanes(cell.shape[0])
+        cell_l = cell * _LANES
+        cell_l += lanes
+
+        def cell_sum(src: torch.Tensor) -> torch.Tensor:
+            out = torch.zeros(c1 * _LANES, dtype=self._dtype, device=self._device)
+            return out.scatter_add_(0, cell_l, src).view(c1, _LANES).sum(dim=1)
+
+        n_all_c = cell_sum(self._ones(cell.shape[0]) if weights is None else weights)
+        n_acc_c = cell_sum(n_acc)
+        w_acc_c = cell_sum(w_acc)
         w_acc *= ne
-        wne_c = torch.zeros_like(n_all_c).scatter_add_(0, cell, w_acc)
+        wne_c = cell_sum(w_acc)
         valid = torch.isfinite(self._p)
         n_rej_c = n_all_c - n_acc_c
         # Frames in a row in which the rejected points outnumbered the accepted ones, and
@@ -784,9 +807,10 @@ class ElevationMap:
         n_fused = int(fuse.sum())
         n_accepted = int(n_acc_c[fuse].sum().round())
         n_reseed = int(reseed.sum())
+        n_kept = int(n_all_c[: self._c].sum().round())
         if n_reseed:
             n_accepted += self._reseed(reseed, cell, zr, r, w, weights, t, tz)
-        return n_accepted, n_fused, n_reseed
+        return n_accepted, n_fused, n_reseed, n_kept
 
     def _reseed(self, reseed: torch.Tensor, cell: torch.Tensor, zr: torch.Tensor, r: torch.Tensor,
                 w: torch.Tensor, weights: torch.Tensor | None, t: float, tz: float) -> int:
