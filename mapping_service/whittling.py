@@ -420,23 +420,32 @@ def whittle(
     verts = _ring_vertices(poly)
     p = hull
     cuts = 0
-    done = np.zeros(verts.shape[0], dtype=bool)
+    # Depth of each input vertex inside P: the smallest slack over P's
+    # half-planes. Cutting by H gives min(depth, slack of H) exactly (a
+    # half-plane made redundant by the cut has a larger slack than the
+    # boundary), so depths are updated, not recomputed.
+    hs_a, hs_c = halfspaces_of(p)
+    depth = (hs_c[None, :] - verts @ hs_a.T).min(axis=1)
+    depth[depth <= eps] = -np.inf
     for _ in range(4 * verts.shape[0] + 8):
         if p.shape[0] < 3:
             break
-        hs_a, hs_c = halfspaces_of(p)
-        depth = (hs_c[None, :] - verts @ hs_a.T).min(axis=1)
-        inside = (depth > eps) & ~done
-        if not inside.any():
-            break
         if order == "deepest":
-            i = int(np.argmax(np.where(inside, depth, -np.inf)))
+            i = int(np.argmax(depth))
+            if depth[i] <= eps:
+                break
         else:
-            i = int(np.flatnonzero(inside)[0])
+            cand = np.flatnonzero(depth > eps)
+            if cand.size == 0:
+                break
+            i = int(cand[0])
         v = verts[i]
         a = make_cut(v, p, normalisation)
-        p = clip_convex(p, a, float(a @ v))
-        done[i] = True
+        b = float(a @ v)
+        p = clip_convex(p, a, b)
+        depth = np.minimum(depth, b - verts @ a)
+        depth[i] = -np.inf
+        depth[depth <= eps] = -np.inf
         cuts += 1
     raw = p.copy()
     ea, eb = _edges(poly)
