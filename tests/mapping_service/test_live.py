@@ -1,0 +1,221 @@
+"""Live mode: PipelineSource queueing and recovery, and the service fed over loopback.
+
+The process tests (service, sensor process, subscriber) are in
+``test_live_processes.py``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import pathlib
+
+import numpy as np
+import pytest
+
+from datasets.readers import RosbagReader
+from datasets.sim_recording import RecordingConfig, record_simulation
+from foothold_api.errors import ConfigError
+from foothold_api.messages import FootholdSet, Header, PointCloudFrame, RobotState
+from foothold_api.transport import ChannelEndpoints
+from mapping_service.pipeline import MappingPipeline, PipelineInputError
+from mapping_service.pipeline_source import (
+    PipelineSource,
+    PipelineSourceConfig,
+    replay_into_service,
+    restamped,
+)
+from mapping_service.record_out import SetWriter, read_sets
+from mapping_service.service import MappingService, ServiceConfig
+
+
+@pytest.fixture(scope="module")
+def frames(tmp_path_factory: pytest.TempPathFactory) -> list[tuple[PointCloudFrame, RobotState]]:
+    """A 1.2 s walk on flat ground (noise and drift on): 40 frames."""
+    out = tmp_path_factory.mktemp("live") / "flat-short"
+    record_simulation(out, RecordingConfig(terrain="flat", seconds=1.2, seed=1))
+    got = []
+    for fr in RosbagReader(out):
+        assert fr.state is not None
+        got.append((fr.cloud, fr.state))
+    return got
+
+
+def _shift(cloud: PointCloudFrame, state: RobotState, dx: float
+           ) -> tuple[PointCloudFrame, RobotState]:
+    """The same frame with the estimate moved dx along x (a pose jump)."""
+    T = np.eye(4)
+    T[0, 3] = dx
+    c = dataclasses.replace(cloud, sensor_pose=T @ cloud.sensor_pose)
+    s = dataclasses.replace(state, base_pose=T @ state.base_pose,
+                            left_foot_pose=T @ state.left_foot_pose,
+                            right_foot_pose=T @ state.right_foot_pose)
+    return c, s
+
+
+def test_queue_is_bounded_and_drops_the_oldest(frames) -> None:  # type: ignore[no-untyped-def]
+    src = PipelineSource(PipelineSourceConfig(max_pending_frames=2))
+    assert src.update(0) is None
+    for cloud, state in frames[:5]:
+        src.on_robot_state(state)
+        src.on_point_cloud(cloud)
+    assert src.counters["frames_received"] == 5
+    assert src.counters["frames_dropped"] == 3  # the queue holds 2
+    upd = src.update(frames[4][0].header.stamp_ns)
+    assert upd is not None
+    # The newest frame is processed; the one other pending frame is dropped as stale.
+    assert upd.map_stamp_ns == frames[4][0].header.stamp_ns
+    assert src.counters["frames_processed"] == 1 and src.counters["frames_dropped"] == 4
+    assert src.frames_handled == 5
+    assert set(upd.stage_latency_s) >= {"drift", "map_update", "segmentation", "total",
+                                        "input_age"}
+
+
+def test_without_new_frames_the_last_footholds_are_repeated(frames) -> None:  # type: ignore[no-untyped-def]
+    src = PipelineSource()
+    for cloud, state in frames[:8]:
+        src.on_robot_state(state)
+        src.on_point_cloud(cloud)
+        first = src.update(cloud.header.stamp_ns)
+    again = src.update(frames[7][0].header.stamp_ns + 2_000_000_000)
+    assert again is not None and first is not None
+    assert again.map_stamp_ns == first.map_stamp_ns
+    assert [f.foothold_id for f in again.footholds] == [f.foothold_id for f in first.footholds]
+    assert src.newest_data_ns() == frames[7][0].header.stamp_ns
+    src.reset()
+    assert src.update(0) is None and src.newest_data_ns() is None
+
+
+def test_pose_jump_and_restart_reset_the_map(frames, caplog) -> None:  # type: ignore[no-untyped-def]
+    src = PipelineSource()
+    for cloud, state in frames[:6]:
+        src.on_robot_state(state)
+        src.on_point_cloud(cloud)
+        src.update(0)
+    n_before = src.counters["frames_processed"]
+    c, s = _shift(*frames[6], dx=5.0)
+    with caplog.at_level(logging.WARNING, logger="mapping_service.pipeline_source"):
+        src.on_robot_state(s)
+        src.on_point_cloud(c)
+        upd = src.update(0)
+    assert src.counters["pose_resets"] == 1
+    assert "base pose jumped 5.0" in caplog.text and "resetting the map" in caplog.text
+    assert upd is not None and src.counters["frames_processed"] == n_before + 1
+    # After the reset the map only holds the one new frame: every cell lies near the new pose.
+    snap = src.pipeline.map.snapshot()
+    xs, _ = snap.cell_centers()
+    assert xs[np.any(snap.valid, axis=1)].min() > s.base_pose[0, 3] - 0.1
+    # A stream that restarts with stamps 10 s back: the map is reset, not fed backwards.
+    t6 = c.header.stamp_ns
+    c1, s1 = restamped(*_shift(*frames[7], dx=5.0), stamp_ns=t6 + 20_000_000_000)
+    src.on_robot_state(s1)
+    src.on_point_cloud(c1)
+    src.update(0)
+    caplog.clear()
+    c2, s2 = restamped(*_shift(*frames[8], dx=5.0), stamp_ns=t6 + 10_000_000_000)
+    with caplog.at_level(logging.WARNING, logger="mapping_service.pipeline_source"):
+        src.on_robot_state(s2)
+        src.on_point_cloud(c2)
+        assert src.update(0) is not None
+    assert src.counters["time_resets"] == 1 and "went back" in caplog.text
+    # A frame slightly out of order is dropped, the map kept.
+    c3, _ = restamped(*_shift(*frames[9], dx=5.0), stamp_ns=c2.header.stamp_ns - 1_000_000)
+    src.on_point_cloud(c3)
+    src.update(0)
+    assert src.counters["frames_out_of_order"] == 1
+
+
+def test_nan_and_empty_frames_are_survived(frames, caplog) -> None:  # type: ignore[no-untyped-def]
+    src = PipelineSource()
+    for cloud, state in frames[:6]:
+        src.on_robot_state(state)
+        src.on_point_cloud(cloud)
+        good = src.update(0)
+    assert good is not None and good.footholds
+    cloud, state = frames[6]
+    nan = dataclasses.replace(cloud, points=np.full_like(cloud.points, np.nan))
+    empty = dataclasses.replace(frames[7][0], points=np.zeros((0, 3), np.float32),
+                                image_shape=None)
+    with caplog.at_level(logging.INFO, logger="mapping_service.pipeline_source"):
+        for c in (nan, empty):
+            src.on_point_cloud(c)
+            upd = src.update(0)
+            assert upd is not None and upd.map_stamp_ns == c.header.stamp_ns
+            assert len(upd.footholds) == len(good.footholds)
+    assert "no finite point" in caplog.text and "empty point cloud" in caplog.text
+    assert src.counters["frames_failed"] == 0
+
+
+def test_a_failing_pipeline_keeps_the_last_footholds(frames, caplog) -> None:  # type: ignore[no-untyped-def]
+    class Failing(MappingPipeline):
+        fail = False
+
+        def process(self, frame, state, t_s):  # type: ignore[no-untyped-def]
+            if self.fail:
+                raise PipelineInputError("injected failure")
+            return super().process(frame, state, t_s)
+
+    pipe = Failing()
+    src = PipelineSource(pipeline=pipe)
+    for cloud, state in frames[:4]:
+        src.on_robot_state(state)
+        src.on_point_cloud(cloud)
+        last = src.update(0)
+    pipe.fail = True
+    with caplog.at_level(logging.WARNING, logger="mapping_service.pipeline_source"):
+        src.on_point_cloud(frames[4][0])
+        upd = src.update(0)
+    assert src.counters["frames_failed"] == 1 and "injected failure" in caplog.text
+    assert upd is not None and last is not None and upd.map_stamp_ns == last.map_stamp_ns
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ConfigError):
+        PipelineSourceConfig(max_pending_frames=0)
+    with pytest.raises(ConfigError):
+        PipelineSourceConfig(max_pose_jump_m=-1.0)
+    with pytest.raises(ConfigError):
+        PipelineSource(pipeline_config=MappingPipeline().config, pipeline=MappingPipeline())
+
+
+def test_service_loop_no_lost_sets_through_faults(frames, tmp_path: pathlib.Path, caplog
+                                                  ) -> None:  # type: ignore[no-untyped-def]
+    """Through the real socket: NaN frame, empty frame, pose jump; every frame gets its set."""
+    seq = list(frames[:10])
+    c, s = seq[4]
+    seq[4] = (dataclasses.replace(c, points=np.full_like(c.points, np.nan)), s)
+    c, s = seq[5]
+    seq[5] = (dataclasses.replace(c, points=np.zeros((0, 3), np.float32), image_shape=None), s)
+    seq[6:] = [_shift(c, s, dx=3.0) for c, s in seq[6:]]
+    src = PipelineSource()
+    rec = tmp_path / "sets.jsonl"
+    with SetWriter(rec) as writer, caplog.at_level(logging.INFO), \
+            MappingService(src, ChannelEndpoints.from_base("tcp://127.0.0.1:0"),
+                           ServiceConfig(heartbeat_rate_hz=0.1), on_publish=writer) as svc:
+        n = replay_into_service(svc, src, seq, rate=0.0)
+        status = svc.status()
+    assert n == 10
+    assert src.counters["frames_processed"] == 10 and src.counters["frames_dropped"] == 0
+    assert src.counters["pose_resets"] == 1
+    assert status.counters["source_frames_processed"] == 10
+    assert status.counters["source_pose_resets"] == 1
+    assert "segmentation" in status.stage_latency_ms and "map_update" in status.stage_latency_ms
+    sets = read_sets(rec)
+    # One set per frame (replay waits for each), in order; all after the faults included.
+    stamps = [fs.map_stamp_ns for fs in sets]
+    assert len(set(stamps)) == 10 and stamps == sorted(stamps)
+    assert all(isinstance(fs, FootholdSet) and fs.header.frame_id == "odom" for fs in sets)
+    assert sets[-1].footholds, "footholds again after the pose jump"
+    assert status.drift_offset_m == pytest.approx(sets[-1].drift_offset_m)
+    assert "no finite point" in caplog.text and "jumped 3.0" in caplog.text
+
+
+def test_restamped_keeps_everything_but_the_stamp(frames) -> None:  # type: ignore[no-untyped-def]
+    cloud, state = frames[0]
+    c, s = restamped(cloud, state, 123)
+    assert c.header.stamp_ns == 123 and s is not None and s.header.stamp_ns == 123
+    assert c.header.seq == cloud.header.seq
+    assert np.array_equal(c.points, cloud.points, equal_nan=True)
+    assert np.array_equal(s.base_pose, state.base_pose)
+    c2, s2 = restamped(cloud, None, 5)
+    assert s2 is None and c2.header == Header(cloud.header.seq, 5, cloud.header.frame_id)
