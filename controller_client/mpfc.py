@@ -97,7 +97,7 @@ import numpy.typing as npt
 import scipy.linalg
 
 from controller_client.alip import AlipModel, ReferenceOrbit, ResetHold, stance_sign
-from controller_client.mpfc_bnb import INF, CondensedMIQP, solve_bnb
+from controller_client.mpfc_bnb import INF, CondensedMIQP, corners_from_halfspaces, solve_bnb
 from foothold_api.config import check_choice, check_nonnegative, check_positive, check_range
 from foothold_api.errors import ConfigError
 from foothold_api.messages import ConvexFoothold
@@ -111,6 +111,8 @@ __all__ = [
     "StanceFoothold",
     "condense",
     "select_footholds",
+    "stack_footholds",
+    "StackedFootholds",
     "rot_z",
 ]
 
@@ -282,6 +284,10 @@ class FootholdArrays:
     foothold_id : (nf,) int array
     source_index : (nf,) int array
         Index of each foothold in the list given to :meth:`MPFC.solve`.
+    corners : (sum m_i, 2) array, optional
+        Corners recomputed from the half-spaces
+        (:func:`~controller_client.mpfc_bnb.corners_from_halfspaces`).
+    corners_ok : (nf,) bool array, optional
     """
 
     Fs: np.ndarray
@@ -293,6 +299,8 @@ class FootholdArrays:
     vert_start: np.ndarray
     foothold_id: np.ndarray
     source_index: np.ndarray
+    corners: np.ndarray | None = None
+    corners_ok: np.ndarray | None = None
 
     @property
     def n(self) -> int:
@@ -331,6 +339,54 @@ def rot_z(yaw_rad: float) -> np.ndarray:
     return np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
 
 
+@dataclass(frozen=True)
+class StackedFootholds:
+    """``odom`` footholds stacked once (rows, corners, per-edge data) for fast selection."""
+
+    A: np.ndarray
+    c: np.ndarray
+    V: np.ndarray
+    normals: np.ndarray
+    offsets: np.ndarray
+    nrows: np.ndarray
+    nverts: np.ndarray
+    rows: np.ndarray
+    verts: np.ndarray
+    nxt: np.ndarray
+    inv_len2: np.ndarray
+    ids: np.ndarray
+    corners: np.ndarray
+    corners_ok: np.ndarray
+
+
+def stack_footholds(footholds: Sequence[ConvexFoothold]) -> StackedFootholds:
+    """Stack ``footholds`` (non-empty) for :func:`select_footholds`."""
+    A, c, V, nrm, off, ids = [], [], [], [], [], []
+    for f in footholds:
+        A.append(f.A)
+        c.append(f.c)
+        V.append(f.vertices)
+        nrm.append(f.normal)
+        off.append(f.offset)
+        ids.append(f.foothold_id)
+    nrows = np.array([a.shape[0] for a in A])
+    nverts = np.array([v.shape[0] for v in V])
+    Vs = np.concatenate(V)
+    rows = np.concatenate([[0], np.cumsum(nrows)]).astype(np.intp)
+    verts = np.concatenate([[0], np.cumsum(nverts)]).astype(np.intp)
+    nxt = np.arange(1, Vs.shape[0] + 1)
+    nxt[verts[1:] - 1] = verts[:-1]
+    edge = Vs[nxt, :2] - Vs[:, :2]
+    len2 = np.einsum("ij,ij->i", edge, edge)
+    inv = np.where(len2 > 0, 1.0 / np.where(len2 > 0, len2, 1.0), 0.0)
+    A_all, c_all = np.concatenate(A), np.concatenate(c)
+    corners, ok = corners_from_halfspaces(A_all, c_all, rows)
+    return StackedFootholds(A=A_all, c=c_all, V=Vs,
+                            normals=np.array(nrm), offsets=np.array(off), nrows=nrows,
+                            nverts=nverts, rows=rows, verts=verts, nxt=nxt, inv_len2=inv,
+                            ids=np.array(ids, dtype=np.int64), corners=corners, corners_ok=ok)
+
+
 def select_footholds(
     footholds: Sequence[ConvexFoothold],
     stance_foot: np.ndarray,
@@ -338,6 +394,7 @@ def select_footholds(
     anchor_xy: np.ndarray,
     radius_m: float,
     max_count: int,
+    stacked: StackedFootholds | None = None,
 ) -> tuple[FootholdArrays, np.ndarray]:
     """Express ``odom`` footholds in the stance frame and prune them (the documented rule).
 
@@ -357,6 +414,8 @@ def select_footholds(
         Pruning anchor in the stance frame (m).
     radius_m : float
     max_count : int
+    stacked : StackedFootholds, optional
+        ``stack_footholds(footholds)``, when the caller keeps it.
 
     Returns
     -------
@@ -366,45 +425,43 @@ def select_footholds(
     """
     if not footholds:
         return FootholdArrays.empty(), np.zeros(0)
-    nrows = np.array([f.A.shape[0] for f in footholds])
-    nverts = np.array([f.vertices.shape[0] for f in footholds])
-    A = np.vstack([f.A for f in footholds])
-    c = np.concatenate([f.c for f in footholds])
-    V = np.vstack([f.vertices for f in footholds])
-    normals = np.array([f.normal for f in footholds])
-    offsets = np.array([f.offset for f in footholds]) - normals @ stance_foot
-    F_s = A @ R[:2, :2]
-    c_s = c - A @ stance_foot[:2]
-    V_s = (V - stance_foot) @ R
-    n_s = normals @ R
-    rows = np.concatenate([[0], np.cumsum(nrows)])
-    verts = np.concatenate([[0], np.cumsum(nverts)])
+    W = stacked if stacked is not None else stack_footholds(footholds)
+    F_s = W.A @ R[:2, :2]
+    c_s = W.c - W.A @ stance_foot[:2]
+    V_s = (W.V - stance_foot) @ R
+    n_s = W.normals @ R
+    offsets = W.offsets - W.normals @ stance_foot
+    corners_s = (W.corners - stance_foot[:2]) @ R[:2, :2]
+    rows, verts = W.rows, W.verts
     # Distance from the anchor to each polygon: 0 inside, else to the nearest edge.
     inside = np.maximum.reduceat(F_s @ anchor_xy - c_s, rows[:-1]) <= 0.0
-    nxt = np.arange(1, V.shape[0] + 1)
-    nxt[verts[1:] - 1] = verts[:-1]
     a = V_s[:, :2]
-    ab = a[nxt] - a
-    denom = np.einsum("ij,ij->i", ab, ab)
-    t = np.clip(np.einsum("ij,ij->i", anchor_xy - a, ab) / np.where(denom > 0, denom, 1.0),
-                0.0, 1.0)
+    ab = a[W.nxt] - a
+    t = np.clip(np.einsum("ij,ij->i", anchor_xy - a, ab) * W.inv_len2, 0.0, 1.0)
     d = np.sqrt(np.sum((a + t[:, None] * ab - anchor_xy) ** 2, axis=1))
     dist = np.minimum.reduceat(d, verts[:-1])
     dist[inside] = 0.0
+    n = len(footholds)
     within = np.flatnonzero(dist <= radius_m)
     if within.shape[0] > max_count:
         within = np.sort(within[np.argsort(dist[within], kind="stable")[:max_count]])
-    mask = np.zeros(len(footholds), dtype=bool)
+    if within.shape[0] == n:
+        kept = FootholdArrays(Fs=F_s, cs=c_s, row_start=rows, normal=n_s, offset=offsets,
+                              vertices=V_s, vert_start=verts, foothold_id=W.ids,
+                              source_index=np.arange(n), corners=corners_s,
+                              corners_ok=W.corners_ok)
+        return kept, dist
+    mask = np.zeros(n, dtype=bool)
     mask[within] = True
-    row_mask = np.repeat(mask, nrows)
-    vert_mask = np.repeat(mask, nverts)
+    row_mask = np.repeat(mask, W.nrows)
+    vert_mask = np.repeat(mask, W.nverts)
     kept = FootholdArrays(
         Fs=F_s[row_mask], cs=c_s[row_mask],
-        row_start=np.concatenate([[0], np.cumsum(nrows[within])]).astype(np.intp),
+        row_start=np.concatenate([[0], np.cumsum(W.nrows[within])]).astype(np.intp),
         normal=n_s[within], offset=offsets[within], vertices=V_s[vert_mask],
-        vert_start=np.concatenate([[0], np.cumsum(nverts[within])]).astype(np.intp),
-        foothold_id=np.array([footholds[i].foothold_id for i in within], dtype=np.int64),
-        source_index=within.astype(np.intp),
+        vert_start=np.concatenate([[0], np.cumsum(W.nverts[within])]).astype(np.intp),
+        foothold_id=W.ids[within], source_index=within.astype(np.intp),
+        corners=corners_s[row_mask], corners_ok=W.corners_ok[within],
     )
     return kept, dist
 
@@ -439,6 +496,11 @@ class MPFCProblem:
         Footholds after pruning (``footholds`` gives them one by one).
     eos_center : (2,) array or None
         End-of-swing box centre for the next footstep (None: inactive).
+    sqrt_w : (N, K, 4, 4) array, optional
+        ``L`` with ``L' L`` the state weight of each knot (precomputed by
+        :class:`MPFC`; derived from ``Q``/``Qf`` when absent).
+    phi0 : (K, 4, 4) array, optional
+        ``Ad[0]^k`` for ``k < K`` (closed form, from :class:`MPFC`).
     """
 
     params: MPFCParams
@@ -456,6 +518,7 @@ class MPFCProblem:
     fh: FootholdArrays
     eos_center: np.ndarray | None = None
     sqrt_w: np.ndarray | None = field(default=None, repr=False)
+    phi0: np.ndarray | None = field(default=None, repr=False)
 
     @functools.cached_property
     def footholds(self) -> list[StanceFoothold]:
@@ -513,24 +576,26 @@ class Condensed:
     slack_col: int | None
 
 
-def _propagators(Ad: np.ndarray, Bd: np.ndarray, K: int,
-                 cache: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def _propagators(Ad: np.ndarray, Bd: np.ndarray, K: int, cache: bool = True,
+                 Phi: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Free response ``Phi[k] = Ad^k`` (K, 4, 4) and forced response ``Gam`` (K, 4, K-1).
 
     ``x_k = Phi[k] x_0 + Gam[k] u`` with ``Gam[k][:, l] = Ad^(k-1-l) Bd`` for ``l < k``.
+    ``Phi`` may be given (e.g. from the closed-form matrix exponential).
     """
     key = (Ad.tobytes(), Bd.tobytes(), K)
     hit = _PROPAGATOR_CACHE.get(key) if cache else None
     if hit is not None:
         return hit
-    Phi = np.empty((K, 4, 4))
-    Phi[0] = np.eye(4)
-    for k in range(1, K):
-        Phi[k] = Ad @ Phi[k - 1]
-    PB = Phi @ Bd  # (K, 4): Ad^i Bd
+    if Phi is None:
+        Phi = np.empty((K, 4, 4))
+        Phi[0] = np.eye(4)
+        for k in range(1, K):
+            Phi[k] = Ad @ Phi[k - 1]
+    PB = Phi[:-1] @ Bd  # (K-1, 4): Ad^i Bd
     Gam = np.zeros((K, 4, K - 1))
-    k_idx, l_idx = np.tril_indices(K - 1)
-    Gam[k_idx + 1, :, l_idx] = PB[k_idx - l_idx]
+    k_idx, l_idx, d_idx = _tril(K - 1)
+    Gam[k_idx + 1, :, l_idx] = PB[d_idx]
     if not cache:
         return Phi, Gam
     Phi.setflags(write=False)
@@ -539,6 +604,12 @@ def _propagators(Ad: np.ndarray, Bd: np.ndarray, K: int,
         _PROPAGATOR_CACHE.pop(next(iter(_PROPAGATOR_CACHE)))
     _PROPAGATOR_CACHE[key] = (Phi, Gam)
     return Phi, Gam
+
+
+@functools.lru_cache(maxsize=8)
+def _tril(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    k, l = np.tril_indices(n)
+    return k, l, k - l
 
 
 #: Propagators of recently used (A_d, B_d, K): the single-stance modes repeat every solve.
@@ -623,7 +694,7 @@ def _states_fast(prob: MPFCProblem, tail: TailStructure) -> tuple[np.ndarray, np
     """Same as :func:`_states_generic`, using the precomputed tail (modes 2..N)."""
     N, K = prob.N, prob.K
     _, nz, _, _ = _layout(prob)
-    Phi0, Gam0 = _propagators(prob.Ad[0], prob.Bd[0], K, cache=False)
+    Phi0, Gam0 = _propagators(prob.Ad[0], prob.Bd[0], K, cache=False, Phi=prob.phi0)
     X0 = np.empty((N, K, 4))
     Gx = np.empty((N, K, 4, nz))
     X0[0] = Phi0 @ prob.x0
@@ -633,6 +704,60 @@ def _states_fast(prob: MPFCProblem, tail: TailStructure) -> tuple[np.ndarray, np
     Gx[1:] = tail.C
     Gx[1:, :, :, : K - 1] += tail.Mfree @ (tail.A_r @ Gam0[K - 1])
     return X0, Gx
+
+
+@dataclass(frozen=True)
+class _StaticRows:
+    """Parts of the condensed QP that depend only on the parameters and the stance sides."""
+
+    P_diag: np.ndarray
+    lb: np.ndarray
+    ub: np.ndarray
+    lim: np.ndarray
+    G_tail: np.ndarray
+    bl_tail: np.ndarray
+    bu_tail: np.ndarray
+    bl_all: np.ndarray
+
+
+@functools.lru_cache(maxsize=32)
+def _static_rows(par: MPFCParams, sides: tuple[str, ...], N: int, K: int) -> _StaticRows:
+    S = N - 1
+    n_u = N * (K - 1)
+    n_p = 2 * S
+    has_slack = par.com_box_slack_weight > 0
+    nz = n_u + n_p + (1 if has_slack else 0)
+    p_cols = (n_u + np.arange(n_p)).reshape(S, 2)
+    slack_col = n_u + n_p if has_slack else None
+    P_diag = np.zeros((nz, nz))
+    P_diag[np.arange(n_u), np.arange(n_u)] = par.r_weight
+    if slack_col is not None:
+        P_diag[slack_col, slack_col] = par.com_box_slack_weight
+    lb = np.full(nz, -INF)
+    ub = np.full(nz, INF)
+    lb[:n_u] = -par.ankle_torque_limit_nm
+    ub[:n_u] = par.ankle_torque_limit_nm
+    if slack_col is not None:
+        lb[slack_col] = 0.0
+    lim = np.repeat([par.com_x_limit_m, par.com_y_limit_m], N * K - 1)
+    # No crossing: the step p_{j+1} - p_j lands on the swing foot's side.
+    G_tail = np.zeros((S, nz))
+    bl_tail = np.empty(S)
+    bu_tail = np.empty(S)
+    margin = par.no_crossing_margin_m
+    for j in range(S):
+        G_tail[j, p_cols[j][1]] = 1.0
+        if j > 0:
+            G_tail[j, p_cols[j - 1][1]] = -1.0
+        if stance_sign(sides[j]) < 0:  # left stance: the right foot lands to the right
+            bl_tail[j], bu_tail[j] = -INF, -margin
+        else:
+            bl_tail[j], bu_tail[j] = margin, INF
+    bl_all = np.concatenate([np.full(2 * lim.shape[0], -INF), bl_tail])
+    out = _StaticRows(P_diag, lb, ub, lim, G_tail, bl_tail, bu_tail, bl_all)
+    for a in (P_diag, lb, ub, lim, G_tail, bl_tail, bu_tail, bl_all):
+        a.setflags(write=False)
+    return out
 
 
 def condense(prob: MPFCProblem, tail: TailStructure | None = None) -> Condensed:
@@ -653,62 +778,41 @@ def condense(prob: MPFCProblem, tail: TailStructure | None = None) -> Condensed:
     else:
         X0, Gx = _states_generic(prob)
 
+    st = _static_rows(par, prob.sides, N, K)
     Lw = prob.sqrt_weights()
     Y = (Lw @ Gx).reshape(N * K * 4, nz)
     e = (Lw @ (X0 - prob.x_ref)[..., None]).reshape(-1)
     P = Y.T @ Y
-    q = Y.T @ e
-    r = float(e @ e)
-    P[np.arange(n_u), np.arange(n_u)] += par.r_weight
-    if slack_col is not None:
-        P[slack_col, slack_col] += par.com_box_slack_weight
+    P += st.P_diag
     H = P + P.T
-    f = 2.0 * q
+    f = 2.0 * (Y.T @ e)
+    r = float(e @ e)
 
-    lb = np.full(nz, -INF)
-    ub = np.full(nz, INF)
-    lb[:n_u] = -par.ankle_torque_limit_nm
-    ub[:n_u] = par.ankle_torque_limit_nm
-    if slack_col is not None:
-        lb[slack_col] = 0.0
+    lb, ub = st.lb.copy(), st.ub.copy()
     if S and prob.eos_center is not None:
         lb[p_cols[0]] = prob.eos_center - par.end_of_swing_box_m
         ub[p_cols[0]] = prob.eos_center + par.end_of_swing_box_m
 
-    # CoM box on every knot except the fixed initial one.
+    # CoM box on every knot except the fixed initial one (x rows, then y rows).
     g = Gx.reshape(N * K, 4, nz)[1:, :2, :].transpose(1, 0, 2).reshape(-1, nz)
     x0d = X0.reshape(N * K, 4)[1:, :2].T.reshape(-1)
-    lim = np.repeat([par.com_x_limit_m, par.com_y_limit_m], N * K - 1)
     if slack_col is None:
-        rows, lo, hi = [g], [-lim - x0d], [lim - x0d]
+        G = np.concatenate([g, st.G_tail])
+        bl = np.concatenate([-st.lim - x0d, st.bl_tail])
+        bu = np.concatenate([st.lim - x0d, st.bu_tail])
     else:
-        box = np.concatenate([g, -g])
-        box[:, slack_col] -= 1.0
-        rows = [box]
-        lo = [np.full(box.shape[0], -INF)]
-        hi = [np.concatenate([lim - x0d, lim + x0d])]
-    # No crossing: the step p_{j+1} - p_j lands on the swing foot's side.
-    for j in range(S):
-        row = np.zeros((1, nz))
-        row[0, p_cols[j][1]] = 1.0
-        if j > 0:
-            row[0, p_cols[j - 1][1]] = -1.0
-        sigma = stance_sign(prob.sides[j])
-        margin = par.no_crossing_margin_m
-        rows.append(row)
-        if sigma < 0:  # left stance: the right foot lands to the right
-            lo.append(np.array([-INF]))
-            hi.append(np.array([-margin]))
-        else:
-            lo.append(np.array([margin]))
-            hi.append(np.array([INF]))
-    G = np.vstack(rows)
+        G = np.concatenate([g, -g, st.G_tail])
+        G[: 2 * g.shape[0], slack_col] = -1.0
+        bl = st.bl_all
+        bu = np.concatenate([st.lim - x0d, st.lim + x0d, st.bu_tail])
     miqp = CondensedMIQP(
-        H=H, f=f, r=r, lb=lb, ub=ub, G=G, bl=np.concatenate(lo), bu=np.concatenate(hi),
+        H=H, f=f, r=r, lb=lb, ub=ub, G=G, bl=bl, bu=bu,
         p_cols=p_cols,
         Fs=prob.fh.Fs, cs=prob.fh.cs, row_start=prob.fh.row_start,
         normal=prob.fh.normal, offset=prob.fh.offset,
         big_m=par.big_m, primal_tol=par.qp_primal_tol_m,
+        corners_xy=prob.fh.corners, corners_ok=prob.fh.corners_ok,
+        step_rows=np.arange(G.shape[0] - S, G.shape[0]),
     )
     return Condensed(miqp=miqp, X0=X0, Gx=Gx, n_u=n_u, p_cols=p_cols, slack_col=slack_col)
 
@@ -870,6 +974,8 @@ class MPFC:
         self._knot_index = np.arange(p.n_knots, dtype=float)
         self._memory: _Memory | None = None
         self._tail: TailStructure | None = None
+        self._stack_cache: tuple[tuple[int, ...], tuple[ConvexFoothold, ...],
+                                 StackedFootholds] | None = None
 
     def reset(self) -> None:
         """Forget the previous solve (warm start and end-of-swing box)."""
@@ -940,6 +1046,7 @@ class MPFC:
         x_ref = np.empty((N, K, 4))
         tau0 = p.t_ss_s - t_rem
         x_ref[0] = self.alip.expm(tau0 + dt0 * self._knot_index) @ x_start0
+        phi0 = self.alip.expm(dt0 * self._knot_index)  # Ad0^k in closed form
         x_ref[1:] = x_ref_tail
 
         R = rot_z(float(yaw_rad))
@@ -953,12 +1060,12 @@ class MPFC:
         else:
             anchor = p_ref[0, :2] if N > 1 else np.zeros(2)
         kept, _ = select_footholds(footholds, foot, R, anchor, p.reach_radius_m,
-                                   p.max_footholds)
+                                   p.max_footholds, self._stacked(footholds))
         return MPFCProblem(
             params=p, x0=x0v, sides=sides, dt=dt, Ad=Ad, Bd=Bd,
             A_r=self.reset_map.A_r, B_r=self.reset_map.B_r[:, :2].copy(),
             x_ref=x_ref, p_ref=p_ref.copy(), Q=self.Q, Qf=self.Qf, fh=kept, eos_center=eos,
-            sqrt_w=self._sqrt_w,
+            sqrt_w=self._sqrt_w, phi0=phi0,
         )
 
     def _reference(
@@ -984,6 +1091,19 @@ class MPFC:
             self._ref_cache.clear()
         self._ref_cache[key] = out
         return out
+
+    def _stacked(self, footholds: Sequence[ConvexFoothold]) -> StackedFootholds | None:
+        """Stacked footholds, reused while the caller passes the same foothold objects."""
+        if not footholds:
+            return None
+        key = tuple(id(f) for f in footholds)
+        hit = self._stack_cache
+        if hit is not None and hit[0] == key:
+            return hit[2]
+        stacked = stack_footholds(footholds)
+        # Keep the objects referenced so their ids cannot be reused while cached.
+        self._stack_cache = (key, tuple(footholds), stacked)
+        return stacked
 
     def _same_stance_memory(self, stance_side: str, foot: np.ndarray) -> _Memory | None:
         m = self._memory

@@ -54,6 +54,7 @@ from __future__ import annotations
 
 import heapq
 import logging
+import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
@@ -61,7 +62,8 @@ import daqp
 import numpy as np
 import scipy.linalg
 
-__all__ = ["CondensedMIQP", "BnBResult", "solve_bnb", "solve_assignment", "INF"]
+__all__ = ["CondensedMIQP", "BnBResult", "solve_bnb", "solve_assignment", "INF",
+           "corners_from_halfspaces"]
 
 log = logging.getLogger(__name__)
 
@@ -72,6 +74,53 @@ INF = 1e30
 _DAQP_OK = (1, 2)
 #: DAQP exit flag for a primal infeasible QP.
 _DAQP_INFEASIBLE = -1
+
+
+def _next_in_group(starts: np.ndarray) -> np.ndarray:
+    """For stacked groups ``starts[i]:starts[i+1]``, the cyclic next index of each item."""
+    n = int(starts[-1])
+    nxt = np.arange(1, n + 1)
+    nxt[starts[1:] - 1] = starts[:-1]
+    return nxt
+
+
+def corners_from_halfspaces(
+    F: np.ndarray, c: np.ndarray, row_start: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Corners of convex polygons given as cycles of edge half-spaces.
+
+    Corner ``r`` is the intersection of row ``r`` with the next row of the
+    same polygon. ``ok[i]`` is False when polygon ``i``'s rows are not such a
+    cycle (a corner is undefined or violates one of the polygon's rows); its
+    corners must then not be used.
+
+    Parameters
+    ----------
+    F : (sum m_i, 2) array
+        Unit rows, ``F p <= c`` inside, stacked per polygon.
+    c : (sum m_i,) array
+    row_start : (nf + 1,) int array
+
+    Returns
+    -------
+    V : (sum m_i, 2) array
+    ok : (nf,) bool array
+    """
+    nf = row_start.shape[0] - 1
+    if nf == 0:
+        return np.zeros((0, 2)), np.zeros(0, dtype=bool)
+    nxt = _next_in_group(row_start)
+    a, b = F, F[nxt]
+    det = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    good = np.abs(det) > 1e-9
+    safe = np.where(good, det, 1.0)
+    ca, cb = c, c[nxt]
+    V = np.column_stack([(b[:, 1] * ca - a[:, 1] * cb) / safe,
+                         (-b[:, 0] * ca + a[:, 0] * cb) / safe])
+    owner = np.repeat(np.arange(nf), np.diff(row_start))
+    slack = np.where(owner[:, None] == owner[None, :], F @ V.T - c[:, None], -np.inf).max(axis=0)
+    ok = np.logical_and.reduceat(good & (slack <= 1e-9), row_start[:-1])
+    return V, ok
 
 
 @dataclass
@@ -104,6 +153,11 @@ class CondensedMIQP:
         The big-M constant of eq. ``bigM`` (m).
     primal_tol : float
         Feasibility tolerance of DAQP and of the containment tests (m).
+    corners_xy, corners_ok : arrays, optional
+        :func:`corners_from_halfspaces` of the footholds, when already known.
+    step_rows : int array, optional
+        Indices of the rows of ``G`` that involve footsteps only (detected
+        when absent).
     """
 
     H: np.ndarray
@@ -122,6 +176,9 @@ class CondensedMIQP:
     offset: np.ndarray
     big_m: float = 10.0
     primal_tol: float = 1e-9
+    corners_xy: np.ndarray | None = None
+    corners_ok: np.ndarray | None = None
+    step_rows: np.ndarray | None = None
     _rows: dict[str, np.ndarray] = field(default_factory=dict, init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -254,37 +311,48 @@ class CondensedMIQP:
         return bool(np.max(np.abs(plane)) <= M + tol)
 
     def corners(self) -> tuple[np.ndarray, np.ndarray]:
-        """Polygon corners recomputed from the half-spaces, and which footholds allow it.
+        """Polygon corners recomputed from the half-spaces (see :func:`corners_from_halfspaces`).
 
-        Corner ``r`` is the intersection of row ``r`` with the next row of the
-        same foothold. ``ok[i]`` is False when foothold ``i``'s rows are not a
-        cycle of edges (then its corners are meaningless and unused).
+        Uses ``corners_xy`` / ``corners_ok`` when the caller supplied them.
 
         Returns
         -------
         V : (sum m_i, 2) array
         ok : (nf,) bool array
         """
+        if self.corners_xy is not None and self.corners_ok is not None:
+            return self.corners_xy, self.corners_ok
         if "corners" not in self._rows:
-            nf, mt = self.n_footholds, self.Fs.shape[0]
-            owner = np.repeat(np.arange(nf), np.diff(self.row_start))
-            nxt = np.arange(1, mt + 1)
-            nxt[self.row_start[1:] - 1] = self.row_start[:-1]
-            a, b = self.Fs, self.Fs[nxt]
-            det = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
-            safe = np.where(np.abs(det) > 1e-9, det, 1.0)
-            ca, cb = self.cs, self.cs[nxt]
-            V = np.column_stack([(b[:, 1] * ca - a[:, 1] * cb) / safe,
-                                 (-b[:, 0] * ca + a[:, 0] * cb) / safe])
-            same = owner[:, None] == owner[None, :]
-            slack = np.where(same, self.Fs @ V.T - self.cs[:, None], -np.inf).max(axis=0)
-            good_v = (np.abs(det) > 1e-9) & (slack <= 1e-9)
-            ok = (np.logical_and.reduceat(good_v, self.row_start[:-1]) if nf
-                  else np.zeros(0, dtype=bool))
+            V, ok = corners_from_halfspaces(self.Fs, self.cs, self.row_start)
             self._rows["corners"] = V
             self._rows["corners_ok"] = ok
-            self._rows["next_row"] = nxt
         return self._rows["corners"], self._rows["corners_ok"]
+
+    def next_row(self) -> np.ndarray:
+        """Index of the next row of the same foothold, cyclically (sum m_i,)."""
+        if "next_row" not in self._rows:
+            self._rows["next_row"] = _next_in_group(self.row_start)
+        return self._rows["next_row"]
+
+    def cholesky(self) -> tuple[np.ndarray, bool]:
+        """``scipy.linalg.cho_factor`` of ``H`` (cached)."""
+        if "chol" not in self._rows:
+            c, low = scipy.linalg.cho_factor(self.H)
+            self._rows["chol"] = c
+            self._rows["chol_lower"] = np.array(low)
+        return self._rows["chol"], bool(self._rows["chol_lower"])
+
+    def unconstrained_minimiser(self) -> np.ndarray:
+        """``-H^-1 f``: the minimiser of the objective without any constraint."""
+        return scipy.linalg.cho_solve(self.cholesky(), -self.f)
+
+    def satisfies_general_rows(self, z: np.ndarray) -> bool:
+        """Whether ``z`` meets the simple bounds and the general rows (within ``primal_tol``)."""
+        tol = self.primal_tol
+        if np.any(z < self.lb - tol) or np.any(z > self.ub + tol):
+            return False
+        g = self.G @ z
+        return bool(np.all(g >= self.bl - tol) and np.all(g <= self.bu + tol))
 
     def objective(self, z: np.ndarray) -> float:
         """The paper's cost at ``z``."""
@@ -442,13 +510,25 @@ def _step_metric(prob: CondensedMIQP) -> np.ndarray:
     cols = prob.p_cols.reshape(-1)
     E = np.zeros((prob.nz, cols.shape[0]))
     E[cols, np.arange(cols.shape[0])] = 1.0
-    X = scipy.linalg.cho_solve(scipy.linalg.cho_factor(prob.H), E)[cols]
+    X = scipy.linalg.cho_solve(prob.cholesky(), E)[cols]
     return np.stack([X[2 * j:2 * j + 2, 2 * j:2 * j + 2] for j in range(prob.n_steps)])
 
 
 def _row_curvatures(prob: CondensedMIQP, S_metric: np.ndarray) -> np.ndarray:
     """``a' S_j a`` for every stacked half-space row ``a`` and step ``j``, shape (S, rows)."""
-    return np.einsum("ri,jik,rk->jr", prob.Fs, S_metric, prob.Fs)
+    F = prob.Fs
+    return np.stack([np.sum((F @ Sj) * F, axis=1) for Sj in S_metric])
+
+
+def _chol_of_inverse_2x2(S: np.ndarray) -> np.ndarray:
+    """Lower ``L`` with ``L L' = S^-1`` for a symmetric positive-definite 2x2 ``S``."""
+    a, b, d = float(S[0, 0]), float(S[0, 1]), float(S[1, 1])
+    det = a * d - b * b
+    # S^-1 = [[d, -b], [-b, a]] / det
+    p, q, r = d / det, -b / det, a / det
+    l11 = math.sqrt(p)
+    l21 = q / l11
+    return np.array([[l11, 0.0], [l21, math.sqrt(max(r - l21 * l21, 0.0))]])
 
 
 def _child_deltas(prob: CondensedMIQP, curv: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -493,17 +573,20 @@ class _Geometry:
             centre = 0.5 * (P3.min(axis=0) + P3.max(axis=0))
             self.ball = (centre, float(np.sqrt(np.max(np.sum((P3 - centre) ** 2, axis=1)))))
         self.V = V
-        self.nxt = prob._rows["next_row"]
+        self.nxt = prob.next_row()
         self.starts = prob.row_start[:-1]
         self.curv = _row_curvatures(prob, S_metric)
-        # S_j^-1 = L_j L_j'; the metric distance is |(q - p) L_j|.
-        self.L = np.stack([np.linalg.cholesky(np.linalg.inv(Sj)) for Sj in S_metric])
+        # S_j^-1 = L_j L_j'; the metric distance is |(q - p) L_j| (2x2 closed form).
+        self.L = np.stack([_chol_of_inverse_2x2(Sj) for Sj in S_metric])
         # Footstep-only rows of G and their per-step coefficients.
-        pc = prob.p_cols.reshape(-1)
-        other = np.ones(prob.nz, dtype=bool)
-        other[pc] = False
-        rows = np.flatnonzero(~np.any(prob.G[:, other] != 0.0, axis=1)
-                              & np.any(prob.G[:, pc] != 0.0, axis=1))
+        if prob.step_rows is not None:
+            rows = prob.step_rows
+        else:
+            pc = prob.p_cols.reshape(-1)
+            other = np.ones(prob.nz, dtype=bool)
+            other[pc] = False
+            rows = np.flatnonzero(~np.any(prob.G[:, other] != 0.0, axis=1)
+                                  & np.any(prob.G[:, pc] != 0.0, axis=1))
         self.fs_bl, self.fs_bu = prob.bl[rows], prob.bu[rows]
         # mn/mx[r, j, i]: extremes of row r's step-j term over polygon i.
         S = prob.n_steps
@@ -600,7 +683,17 @@ def solve_bnb(
     if nf == 0:
         return BnBResult("infeasible", None, None, float("inf"), float("inf"), 0, 0,
                          "no footholds to step on")
-    solver = _NodeSolver(prob)
+    made: list[_NodeSolver] = []
+    extra_qps = 0  # QPs solved without DAQP (the unconstrained root)
+
+    def node_solver() -> _NodeSolver:
+        if not made:
+            made.append(_NodeSolver(prob))
+        return made[0]
+
+    def qp_count() -> int:
+        return extra_qps + (made[0].qp_count if made else 0)
+
     best_z: np.ndarray | None = None
     best_a: tuple[int, ...] | None = None
     best = float("inf")
@@ -611,7 +704,7 @@ def solve_bnb(
         return best - rel_tol * max(1.0, abs(best))
 
     def result(status: str, lower: float, reason: str) -> BnBResult:
-        return BnBResult(status, best_z, best_a, best, lower, solver.qp_count, nodes, reason)
+        return BnBResult(status, best_z, best_a, best, lower, qp_count(), nodes, reason)
 
     def completion(assign: tuple[int, ...], z: np.ndarray) -> tuple[int, ...] | None:
         """A full assignment that ``z`` satisfies, or None."""
@@ -636,7 +729,7 @@ def solve_bnb(
     has_budget = max_qps is not None or out_of_time is not None
 
     def budget_hit() -> bool:
-        if max_qps is not None and solver.qp_count >= max_qps:
+        if max_qps is not None and qp_count() >= max_qps:
             return True
         return out_of_time is not None and out_of_time()
 
@@ -644,7 +737,7 @@ def solve_bnb(
     # Leaves already solved exactly (the warm-start guess); never solved twice.
     solved_leaves: set[tuple[int, ...]] = set()
     if S == 0:
-        z, cost = solver.solve(())
+        z, cost = node_solver().solve(())
         if z is None:
             return result("infeasible", float("inf"), "the QP without footsteps is infeasible")
         best_z, best_a, best = z, (), cost
@@ -653,7 +746,7 @@ def solve_bnb(
     if nf == 1:
         # One foothold: a single assignment, and its QP is the whole problem.
         only = tuple([0] * S)
-        z, cost = solver.solve_exact_leaf(only)
+        z, cost = node_solver().solve_exact_leaf(only)
         nodes = 1
         if z is None:
             return result("infeasible", float("inf"),
@@ -663,7 +756,14 @@ def solve_bnb(
         best_z, best_a, best = z, only, cost
         return result("optimal", cost, "single assignment")
 
-    z_root, root_cost = solver.solve(unassigned)
+    # The root QP's unconstrained minimiser solves it whenever it is feasible (common on
+    # easy terrain): one Cholesky solve, and no DAQP set-up at all if it also closes.
+    z_root = prob.unconstrained_minimiser()
+    if prob.satisfies_general_rows(z_root):
+        extra_qps += 1
+        root_cost = prob.objective(z_root)
+    else:
+        z_root, root_cost = node_solver().solve(unassigned)
     if z_root is None:
         return result("infeasible", float("inf"),
                       "relaxation infeasible: the CoM box, ankle-torque, no-crossing and "
@@ -676,7 +776,7 @@ def solve_bnb(
     if first_guess is not None and len(first_guess) == S and all(
         0 <= a < nf for a in first_guess
     ):
-        z, cost = solver.solve_exact_leaf(tuple(first_guess))
+        z, cost = node_solver().solve_exact_leaf(tuple(first_guess))
         solved_leaves.add(tuple(int(a) for a in first_guess))
         if z is not None:
             best_z, best_a, best = z, tuple(int(a) for a in first_guess), cost
@@ -695,6 +795,7 @@ def solve_bnb(
     def branch(assign: tuple[int, ...], z: np.ndarray, cost: float) -> None:
         # Children start DAQP from this node's working set (it stays valid: a child only
         # adds rows).
+        solver = node_solver()
         warm = solver.last_working_set
         limit = cutoff()
         nonlocal counter
@@ -730,9 +831,9 @@ def solve_bnb(
         if is_leaf and assign in solved_leaves:
             continue
         if is_leaf:
-            z, cost = solver.solve_exact_leaf(assign, warm, geometry().ball)
+            z, cost = node_solver().solve_exact_leaf(assign, warm, geometry().ball)
         else:
-            z, cost = solver.solve(assign, warm)
+            z, cost = node_solver().solve(assign, warm)
         if z is None or cost >= limit:
             continue
         full = assign if is_leaf else completion(assign, z)
