@@ -273,8 +273,14 @@ class NumpyElevationMap:
         sgy = (tr[1] - self.origin[1] * res) / res
         dx, dy, dz = gx[cand] - sgx, gy[cand] - sgy, zr[cand]
         length = np.hypot(dx, dy)
-        k = int(math.ceil(length.max())) + 1
-        t = (np.arange(k) + 0.5) / k
+        valid = np.isfinite(self.p)
+        top = self.h[valid].max() if valid.any() else -np.inf
+        level = top - tr[2] - cfg.visibility_margin_m
+        with np.errstate(invalid="ignore", divide="ignore"):
+            t0 = np.clip(np.where(dz < 0, level / np.minimum(dz, -1e-9), 0.0), 0.0, 1.0)
+        span = 1.0 - t0
+        k = int(math.ceil((span * length).max())) + 1
+        t = t0[:, None] + span[:, None] * ((np.arange(k) + 0.5) / k)[None, :]
         px = sgx + dx[:, None] * t
         py = sgy + dy[:, None] * t
         ztop = dz[:, None] * t + (math.sqrt(2.0) * np.abs(dz) / np.maximum(length, 1e-6))[:, None]

@@ -76,7 +76,8 @@ variance exceeds ``max_variance_m2``.
 Visibility clearing: up to ``visibility_rays`` rays per frame (a fixed
 stride over the pixels, offset by the update count, so successive frames
 cover all pixels) are marched through the grid from the sensor to their end
-point at steps of at most one cell. A cell whose stored surface lies more
+point at steps of at most one cell (from where the ray drops below the
+highest stored surface; above it nothing can conflict). A cell whose stored surface lies more
 than ``visibility_margin_m`` above the ray everywhere in the cell
 (the ray's highest point in the cell is bounded using the ray's slope) has
 been seen through: it loses confidence (``P += visibility_variance_m2``),
@@ -723,17 +724,24 @@ class ElevationMap:
         dy = gy[cand] - sgy
         dz = zr[cand]
         length = torch.sqrt(dx * dx + dy * dy)  # cells
-        k = int(math.ceil(float(length.max()))) + 1
-        t = (torch.arange(k, device=self._device, dtype=self._dtype) + 0.5) / k
-        px = torch.addcmul(torch.full_like(t, sgx)[None, :], dx[:, None], t[None, :])
-        py = torch.addcmul(torch.full_like(t, sgy)[None, :], dy[:, None], t[None, :])
+        # No cell can conflict with the part of a ray above the highest stored surface (less
+        # the margin), so a descending ray is marched only from where it drops below it.
+        top = float(torch.where(torch.isfinite(self._p), self._h, -math.inf).max())
+        level = top - tz - cfg.visibility_margin_m
+        t0 = torch.where(dz < 0.0, level / dz.clamp_max(-1e-9), 0.0).clamp_(0.0, 1.0)
+        span = 1.0 - t0
+        k = int(math.ceil(float((span * length).max()))) + 1
+        u = (torch.arange(k, device=self._device, dtype=self._dtype) + 0.5) / k
+        t = torch.addcmul(t0[:, None], span[:, None], u[None, :])  # (rays, k), step <= 1 cell
+        px = torch.addcmul(torch.full_like(t, sgx), dx[:, None], t)
+        py = torch.addcmul(torch.full_like(t, sgy), dy[:, None], t)
         slope = dz.abs() / length.clamp_min(1e-6)  # metres per cell
         # Highest point of the ray inside the cell that the sample falls in: a cell spans at
         # most sqrt(2) cells of the ray's xy length.
-        ztop = torch.addcmul((_SQRT2 * slope)[:, None], dz[:, None], t[None, :])
+        ztop = torch.addcmul((_SQRT2 * slope)[:, None], dz[:, None], t)
         n = self._n
         inside = (px >= 0.0) & (px < n) & (py >= 0.0) & (py < n)
-        inside &= ((1.0 - t)[None, :] * length[:, None]) >= 1.0
+        inside &= ((1.0 - t) * length[:, None]) >= 1.0
         ci = px.to(torch.int64) * n + py.to(torch.int64)
         ci = torch.where(inside, ci, self._c)
         # The tolerance is a fixed margin, not a multiple of sqrt(P): the variance of a cell
@@ -760,10 +768,9 @@ class ElevationMap:
         g2 = cfg.mahalanobis_gate**2
         ne = (self._h - tz).index_select(0, cell)
         ne -= zr  # h - z: minus the innovation
-        gate = self._p.index_select(0, cell)
-        gate += r
-        gate *= g2
-        acc = (ne * ne) <= gate
+        # Gate (h - z)^2 <= g^2 (P + r), evaluated as (h - z)^2 / g^2 - P <= r in two passes.
+        lhs = torch.addcmul(self._p.neg().index_select(0, cell), ne, ne, value=1.0 / g2)
+        acc = lhs <= r
         w_acc = torch.where(acc, w, 0.0)
         n_acc = acc.to(self._dtype) if weights is None else torch.where(acc, weights, 0.0)
         # Scatter-adds into _LANES interleaved copies of the grid, summed afterwards:

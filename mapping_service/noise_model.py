@@ -111,11 +111,12 @@ class StructuredLightNoise:
             ``sigma_n^2 R_zx^2 + sigma_l^2 (1 - R_zx^2)``.
         """
         alpha = min(max(float(r_zx) ** 2, 0.0), 1.0)
+        sc = self.scale
         dc = depth_m - self.normal_c_m
-        sn = torch.mul(dc, dc).mul_(self.scale * self.normal_b_per_m).add_(
-            self.scale * self.normal_a_m)
-        var = sn.mul_(sn).mul_(alpha)
-        if self.lateral_factor > 0.0 and alpha < 1.0:
-            kl2 = (self.scale * self.lateral_factor) ** 2 * (1.0 - alpha)
-            var.addcmul_(depth_m, depth_m, value=kl2)
-        return var
+        a = torch.tensor(sc * self.normal_a_m, dtype=depth_m.dtype, device=depth_m.device)
+        sn = torch.addcmul(a, dc, dc, value=sc * self.normal_b_per_m)  # sigma_n, one pass
+        kl2 = (sc * self.lateral_factor) ** 2 * (1.0 - alpha)
+        if kl2 > 0.0:
+            var = torch.mul(depth_m, depth_m).mul_(kl2)
+            return var.addcmul_(sn, sn, value=alpha)
+        return sn.mul_(sn).mul_(alpha)
