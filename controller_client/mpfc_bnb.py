@@ -182,6 +182,9 @@ class CondensedMIQP:
     _rows: dict[str, np.ndarray] = field(default_factory=dict, init=False, repr=False)
 
     def __post_init__(self) -> None:
+        self._normals_list = self.normal.tolist()
+        self._offsets_list = self.offset.tolist()
+        self._pcol_list = self.p_cols.tolist()
         nf = self.row_start.shape[0] - 1
         if (self.Fs.shape != (int(self.row_start[-1]), 2) or self.cs.shape != (self.Fs.shape[0],)
                 or self.normal.shape != (nf, 3) or self.offset.shape != (nf,)
@@ -284,12 +287,12 @@ class CondensedMIQP:
         return [int(i) for i in np.flatnonzero(viol <= self.primal_tol)]
 
     def big_m_satisfied(self, assignment: Sequence[int], z: np.ndarray,
-                        ball: tuple[np.ndarray, float] | None = None) -> bool:
+                        ball: tuple[list[float], float] | None = None) -> bool:
         """Whether ``z`` satisfies every relaxed (big-M) row of ``assignment``.
 
         The chosen foothold's own rows hold at ``z`` already, so checking all
         rows against ``M`` is the same as checking the unchosen ones.
-        ``ball`` (centre (3,), radius) must contain every foothold's corners:
+        ``ball`` (centre (3,) sequence, radius) must contain every foothold's corners:
         each relaxed row is at most the distance from the step to a corner of
         its foothold (unit rows and normals), so a step within ``M - radius``
         of the centre satisfies them all without the full test.
@@ -297,14 +300,24 @@ class CondensedMIQP:
         if self.n_footholds <= 1 or self.n_steps == 0:
             return True
         M, tol = self.big_m, self.primal_tol
+        if ball is not None and ball[1] <= M:
+            # Plain floats: this runs at every leaf.
+            (cx, cy, cz), reach2 = ball[0], (M - ball[1]) ** 2
+            zl = z.tolist()
+            inside = True
+            for j, a in enumerate(assignment):
+                n = self._normals_list[a]
+                px, py = zl[self._pcol_list[j][0]], zl[self._pcol_list[j][1]]
+                pz = (self._offsets_list[a] - n[0] * px - n[1] * py) / n[2]
+                if (px - cx) ** 2 + (py - cy) ** 2 + (pz - cz) ** 2 > reach2:
+                    inside = False
+                    break
+            if inside:
+                return True
         P = z[self.p_cols]  # (S, 2)
         a = np.asarray(assignment)
         na = self.normal[a]
         pz = (self.offset[a] - np.einsum("ij,ij->i", na[:, :2], P)) / na[:, 2]
-        if ball is not None:
-            d = np.column_stack([P, pz]) - ball[0]
-            if float(np.max(np.einsum("ij,ij->i", d, d))) <= (M - ball[1]) ** 2 and ball[1] <= M:
-                return True
         if float(np.max(self.Fs @ P.T - self.cs[:, None])) > M + tol:
             return False
         plane = self.normal[:, :2] @ P.T + np.outer(self.normal[:, 2], pz) - self.offset[:, None]
@@ -456,7 +469,7 @@ class _NodeSolver:
         return None, float("inf")
 
     def solve_exact_leaf(self, assignment: Sequence[int], warm: np.ndarray | None = None,
-                         ball: tuple[np.ndarray, float] | None = None,
+                         ball: tuple[list[float], float] | None = None,
                          ) -> tuple[np.ndarray | None, float]:
         """Leaf QP, exact: re-solved with every big-M row when the first solve violates one."""
         z, cost = self.solve(assignment, warm)
@@ -564,14 +577,15 @@ class _Geometry:
         self.prob = prob
         nf = prob.n_footholds
         V, self.ok = prob.corners()
-        self.ball: tuple[np.ndarray, float] | None = None
+        self.ball: tuple[list[float], float] | None = None
         if np.all(self.ok) and nf:
             owner = np.repeat(np.arange(nf), np.diff(prob.row_start))
             n = prob.normal[owner]
             h = (prob.offset[owner] - np.einsum("ij,ij->i", n[:, :2], V)) / n[:, 2]
             P3 = np.column_stack([V, h])
             centre = 0.5 * (P3.min(axis=0) + P3.max(axis=0))
-            self.ball = (centre, float(np.sqrt(np.max(np.sum((P3 - centre) ** 2, axis=1)))))
+            self.ball = (centre.tolist(),
+                         float(np.sqrt(np.max(np.sum((P3 - centre) ** 2, axis=1)))))
         self.V = V
         self.nxt = prob.next_row()
         self.starts = prob.row_start[:-1]

@@ -121,7 +121,7 @@ def random_instances(n_footholds: int, count: int, seed: int) -> list[Instance]:
     return [random_instance(rng, mpfc, n_footholds) for _ in range(count)]
 
 
-@pytest.mark.parametrize("n_footholds", [1, 3, 5, pytest.param(10, marks=pytest.mark.slow)])
+@pytest.mark.parametrize("n_footholds", [1, 3, 5, 10])
 def test_optimal_against_brute_force(n_footholds: int) -> None:
     """>= 200 seeded terrains per count: same optimum as enumerating every assignment."""
     mpfc = MPFC(PARAMS)
@@ -345,3 +345,22 @@ def test_two_mode_horizon_and_zoh_reset() -> None:
         if sol:
             assert abs(sol.cost - ref.cost) <= 1e-7 * max(1.0, ref.cost)
             check_plan(sol, inst)
+
+
+def test_binding_big_m_rows_stay_exact() -> None:
+    """With a small M the relaxed rows of unchosen footholds bind: leaves re-solve with them."""
+    tight = MPFC(dataclasses.replace(PARAMS, big_m=0.6))
+    loose = MPFC(PARAMS)
+    changed = 0
+    for inst in random_instances(5, 40, seed=13):
+        sol = solve(tight, inst)
+        assert sol.problem is not None
+        ref = solve_brute_force(sol.problem)
+        assert bool(sol) == ref.feasible
+        if not sol:
+            continue
+        assert abs(sol.cost - ref.cost) <= 1e-7 * max(1.0, ref.cost)
+        base = solve(loose, inst)
+        if not base or sol.cost > base.cost * (1 + 1e-6) + 1e-9:
+            changed += 1
+    assert changed >= 3  # the tight rows really changed those optima
