@@ -976,6 +976,13 @@ class MPFC:
         self._tail: TailStructure | None = None
         self._stack_cache: tuple[tuple[int, ...], tuple[ConvexFoothold, ...],
                                  StackedFootholds] | None = None
+        # Set-up work done once here rather than in the first solve: the response of
+        # modes 2..N and the static rows of both stance sides.
+        for side in ("left", "right"):
+            dummy = self.build_problem(np.zeros(4), np.zeros(3), side, [], (0.0, 0.0), p.t_ss_s)
+            if self._tail is None and dummy.N > 1:
+                self._tail = tail_structure(dummy)
+            condense(dummy, self._tail)
 
     def reset(self) -> None:
         """Forget the previous solve (warm start and end-of-swing box)."""
