@@ -43,15 +43,14 @@ coefficients). For a cell with prior ``(h, P)``:
 3. If the cell is empty, or its rejected points have outnumbered its
    accepted ones in ``reseed_frames`` consecutive frames and add up to
    ``reseed_min_points`` (the map persistently disagrees with the sensor:
-   the surface changed),
-   the cell is **re-seeded** from this frame alone: the reference is the
-   per-cell median of the frame's heights, and the points within
-   ``g sqrt(2 r_i)`` of it are fused in information form from no prior
-   (``P = 1 / sum w``). Otherwise rejected points are discarded. Requiring
-   persistence keeps a noise tail or an outlier from replacing a good cell
-   (and from biasing cells toward their tails), while a cell seeded by an
-   outlier is corrected within a few frames even when it sees one point per
-   frame.
+   the surface changed), the cell is **re-seeded** from this frame alone:
+   the reference is the per-cell median of the frame's heights, and the
+   points within ``g sqrt(2 r_i)`` of it are fused in information form from
+   no prior (``P = 1 / sum w``). Otherwise rejected points are discarded.
+   Requiring persistence keeps a noise tail or an outlier from replacing a
+   good cell (and from biasing cells toward their tails), while a cell
+   seeded by an outlier is corrected within a few frames even when it sees
+   one point per frame.
 
 Why the batch form and not sequential per-point updates (ANYbotics): without
 the gate the two are the same estimator (both give ``P = 1 / (1/P0 + sum
@@ -59,7 +58,7 @@ w)``), but with a gate the sequential result depends on the order of the
 points, which for a depth image is an accident of the pixel layout, and its
 chain of dependent updates cannot run in parallel. The batch form gates
 every point against the same prior, so it is order-free, deterministic and
-maps onto a few scatter-adds (``index_add_``) over all points at once. The
+maps onto four scatter-adds (``scatter_add_``) over all points at once. The
 price is that the points of one frame cannot refine each other's gate; the
 median re-seed covers the case where that matters (empty or changed cells).
 Unlike elevation_mapping_cupy, points are not averaged per cell before the
@@ -68,22 +67,24 @@ points (the flat-plane test checks it within 10 %); ``min_variance_m2``
 floors it (ANYbotics clamps at 0.003^2 m^2).
 
 Other steps of one :meth:`ElevationMap.update`, in order: variance growth
-``P += q dt`` (process noise), recentring on the robot base by whole cells,
-the crop of :mod:`mapping_service.preprocess`, a maximum height above the
-sensor, visibility clearing (below), the fusion, and dropping cells whose
-variance exceeds ``max_variance_m2``.
+``P += q dt`` (process noise) and dropping cells whose variance exceeds
+``max_variance_m2``, recentring on the robot base by whole cells, the crop of
+:mod:`mapping_service.preprocess`, a maximum height above the sensor,
+visibility clearing (below, followed by the same drop), then the fusion.
 
 Visibility clearing: up to ``visibility_rays`` rays per frame (a fixed
 stride over the pixels, offset by the update count, so successive frames
-cover all pixels) are marched through the grid from the sensor to their end
-point at steps of at most one cell (from where the ray drops below the
-highest stored surface; above it nothing can conflict). A cell whose stored surface lies more
-than ``visibility_margin_m`` above the ray everywhere in the cell
+cover all pixels) are marched through the grid toward their end point at
+steps of at most one cell, from where the ray drops below the highest
+stored surface (above it nothing can conflict). A cell whose stored surface
+lies more than ``visibility_margin_m`` above the ray everywhere in the cell
 (the ray's highest point in the cell is bounded using the ray's slope) has
 been seen through: it loses confidence (``P += visibility_variance_m2``),
 and once ``P > max_variance_m2`` it is dropped. Cells within one cell of the
-end point are not tested. So an obstacle that is taken away leaves no
-ghost: rays to the floor or wall behind it pass through its old volume.
+end point are not tested, and a ray whose end point lies far below the
+surface stored in its own cell is not used (an outlier more likely than a
+view through the map). So an obstacle that is taken away leaves no ghost:
+rays to the floor or wall behind it pass through its old volume.
 
 Determinism: on the CPU the result is a deterministic function of the
 inputs and the sequence of calls (scatter-adds run in a fixed order; sorts
