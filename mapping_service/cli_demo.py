@@ -1,10 +1,18 @@
-"""``footholds demo``: the mapping service and a controller client as two processes.
+"""``footholds demo`` (``make demo``): score the pipeline on the built-in recordings, then walk.
 
-Spawns ``python -m mapping_service --source truth:stairs`` and
-``python -m controller_client`` on free loopback ports, lets the client walk
-for a few seconds and prints what it received (footholds per set, their
-heights, latency percentiles). The two talk only over the wire: this module
-starts them as subprocesses and imports neither's internals.
+1. **Evaluation** (the main job): the built-in recordings ``curb``,
+   ``stairs`` and ``stepping_stones`` (camera noise and estimator drift on)
+   are generated once into the cache (``$FOOTHOLDS_CACHE``), ``footholds
+   eval`` runs on them in parallel processes, and the summary table, the
+   targets of issue 7 and the report folder (``--report``, default
+   ``reports/demo``) are printed.
+2. **Walk**: ``python -m mapping_service --source truth:stairs`` and
+   ``python -m controller_client`` as two processes on free loopback ports;
+   the client walks for ``--duration-s`` and prints what it received
+   (footholds per set, their heights, latency percentiles). The two talk
+   only over the wire: this module starts them as subprocesses.
+
+``--eval-only`` and ``--walk-only`` run one part.
 """
 
 from __future__ import annotations
@@ -22,8 +30,49 @@ __all__ = ["register", "run_demo"]
 _SERVICE_MARGIN_S = 30.0
 
 
+#: The recordings the demo scores (issue 7: curb, stairs, stepping stones).
+DEMO_RECORDINGS = ("curb", "stairs", "stepping_stones")
+
+
 def run_demo(args: argparse.Namespace) -> int:
-    """Run both processes; return the client's exit status."""
+    """Evaluation, then the walk (see the module docstring); non-zero if a part failed."""
+    rc = 0
+    if not args.walk_only:
+        rc = _run_evaluation(args)
+    if not args.eval_only:
+        rc = rc or _run_walk(args)
+    return rc
+
+
+def _run_evaluation(args: argparse.Namespace) -> int:
+    import time
+
+    from datasets.builtin import builtin_recording
+    from datasets.report import summary_table, target_verdicts, write_report
+    from mapping_service.cli_eval import evaluate_many
+    from mapping_service.pipeline import PipelineConfig
+
+    t0 = time.perf_counter()
+    for name in DEMO_RECORDINGS:
+        print(f"demo: recording {name}: {builtin_recording(name)}", flush=True)
+    evals = evaluate_many([f"builtin:{n}" for n in DEMO_RECORDINGS], PipelineConfig(),
+                          jobs=args.jobs, clock=args.latency_clock,
+                          show_progress=not args.no_progress)
+    print("\ndemo: foothold quality on the built-in recordings (heights and jitter in cm, "
+          "latency in ms)")
+    print(summary_table(evals), flush=True)
+    for name, key, op, val, ok in target_verdicts(evals):
+        if not ok:
+            v = next(e.summary[key] for e in evals if e.name == name)
+            print(f"demo: {name}: {key} = {v:.4g} misses its target ({op} {val})")
+    md = write_report(evals, args.report)
+    print(f"demo: report in {md.parent.resolve()} (open {md.name}); latency clock "
+          f"{args.latency_clock}; {time.perf_counter() - t0:.0f} s\n", flush=True)
+    return 0
+
+
+def _run_walk(args: argparse.Namespace) -> int:
+    """Run the service and the client; return the client's exit status."""
     port = free_base_port()
     base = f"tcp://127.0.0.1:{port}"
     service_cmd = [sys.executable, "-m", "mapping_service", "--source", f"truth:{args.terrain}",
@@ -53,8 +102,18 @@ def run_demo(args: argparse.Namespace) -> int:
 
 def register(sub: Any) -> None:
     """Add ``demo`` to the ``footholds`` command."""
-    p = sub.add_parser("demo", help="run the mapping service and a walking client on stairs")
+    p = sub.add_parser("demo", help="score the pipeline on the built-in recordings, then run "
+                                    "the service and a walking client on stairs")
     p.add_argument("--duration-s", type=float, default=5.0, help="walk duration (s)")
+    p.add_argument("--report", default="reports/demo",
+                   help="evaluation report folder (default: %(default)s)")
+    p.add_argument("--jobs", type=int, default=None, help="evaluation worker processes")
+    p.add_argument("--latency-clock", choices=("wall", "thread"), default="wall",
+                   help="latency clock of the evaluation (see footholds eval)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    part = p.add_mutually_exclusive_group()
+    part.add_argument("--eval-only", action="store_true", help="only the evaluation")
+    part.add_argument("--walk-only", action="store_true", help="only the two-process walk")
     p.add_argument("--terrain", default="stairs",
                    help="built-in terrain (flat, curb, stairs, stepping_stones, slope, random)")
     p.set_defaults(func=run_demo)
