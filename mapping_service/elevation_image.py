@@ -32,6 +32,7 @@ Examples
 
 from __future__ import annotations
 
+import functools
 import logging
 import pathlib
 from dataclasses import dataclass
@@ -119,12 +120,14 @@ class GridGeometry:
         org = (float(corner_xy[0]) + 0.5 * res, float(corner_xy[1]) + 0.5 * res)
         return cls((int(shape[0]), int(shape[1])), res, org, (1.0, 0.0), (0.0, 1.0))
 
-    @property
+    @functools.cached_property
     def matrix(self) -> np.ndarray:
-        """(2, 2) matrix ``M`` with ``xy = origin + res * M @ (i, j)``."""
-        return np.array(
+        """(2, 2) matrix ``M`` with ``xy = origin + res * M @ (i, j)`` (read-only)."""
+        m = np.array(
             [[self.row_axis[0], self.col_axis[0]], [self.row_axis[1], self.col_axis[1]]]
         )
+        m.setflags(write=False)
+        return m
 
     def cell_center(self, i: float, j: float) -> np.ndarray:
         """(2,) map-frame xy of the centre of cell ``(i, j)`` (fractional indices allowed)."""
