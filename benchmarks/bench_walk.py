@@ -73,6 +73,44 @@ def _trial(case: dict[str, Any], seed: int, max_time_s: float) -> dict[str, Any]
     return s
 
 
+def _osc_solver_comparison(report: BenchReport, n: int = 300) -> None:
+    """OSC tick (pinocchio + QP) with DAQP (the project's choice) and OSQP, same states."""
+    from benchmarks.common import time_calls
+    from controller_client.osc import BipedOsc, OscConfig, OscReference
+    from controller_client.robot import RobotSample
+    from controller_client.swing import SwingConfig, SwingTrajectory
+    from sim.biped import biped_model, generate_urdf
+
+    model = biped_model()
+    urdf = generate_urdf(model)
+    rng = np.random.default_rng(0)
+    samples = []
+    for _ in range(20):
+        q = model.nominal_vector() + rng.normal(scale=0.02, size=len(model.joint_names))
+        samples.append(RobotSample(
+            time_s=0.0, base_position=np.array([0.0, 0.0, model.nominal_base_height_m]),
+            base_quat_wxyz=np.array([1.0, 0.0, 0.0, 0.0]),
+            base_linear_velocity=rng.normal(scale=0.1, size=3),
+            base_angular_velocity=rng.normal(scale=0.1, size=3),
+            joint_names=model.joint_names, joint_positions=q,
+            joint_velocities=rng.normal(scale=0.2, size=len(model.joint_names))))
+    for solver in ("daqp", "osqp"):
+        osc = BipedOsc(urdf, model.joint_names, model.torque_limits_nm, OscConfig(solver=solver))
+        osc.wbm.set_from_sample(samples[0])
+        foot = osc.wbm.frame_pose(osc.f_foot["left"])[:3, 3]
+        start = osc.wbm.frame_pose(osc.f_foot["right"])[:3, 3]
+        traj = SwingTrajectory.plan(start, start + [0.25, 0.0, 0.0], 0.32, SwingConfig())
+        ref = OscReference("left", False, foot, 0.85, swing=traj, swing_time_s=0.1)
+        counter = iter(range(10**9))
+
+        def tick(osc: BipedOsc = osc, ref: OscReference = ref,
+                 counter: Any = counter) -> None:
+            osc.compute(samples[next(counter) % len(samples)], ref)
+
+        report.add_stats({"case": "osc_single_stance"}, "footholds" if solver == "daqp"
+                         else "osqp", "osc_tick", "ms", time_calls(tick, n))
+
+
 def run(args: argparse.Namespace) -> BenchReport:
     """Run the trials of every selected case."""
     names = [c for c in args.cases.split(",") if c]
@@ -82,6 +120,10 @@ def run(args: argparse.Namespace) -> BenchReport:
     report = BenchReport(NAME, params={"trials": args.trials, "max_time_s": args.max_time,
                                        "cases": names, "physics_hz": 1000, "osc_hz": 1000,
                                        "mpfc_hz": 100})
+    _osc_solver_comparison(report)
+    rows_osc = {r["method"]: r for r in report.results if r["metric"] == "osc_tick"}
+    report.add_ratio({"case": "osc_single_stance"}, "osqp/footholds(daqp) median osc_tick",
+                     rows_osc["osqp"]["median"] / rows_osc["footholds"]["median"])
     for name in names:
         case = CASES[name]
         rows = [_trial(case, seed, args.max_time) for seed in range(args.trials)]

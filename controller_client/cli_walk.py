@@ -78,6 +78,7 @@ class WalkSetup:
     ``push`` is ``(time_s, impulse_ns (3,))`` applied to the pelvis.
     ``seed`` draws the initial perturbation (joint angles +-``init_noise_rad``).
     ``goal_x_m`` ends the walk when the pelvis passes that x.
+    ``source_factory(terrain)`` overrides the foothold source (tests).
     """
 
     terrain: str = "flat"
@@ -91,6 +92,7 @@ class WalkSetup:
     terrain_overrides: dict[str, Any] = field(default_factory=dict)
     walker: WalkerConfig = field(default_factory=WalkerConfig)
     goal_x_m: float | None = None
+    source_factory: Callable[[Any], Any] | None = None
 
 
 @dataclass
@@ -152,7 +154,9 @@ def simulate_walk(setup: WalkSetup, clock: Callable[[], float] = time.perf_count
     robot.biped.reset(robot.biped.base_pose(), q)
     source: Any
     closers: list[Callable[[], None]] = []
-    if setup.footholds == "truth":
+    if setup.source_factory is not None:
+        source = setup.source_factory(terrain)
+    elif setup.footholds == "truth":
         source = TerrainFootholds(terrain)
     else:
         source, closers = _service_source(

@@ -61,6 +61,8 @@ __all__ = [
 
 logger = logging.getLogger(__name__)
 
+_EYE3 = np.eye(3)
+
 
 @dataclass(frozen=True)
 class TaskGains:
@@ -364,11 +366,13 @@ class OscQP:
         t0 = bias[self.act]
         hq = np.zeros((n, n))
         fq = np.zeros(n)
-        for t in tasks:
-            w = t.weight
-            jw = t.jacobian * w[:, None]
-            hq[:nv, :nv] += t.jacobian.T @ jw
-            fq[:nv] += jw.T @ (t.jdot_v - t.accel)
+        if tasks:
+            j_all = np.vstack([t.jacobian for t in tasks])
+            w_all = np.concatenate([t.weight for t in tasks])
+            e_all = np.concatenate([t.jdot_v - t.accel for t in tasks])
+            jw = j_all * w_all[:, None]
+            hq[:nv, :nv] += j_all.T @ jw
+            fq[:nv] += jw.T @ e_all
         if nc:
             hq[:nv, :nv] += cfg.contact_weight * jc.T @ jc
             fq[:nv] += cfg.contact_weight * jc.T @ jcdv
@@ -402,23 +406,28 @@ class OscQP:
         mu = cfg.friction_coefficient
         for k, c in enumerate(contacts):
             o = nv + int(offs[k])
-            r = np.eye(3) if c.rotation is None else np.asarray(c.rotation)
-            # Local (sole-frame) force and moment rows: f_l = R^T f, m_l = R^T m.
-            fl = np.zeros((3, n))
-            fl[:, o:o + 3] = r.T
-            cr = [fl[2], fl[0] - mu * fl[2], -fl[0] - mu * fl[2], fl[1] - mu * fl[2],
-                  -fl[1] - mu * fl[2]]
+            # Rows on the contact's own variables (local frame: f_l = R^T f, m_l = R^T m).
+            r_t = _EYE3 if c.rotation is None else np.asarray(c.rotation).T
+            small = np.zeros((5 if c.dim == 3 else 11, c.dim))
+            fz = r_t[2]
+            small[0, :3] = fz
+            small[1, :3] = r_t[0] - mu * fz
+            small[2, :3] = -r_t[0] - mu * fz
+            small[3, :3] = r_t[1] - mu * fz
+            small[4, :3] = -r_t[1] - mu * fz
             if c.dim == 6:
-                ml = np.zeros((3, n))
-                ml[:, o + 3:o + 6] = r.T
                 lx, wy = c.half_length_m, c.half_width_m
-                cr += [ml[0] - wy * fl[2], -ml[0] - wy * fl[2],  # roll: CoP across the sole
-                       ml[1] - lx * fl[2], -ml[1] - lx * fl[2],  # pitch: CoP along the sole
-                       ml[2] - mu * wy * fl[2], -ml[2] - mu * wy * fl[2]]
-            block = np.array(cr)
+                small[5, 3:], small[5, :3] = r_t[0], -wy * fz  # roll: CoP across the sole
+                small[6, 3:], small[6, :3] = -r_t[0], -wy * fz
+                small[7, 3:], small[7, :3] = r_t[1], -lx * fz  # pitch: CoP along the sole
+                small[8, 3:], small[8, :3] = -r_t[1], -lx * fz
+                small[9, 3:], small[9, :3] = r_t[2], -mu * wy * fz  # yaw friction moment
+                small[10, 3:], small[10, :3] = -r_t[2], -mu * wy * fz
+            block = np.zeros((small.shape[0], n))
+            block[:, o:o + c.dim] = small
             rows.append(block)
-            blo = np.full(len(cr), -np.inf)
-            bhi = np.zeros(len(cr))
+            blo = np.full(small.shape[0], -np.inf)
+            bhi = np.zeros(small.shape[0])
             blo[0], bhi[0] = 0.0, np.inf
             lo.append(blo)
             hi.append(bhi)

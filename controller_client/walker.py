@@ -83,17 +83,22 @@ class WalkerConfig:
         H of the CoM reference plane (authors' simulation: 0.85 m).
     stand_time_s : float
         Double stance before the first step.
-    alip_momentum : {"com", "contact"}
-        The ALIP's ``L``: ``"contact"`` is the whole-body angular momentum
-        about the contact point (the paper's definition); ``"com"`` leaves out
-        the centroidal part, ``m (c - p) x v_c``, so that ``L`` and the CoM
-        velocity obey the ALIP relation exactly. Measured here: with
-        ``"contact"`` the lateral momentum at touchdown fell 15-20 % short of
-        the MPFC's prediction every step (the swing leg and pelvis carry
-        centroidal momentum), and the gait widened until it fell.
+    alip_momentum : {"contact", "com", "hybrid"}
+        The ALIP's ``L``: ``"contact"`` (default) is the whole-body angular
+        momentum about the contact point (the paper's definition); ``"com"``
+        leaves out the centroidal part, ``m (c - p) x v_c``, so that ``L`` and
+        the CoM velocity obey the ALIP relation exactly; ``"hybrid"`` takes
+        the lateral component from ``"com"`` and the sagittal from
+        ``"contact"``. Measured here (3 seeds each): ``"contact"`` walked 10 s
+        at 0.5 m/s 3/3 but stepped in place 0/3 (the lateral momentum at
+        touchdown fell 15-20 % short of the MPFC's prediction each step, the
+        swing leg and pelvis carrying centroidal momentum); ``"com"`` stepped
+        in place 3/3 and walked 0/3; ``"hybrid"`` 0/3 for both.
     ds_alip_task : bool
         In double stance, also ask the OSC for the ALIP CoM acceleration about
-        the virtual CoP moving to the new foot (the MPFC's reset model).
+        the virtual CoP moving to the new foot (the MPFC's reset model). Off
+        by default: with ``"contact"`` momentum it made flat walking fail
+        (0/3 against 3/3 seeds).
     contact_edge_offset_m : float
         Offset of the ALIP contact point from the sole's centre line towards
         its inner edge. A blade foot of non-zero width balances on its inner
@@ -124,8 +129,8 @@ class WalkerConfig:
     stand_time_s: float = 0.6
     weight_shift_fraction: float = 0.8
     contact_edge_offset_m: float = 0.0
-    alip_momentum: str = "com"
-    ds_alip_task: bool = True
+    alip_momentum: str = "contact"
+    ds_alip_task: bool = False
     speed_ramp_mps2: float = 0.5
     touchdown_min_fraction: float = 0.5
     touchdown_late_s: float = 0.05
@@ -144,7 +149,7 @@ class WalkerConfig:
         check_nonnegative(o, "stand_time_s", self.stand_time_s)
         check_nonnegative(o, "touchdown_late_s", self.touchdown_late_s)
         check_range(o, "contact_edge_offset_m", self.contact_edge_offset_m, 0.0, 0.1)
-        check_choice(o, "alip_momentum", self.alip_momentum, ("com", "contact"))
+        check_choice(o, "alip_momentum", self.alip_momentum, ("com", "contact", "hybrid"))
         check_range(o, "touchdown_min_fraction", self.touchdown_min_fraction, 0.0, 1.0)
         check_range(o, "weight_shift_fraction", self.weight_shift_fraction, 0.0, 1.0)
         ratio = self.control_rate_hz / self.mpfc_rate_hz
@@ -377,10 +382,15 @@ class Walker:
         r_y = yaw_rotation(self.yaw)
         rel_w = w.com - self.stance_foot
         rel = r_y.T @ rel_w
-        if self.config.alip_momentum == "contact":
-            lam = r_y.T @ w.angular_momentum_about(self.stance_foot)
-        else:
-            lam = r_y.T @ (w.total_mass_kg * np.cross(rel_w, w.com_velocity))
+        l_contact = r_y.T @ w.angular_momentum_about(self.stance_foot)
+        l_com = r_y.T @ (w.total_mass_kg * np.cross(rel_w, w.com_velocity))
+        mode = self.config.alip_momentum
+        if mode == "contact":
+            lam = l_contact
+        elif mode == "com":
+            lam = l_com
+        else:  # "hybrid": lateral from the CoM motion, sagittal about the contact
+            lam = np.array([l_com[0], l_contact[1], 0.0])
         return np.array([rel[0], rel[1], lam[0], lam[1]])
 
     def _update_speed(self, t_s: float) -> None:

@@ -41,3 +41,46 @@ def test_same_seed_same_trajectory_other_seed_differs() -> None:
     np.testing.assert_array_equal(a, b)
     assert [t.time_s for t in runs[0].touchdowns] == [t.time_s for t in runs[1].touchdowns]
     assert not np.array_equal(a, c)
+
+
+class _SilentAfter:
+    """True footholds whose age grows without bound after ``t_silent_s`` (a dead service)."""
+
+    def __init__(self, terrain: object, t_silent_s: float) -> None:
+        from controller_client.walker import TerrainFootholds
+
+        self.inner = TerrainFootholds(terrain)
+        self.t_silent_s = t_silent_s
+
+    def latest(self, now_s: float, robot_xy: np.ndarray) -> tuple[list, float]:
+        fhs, _ = self.inner.latest(min(now_s, self.t_silent_s), robot_xy)
+        return list(fhs), max(0.0, now_s - self.t_silent_s)
+
+    def send_state(self, state: object) -> None:
+        pass
+
+
+@pytest.mark.timeout(240)
+def test_stale_footholds_keep_last_then_stop() -> None:
+    """Footholds stop at 2 s: kept while younger than 1 s, then the walker plans on the plane
+    under the stance foot and slows to a stop without falling."""
+    res = simulate_walk(WalkSetup(speed_mps=0.4, duration_s=6.0, seed=0,
+                                  source_factory=lambda t: _SilentAfter(t, 2.0)))
+    s = res.summary
+    counts = s["foothold_policy"]
+    assert counts.get("fresh", 0) > 0 and counts.get("stale", 0) > 0 and counts.get("stop", 0) > 0
+    # 1 s of "stale" at 100 Hz (only single-stance ticks solve): between 50 and 100 solves
+    assert 40 <= counts["stale"] <= 100
+    assert not s["fell"], s
+    v = np.array(res.log.com_velocity)
+    assert abs(v[-1000:, 0].mean()) < 0.15
+
+
+@pytest.mark.timeout(300)
+def test_footholds_from_the_mapping_service_over_foothold_api() -> None:
+    pytest.importorskip("mapping_service.truth_source")
+    res = simulate_walk(WalkSetup(speed_mps=0.3, duration_s=3.0, seed=0, footholds="service"))
+    s = res.summary
+    assert not s["fell"], s
+    assert s["foothold_policy"].get("fresh", 0) > 0.9 * sum(s["foothold_policy"].values())
+    assert res.log.footholds_seen
