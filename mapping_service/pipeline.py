@@ -51,6 +51,7 @@ Examples
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 import time
@@ -84,6 +85,9 @@ __all__ = [
     "PipelineInputError",
     "STAGES",
     "snapshot_to_grid",
+    "stand_in_state",
+    "pipeline_segmentation_config",
+    "MIN_AREA_M2",
 ]
 
 log = logging.getLogger(__name__)
@@ -95,6 +99,23 @@ STAGES = ("drift", "map_update", "snapshot", "segmentation", "total")
 #: How far below the sensor the feet of a stand-in state are put when a recording has no
 #: robot state: far enough that no foot box meets any point (the boxes reach 0.5 m up).
 _ABSENT_FEET_BELOW_M = 1000.0
+
+
+#: Smallest region and ACD piece kept (m^2). The paper drops pieces under 0.1 m^2; the
+#: built-in stepping stones (0.4 x 0.4 m) keep 0.3 x 0.3 = 0.09 m^2 inside the 5 cm margin,
+#: so that filter removes every stone (measured on the built-in recording: coverage 0.28
+#: with 0.1, 0.52 with 0.05, precision 1.0 with both). 0.05 m^2 still exceeds a Cassie-size
+#: foot (about 0.2 x 0.05 m) by a factor of five.
+MIN_AREA_M2 = 0.05
+
+
+def pipeline_segmentation_config() -> TerrainSegmentationConfig:
+    """The segmentation defaults with the pipeline's area filters (:data:`MIN_AREA_M2`)."""
+    base = TerrainSegmentationConfig()
+    return dataclasses.replace(
+        base,
+        regions=dataclasses.replace(base.regions, min_area_m2=MIN_AREA_M2),
+        decomposition=dataclasses.replace(base.decomposition, min_piece_area_m2=MIN_AREA_M2))
 
 
 class PipelineInputError(FootholdsError, ValueError):
@@ -114,7 +135,10 @@ class PipelineConfig:
     drift : DriftConfig
         Which corrector runs (smoother, the paper's rule, none).
     segmentation : TerrainSegmentationConfig
-        Filters, steppability, regions, decomposition and id tracking.
+        Filters, steppability, regions, decomposition and id tracking. The
+        segmentation defaults except for the area filters: regions and ACD
+        pieces are kept from 0.05 m^2 instead of the paper's 0.1 m^2
+        (:data:`MIN_AREA_M2`), see there.
     device : str
         Torch device of the map, ``"cpu"`` or ``"cuda"``.
     min_segment_valid_cells : int
@@ -127,7 +151,8 @@ class PipelineConfig:
 
     elevation: ElevationMapConfig = field(default_factory=ElevationMapConfig)
     drift: DriftConfig = field(default_factory=DriftConfig)
-    segmentation: TerrainSegmentationConfig = field(default_factory=TerrainSegmentationConfig)
+    segmentation: TerrainSegmentationConfig = field(
+        default_factory=lambda: pipeline_segmentation_config())
     device: str = "cpu"
     min_segment_valid_cells: int = 16
     max_footholds: int = FootholdSet.MAX_FOOTHOLDS
