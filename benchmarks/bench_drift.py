@@ -38,7 +38,6 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 
-from .common import BenchReport, versions
 from foothold_api.messages import StanceSide
 from mapping_service.drift import (
     DriftConfig,
@@ -57,6 +56,8 @@ from mapping_service.drift import (
     run_drift_loop,
     simulate_drift,
 )
+
+from .common import BenchReport, versions
 
 NAME = "drift"
 HELP = "stance-foot drift correction: gtsam smoother vs the authors' rule (error, ms/update)"

@@ -33,10 +33,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from benchmarks.common import BenchReport
 from foothold_api.messages import Header, PointCloudFrame, RobotState
 from mapping_service.elevation import ElevationMap, ElevationMapConfig
 from mapping_service.preprocess import PreprocessConfig
+
+from .common import BenchReport
 
 NAME = "elevation"
 HELP = "elevation-map update time (CPU/CUDA) vs a per-point NumPy anchor; soak test"

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 import pathlib
 import pickle
 import subprocess
@@ -90,11 +89,8 @@ def make_foothold_set(n_footholds: int, n_vertices: int, seed: int) -> FootholdS
 def _spawn(func: str, *args: object) -> subprocess.Popen[bytes]:
     """Run ``benchmarks.bench_protocol.<func>(*args)`` in a fresh interpreter."""
     root = pathlib.Path(__file__).resolve().parents[1]
-    env = dict(os.environ)
-    # The repository first: another distribution (dash) installs a top-level "benchmarks".
-    env["PYTHONPATH"] = str(root) + os.pathsep + env.get("PYTHONPATH", "")
-    code = f"from benchmarks.bench_protocol import {func}; {func}(*{args!r})"
-    return subprocess.Popen([sys.executable, "-c", code], cwd=root, env=env)
+    code = f"from footholds_benchmarks.bench_protocol import {func}; {func}(*{args!r})"
+    return subprocess.Popen([sys.executable, "-c", code], cwd=root)
 
 
 def _stop(proc: subprocess.Popen[bytes]) -> None:

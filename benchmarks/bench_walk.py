@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from benchmarks.common import BenchReport
+from .common import BenchReport
 
 NAME = "walk"
 HELP = "walking success over seeded trials, real-time factor, OSC and MPFC times"
@@ -75,11 +75,12 @@ def _trial(case: dict[str, Any], seed: int, max_time_s: float) -> dict[str, Any]
 
 def _osc_solver_comparison(report: BenchReport, n: int = 300) -> None:
     """OSC tick (pinocchio + QP) with DAQP (the project's choice) and OSQP, same states."""
-    from benchmarks.common import time_calls
     from controller_client.osc import BipedOsc, OscConfig, OscReference
     from controller_client.robot import RobotSample
     from controller_client.swing import SwingConfig, SwingTrajectory
     from sim.biped import biped_model, generate_urdf
+
+    from .common import time_calls
 
     model = biped_model()
     urdf = generate_urdf(model)

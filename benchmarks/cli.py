@@ -9,7 +9,6 @@ import pkgutil
 from types import ModuleType
 from typing import Any
 
-
 __all__ = ["register", "discover"]
 
 
