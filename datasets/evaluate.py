@@ -177,11 +177,15 @@ def resolve_dataset(spec: str, cache: str | pathlib.Path | None = None) -> tuple
 
 
 def _expected_frames(reader: Any) -> int | None:
+    """Frames of a footholds recording from its description (as ``record_simulation`` writes)."""
     info = getattr(reader, "info", None)
     try:
         rec = info["recording"]
-        return int(math.floor(rec["seconds"] / rec["camera_period_s"] + 1e-9))
-    except (TypeError, KeyError, ZeroDivisionError):
+        dt = float(info["walk"]["time_step_s"])
+        n_samples = int(math.floor(rec["seconds"] / dt + 1e-9))
+        every = max(1, int(round(rec["camera_period_s"] / dt)))
+        return -(-n_samples // every)
+    except (TypeError, KeyError, ZeroDivisionError, ValueError):
         return None
 
 
