@@ -161,7 +161,6 @@ class NumpyElevationMap:
         res, n = cfg.resolution_m, self.n
         if self.t_last is not None:
             self.p += cfg.process_noise_m2_per_s * (t - self.t_last)
-        self._drop()
         new = (math.floor(state.base_pose[0, 3] / res) - n // 2,
                math.floor(state.base_pose[1, 3] / res) - n // 2)
         dx, dy = new[0] - self.origin[0], new[1] - self.origin[1]
@@ -194,7 +193,7 @@ class NumpyElevationMap:
         iy = np.where(keep, gy, 0).astype(np.int64)
         if cfg.visibility_clearing:
             self._visibility(gx, gy, zr, keep, ix, iy, tr)
-            self._drop()
+        self._drop()
         idx = np.flatnonzero(keep)
         ix, iy, z, dd = ix[idx], iy[idx], zr[idx] + tr[2], d[idx]
         alpha = rot[2, 0] ** 2
@@ -403,6 +402,7 @@ def _soak(report: BenchReport, n_updates: int, n_points: int, rng: np.random.Gen
         speed = 0.5  # m/s
         frames = [synthetic_frames(n_points, 1, rng)[0] for _ in range(n_variants)]
         times = []
+        cpu = []
         rss = []
         t = 0.0
         for k in range(n_updates):
@@ -412,10 +412,11 @@ def _soak(report: BenchReport, n_updates: int, n_points: int, rng: np.random.Gen
             pose[0, 3] = x
             fr = PointCloudFrame(base.header, base.points, pose, image_shape=base.image_shape)
             _sync(dev)
-            w0 = time.perf_counter()
+            w0, c0 = time.perf_counter(), time.process_time()
             m.update(fr, _robot(x), t)
             _sync(dev)
             times.append((time.perf_counter() - w0) * 1e3)
+            cpu.append((time.process_time() - c0) * 1e3)
             if k == window - 1 or k == n_updates - 1:
                 rss.append(_rss_mb())
             t += 1.0 / 30.0
@@ -428,6 +429,12 @@ def _soak(report: BenchReport, n_updates: int, n_points: int, rng: np.random.Gen
                                 "soak_update_time", "ms", times[-window:])
         report.add_ratio(case, "last/first median soak_update_time",
                          last["median"] / first["median"])
+        first_c = report.add_stats({**case, "window": f"first {window}"}, method,
+                                   "soak_update_cpu_time", "ms", cpu[:window])
+        last_c = report.add_stats({**case, "window": f"last {window}"}, method,
+                                  "soak_update_cpu_time", "ms", cpu[-window:])
+        report.add_ratio(case, "last/first median soak_update_cpu_time",
+                         last_c["median"] / first_c["median"])
         report.add_value({**case, "window": f"after first {window}"}, method, "rss", "MB",
                          rss[0])
         report.add_value({**case, "window": "at end"}, method, "rss", "MB", rss[-1])

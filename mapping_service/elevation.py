@@ -67,10 +67,10 @@ points (the flat-plane test checks it within 10 %); ``min_variance_m2``
 floors it (ANYbotics clamps at 0.003^2 m^2).
 
 Other steps of one :meth:`ElevationMap.update`, in order: variance growth
-``P += q dt`` (process noise) and dropping cells whose variance exceeds
-``max_variance_m2``, recentring on the robot base by whole cells, the crop of
-:mod:`mapping_service.preprocess`, a maximum height above the sensor,
-visibility clearing (below, followed by the same drop), then the fusion.
+``P += q dt`` (process noise), recentring on the robot base by whole cells,
+the crop of :mod:`mapping_service.preprocess`, a maximum height above the
+sensor, visibility clearing (below), dropping the cells whose variance
+exceeds ``max_variance_m2``, then the fusion.
 
 Visibility clearing: up to ``visibility_rays`` rays per frame (a fixed
 stride over the pixels, offset by the update count, so successive frames
@@ -603,7 +603,6 @@ class ElevationMap:
         dt = 0.0 if self._t_last is None else t - self._t_last
         if dt > 0.0 and cfg.process_noise_m2_per_s > 0.0:
             self._p.add_(cfg.process_noise_m2_per_s * dt)
-        n_dropped = self._drop_uncertain()
         self.recenter(robot_state.base_pose[:2, 3])
         self._t_last = t
         self._n_updates += 1
@@ -628,7 +627,7 @@ class ElevationMap:
             crop_feet = False  # preprocess() has cropped the feet already
         n_input = int(frame.points.shape[0])
         if pts.shape[0] == 0:
-            return UpdateStats(n_input, 0, 0, 0, 0, 0, 0, n_dropped)
+            return UpdateStats(n_input, 0, 0, 0, 0, 0, 0, self._drop_uncertain())
 
         # Grid coordinates (in cells) and height relative to the sensor, one product for all.
         lin = torch.as_tensor(np.column_stack([rot[0] / res, rot[1] / res, rot[2]]),
@@ -655,7 +654,8 @@ class ElevationMap:
         n_vis = 0
         if cfg.visibility_clearing:
             n_vis = self._clear_visibility(gx, gy, zr, cell, sgx, sgy, tz)
-            n_dropped += self._drop_uncertain()
+        # Cells whose variance grew (time, visibility) beyond the limit are dropped.
+        n_dropped = self._drop_uncertain()
 
         r = cfg.noise.height_variance_m2(pts[:, 0], float(rot[2, 0]))
         w = torch.reciprocal(r)
@@ -774,50 +774,60 @@ class ElevationMap:
         acc = lhs <= r
         w_acc = torch.where(acc, w, 0.0)
         n_acc = acc.to(self._dtype) if weights is None else torch.where(acc, weights, 0.0)
-        # Scatter-adds into _LANES interleaved copies of the grid, summed afterwards:
-        # consecutive points mostly share a cell, and adding them into one slot is a chain
-        # of dependent read-modify-writes that runs ~2.5x slower on a CPU.
-        lanes = self._lanes(cell.shape[0])
-        cell_l = cell * _LANES
-        cell_l += lanes
+        # Scatter-adds into interleaved copies of the grid, summed afterwards: consecutive
+        # points mostly share a cell, and adding them into one slot is a chain of dependent
+        # read-modify-writes that runs ~2.5x slower on a CPU. Only worth it for dense frames.
+        n_pts = cell.shape[0]
+        lanes = _LANES if n_pts >= 8 * c1 else 1
+        if lanes > 1:
+            cell_l = cell * lanes
+            cell_l += self._lanes(n_pts)
+        else:
+            cell_l = cell
 
         def cell_sum(src: torch.Tensor) -> torch.Tensor:
-            out = torch.zeros(c1 * _LANES, dtype=self._dtype, device=self._device)
-            return out.scatter_add_(0, cell_l, src).view(c1, _LANES).sum(dim=1)
+            out = torch.zeros(c1 * lanes, dtype=self._dtype, device=self._device)
+            out.scatter_add_(0, cell_l, src)
+            return out if lanes == 1 else out.view(c1, lanes).sum(dim=1)
 
-        n_all_c = cell_sum(self._ones(cell.shape[0]) if weights is None else weights)
+        n_all_c = cell_sum(self._ones(n_pts) if weights is None else weights)
         n_acc_c = cell_sum(n_acc)
         w_acc_c = cell_sum(w_acc)
         w_acc *= ne
         wne_c = cell_sum(w_acc)
-        valid = torch.isfinite(self._p)
-        n_rej_c = n_all_c - n_acc_c
+        # The cell logic runs on the cells this frame touched only (K of them).
+        seen = (n_all_c[: self._c] > 0).nonzero().squeeze(1)
+        n_all, n_acc_k = n_all_c[seen], n_acc_c[seen]
+        w_acc_k, wne_k = w_acc_c[seen], wne_c[seen]
+        p_k, h_k = self._p[seen], self._h[seen]
+        valid = torch.isfinite(p_k)
+        n_rej = n_all - n_acc_k
         # Frames in a row in which the rejected points outnumbered the accepted ones, and
         # the rejected points of those frames.
-        disagree = n_rej_c > n_acc_c
-        seen = n_all_c > 0
-        self._rej = torch.where(seen, torch.where(disagree, self._rej + n_rej_c, 0.0),
-                                self._rej)
-        self._rej_frames = torch.where(
-            seen, torch.where(disagree, self._rej_frames + 1, 0), self._rej_frames)
-        changed = (self._rej_frames >= cfg.reseed_frames) & (self._rej >= cfg.reseed_min_points)
-        reseed = seen & (~valid | changed)
-        reseed[self._c] = False
-        fuse = valid & (n_acc_c > 0) & ~reseed
-        fuse[self._c] = False
-        info = torch.reciprocal(self._p) + w_acc_c
-        p_new = torch.reciprocal(info).clamp_min_(cfg.min_variance_m2)
-        self._h = torch.where(fuse, self._h - wne_c / info, self._h)
-        self._p = torch.where(fuse, p_new, self._p)
-        self._count = torch.where(fuse, self._count + n_acc_c.round().to(torch.int32),
-                                  self._count)
-        self._t_cell.masked_fill_(fuse, t)
-        n_fused = int(fuse.sum())
-        n_accepted = int(n_acc_c[fuse].sum().round())
-        n_reseed = int(reseed.sum())
-        n_kept = int(n_all_c[: self._c].sum().round())
+        disagree = n_rej > n_acc_k
+        rej = torch.where(disagree, self._rej[seen] + n_rej, 0.0)
+        rej_frames = torch.where(disagree, self._rej_frames[seen] + 1, 0)
+        self._rej[seen] = rej
+        self._rej_frames[seen] = rej_frames
+        changed = (rej_frames >= cfg.reseed_frames) & (rej >= cfg.reseed_min_points)
+        reseed = ~valid | changed
+        fuse = valid & (n_acc_k > 0) & ~reseed
+        fc = seen[fuse]
+        info = torch.reciprocal(p_k[fuse]) + w_acc_k[fuse]
+        self._h[fc] = h_k[fuse] - wne_k[fuse] / info
+        self._p[fc] = torch.reciprocal(info).clamp_min_(cfg.min_variance_m2)
+        n_acc_f = n_acc_k[fuse]
+        self._count[fc] += n_acc_f.round().to(torch.int32)
+        self._t_cell[fc] = t
+        n_fused = int(fc.shape[0])
+        n_accepted = int(n_acc_f.sum().round())
+        rc = seen[reseed]
+        n_reseed = int(rc.shape[0])
+        n_kept = int(n_all.sum().round())
         if n_reseed:
-            n_accepted += self._reseed(reseed, cell, zr, r, w, weights, t, tz)
+            reseed_flat = torch.zeros(c1, dtype=torch.bool, device=self._device)
+            reseed_flat[rc] = True
+            n_accepted += self._reseed(reseed_flat, cell, zr, r, w, weights, t, tz)
         return n_accepted, n_fused, n_reseed, n_kept
 
     def _reseed(self, reseed: torch.Tensor, cell: torch.Tensor, zr: torch.Tensor, r: torch.Tensor,
