@@ -12,7 +12,9 @@ number of footholds (like the paper's solve-time figure) next to the JSON.
 
 The project's time is the whole ``MPFC.solve`` call (frame change, pruning,
 condensing, search); Gurobi's is ``Model.optimize`` alone (its model updates
-are excluded), which favours Gurobi.
+are excluded), which favours Gurobi. Wall time suffers from preemption on a
+shared machine, so CPU time of the process (``time.process_time``, all
+threads) is reported beside it for both.
 """
 
 from __future__ import annotations
@@ -20,6 +22,7 @@ from __future__ import annotations
 import argparse
 import logging
 import pathlib
+import time
 from collections.abc import Sequence
 
 import numpy as np
@@ -117,12 +120,15 @@ def run(args: argparse.Namespace) -> BenchReport:
             rng = np.random.default_rng([args.seed, nf])
             mpfc = MPFC(params)
             times, search, qps, g_times, diffs, s_times, s_diffs = [], [], [], [], [], [], []
+            cpu, g_cpu = [], []
             n_infeasible = 0
             for it in range(args.instances):
                 inst = random_instance(rng, mpfc, nf)
                 mpfc.reset()  # independent instances: no warm start between them
+                c0 = time.process_time()
                 sol = mpfc.solve(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
                                  inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
+                cpu.append((time.process_time() - c0) * 1e3)
                 times.append(sol.solve_time_s * 1e3)
                 search.append(sol.search_time_s * 1e3)
                 qps.append(sol.qp_count)
@@ -132,6 +138,7 @@ def run(args: argparse.Namespace) -> BenchReport:
                 if grb is not None:
                     g = grb.solve(prob)
                     g_times.append(g.solve_time_s * 1e3)
+                    g_cpu.append(g.cpu_time_s * 1e3)
                     if g.feasible and sol:
                         diffs.append(abs(sol.cost - g.cost) / max(1.0, abs(g.cost)))
                     elif g.feasible != bool(sol):
@@ -145,12 +152,14 @@ def run(args: argparse.Namespace) -> BenchReport:
             case = {"footholds": nf}
             report.add_stats(case, "footholds", "solve_time", "ms", times)
             report.add_stats(case, "footholds", "search_time", "ms", search)
+            report.add_stats(case, "footholds", "cpu_time", "ms", cpu)
             report.add_stats(case, "footholds", "qps_per_solve", "1", qps)
             report.add_value(case, "footholds", "mean_qps_per_solve", "1", float(np.mean(qps)))
             report.add_value(case, "footholds", "infeasible_instances", "1", n_infeasible)
             series["footholds"][nf] = np.asarray(times)
             if g_times:
                 report.add_stats(case, "gurobi", "solve_time", "ms", g_times)
+                report.add_stats(case, "gurobi", "cpu_time", "ms", g_cpu)
                 series["gurobi"][nf] = np.asarray(g_times)
                 if diffs:
                     report.add_value(case, "footholds", "rel_cost_diff_vs_gurobi", "1",
@@ -159,6 +168,8 @@ def run(args: argparse.Namespace) -> BenchReport:
                                  np.median(g_times) / np.median(times))
                 report.add_ratio(case, "gurobi/footholds max solve_time",
                                  np.max(g_times) / np.max(times))
+                report.add_ratio(case, "gurobi/footholds median cpu_time",
+                                 np.median(g_cpu) / max(np.median(cpu), 1e-9))
             if s_times:
                 report.add_stats(case, "scip", "solve_time", "ms", s_times)
                 series["scip"][nf] = np.asarray(s_times)

@@ -67,7 +67,8 @@ class BackendResult:
         Chosen foothold index (into ``problem.footholds``) per step.
     solve_time_s : float
         Solver time only (model updates excluded), wall clock.
-    status : str
+    cpu_time_s : float
+        CPU time of this process during the solver call (all its threads).
         Backend-specific status text.
     """
 
@@ -77,6 +78,7 @@ class BackendResult:
     assignment: tuple[int, ...] | None
     solve_time_s: float
     status: str
+    cpu_time_s: float = float("nan")
 
 
 def gurobi_available() -> bool:
@@ -252,16 +254,18 @@ class GurobiMPFC:
         m.setObjective(obj, GRB.MINIMIZE)
         self._per_solve = cons
         m.update()
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         m.optimize()
         elapsed = time.perf_counter() - t0
+        cpu = time.process_time() - c0
         status = m.Status
         if status == GRB.OPTIMAL or (status in (GRB.TIME_LIMIT, GRB.SUBOPTIMAL) and m.SolCount):
             steps = np.array(p.X)[:S].copy()
             assign = tuple(int(np.argmax(np.array(mu.X)[j, :nf])) for j in range(S))
             return BackendResult(True, float(m.ObjVal), steps, assign, elapsed,
-                                 f"gurobi status {status}")
-        return BackendResult(False, float("inf"), None, None, elapsed, f"gurobi status {status}")
+                                 f"gurobi status {status}", cpu)
+        return BackendResult(False, float("inf"), None, None, elapsed, f"gurobi status {status}",
+                             cpu)
 
 
 def solve_cvxpy(prob: MPFCProblem, solver: str = "SCIP", **solver_opts: object) -> BackendResult:
