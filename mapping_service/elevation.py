@@ -393,13 +393,21 @@ class ElevationMap:
         self._dtype = torch.float32 if self._cfg.dtype == "float32" else torch.float64
         self._n = self._cfg.cells_per_side
         self._c = self._n * self._n
+        # Layers are stored on a grid padded by one cell on every side: a point or ray
+        # sample outside the grid lands, by clamping its indices, in the ring of border
+        # cells, which is never valid (cheaper than testing the bounds of every point).
+        self._side = self._n + 2
+        self._c1 = self._side * self._side
+        inner = torch.zeros((self._side, self._side), dtype=torch.bool, device=self._device)
+        inner[1:-1, 1:-1] = True
+        self._inner = inner.reshape(-1)
         self.reset()
 
     # ------------------------------------------------------------------ state
 
     def reset(self) -> None:
         """Forget every measurement; the grid returns to being centred on odom (0, 0)."""
-        c1 = self._c + 1  # one extra "trash" slot absorbs points outside the grid
+        c1 = self._c1
         kw = {"device": self._device}
         self._h = torch.zeros(c1, dtype=self._dtype, **kw)
         self._p = torch.full((c1,), math.inf, dtype=self._dtype, **kw)  # inf: invalid
@@ -464,7 +472,7 @@ class ElevationMap:
         return self._ones_cache[:n]
 
     def _grid(self, flat: torch.Tensor) -> torch.Tensor:
-        return flat[: self._c].view(self._n, self._n)
+        return flat.view(self._side, self._side)[1:-1, 1:-1]
 
     def layer(self, name: Layer | str) -> torch.Tensor:
         """A copy of one layer as an ``(n_x, n_y)`` tensor on the map's device.
@@ -618,11 +626,13 @@ class ElevationMap:
         if pcfg.voxel_size_m is None:
             pts = points_tensor(frame.points, dev, dtype)
             weights = None
-            keep = depth_band_mask(pts, frame.image_shape, pcfg)
+            depth = pts[:, 0].contiguous()  # read four times: one strided pass instead
+            keep = depth_band_mask(pts, frame.image_shape, pcfg, depth)
             crop_feet = pcfg.crop_feet
         else:
             cloud = preprocess(frame, robot_state, pcfg, device=dev, dtype=dtype)
             pts, weights = cloud.points, cloud.weights
+            depth = pts[:, 0].contiguous()
             keep = torch.ones(pts.shape[0], dtype=torch.bool, device=dev)
             crop_feet = False  # preprocess() has cropped the feet already
         n_input = int(frame.points.shape[0])
@@ -634,30 +644,28 @@ class ElevationMap:
                               dtype=dtype, device=dev)
         rows = torch.mm(pts, lin)
         gx, gy, zr = rows.unbind(1)
-        gx += sgx  # per column: a broadcast add over (N, 3) is several times slower
-        gy += sgy
+        # Padded grid coordinates: the grid's cells are 1..n (see __init__). Per column:
+        # a broadcast add over (N, 3) is several times slower.
+        gx += sgx + 1.0
+        gy += sgy + 1.0
         n = self._n
-        # Comparisons with NaN are false, and R is invertible, so a NaN in any coordinate
-        # makes gx, gy or zr NaN and fails one of these tests.
+        # A comparison with NaN is false; NaN, inf and far points convert to indices that
+        # clamp into the border ring.
         keep &= zr <= cfg.max_height_above_sensor_m
-        keep &= gx >= 0.0
-        keep &= gx < n
-        keep &= gy >= 0.0
-        keep &= gy < n
-        cell = gx.to(torch.int64)
-        cell *= n
-        cell += gy.to(torch.int64)
-        cell = torch.where(keep, cell, self._c)
+        cell = gx.to(torch.int64).clamp_(0, n + 1)
+        cell *= self._side
+        cell += gy.to(torch.int64).clamp_(0, n + 1)
+        cell = torch.where(keep, cell, 0)  # 0 is a border cell
         if crop_feet:
             self._crop_feet(pts, cell, keep, pose, robot_state)
 
         n_vis = 0
         if cfg.visibility_clearing:
-            n_vis = self._clear_visibility(gx, gy, zr, cell, sgx, sgy, tz)
+            n_vis = self._clear_visibility(gx, gy, zr, cell, sgx + 1.0, sgy + 1.0, tz)
         # Cells whose variance grew (time, visibility) beyond the limit are dropped.
         n_dropped = self._drop_uncertain()
 
-        r = cfg.noise.height_variance_m2(pts[:, 0], float(rot[2, 0]))
+        r = cfg.noise.height_variance_m2(depth, float(rot[2, 0]))
         w = torch.reciprocal(r)
         if weights is not None:
             w *= weights
@@ -680,7 +688,7 @@ class ElevationMap:
         corners = foot_box_corners_odom(robot_state, pcfg)
         res = self._cfg.resolution_m
         org = np.asarray(self.origin_xy_m)
-        near = torch.zeros(self._c + 1, dtype=torch.bool, device=self._device)
+        near = torch.zeros(self._c1, dtype=torch.bool, device=self._device)
         grid = self._grid(near)
         any_box = False
         for box in corners:
@@ -699,7 +707,7 @@ class ElevationMap:
         fm, fo = foot_box_transforms(pose, robot_state, pcfg)
         drop = cand[in_foot_boxes(pts[cand], fm, fo)]
         keep[drop] = False
-        cell[drop] = self._c
+        cell[drop] = 0
 
     def _clear_visibility(self, gx: torch.Tensor, gy: torch.Tensor, zr: torch.Tensor,
                           cell: torch.Tensor, sgx: float, sgy: float, tz: float) -> int:
@@ -717,7 +725,7 @@ class ElevationMap:
         end = cell[cand]
         floor = self._h[end] - (tz + cfg.visibility_margin_m)
         floor -= cfg.mahalanobis_gate * torch.sqrt(self._p[end])
-        usable = (end < self._c) & (zr[cand] >= floor)
+        usable = self._inner[end] & (zr[cand] >= floor)
         cand = cand[usable]
         if cand.numel() == 0:
             return 0
@@ -741,18 +749,19 @@ class ElevationMap:
         # most sqrt(2) cells of the ray's xy length.
         ztop = torch.addcmul((_SQRT2 * slope)[:, None], dz[:, None], t)
         n = self._n
-        inside = (px >= 0.0) & (px < n) & (py >= 0.0) & (py < n)
-        inside &= ((1.0 - t) * length[:, None]) >= 1.0
-        ci = px.to(torch.int64) * n + py.to(torch.int64)
-        ci = torch.where(inside, ci, self._c)
+        far_from_end = ((1.0 - t) * length[:, None]) >= 1.0
+        ci = px.to(torch.int64).clamp_(0, n + 1)
+        ci *= self._side
+        ci += py.to(torch.int64).clamp_(0, n + 1)
+        ci = torch.where(far_from_end, ci, 0)  # outside samples sit in the border ring
         # The tolerance is a fixed margin, not a multiple of sqrt(P): the variance of a cell
         # grows with each conflict, and a tolerance that grew with it would stop the clearing.
         limit = self._h[ci] - (tz + cfg.visibility_margin_m)
         limit.masked_fill_(~torch.isfinite(self._p[ci]), -math.inf)
         conflict = ztop < limit
-        hit = torch.zeros(self._c + 1, dtype=torch.bool, device=self._device)
+        hit = torch.zeros(self._c1, dtype=torch.bool, device=self._device)
         hit[ci[conflict]] = True
-        hit[self._c] = False
+        hit &= self._inner
         n_hit = int(hit.sum())
         if n_hit:
             self._p.add_(hit.to(self._dtype), alpha=cfg.visibility_variance_m2)
@@ -765,7 +774,7 @@ class ElevationMap:
         ``zr`` are point heights relative to the sensor height ``tz``.
         """
         cfg = self._cfg
-        c1 = self._c + 1
+        c1 = self._c1
         g2 = cfg.mahalanobis_gate**2
         ne = (self._h - tz).index_select(0, cell)
         ne -= zr  # h - z: minus the innovation
@@ -796,7 +805,7 @@ class ElevationMap:
         w_acc *= ne
         wne_c = cell_sum(w_acc)
         # The cell logic runs on the cells this frame touched only (K of them).
-        seen = (n_all_c[: self._c] > 0).nonzero().squeeze(1)
+        seen = ((n_all_c > 0) & self._inner).nonzero().squeeze(1)
         n_all, n_acc_k = n_all_c[seen], n_acc_c[seen]
         w_acc_k, wne_k = w_acc_c[seen], wne_c[seen]
         p_k, h_k = self._p[seen], self._h[seen]

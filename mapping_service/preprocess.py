@@ -190,18 +190,21 @@ def points_tensor(points: np.ndarray, device: torch.device, dtype: torch.dtype) 
 
 
 def depth_band_mask(
-    points: torch.Tensor, image_shape: tuple[int, int] | None, cfg: PreprocessConfig
+    points: torch.Tensor, image_shape: tuple[int, int] | None, cfg: PreprocessConfig,
+    depth: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Points inside the depth range and outside the near band, ``(N,)`` bool.
 
     A NaN depth fails the depth test. The band is cut in image rows when
     ``image_shape`` is given (points are row-major pixels), else by angle
-    in the sensor's x-z plane.
+    in the sensor's x-z plane. ``depth`` may pass ``points[:, 0]`` as a
+    contiguous copy the caller already holds.
     """
     if points.ndim != 2 or points.shape[1] != 3:
         raise PreprocessError(f"points: expected shape (N, 3), got {tuple(points.shape)}")
     n = points.shape[0]
-    depth = points[:, 0]
+    if depth is None:
+        depth = points[:, 0]
     keep = depth >= cfg.min_depth_m
     keep &= depth <= cfg.max_depth_m
     if image_shape is not None:
