@@ -502,6 +502,57 @@ def _polygons_of(geom: object) -> list[Polygon]:
     return out
 
 
+def _core_cells(
+    mask: np.ndarray, margin_cells: float, reach_cells: float, min_cells: int = 0
+) -> tuple[np.ndarray, np.ndarray] | tuple[None, None]:
+    """Cells that can hold a point of a margin polygon, and the cells that shape those polygons.
+
+    A point ``x`` of a region's polygon is at least the margin ``r`` (in
+    cells) from every cell outside the region. When ``r > 1`` the four
+    edge-neighbours of the cell holding ``x`` are within one cell of ``x``,
+    so that cell and its 4-neighbours are all in the region: ``x`` lies in
+    a *core* cell (the mask eroded by a 3x3 cross). The outline only shapes
+    the polygons within ``reach`` of their points (margin plus twice the
+    simplification tolerance): cells farther than that from every core cell
+    (cell squares at offset (di, dj) are ``hypot(max(|di| - 1, 0),
+    max(|dj| - 1, 0))`` apart) can be dropped before tracing. On rough
+    terrain this removes the porous fringe of safe cells whose outline has
+    thousands of vertices (``footholds bench decomposition``, terrain.png
+    crops) without moving any polygon by more than the simplification.
+
+    Parameters
+    ----------
+    mask : (H, W) uint8
+        Safe cells (1).
+    margin_cells, reach_cells : float
+        Margin and reach in cells.
+    min_cells : int
+        Core cells count only in 4-connected sets of at least this many
+        (a polygon of the minimum area covers at least that many cells).
+
+    Returns
+    -------
+    core, near : (H, W) uint8 arrays, or (None, None) when ``margin_cells <= 1``
+        (the core argument needs the margin to exceed one cell).
+    """
+    if not margin_cells > 1.0 + 1e-9:
+        return None, None
+    cross = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)
+    core = cv2.erode(mask, cross, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    if min_cells > 1:
+        # One polygon (connected interior) lies in one 4-connected set of core
+        # cells, so sets smaller than the area filter hold no surviving polygon.
+        n, lab, st, _ = cv2.connectedComponentsWithStats(core, connectivity=4)
+        small = st[:, cv2.CC_STAT_AREA] < min_cells
+        small[0] = True
+        core = np.where(small[lab], 0, 1).astype(np.uint8)
+    k = int(math.ceil(reach_cells)) + 1
+    off = np.maximum(np.abs(np.arange(-k, k + 1)) - 1, 0).astype(np.float64)
+    kern = ((off[:, None] ** 2 + off[None, :] ** 2) < reach_cells ** 2).astype(np.uint8)
+    near = cv2.dilate(core, kern, borderType=cv2.BORDER_CONSTANT, borderValue=0)
+    return core, near
+
+
 @dataclass(frozen=True, eq=False)
 class Regions:
     """Output of :func:`extract_regions`.
@@ -620,13 +671,21 @@ def extract_regions(
     mat = geometry.matrix
     org = np.asarray(geometry.origin_xy)
     next_label = 1
-    keep = np.flatnonzero(stats[:, cv2.CC_STAT_AREA] >= min_cells)
+    keep = stats[:, cv2.CC_STAT_AREA] >= min_cells
+    core_min = int(math.ceil(cfg.min_area_m2 / cell_area * (1.0 - 1e-9)))
+    core, near = _core_cells(m, cfg.margin_m / res, (cfg.margin_m + 2.0 * tol) / res, core_min)
+    if core is not None:
+        # No point of a region's polygon lies outside its core cells, so a
+        # component with too few of them cannot give a polygon of min_area_m2.
+        n_core = np.bincount(labels.ravel(), weights=core.ravel(), minlength=n_lab)
+        keep &= n_core >= max(core_min, 1)
     boxes = stats[:, :4].tolist()
-    for lab in keep.tolist():
+    for lab in np.flatnonzero(keep).tolist():
         if lab == 0:
             continue
         x0, y0, w, h = boxes[lab]
         comp = labels[y0:y0 + h, x0:x0 + w] == lab
+        near_crop = near[y0:y0 + h, x0:x0 + w] if near is not None else None
         ii, jj = np.nonzero(comp)
         xy = org + res * np.column_stack([ii + y0, jj + x0]) @ mat.T
         pts = np.column_stack([xy, z[ii + y0, jj + x0]])
@@ -652,7 +711,10 @@ def extract_regions(
                 new_lab = next_label
                 next_label += 1
                 out_labels[y0:y0 + h, x0:x0 + w][part_mask] = new_lab
-                outline = _component_outline(part_mask, y0, x0, geometry)
+                trace = part_mask if near_crop is None else part_mask & near_crop
+                if not trace.any():
+                    continue
+                outline = _component_outline(trace, y0, x0, geometry)
                 if outline is None:
                     continue
                 simple = outline.simplify(tol, preserve_topology=True) if tol > 0 else outline

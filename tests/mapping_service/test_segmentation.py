@@ -299,3 +299,39 @@ def test_hysteresis_through_the_segmenter() -> None:
     assert len(seg.process(_grid(_slope(33.0, 60))).footholds) == 1
     seg.reset()
     assert len(seg.process(_grid(_slope(33.0, 60))).footholds) == 0
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_core_pruning_keeps_the_margin_polygons(seed: int, monkeypatch) -> None:
+    """Dropping cells far from every core cell (porous fringe) keeps the polygons.
+
+    Reference: the same extraction tracing every safe cell (pruning disabled).
+    Every reference polygon point lies in a core cell (the margin exceeds one
+    cell), so the pruned polygons may differ only by the simplification.
+    """
+    import mapping_service.segmentation as seg
+
+    rng = np.random.default_rng(seed)
+    n = 100
+    safe = np.zeros((n, n), bool)
+    safe[10:60, 10:70] = True  # a solid block
+    safe[60:95, 5:95] = rng.random((35, 90)) < 0.7  # porous fringe next to it
+    safe[20:30, 30:40] = False  # a hole
+    heights = np.zeros((n, n))
+    geom = GridGeometry.grid_map((n, n), RES, (0.0, 0.0))
+    cfg = seg.RegionConfig()
+    pruned = seg.extract_regions(safe, heights, geom, cfg)
+    core, near = seg._core_cells(safe.astype(np.uint8), cfg.margin_m / RES,
+                                 (cfg.margin_m + 2 * cfg.simplify_tolerance_cells * RES) / RES,
+                                 63)
+    assert near.sum() < safe.sum()  # the fringe is really pruned
+    monkeypatch.setattr(seg, "_core_cells", lambda *a, **k: (None, None))
+    full = seg.extract_regions(safe, heights, geom, cfg)
+    a_pruned = sum(r.polygon.area for r in pruned.regions)
+    a_full = sum(r.polygon.area for r in full.regions)
+    assert a_full > 1.0
+    assert abs(a_pruned - a_full) <= 0.01 * a_full
+    from shapely import union_all
+    sym = union_all([r.polygon for r in pruned.regions]).symmetric_difference(
+        union_all([r.polygon for r in full.regions]))
+    assert sym.area <= 0.01 * a_full
