@@ -53,6 +53,10 @@ def add_map_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rate", type=float, default=1.0,
                    help="replay speed: 1 = recorded rate, 0 = as fast as possible "
                         "(default: %(default)s)")
+    p.add_argument("--torch-threads", type=int, default=1,
+                   help="torch CPU threads of the pipeline source (default %(default)s: on a "
+                        "2-core machine a second OpenMP thread spinning between map updates "
+                        "made the live pipeline 3x slower, measured)")
     p.add_argument("--record-out", metavar="FILE",
                    help="write every published FootholdSet to FILE (JSON Lines, one set a "
                         "line; see mapping_service/record_out.py)")
@@ -130,6 +134,9 @@ def run_map(args: argparse.Namespace) -> int:
     source: TruthSource | PipelineSource
     replay: str | None = None
     if args.source == "pipeline" or args.source.startswith("replay:"):
+        import torch
+
+        torch.set_num_threads(max(1, args.torch_threads))
         source = PipelineSource(cfgs["pipeline_source"], cfgs["pipeline"])
         replay = args.source.split(":", 1)[1] if args.source.startswith("replay:") else None
         label = args.source
