@@ -108,8 +108,9 @@ def register(sub: Any) -> None:
     p.add_argument("--report", default="reports/demo",
                    help="evaluation report folder (default: %(default)s)")
     p.add_argument("--jobs", type=int, default=None, help="evaluation worker processes")
-    p.add_argument("--latency-clock", choices=("wall", "thread"), default="wall",
-                   help="latency clock of the evaluation (see footholds eval)")
+    p.add_argument("--latency-clock", choices=("wall", "thread"), default="thread",
+                   help="latency clock of the evaluation (see footholds eval; default "
+                        "%(default)s: the pipeline's own CPU time, not the neighbours')")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     part = p.add_mutually_exclusive_group()
     part.add_argument("--eval-only", action="store_true", help="only the evaluation")
