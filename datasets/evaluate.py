@@ -178,7 +178,9 @@ def resolve_dataset(spec: str, cache: str | pathlib.Path | None = None) -> tuple
 
 def _expected_frames(reader: Any) -> int | None:
     """Frames of a footholds recording from its description (as ``record_simulation`` writes)."""
-    info = getattr(reader, "info", None)
+    info: Any = getattr(reader, "info", None)
+    if not isinstance(info, dict):
+        return None
     try:
         rec = info["recording"]
         dt = float(info["walk"]["time_step_s"])
