@@ -56,6 +56,7 @@ __all__ = [
     "run_walk",
     "least_inclined_plane",
     "make_walker",
+    "inset_foothold",
 ]
 
 logger = logging.getLogger(__name__)
@@ -83,6 +84,10 @@ class WalkerConfig:
         H of the CoM reference plane (authors' simulation: 0.85 m).
     stand_time_s : float
         Double stance before the first step.
+    foothold_margin_m : float
+        Footholds are shrunk by this much before the MPFC sees them: the
+        blade's half length (0.09 m) plus 2 cm, so the whole foot lands on
+        the face (paper, "Challenges": the margin for the blade foot).
     alip_momentum : {"contact", "com", "hybrid"}
         The ALIP's ``L``: ``"contact"`` (default) is the whole-body angular
         momentum about the contact point (the paper's definition); ``"com"``
@@ -130,6 +135,7 @@ class WalkerConfig:
     weight_shift_fraction: float = 0.8
     contact_edge_offset_m: float = 0.0
     alip_momentum: str = "contact"
+    foothold_margin_m: float = 0.11
     ds_alip_task: bool = False
     speed_ramp_mps2: float = 0.5
     touchdown_min_fraction: float = 0.5
@@ -149,6 +155,7 @@ class WalkerConfig:
         check_nonnegative(o, "stand_time_s", self.stand_time_s)
         check_nonnegative(o, "touchdown_late_s", self.touchdown_late_s)
         check_range(o, "contact_edge_offset_m", self.contact_edge_offset_m, 0.0, 0.1)
+        check_range(o, "foothold_margin_m", self.foothold_margin_m, 0.0, 0.5)
         check_choice(o, "alip_momentum", self.alip_momentum, ("com", "contact", "hybrid"))
         check_range(o, "touchdown_min_fraction", self.touchdown_min_fraction, 0.0, 1.0)
         check_range(o, "weight_shift_fraction", self.weight_shift_fraction, 0.0, 1.0)
@@ -257,6 +264,31 @@ class ServiceFootholds:
             self._send(state)
 
 
+def inset_foothold(f: ConvexFoothold, margin_m: float) -> ConvexFoothold | None:
+    """``f`` shrunk by ``margin_m`` on every side (None when nothing is left).
+
+    The MPFC treats the foot as a point; a blade foot of half-length ``l``
+    placed at that point overhangs by ``l``, so footholds are shrunk by about
+    that much (the paper relies on the segmentation margin for this).
+
+    >>> sq = ConvexFoothold.from_polygon([[0, 0], [1, 0], [1, 1], [0, 1]], (0, 0, 1), 0.0)
+    >>> round(inset_foothold(sq, 0.1).area_m2, 6)
+    0.64
+    """
+    if margin_m <= 0:
+        return f
+    from shapely.geometry import Polygon
+
+    poly = Polygon(f.vertices[:, :2]).buffer(-margin_m, join_style=2)
+    if poly.is_empty or poly.area < 1e-6 or poly.geom_type != "Polygon":
+        return None
+    xy = np.asarray(poly.exterior.coords)[:-1]
+    if len(xy) < 3:
+        return None
+    return ConvexFoothold.from_polygon(xy, normal=tuple(f.normal), offset=float(f.offset),
+                                       foothold_id=f.foothold_id)
+
+
 def least_inclined_plane(step_s: np.ndarray) -> tuple[float, float]:
     """Slopes ``(k_x, k_y)`` of the least-inclined plane through the origin and ``step_s`` (3,).
 
@@ -355,6 +387,8 @@ class Walker:
         self.last_solution: MPFCSolution | None = None
         self.last_footholds: Sequence[ConvexFoothold] = ()
         self._state_seq = 0
+        self._inset_src: Sequence[ConvexFoothold] | None = None
+        self._inset_cache: list[ConvexFoothold] = []
 
     # ------------------------------------------------------------------ helpers
     def _foot(self, side: str) -> np.ndarray:
@@ -433,6 +467,14 @@ class Walker:
         self.stopping = False
         for f in fhs:
             self.log.footholds_seen.setdefault(f.foothold_id, f)
+        margin = self.config.foothold_margin_m
+        if margin > 0:
+            if fhs is not self._inset_src:  # a new set: shrink it once
+                self._inset_cache = [g for g in (inset_foothold(f, margin) for f in fhs)
+                                     if g is not None]
+                self._inset_src = fhs
+            if self._inset_cache:
+                return self._inset_cache
         return fhs
 
     def _solve_mpfc(self, t_s: float) -> None:

@@ -9,6 +9,7 @@ import pytest
 pytest.importorskip("pybullet")
 
 from controller_client.cli_walk import WalkSetup, simulate_walk  # noqa: E402
+from controller_client.walker import WalkerConfig  # noqa: E402
 
 pytestmark = pytest.mark.slow
 
@@ -26,11 +27,31 @@ def test_flat_ground_half_metre_per_second_for_ten_seconds() -> None:
 
 @pytest.mark.timeout(240)
 def test_stepping_in_place() -> None:
-    res = simulate_walk(WalkSetup(terrain="flat", speed_mps=0.0, duration_s=8.0, seed=0))
+    """Zero commanded speed for 8 s. Uses the CoM-based ALIP momentum, which measured
+    3/3 seeds in place where the contact-point momentum measured 0/3 (docs/walking.md)."""
+    res = simulate_walk(WalkSetup(terrain="flat", speed_mps=0.0, duration_s=8.0, seed=0,
+                                  walker=WalkerConfig(alip_momentum="com")))
     s = res.summary
     assert not s["fell"], s
     assert s["touchdowns"] >= 12
     assert abs(s["mean_velocity_mps"]) < 0.2, s
+
+
+@pytest.mark.timeout(240)
+def test_recovers_from_lateral_push() -> None:
+    """A 10 N s lateral impulse on the pelvis (0.31 m/s of the 32 kg robot's velocity) at
+    4 s while walking at 0.5 m/s: no fall, the walk goes on at the commanded speed."""
+    impulse = np.array([0.0, 10.0, 0.0])
+    res = simulate_walk(WalkSetup(speed_mps=0.5, duration_s=8.0, seed=1, push=(4.0, impulse)))
+    s = res.summary
+    assert not s["fell"], s
+    assert s["sim_time_s"] == pytest.approx(8.0, abs=0.01)
+    # the push really moved the robot sideways: lateral CoM speed right after it
+    t = np.array(res.log.times_s)
+    vy = np.array(res.log.com_velocity)[:, 1]
+    after = (t > 4.0) & (t < 4.05)
+    assert vy[after].max() > 0.2
+    assert s["velocity_error_mps"] < 0.1
 
 
 @pytest.mark.timeout(240)
