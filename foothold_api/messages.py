@@ -215,6 +215,59 @@ class ConvexFoothold:
         return cls(normal=n, offset=float(offset), A=A, c=c, vertices=V,
                    foothold_id=foothold_id, area_m2=float(area))
 
+    @classmethod
+    def from_trusted_polygon(
+        cls,
+        vertices_xy: np.ndarray,
+        normal: np.ndarray,
+        offset: float,
+        foothold_id: int,
+        area_m2: float,
+    ) -> ConvexFoothold:
+        """Fast constructor for data already known valid: no validation at all.
+
+        For producers that have just built and checked the polygon (the
+        segmentation stage makes thousands per second); everyone else should
+        use :meth:`from_polygon` or the validating constructor. The caller
+        guarantees the invariants :meth:`__post_init__` (and
+        ``foothold_api.codec``) check:
+
+        * ``vertices_xy`` (k, 2) float64, 3 <= k <= MAX_VERTICES, finite,
+          convex, counter-clockwise, without repeated corners (every edge has
+          positive length), ``area_m2`` its (positive) area;
+        * ``normal`` (3,) float64 finite unit vector with ``normal[2] > 0``,
+          ``offset`` finite;
+        * ``foothold_id`` an int in [0, 2**63).
+
+        Half-spaces and vertex heights are computed as in :meth:`from_polygon`;
+        the arrays are copied and made read-only, so the result matches the
+        validating path's on the same input up to rounding (1e-12 relative).
+        """
+        xy = np.array(vertices_xy, dtype=np.float64, order="C")
+        n = np.array(normal, dtype=np.float64)
+        edge = np.empty_like(xy)
+        edge[:-1] = xy[1:] - xy[:-1]
+        edge[-1] = xy[0] - xy[-1]
+        length = np.sqrt(edge[:, 0] * edge[:, 0] + edge[:, 1] * edge[:, 1])
+        A = np.empty_like(xy)
+        A[:, 0] = edge[:, 1] / length
+        A[:, 1] = -edge[:, 0] / length
+        c = A[:, 0] * xy[:, 0] + A[:, 1] * xy[:, 1]
+        V = np.empty((xy.shape[0], 3))
+        V[:, :2] = xy
+        V[:, 2] = (offset - xy @ n[:2]) / n[2]
+        for arr in (n, A, c, V):
+            arr.setflags(write=False)
+        self = object.__new__(cls)
+        object.__setattr__(self, "normal", n)
+        object.__setattr__(self, "offset", float(offset))
+        object.__setattr__(self, "A", A)
+        object.__setattr__(self, "c", c)
+        object.__setattr__(self, "vertices", V)
+        object.__setattr__(self, "foothold_id", int(foothold_id))
+        object.__setattr__(self, "area_m2", float(area_m2))
+        return self
+
     def height_at(self, xy: npt.ArrayLike) -> np.ndarray:
         """Plane height z at points ``xy`` of shape (..., 2)."""
         p = np.asarray(xy, dtype=np.float64)

@@ -31,6 +31,7 @@ True
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -453,8 +454,43 @@ class FootholdTracker:
 
 def make_footholds(polys: Sequence[np.ndarray], planes: Sequence[tuple[np.ndarray, float]],
                    ids: Sequence[int]) -> list[ConvexFoothold]:
-    """ConvexFoothold messages from convex CCW polygons, their planes and ids."""
+    """ConvexFoothold messages from convex CCW polygons, their planes and ids.
+
+    Polygons that :func:`clean_convex` returned (convex, CCW, no repeated or
+    straight corners, at most ``MAX_VERTICES``) with a unit plane normal of
+    positive z take the unvalidated fast path
+    (:meth:`ConvexFoothold.from_trusted_polygon`, same result); anything else
+    goes through the validating :meth:`ConvexFoothold.from_polygon`.
+    """
     out = []
+    kmax = ConvexFoothold.MAX_VERTICES
     for v, (n, b), fid in zip(polys, planes, ids, strict=True):
-        out.append(ConvexFoothold.from_polygon(v, normal=n, offset=b, foothold_id=int(fid)))
+        n = np.asarray(n, dtype=np.float64)
+        v = np.asarray(v, dtype=np.float64)
+        area = _area(v) if v.ndim == 2 and v.shape[0] >= 3 and v.shape[1:] == (2,) else 0.0
+        trusted = (
+            3 <= v.shape[0] <= kmax and area > 0 and n.shape == (3,)
+            and abs(float(n @ n) - 1.0) < 1e-9 and n[2] > 0 and math.isfinite(float(b))
+            and 0 <= int(fid) < 2**63 and np.isfinite(v).all() and _strictly_convex(v)
+        )
+        if trusted:
+            out.append(ConvexFoothold.from_trusted_polygon(v, n, float(b), int(fid), area))
+        else:
+            out.append(ConvexFoothold.from_polygon(v, normal=n, offset=b, foothold_id=int(fid)))
     return out
+
+
+def _strictly_convex(v: np.ndarray) -> bool:
+    """True when the CCW ring v (k, 2) turns left at every corner (no straight or repeated)."""
+    e = np.empty_like(v)
+    e[:-1] = v[1:] - v[:-1]
+    e[-1] = v[0] - v[-1]
+    ep = np.empty_like(e)
+    ep[1:] = e[:-1]
+    ep[0] = e[-1]
+    cross = ep[:, 0] * e[:, 1] - ep[:, 1] * e[:, 0]
+    if not np.all(cross > 0):
+        return False
+    # All left turns and one full turn in total (a star polygon turns twice or more).
+    dot = ep[:, 0] * e[:, 0] + ep[:, 1] * e[:, 1]
+    return abs(float(np.arctan2(cross, dot).sum()) - 2.0 * math.pi) < 1e-6

@@ -9,7 +9,8 @@ from segmentation_test_polygons import blocky_region, is_convex_ccw
 from shapely.geometry import Polygon, box
 
 from foothold_api.config import from_mapping
-from foothold_api.errors import ConfigError
+from foothold_api.errors import ConfigError, MessageError
+from foothold_api.messages import ConvexFoothold
 from mapping_service.acd import ring_of
 from mapping_service.decomposition import (
     DecompositionConfig,
@@ -151,3 +152,45 @@ def test_acd_method_none_whittles_the_polygon() -> None:
     assert len(out) == 1
     assert Polygon(out[0]).difference(poly).area <= 1e-12
     assert Polygon(out[0]).area >= 2.0 - 1e-9
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_fast_foothold_path_equals_the_validating_constructor(seed: int) -> None:
+    """make_footholds' unvalidated path builds the same messages as from_polygon."""
+    rng = np.random.default_rng(seed)
+    polys, planes = [], []
+    for _ in range(30):
+        k = int(rng.integers(3, 12))
+        ang = np.sort(rng.uniform(0, 2 * np.pi, k))
+        v = clean_convex(np.c_[np.cos(ang), np.sin(ang)] * rng.uniform(0.2, 2.0)
+                         + rng.uniform(-3, 3, 2))
+        if v.shape[0] < 3:
+            continue
+        n = rng.normal(size=3) * [0.3, 0.3, 1.0]
+        n[2] = abs(n[2]) + 0.1
+        polys.append(v)
+        planes.append((n / np.linalg.norm(n), float(rng.uniform(-1, 1))))
+    ids = list(range(5, 5 + len(polys)))
+    fast = make_footholds(polys, planes, ids)
+    for f, v, (n, b), i in zip(fast, polys, planes, ids, strict=True):
+        ref = ConvexFoothold.from_polygon(v, normal=n, offset=b, foothold_id=i)
+        assert f.foothold_id == ref.foothold_id
+        for name in ("normal", "A", "c", "vertices"):
+            got, want = getattr(f, name), getattr(ref, name)
+            assert got.shape == want.shape and got.dtype == want.dtype
+            np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-14)
+        assert f.offset == pytest.approx(ref.offset, abs=1e-15)
+        assert f.area_m2 == pytest.approx(ref.area_m2, rel=1e-12)
+        assert not f.A.flags.writeable and not f.vertices.flags.writeable
+        # The validating constructor accepts the fast path's fields unchanged.
+        assert ConvexFoothold(f.normal, f.offset, f.A, f.c, f.vertices, f.foothold_id,
+                              f.area_m2) == f
+
+
+def test_make_footholds_validates_untrusted_input() -> None:
+    """A clockwise or straight-cornered polygon takes the validating path (no error here)."""
+    sq = np.array([[0, 0], [0.5, 0], [1, 0], [1, 1], [0, 1]], float)  # straight corner
+    (f,) = make_footholds([sq[::-1]], [(np.array([0, 0, 1.0]), 0.2)], [3])
+    assert f == ConvexFoothold.from_polygon(sq[::-1], (0, 0, 1), 0.2, 3)
+    with pytest.raises(MessageError):
+        make_footholds([sq], [(np.array([1.0, 0, 0]), 0.2)], [3])
