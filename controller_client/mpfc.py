@@ -959,6 +959,8 @@ class MPFC:
         self.Bd_ss = Bd[:, 0]
         self.Q = np.diag(np.asarray(p.q_diag, dtype=float))
         A_s, B_s = self.alip.step_to_step(p.t_ss_s, p.t_ds_s, hold)
+        self._s2s = (A_s, B_s, scipy.linalg.lu_factor(np.eye(4) - A_s @ A_s))
+        self._phi_ss = self.alip.expm(self.dt_ss * np.arange(p.n_knots, dtype=float))
         # Terminal cost: Riccati solution of the step-to-step system (ANCHOR_FACTS).
         self.Qf = scipy.linalg.solve_discrete_are(
             A_s, B_s, self.Q, p.terminal_step_weight * np.eye(2)
@@ -994,12 +996,25 @@ class MPFC:
         key = (float(v[0]), float(v[1]))
         orb = self._orbit_cache.get(key)
         if orb is None:
-            p = self.params
-            orb = self.alip.reference_orbit(v, p.stance_width_m, p.t_ss_s, p.t_ds_s, self._hold)
+            orb = self._orbit(v)
             if len(self._orbit_cache) > 64:
                 self._orbit_cache.clear()
             self._orbit_cache[key] = orb
         return orb
+
+    def _orbit(self, v: np.ndarray) -> ReferenceOrbit:
+        """:meth:`AlipModel.reference_orbit` with the step-to-step map precomputed."""
+        p = self.params
+        A_s, B_s, lhs_lu = self._s2s
+        T = p.t_ss_s + p.t_ds_s
+        w = p.stance_width_m
+        u_left = np.array([v[0] * T, -w + v[1] * T])
+        u_right = np.array([v[0] * T, w + v[1] * T])
+        x_left = scipy.linalg.lu_solve(lhs_lu, A_s @ (B_s @ u_left) + B_s @ u_right)
+        x_right = A_s @ x_left + B_s @ u_left
+        return ReferenceOrbit(x_left=x_left, x_right=x_right,
+                              step_from_left=np.append(u_left, 0.0),
+                              step_from_right=np.append(u_right, 0.0))
 
     def reference_state(self, stance_side: str, v_des: npt.ArrayLike,
                         t_remaining_s: float) -> np.ndarray:
@@ -1088,7 +1103,7 @@ class MPFC:
         orb = self.reference_orbit(v)
         other = "right" if stance_side == "left" else "left"
         sides = tuple(stance_side if n % 2 == 0 else other for n in range(N))
-        phi = self.alip.expm(self.dt_ss * self._knot_index)
+        phi = self._phi_ss
         tail = np.stack([phi @ orb.start_state(sides[n]) for n in range(1, N)]) if N > 1 \
             else np.zeros((0, p.n_knots, 4))
         p_ref = np.cumsum([orb.step(sides[j]) for j in range(N - 1)], axis=0) if N > 1 \

@@ -60,7 +60,6 @@ from dataclasses import dataclass, field
 
 import daqp
 import numpy as np
-import scipy.linalg
 
 __all__ = ["CondensedMIQP", "BnBResult", "solve_bnb", "solve_assignment", "INF",
            "corners_from_halfspaces"]
@@ -347,17 +346,24 @@ class CondensedMIQP:
             self._rows["next_row"] = _next_in_group(self.row_start)
         return self._rows["next_row"]
 
-    def cholesky(self) -> tuple[np.ndarray, bool]:
-        """``scipy.linalg.cho_factor`` of ``H`` (cached)."""
-        if "chol" not in self._rows:
-            c, low = scipy.linalg.cho_factor(self.H)
-            self._rows["chol"] = c
-            self._rows["chol_lower"] = np.array(low)
-        return self._rows["chol"], bool(self._rows["chol_lower"])
+    def _h_solves(self) -> np.ndarray:
+        """``H^-1 [-f, E]`` with ``E`` selecting the footstep columns (cached), (nz, 1 + 2S)."""
+        if "h_solves" not in self._rows:
+            cols = self.p_cols.reshape(-1)
+            rhs = np.zeros((self.nz, 1 + cols.shape[0]))
+            rhs[:, 0] = -self.f
+            rhs[cols, 1 + np.arange(cols.shape[0])] = 1.0
+            self._rows["h_solves"] = np.linalg.solve(self.H, rhs)
+        return self._rows["h_solves"]
 
     def unconstrained_minimiser(self) -> np.ndarray:
         """``-H^-1 f``: the minimiser of the objective without any constraint."""
-        return scipy.linalg.cho_solve(self.cholesky(), -self.f)
+        return self._h_solves()[:, 0].copy()
+
+    def step_metric(self) -> np.ndarray:
+        """``S_j = E_j H^-1 E_j'`` for each future step, shape (S, 2, 2)."""
+        X = self._h_solves()[self.p_cols.reshape(-1), 1:]
+        return np.stack([X[2 * j:2 * j + 2, 2 * j:2 * j + 2] for j in range(self.n_steps)])
 
     def satisfies_general_rows(self, z: np.ndarray) -> bool:
         """Whether ``z`` meets the simple bounds and the general rows (within ``primal_tol``)."""
@@ -516,15 +522,6 @@ def solve_assignment(
     if flag in _DAQP_OK:
         return np.array(x, dtype=float), float(fval) + prob.r
     return None, float("inf")
-
-
-def _step_metric(prob: CondensedMIQP) -> np.ndarray:
-    """``S_j = E_j H^-1 E_j'`` for each step, shape (S, 2, 2)."""
-    cols = prob.p_cols.reshape(-1)
-    E = np.zeros((prob.nz, cols.shape[0]))
-    E[cols, np.arange(cols.shape[0])] = 1.0
-    X = scipy.linalg.cho_solve(prob.cholesky(), E)[cols]
-    return np.stack([X[2 * j:2 * j + 2, 2 * j:2 * j + 2] for j in range(prob.n_steps)])
 
 
 def _row_curvatures(prob: CondensedMIQP, S_metric: np.ndarray) -> np.ndarray:
@@ -799,7 +796,7 @@ def solve_bnb(
 
     def geometry() -> _Geometry:
         if not geo_cache:
-            geo_cache.append(_Geometry(prob, _step_metric(prob)))
+            geo_cache.append(_Geometry(prob, prob.step_metric()))
         return geo_cache[0]
 
     counter = 0
