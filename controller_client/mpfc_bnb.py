@@ -22,31 +22,35 @@ Algorithm
 * A node fixes the footholds of some steps. Its bound is the QP with the
   foothold rows of the assigned steps only (those of unassigned steps are
   dropped, so it is a relaxation of every completion of the node).
+* The root QP is first tried through its unconstrained minimiser ``-H^-1 f``
+  (exact whenever that point is feasible, common on easy terrain).
 * If a node's QP solution already puts every unassigned step inside some
   foothold (and satisfies every big-M row), it is feasible for the MIQP at
   the node's bound: it closes the node and becomes the incumbent when better.
-* Otherwise the node branches on the unassigned step farthest from every
-  foothold. Children are not solved when created: each gets the key
-  ``bound + delta_i``, where ``delta_i`` is a valid lower bound on the cost
-  increase from forcing the step into foothold ``i``. With ``z*`` optimal for
+* Otherwise the node branches on the unassigned step farthest (in cost) from
+  every foothold. Children are not solved when created: each gets the key
+  ``bound + delta_i``, a valid lower bound on its QP. With ``z*`` optimal for
   the parent, ``f(z) - f(z*) >= 1/2 (z - z*)' H (z - z*)`` for every
-  parent-feasible ``z`` (first-order optimality), and the least such value
-  that crosses one half-space ``a' p_j <= c`` is
-  ``1/2 max(0, a' p_j* - c)^2 / (a' S_j a)`` with ``S_j = E_j H^-1 E_j'``.
-  The largest over the foothold's half-spaces is kept. Far footholds are
-  then pruned without ever solving their QP.
+  parent-feasible ``z`` (first-order optimality); minimised over ``z`` with
+  the step in polygon ``i`` this is half the squared ``S_j^-1``-distance from
+  the step's relaxed position to the polygon, ``S_j = E_j H^-1 E_j'`` (and at
+  least ``1/2 max(0, a' p_j* - c)^2 / (a' S_j a)`` for each of its rows).
+  Children that provably violate the footstep-only rows (no crossing) or
+  the footstep bounds (end-of-swing box) on every point of their polygon are
+  dropped. Far footholds are thus pruned without ever solving their QP.
 * Nodes are expanded best first; the search stops when the smallest key is
   no better than the incumbent (relative tolerance ``rel_tol``): the
   incumbent is then optimal.
 * Leaves (all steps assigned) first solve without the big-M rows of the
-  unchosen footholds; when the solution violates one (rare: it needs a
-  foothold more than ``M`` metres away in the plane rows), the leaf is solved
-  again with all of them, so leaves are always exact.
+  unchosen footholds; when the solution violates one (it needs a foothold
+  about ``M`` metres away), the leaf is solved again with all of them, so
+  leaves are always exact.
 
 QPs are solved with DAQP (a dual active-set solver) through one
 ``daqp.Model`` per solve that holds every foothold row; a node switches rows
-on and off through their bounds, and DAQP reuses the previous working set
-(warm start). DAQP's own mixed-binary mode is not used: it returned wrong
+on and off through their bounds and starts from its parent's working set
+(warm start; a child only adds rows, so the parent's active set stays
+valid). DAQP's own mixed-binary mode is not used: it returned wrong
 "optimal" answers on this problem (ANCHOR_FACTS, "Measured here").
 """
 
@@ -419,7 +423,6 @@ class _NodeSolver:
         self.prob = prob
         rows, rhs = prob.foothold_row_blocks()
         self.n_gen = prob.G.shape[0]
-        self.rhs = rhs
         self.A = np.vstack([prob.G, rows])
         nz = prob.nz
         self.lower = np.concatenate([prob.lb, prob.bl, np.full(rows.shape[0], -INF)])
