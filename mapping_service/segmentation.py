@@ -442,6 +442,60 @@ def _lattice_ring(cnt: np.ndarray, lat: np.ndarray) -> np.ndarray:
     return np.column_stack([p[keep], q[keep]]).astype(np.float64)
 
 
+def _lattice_rings(contours: tuple, lat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_lattice_ring` of every contour at once.
+
+    Returns the concatenated (m, 2) lattice corners and the (m,) index of the
+    contour each belongs to (non-decreasing). The diagonal fix and the run
+    merge are applied per ring (the ring's successor of its last point is its
+    first), in a handful of whole-array operations instead of a few per
+    contour (terrain.png crops have components with hundreds of holes).
+    """
+    sizes = np.fromiter((c.shape[0] for c in contours), dtype=np.int64, count=len(contours))
+    pts = np.concatenate(contours).reshape(-1, 2).astype(np.int64)
+    p, q = pts[:, 1], pts[:, 0]
+    rid = np.repeat(np.arange(sizes.size), sizes)
+
+    def neighbours(rid: np.ndarray, n_rings: int) -> tuple[np.ndarray, np.ndarray]:
+        cnt = np.bincount(rid, minlength=n_rings)
+        first = np.concatenate(([0], np.cumsum(cnt)[:-1]))
+        last = first + cnt - 1
+        idx = np.arange(rid.size)
+        nxt = idx + 1
+        prv = idx - 1
+        ok = cnt > 0
+        nxt[last[ok]] = first[ok]
+        prv[first[ok]] = last[ok]
+        return nxt, prv
+
+    nxt, _ = neighbours(rid, sizes.size)
+    dp = p[nxt] - p
+    dq = q[nxt] - q
+    k = np.flatnonzero((dp != 0) & (dq != 0))
+    if k.size:
+        first_in = lat[p[k] + dp[k], q[k]] > 0
+        ins_p = np.where(first_in, p[k] + dp[k], p[k])
+        ins_q = np.where(first_in, q[k], q[k] + dq[k])
+        # Point k + 1 goes right after point k (np.insert, without its overhead).
+        m = p.size + k.size
+        at = k + 1 + np.arange(k.size)
+        orig = np.ones(m, dtype=bool)
+        orig[at] = False
+        p2 = np.empty(m, np.int64)
+        q2 = np.empty(m, np.int64)
+        r2 = np.empty(m, np.int64)
+        p2[orig], q2[orig], r2[orig] = p, q, rid
+        p2[at], q2[at], r2[at] = ins_p, ins_q, rid[k]
+        p, q, rid = p2, q2, r2
+        nxt, prv = neighbours(rid, sizes.size)
+    else:
+        _, prv = neighbours(rid, sizes.size)
+    dp = p[nxt] - p
+    dq = q[nxt] - q
+    keep = dp * dq[prv] - dq * dp[prv] != 0
+    return np.column_stack([p[keep], q[keep]]).astype(np.float64), rid[keep]
+
+
 def _component_outline(
     comp: np.ndarray, i0: int, j0: int, geometry: GridGeometry
 ) -> Polygon | MultiPolygon | None:
@@ -451,7 +505,8 @@ def _component_outline(
     cell (i0, j0). Cells are put on a lattice of half cells (cell centres at
     even indices from 2, corners at odd ones) and dilated by one lattice
     step, so each cell becomes its closed square and every boundary runs
-    along cell edges (see :func:`_lattice_ring`).
+    along cell edges (see :func:`_lattice_ring`; all rings are converted at
+    once by :func:`_lattice_rings`).
     """
     h, w = comp.shape
     lat = np.zeros((2 * h + 3, 2 * w + 3), np.uint8)
@@ -461,33 +516,51 @@ def _component_outline(
     if hier is None:
         return None
     hier = hier[0]
-
-    def to_xy(cnt: np.ndarray) -> np.ndarray:
-        pq = _lattice_ring(cnt, lat)
-        # Lattice (row p, col q) -> continuous grid index i = i0 + (p - 2) / 2.
-        ij = np.empty_like(pq)
-        ij[:, 0] = i0 + (pq[:, 0] - 2.0) * 0.5
-        ij[:, 1] = j0 + (pq[:, 1] - 2.0) * 0.5
-        return geometry.index_to_xy(ij)
-
-    polys = []
-    for idx, hrow in enumerate(hier):
-        if hrow[3] != -1:
+    if len(contours) == 1:
+        # One ring (the usual tread): the per-ring version has less overhead.
+        pq = _lattice_ring(contours[0], lat)
+        rid = np.zeros(pq.shape[0], dtype=np.int64)
+    else:
+        pq, rid = _lattice_rings(contours, lat)
+    # Lattice (row p, col q) -> continuous grid index i = i0 + (p - 2) / 2.
+    ij = np.empty_like(pq)
+    ij[:, 0] = i0 + (pq[:, 0] - 2.0) * 0.5
+    ij[:, 1] = j0 + (pq[:, 1] - 2.0) * 0.5
+    xy = geometry.index_to_xy(ij)
+    n_rings = len(contours)
+    count = np.bincount(rid, minlength=n_rings)
+    usable = count >= 3
+    # Rings in polygon order: each shell followed by its holes.
+    order: list[int] = []
+    owner: list[int] = []
+    parent = hier[:, 3].tolist()
+    child_of = hier[:, 2].tolist()
+    sibling = hier[:, 0].tolist()
+    usable_l = usable.tolist()
+    n_poly = 0
+    for idx in range(n_rings):
+        if parent[idx] != -1 or not usable_l[idx]:
             continue
-        shell = to_xy(contours[idx])
-        if len(shell) < 3:
-            continue
-        holes = []
-        child = hrow[2]
+        order.append(idx)
+        owner.append(n_poly)
+        child = child_of[idx]
         while child != -1:
-            ring = to_xy(contours[child])
-            if len(ring) >= 3:
-                holes.append(ring)
-            child = hier[child][0]
-        polys.append(Polygon(shell, holes))
-    if not polys:
+            if usable_l[child]:
+                order.append(child)
+                owner.append(n_poly)
+            child = sibling[child]
+        n_poly += 1
+    if not n_poly:
         return None
-    geom: Polygon | MultiPolygon = polys[0] if len(polys) == 1 else MultiPolygon(polys)
+    if n_rings == 1:
+        poly = shapely.polygons(xy)
+        return poly if poly.is_valid else shapely.make_valid(poly)
+    keep = usable[rid]
+    rings = shapely.linearrings(xy[keep], indices=rid[keep])
+    # linearrings numbers its output by the distinct indices in increasing order.
+    slot = np.cumsum(usable) - 1
+    polys = shapely.polygons(rings[slot[np.asarray(order)]], indices=np.asarray(owner))
+    geom: Polygon | MultiPolygon = polys[0] if n_poly == 1 else MultiPolygon(list(polys))
     if not geom.is_valid:
         geom = shapely.make_valid(geom)
     return geom

@@ -335,3 +335,22 @@ def test_core_pruning_keeps_the_margin_polygons(seed: int, monkeypatch) -> None:
     sym = union_all([r.polygon for r in pruned.regions]).symmetric_difference(
         union_all([r.polygon for r in full.regions]))
     assert sym.area <= 0.01 * a_full
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_vectorised_lattice_rings_match_the_per_ring_trace(seed: int) -> None:
+    """All contours at once give the same corners as one contour at a time."""
+    import mapping_service.segmentation as seg
+
+    rng = np.random.default_rng(seed)
+    comp = rng.random((40, 50)) < 0.75  # many holes, diagonal contacts
+    h, w = comp.shape
+    lat = np.zeros((2 * h + 3, 2 * w + 3), np.uint8)
+    lat[2:-1:2, 2:-1:2] = comp
+    lat = cv2.dilate(lat, np.ones((3, 3), np.uint8))
+    contours, _ = cv2.findContours(lat, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    assert len(contours) > 10
+    pq, rid = seg._lattice_rings(contours, lat)
+    assert np.all(np.diff(rid) >= 0)
+    for k, cnt in enumerate(contours):
+        np.testing.assert_array_equal(pq[rid == k], seg._lattice_ring(cnt, lat))
