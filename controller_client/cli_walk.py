@@ -6,10 +6,11 @@
 
 Builds the terrain and its PyBullet world, the project's biped, and the
 walker; footholds come from the mapping service's ground-truth mode over
-``foothold_api`` when ``--footholds service`` (the default when the service
-is importable), or straight from the terrain in-process (``--footholds
-truth``). Prints a summary: distance, falls, touchdowns outside true
-footholds, MPFC and OSC timing, real-time factor.
+``foothold_api`` (``--footholds service``, the default: the service runs on a
+thread with loopback sockets, in simulated time), or straight from the
+terrain in-process (``--footholds truth``, what tests and the benchmark use).
+Prints a summary: distance, falls, touchdowns outside true footholds, MPFC
+and OSC timing, real-time factor.
 
 This module is an application entry point: it imports ``sim`` (PyBullet)
 lazily, inside the functions that build the simulation, so the controller
@@ -293,7 +294,7 @@ def register(subparsers: Any) -> None:
     p.add_argument("--duration", type=float, default=10.0, help="simulated seconds")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--gui", action="store_true", help="PyBullet GUI (needs a display)")
-    p.add_argument("--footholds", choices=("truth", "service"), default="truth",
+    p.add_argument("--footholds", choices=("truth", "service"), default="service",
                    help="terrain footholds in-process, or the mapping service over foothold_api")
     p.add_argument("--record", metavar="FILE", help="write the summary and trajectory as JSON")
     p.add_argument("--plot", metavar="PNG", help="save a plot of path, footsteps, footholds")
