@@ -30,6 +30,7 @@ import logging
 import math
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -155,7 +156,7 @@ class GurobiMPFC:
         self.mu = m.addMVar((max(S, 1), max_footholds), vtype=GRB.BINARY, name="mu")
         self.s = m.addMVar(1, lb=0.0, name="slack")
         self.model = m
-        self._per_solve: list[object] = []
+        self._per_solve: list[Any] = []
         self._static_key: tuple[object, ...] | None = None
 
     def close(self) -> None:
@@ -181,8 +182,8 @@ class GurobiMPFC:
             step = p[n, :2] - (p[n - 1, :2] if n > 0 else 0.0)
             st.append(m.addConstr(x[n + 1, 0] == prob.A_r @ x[n, K - 1] + prob.B_r @ step))
         lim = par.ankle_torque_limit_nm
-        u.lb = -lim
-        u.ub = lim
+        u.setAttr("LB", -lim)
+        u.setAttr("UB", lim)
         for n in range(N):
             for k in range(K):
                 if n == 0 and k == 0:
@@ -191,7 +192,7 @@ class GurobiMPFC:
                     st.append(m.addConstr(x[n, k, dim] - s[0] <= bound))
                     st.append(m.addConstr(-x[n, k, dim] - s[0] <= bound))
         if not prob.has_slack:
-            s.ub = 0.0
+            s.setAttr("UB", 0.0)
         self._static = st
         self._static_key = key
 
@@ -208,24 +209,24 @@ class GurobiMPFC:
         m, x, u, p, mu, s = self.model, self.x, self.u, self.p, self.mu, self.s
         for c in self._per_solve:
             m.remove(c)
-        cons: list[object] = []
-        x.lb = -GRB.INFINITY
-        x.ub = GRB.INFINITY
-        x[0, 0].lb = prob.x0
-        x[0, 0].ub = prob.x0
+        cons: list[Any] = []
+        x.setAttr("LB", -GRB.INFINITY)
+        x.setAttr("UB", GRB.INFINITY)
+        x[0, 0].setAttr("LB", prob.x0)
+        x[0, 0].setAttr("UB", prob.x0)
         K, S = self.K, prob.n_steps
         for k in range(K - 1):
             cons.append(m.addConstr(x[0, k + 1] == prob.Ad[0] @ x[0, k] + prob.Bd[0] * u[0, k]))
-        p.lb = -GRB.INFINITY
-        p.ub = GRB.INFINITY
+        p.setAttr("LB", -GRB.INFINITY)
+        p.setAttr("UB", GRB.INFINITY)
         if S and prob.eos_center is not None:
-            p[0, :2].lb = prob.eos_center - par.end_of_swing_box_m
-            p[0, :2].ub = prob.eos_center + par.end_of_swing_box_m
-        mu.ub = 0.0
+            p[0, :2].setAttr("LB", prob.eos_center - par.end_of_swing_box_m)
+            p[0, :2].setAttr("UB", prob.eos_center + par.end_of_swing_box_m)
+        mu.setAttr("UB", 0.0)
         M = par.big_m
         for j in range(S):
             if nf:
-                mu[j, :nf].ub = 1.0
+                mu[j, :nf].setAttr("UB", 1.0)
                 cons.append(m.addConstr(mu[j, :nf].sum() == 1))
             else:
                 cons.append(m.addConstr(mu[j, 0] == 1))
@@ -325,7 +326,8 @@ def solve_cvxpy(prob: MPFCProblem, solver: str = "SCIP", **solver_opts: object) 
     elapsed = time.perf_counter() - t0
     if problem.status in ("optimal", "optimal_inaccurate") and p.value is not None:
         steps = np.array(p.value)[:S].copy()
-        assign = tuple(int(np.argmax(mu.value[j, :nf])) for j in range(S))
+        mu_val = np.asarray(mu.value)
+        assign = tuple(int(np.argmax(mu_val[j, :nf])) for j in range(S))
         return BackendResult(True, float(problem.value), steps, assign, elapsed, problem.status)
     return BackendResult(False, float("inf"), None, None, elapsed, str(problem.status))
 

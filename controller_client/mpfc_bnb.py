@@ -318,9 +318,9 @@ class CondensedMIQP:
             if inside:
                 return True
         P = z[self.p_cols]  # (S, 2)
-        a = np.asarray(assignment)
-        na = self.normal[a]
-        pz = (self.offset[a] - np.einsum("ij,ij->i", na[:, :2], P)) / na[:, 2]
+        chosen = np.asarray(assignment)
+        na = self.normal[chosen]
+        pz = (self.offset[chosen] - np.einsum("ij,ij->i", na[:, :2], P)) / na[:, 2]
         if float(np.max(self.Fs @ P.T - self.cs[:, None])) > M + tol:
             return False
         plane = self.normal[:, :2] @ P.T + np.outer(self.normal[:, 2], pz) - self.offset[:, None]
@@ -772,10 +772,11 @@ def solve_bnb(
 
     # The root QP's unconstrained minimiser solves it whenever it is feasible (common on
     # easy terrain): one Cholesky solve, and no DAQP set-up at all if it also closes.
-    z_root = prob.unconstrained_minimiser()
-    if prob.satisfies_general_rows(z_root):
+    z_unc = prob.unconstrained_minimiser()
+    z_root: np.ndarray | None
+    if prob.satisfies_general_rows(z_unc):
         extra_qps += 1
-        root_cost = prob.objective(z_root)
+        z_root, root_cost = z_unc, prob.objective(z_unc)
     else:
         z_root, root_cost = node_solver().solve(unassigned)
     if z_root is None:
