@@ -893,7 +893,15 @@ class MPFCSolution:
 
     @property
     def next_footstep_world(self) -> np.ndarray:
-        """(3,) target of the swing foot in ``odom``."""
+        """(3,) target of the swing foot in ``odom``.
+
+        Raises
+        ------
+        ValueError
+            With ``n_modes = 1`` (no future footstep is planned).
+        """
+        if self.footsteps_world.shape[0] == 0:
+            raise ValueError("no future footstep is planned with n_modes = 1")
         return self.footsteps_world[0]
 
     @property
