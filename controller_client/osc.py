@@ -318,7 +318,8 @@ class OscQP:
         Whether velocity rows 0..5 are an unactuated free flyer.
     """
 
-    def __init__(self, n_v: int, actuated_v: Sequence[int], torque_limits_nm: np.ndarray,
+    def __init__(self, n_v: int, actuated_v: Sequence[int] | np.ndarray,
+                 torque_limits_nm: np.ndarray,
                  config: OscConfig, floating_base: bool) -> None:
         self.nv = n_v
         self.act = np.asarray(actuated_v, dtype=np.int64)

@@ -452,8 +452,9 @@ class Walker:
     def _footholds(self, t_s: float) -> Sequence[ConvexFoothold]:
         self.source.send_state(self.robot_state_message(t_s))
         got = self.source.latest(t_s, self.stance_foot[:2])
+        fhs: Sequence[ConvexFoothold] = ()
         if got is None:
-            mode, fhs = "stop", ()
+            mode = "stop"
         else:
             fhs, age = got
             mode = foothold_policy(age, self.config)
