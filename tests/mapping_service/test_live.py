@@ -219,3 +219,40 @@ def test_restamped_keeps_everything_but_the_stamp(frames) -> None:  # type: igno
     assert np.array_equal(s.base_pose, state.base_pose)
     c2, s2 = restamped(cloud, None, 5)
     assert s2 is None and c2.header == Header(cloud.header.seq, 5, cloud.header.frame_id)
+
+
+def test_faulty_recording_replayed_through_the_service(frames, tmp_path: pathlib.Path, caplog
+                                                       ) -> None:  # type: ignore[no-untyped-def]
+    """A recording (rosbag2/MCAP) holding a NaN-only frame, an empty frame and a 4 m pose jump,
+    played through ``footholds map --source replay:``'s path: clear log lines, no crash, one
+    set per frame after recovery."""
+    from datasets.recorder import Recorder
+
+    seq = list(frames[:12])
+    c, s = seq[3]
+    seq[3] = (dataclasses.replace(c, points=np.full_like(c.points, np.nan)), s)
+    c, s = seq[4]
+    seq[4] = (dataclasses.replace(c, points=np.zeros((0, 3), np.float32), image_shape=None), s)
+    seq[7:] = [_shift(c, s, dx=4.0) for c, s in seq[7:]]
+    path = tmp_path / "faulty"
+    with Recorder(path, T_base_sensor=np.eye(4)) as rec:
+        for c, s in seq:
+            rec.write_state(s)
+            rec.write_cloud(c)
+    back = [(fr.cloud, fr.state) for fr in RosbagReader(path)]
+    assert len(back) == 12 and back[4][0].points.shape[0] == 0
+    src = PipelineSource()
+    published: list[FootholdSet] = []
+    with caplog.at_level(logging.INFO), \
+            MappingService(src, ChannelEndpoints.from_base("tcp://127.0.0.1:0"),
+                           ServiceConfig(heartbeat_rate_hz=0.1),
+                           on_publish=published.append) as svc:
+        assert replay_into_service(svc, src, back, rate=0.0) == 12
+    assert "holds no finite point" in caplog.text
+    assert "empty point cloud" in caplog.text
+    assert "base pose jumped 4.0" in caplog.text
+    assert src.counters["frames_processed"] == 12 and src.counters["pose_resets"] == 1
+    # One set per frame (stamps are the replay clock's, increasing), footholds again at the end.
+    stamps = [fs.map_stamp_ns for fs in published]
+    assert len(set(stamps)) == 12 and stamps == sorted(stamps)
+    assert published[-1].footholds
