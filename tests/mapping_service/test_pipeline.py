@@ -208,3 +208,25 @@ def test_max_footholds_keeps_the_largest() -> None:
         _cloud(_step, _sensor_pose(0.0), rng), None, 0.0)
     assert len(one.footholds) == 1
     assert one.footholds[0].area_m2 == pytest.approx(max(f.area_m2 for f in full.footholds))
+
+
+@pytest.mark.gpu
+def test_cuda_pipeline_matches_cpu() -> None:
+    """Same frames on CUDA and CPU: same map (to float32 atomics) and the same footholds."""
+    import dataclasses
+
+    cfg = _config()
+    outs = []
+    for dev in ("cpu", "cuda"):
+        rng = np.random.default_rng(8)
+        pipe = MappingPipeline(dataclasses.replace(cfg, device=dev))
+        for k in range(3):
+            out = pipe.process(_cloud(_step, _sensor_pose(0.0), rng), None, 0.03 * k)
+        outs.append(out)
+    a, b = outs
+    assert np.array_equal(a.snapshot.valid, b.snapshot.valid)
+    np.testing.assert_allclose(a.snapshot.height_m[a.snapshot.valid],
+                               b.snapshot.height_m[b.snapshot.valid], atol=1e-5)
+    assert len(a.footholds) == len(b.footholds)
+    assert sum(f.area_m2 for f in a.footholds) == pytest.approx(
+        sum(f.area_m2 for f in b.footholds), rel=0.02)
