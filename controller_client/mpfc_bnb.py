@@ -714,7 +714,9 @@ def solve_bnb(
     nodes = 0
 
     def cutoff() -> float:
-        """Bounds at or above this cannot improve the incumbent."""
+        """Bounds at or above this cannot improve the incumbent (inf without one)."""
+        if not math.isfinite(best):
+            return math.inf
         return best - rel_tol * max(1.0, abs(best))
 
     def result(status: str, lower: float, reason: str) -> BnBResult:
@@ -804,10 +806,11 @@ def solve_bnb(
         return geo_cache[0]
 
     counter = 0
-    # Heap entries: (key, counter, assignment, solved z or None, solved cost)
-    heap: list[tuple[float, int, tuple[int, ...], np.ndarray | None, float]] = []
+    # Heap entries: (key, counter, assignment, parent's DAQP working set, inherited bounds)
+    heap: list[tuple[float, int, tuple[int, ...], np.ndarray | None, np.ndarray | None]] = []
 
-    def branch(assign: tuple[int, ...], z: np.ndarray, cost: float) -> None:
+    def branch(assign: tuple[int, ...], z: np.ndarray, cost: float,
+               inherited: np.ndarray | None) -> None:
         # Children start DAQP from this node's working set (it stays valid: a child only
         # adds rows).
         solver = node_solver()
@@ -816,27 +819,32 @@ def solve_bnb(
         nonlocal counter
         free = [j for j in range(S) if assign[j] < 0]
         geo = geometry()
-        deltas = {j: geo.delta(j, z[prob.p_cols[j]]) for j in free}
+        # Lower bounds for "step j on foothold i" anywhere below this node: this node's
+        # bound plus its delta, or an ancestor's when that is larger (all stay valid).
+        bounds = np.full((S, nf), -np.inf) if inherited is None else inherited.copy()
+        for jj in free:
+            np.maximum(bounds[jj], cost + geo.delta(jj, z[prob.p_cols[jj]]), out=bounds[jj])
         # Branch on the step that is farthest (in cost) from every foothold.
-        j = max(free, key=lambda jj: (float(np.min(deltas[jj])), -jj))
+        j = max(free, key=lambda jj: (float(np.min(bounds[jj])), -jj))
         can = geo.feasible(assign, j)
-        for i in np.argsort(deltas[j], kind="stable"):
-            key = cost + float(deltas[j][i])
+        keys = bounds[j]
+        for i in np.argsort(keys, kind="stable"):
+            key = float(keys[i])
             if key >= limit or not can[i]:
                 continue
             child = assign[:j] + (int(i),) + assign[j + 1:]
             counter += 1
-            heapq.heappush(heap, (key, counter, child, warm, key))
+            heapq.heappush(heap, (key, counter, child, warm, bounds))
 
-    branch(unassigned, z_root, root_cost)
+    branch(unassigned, z_root, root_cost, None)
     limit = cutoff()
     while heap:
-        key, _, assign, warm, _ = heapq.heappop(heap)
+        key, _, assign, warm, inherited = heapq.heappop(heap)
         if key >= limit:
             heap.clear()
             break
         if has_budget and budget_hit():
-            heapq.heappush(heap, (key, 0, assign, warm, key))
+            heapq.heappush(heap, (key, 0, assign, warm, inherited))
             lower = min(heap[0][0], best)
             if best_z is None:
                 return result("budget", lower, "budget exhausted before a feasible assignment")
@@ -856,7 +864,7 @@ def solve_bnb(
             best_z, best_a, best = z, tuple(full), cost
             limit = cutoff()
             continue
-        branch(assign, z, cost)
+        branch(assign, z, max(cost, key), inherited)
 
     if best_z is None:
         return result("infeasible", float("inf"),
