@@ -68,8 +68,8 @@ _MAX_DIAGONAL_CANDIDATES = 6
 
 def ring_of(poly: Polygon) -> np.ndarray:
     """(n, 2) counter-clockwise exterior vertices of ``poly`` (no closing repeat)."""
-    p = orient(poly, 1.0)
-    return np.asarray(p.exterior.coords, dtype=np.float64)[:-1]
+    v = np.asarray(poly.exterior.coords, dtype=np.float64)[:-1]
+    return v if _ring_area(v) >= 0 else v[::-1].copy()
 
 
 def _turn(v: np.ndarray) -> np.ndarray:
@@ -92,9 +92,14 @@ def _seg_dist(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def hull_indices(v: np.ndarray) -> np.ndarray | None:
     """Indices into v (n, 2) of its convex hull's corners, counter-clockwise; None if flat.
 
-    GEOS computes the hull (much faster than Qhull for a few dozen points,
-    whose set-up dominates); its corners are input points, looked up exactly.
+    Up to 64 points: Andrew's monotone chain in plain Python (a few
+    microseconds; the per-call set-up of GEOS or Qhull dominates at this
+    size), with turns below 1e-12 of the squared extent counted as straight.
+    Larger inputs: GEOS (much faster than Qhull for a few hundred points),
+    whose corners are input points, looked up exactly.
     """
+    if v.shape[0] <= 64:
+        return _monotone_chain(v)
     hull = shapely.convex_hull(shapely.multipoints(v))
     if not isinstance(hull, Polygon) or hull.is_empty:
         return None
@@ -106,6 +111,39 @@ def hull_indices(v: np.ndarray) -> np.ndarray | None:
     if float(np.dot(x, _nxt(y)) - np.dot(y, _nxt(x))) < 0:
         idx = idx[::-1]
     return idx
+
+
+def _monotone_chain(v: np.ndarray) -> np.ndarray | None:
+    """Convex hull corner indices of a few points v (n, 2), counter-clockwise; None if flat."""
+    pts = v.tolist()
+    n = len(pts)
+    xs = [p[0] for p in pts]
+    ys = [p[1] for p in pts]
+    ext = max(max(xs) - min(xs), max(ys) - min(ys))
+    if not ext > 0:
+        return None
+    tol = 1e-12 * ext * ext
+    order = sorted(range(n), key=lambda i: (xs[i], ys[i]))
+
+    def chain(seq: list[int]) -> list[int]:
+        out: list[int] = []
+        for i in seq:
+            xi, yi = xs[i], ys[i]
+            while len(out) >= 2:
+                a, b = out[-2], out[-1]
+                cr = (xs[b] - xs[a]) * (yi - ys[a]) - (ys[b] - ys[a]) * (xi - xs[a])
+                if cr > tol:
+                    break
+                out.pop()
+            out.append(i)
+        return out
+
+    lower = chain(order)
+    upper = chain(order[::-1])
+    hull = lower[:-1] + upper[:-1]
+    if len(hull) < 3:
+        return None
+    return np.asarray(hull, dtype=np.int64)
 
 
 def vertex_concavity(v: np.ndarray) -> np.ndarray:
@@ -457,7 +495,9 @@ def approximate_convex_decomposition(
     if not poly.is_valid:
         raise ValueError("approximate_convex_decomposition: polygon is not valid")
     out: list[Polygon] = []
-    stack: list[Polygon | np.ndarray] = [orient(poly, 1.0)]
+    # A hole-free input goes on the stack as its CCW ring (no shapely round trip).
+    stack: list[Polygon | np.ndarray] = [orient(poly, 1.0) if len(poly.interiors) > 0
+                                         else ring_of(poly)]
     cuts = 0
     while stack:
         item = stack.pop()

@@ -298,22 +298,20 @@ class WhittleResult:
         return Polygon(self.vertices) if self.vertices.shape[0] >= 3 else Polygon()
 
 
-def _ring_vertices(poly: Polygon) -> np.ndarray:
-    rings = [poly.exterior, *poly.interiors]
-    return np.concatenate([np.asarray(r.coords)[:-1] for r in rings])
+def _edges(rings: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Start and end points of every edge of the rings (exterior first, each (n, 2) open).
 
-
-def _edges(poly: Polygon) -> tuple[np.ndarray, np.ndarray]:
-    """Start and end points of every edge, rings oriented so the inside is on the left."""
-    rings = []
-    for k, r in enumerate([poly.exterior, *poly.interiors]):
-        c = np.asarray(r.coords)
-        x, y = c[:-1, 0], c[:-1, 1]
-        ccw = float(np.dot(x, _nxt(y)) - np.dot(y, _nxt(x))) > 0
-        if ccw != (k == 0):
+    Rings are oriented so the inside is on the left (exterior CCW, holes CW).
+    """
+    starts, ends = [], []
+    for k, c in enumerate(rings):
+        if (_area(c) > 0) != (k == 0):
             c = c[::-1]
-        rings.append(c)
-    return (np.concatenate([r[:-1] for r in rings]), np.concatenate([r[1:] for r in rings]))
+        starts.append(c)
+        ends.append(_nxt(c))
+    if len(rings) == 1:
+        return starts[0], ends[0]
+    return np.concatenate(starts), np.concatenate(ends)
 
 
 def _point_inside(ea: np.ndarray, eb: np.ndarray, pt: np.ndarray) -> bool:
@@ -402,22 +400,28 @@ def whittle(
         raise ValueError(f"whittle: normalisation {normalisation!r} is not one of "
                          "['linear', 'unit']")
     ext = np.asarray(poly.exterior.coords)[:-1]
+    holes = [np.asarray(r.coords)[:-1] for r in poly.interiors]
+    scale = float(np.ptp(ext, axis=0).max())
+    eps = 1e-9 * scale
+    if not holes:
+        # A convex input is its own hull: nothing to whittle, trivially contained.
+        # Tested before the hull is built (most ACD pieces are convex already).
+        ccw = ext if _area(ext) > 0 else ext[::-1]
+        step = np.abs(_nxt(ccw) - ccw).max(axis=1)
+        ccw = ccw[step > 1e-12 * scale]
+        e_in = ccw - _prv(ccw)
+        e_out = _nxt(ccw) - ccw
+        turn = e_in[:, 0] * e_out[:, 1] - e_in[:, 1] * e_out[:, 0]
+        tol = 1e-12 * scale * scale
+        if ccw.shape[0] >= 3 and np.all(turn >= -tol):
+            hull = ccw[turn > tol]  # the hull's corners: straight vertices dropped
+            if hull.shape[0] >= 3:
+                return WhittleResult(hull, hull.copy(), True, 0.0, 0.0, 0, 0)
     hidx = hull_indices(ext)
     if hidx is None or hidx.size < 3:
         raise ValueError("whittle: degenerate polygon")
     hull = ext[hidx]
-    scale = float(np.ptp(ext, axis=0).max())
-    eps = 1e-9 * scale
-    if len(poly.interiors) == 0:
-        # A convex input is its own hull: nothing to whittle, trivially contained.
-        e_in = ext - _prv(ext)
-        e_out = _nxt(ext) - ext
-        turn = e_in[:, 0] * e_out[:, 1] - e_in[:, 1] * e_out[:, 0]
-        sgn = 1.0 if float(np.dot(ext[:, 0], _nxt(ext[:, 1])) -
-                           np.dot(ext[:, 1], _nxt(ext[:, 0]))) > 0 else -1.0
-        if np.all(sgn * turn >= -1e-12 * scale * scale):
-            return WhittleResult(hull, hull.copy(), True, 0.0, 0.0, 0, 0)
-    verts = _ring_vertices(poly)
+    verts = np.concatenate([ext, *holes]) if holes else ext
     p = hull
     cuts = 0
     # Depth of each input vertex inside P: the smallest slack over P's
@@ -448,7 +452,7 @@ def whittle(
         depth[depth <= eps] = -np.inf
         cuts += 1
     raw = p.copy()
-    ea, eb = _edges(poly)
+    ea, eb = _edges([ext, *holes])
     repair_cuts = 0
     contained = True
     for _ in range(ea.shape[0] + 1):

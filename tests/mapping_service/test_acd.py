@@ -111,3 +111,34 @@ def test_bad_input() -> None:
     bowtie = Polygon([(0, 0), (1, 1), (1, 0), (0, 1)])
     with pytest.raises(ValueError):
         approximate_convex_decomposition(bowtie, 0.1)
+
+
+@pytest.mark.parametrize("seed", range(5))
+def test_small_hull_matches_geos(seed: int) -> None:
+    """The monotone chain used for <= 64 points gives GEOS's hull corners, CCW."""
+    from mapping_service.acd import hull_indices
+
+    rng = np.random.default_rng(seed)
+    for n in (3, 5, 12, 40, 64, 65, 200):
+        # Grid points: duplicates and exactly collinear runs.
+        v = rng.integers(0, 6, (n, 2)).astype(float) * 0.04 + rng.uniform(-3, 3, 2)
+        idx = hull_indices(v)
+        ref = shapely.convex_hull(shapely.multipoints(v))
+        if not isinstance(ref, Polygon):
+            assert idx is None
+            continue
+        assert idx is not None
+        hv = v[idx]
+        assert Polygon(hv).is_valid and Polygon(hv).exterior.is_ccw
+        assert Polygon(hv).symmetric_difference(ref).area <= 1e-12
+        # Same corners, up to corners straight within rounding (GEOS keeps some of those).
+        mine = {tuple(p) for p in hv.tolist()}
+        geos = {tuple(p) for p in np.asarray(ref.exterior.coords)[:-1].tolist()}
+        assert mine <= geos
+        ring = Polygon(hv).exterior
+        for p in geos - mine:
+            assert ring.distance(shapely.Point(p)) <= 1e-9
+        # No straight corner kept.
+        e1 = hv - np.roll(hv, 1, axis=0)
+        e2 = np.roll(hv, -1, axis=0) - hv
+        assert np.all(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] > 0)
