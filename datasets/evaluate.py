@@ -104,6 +104,9 @@ class FrameRecord:
     coverage_target: int = 0
     coverage_covered: int = 0
     coverage_recall: float = math.nan
+    coverage_missed_unsafe: int = 0
+    coverage_missed_outside_polygons: int = 0
+    coverage_missed_in_polygons: int = 0
     safe_mask_iou: float = math.nan
     foothold_union_iou: float = math.nan
     jitter_m: list[float] = field(default_factory=list)
@@ -314,10 +317,14 @@ def _score(rec: FrameRecord, out: Any, grid: GridFrame, terrain: Any, T: np.ndar
     ne = sm.normal_errors_deg[np.isfinite(sm.normal_errors_deg)]
     rec.max_normal_error_deg = float(ne.max()) if ne.size else math.nan
     rec.area_outside_polygons_m2 = sm.area_outside_polygons_m2
-    cm = coverage_metrics(out.footholds, snap.valid, grid, terrain, T)
+    safe = out.segmentation.safe if out.segmentation is not None else np.zeros(grid.shape, bool)
+    cm = coverage_metrics(out.footholds, snap.valid, grid, terrain, T, safe=safe, polygons=polys)
     rec.coverage_target = cm.n_target
     rec.coverage_covered = cm.n_covered
     rec.coverage_recall = cm.recall
+    rec.coverage_missed_unsafe = cm.n_missed_unsafe
+    rec.coverage_missed_outside_polygons = cm.n_missed_outside_polygons
+    rec.coverage_missed_in_polygons = cm.n_missed_in_polygons
 
 
 def _nanstat(values: list[float], fn: Callable[[np.ndarray], Any]) -> float:
@@ -332,7 +339,8 @@ def summarize(records: list[FrameRecord], *, warmup_frames: int = 10) -> dict[st
     Keys: ``frames``, ``frames_scored``, ``height_rmse_m``, ``height_mae_m``,
     ``height_within_2sigma``, ``observed_share``, ``safe_precision``,
     ``worst_height_error_m`` (max over frames), ``max_normal_error_deg``,
-    ``area_outside_polygons_share``, ``void_area_share``, ``coverage_recall``,
+    ``area_outside_polygons_share``, ``void_area_share``, ``coverage_recall`` and where the
+    rest was lost (``coverage_lost_unsafe`` / ``_outside_polygons`` / ``_in_polygons``),
     ``safe_mask_iou_mean`` / ``_min``, ``foothold_union_iou_mean`` / ``_min``,
     ``jitter_median_m`` / ``_p99_m`` / ``_max_m``, ``footholds_per_frame_mean`` /
     ``_min`` / ``_max``, ``drift_final_error_m`` and ``latency_<stage>_<stat>_ms``.
@@ -360,6 +368,13 @@ def summarize(records: list[FrameRecord], *, warmup_frames: int = 10) -> dict[st
                                         / area if area > 0 else math.nan),
         "void_area_share": sum(r.void_area_m2 for r in sc) / area if area > 0 else math.nan,
         "coverage_recall": (sum(r.coverage_covered for r in sc) / tgt if tgt else math.nan),
+        # Where the uncovered share went (the three sum to 1 - coverage_recall).
+        "coverage_lost_unsafe": (sum(r.coverage_missed_unsafe for r in sc) / tgt if tgt
+                                 else math.nan),
+        "coverage_lost_outside_polygons": (sum(r.coverage_missed_outside_polygons for r in sc)
+                                           / tgt if tgt else math.nan),
+        "coverage_lost_in_polygons": (sum(r.coverage_missed_in_polygons for r in sc) / tgt
+                                      if tgt else math.nan),
         "safe_mask_iou_mean": _nanstat([r.safe_mask_iou for r in rs], np.mean),
         "safe_mask_iou_min": _nanstat([r.safe_mask_iou for r in rs], np.min),
         "foothold_union_iou_mean": _nanstat([r.foothold_union_iou for r in rs], np.mean),

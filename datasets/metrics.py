@@ -427,12 +427,20 @@ class CoverageMetrics:
         foothold contains.
     target_area_m2 : float
         ``n_target`` times the cell area.
+    n_missed_unsafe, n_missed_outside_polygons, n_missed_in_polygons : int
+        Where the uncovered targets were lost: not in the safe mask, safe
+        but outside every segmented polygon (the margin, dropped regions), or
+        inside a polygon but in no foothold (the convex decomposition); -1
+        when ``safe`` / ``polygons`` were not given.
     """
 
     recall: float
     n_target: int
     n_covered: int
     target_area_m2: float
+    n_missed_unsafe: int = -1
+    n_missed_outside_polygons: int = -1
+    n_missed_in_polygons: int = -1
 
 
 def steppable_shrunk(terrain: Terrain, xw: np.ndarray, yw: np.ndarray, margin_m: float
@@ -455,6 +463,8 @@ def coverage_metrics(
     *,
     margin_m: float = COVERAGE_MARGIN_M,
     shrink_observed: bool = True,
+    safe: npt.ArrayLike | None = None,
+    polygons: Sequence[Polygon] | None = None,
 ) -> CoverageMetrics:
     """Share of the observed, margin-shrunk true steppable area that footholds cover.
 
@@ -467,6 +477,10 @@ def coverage_metrics(
     cell and from the grid border): the pipeline keeps the margin from every
     boundary of its safe region, the border of what it has seen included, so
     a cell nearer than that to the unseen is not a foothold it could give.
+
+    With the segmentation's ``safe`` mask (grid shape) and ``polygons``
+    (odom xy), the uncovered targets are split by where they were lost
+    (see :class:`CoverageMetrics`).
     """
     ok = np.asarray(valid, dtype=bool)
     if ok.shape != grid.shape:
@@ -483,8 +497,21 @@ def coverage_metrics(
     target = steppable_shrunk(terrain, xw, yw, margin_m)
     covered = _inside_footholds(footholds, xo[target], yo[target])
     nt, nc = int(target.sum()), int(covered.sum())
+    lost = (-1, -1, -1)
+    if safe is not None and polygons is not None:
+        sm = np.asarray(safe, dtype=bool)
+        if sm.shape != grid.shape:
+            raise DatasetError(f"coverage_metrics: safe must have the grid's shape {grid.shape}")
+        miss = ~covered
+        xm, ym = xo[target][miss], yo[target][miss]
+        is_safe = sm[ok][target][miss]
+        region = unary_union(list(polygons)) if len(polygons) else Polygon()
+        in_poly = shapely.contains_xy(region, xm, ym) if len(xm) else np.zeros(0, bool)
+        lost = (int((~is_safe).sum()), int((is_safe & ~in_poly).sum()),
+                int((is_safe & in_poly).sum()))
     return CoverageMetrics(recall=nc / nt if nt else math.nan, n_target=nt, n_covered=nc,
-                           target_area_m2=nt * grid.resolution_m**2)
+                           target_area_m2=nt * grid.resolution_m**2, n_missed_unsafe=lost[0],
+                           n_missed_outside_polygons=lost[1], n_missed_in_polygons=lost[2])
 
 
 # ----------------------------------------------------------------------------- temporal

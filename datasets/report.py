@@ -219,8 +219,17 @@ def write_report(evals: Sequence[DatasetEvaluation], folder: str | pathlib.Path,
              "Targets (issue 7):", ""]
     for name, key, op, val, ok in target_verdicts(evals):
         v = next(e.summary.get(key) for e in evals if e.name == name)
-        lines.append(f"- {name}: {key} = {_fmt(key, '{:.4g}', v) if key not in _CM_KEYS else v}"
-                     f" (target {op} {val}): {'met' if ok else 'NOT met'}")
+        shown = f"{v:.4g}" if isinstance(v, float) and math.isfinite(v) else "-"
+        lines.append(f"- {name}: {key} = {shown} (target {op} {val}): "
+                     f"{'met' if ok else 'NOT met'}")
+    lines += ["", "Where the uncovered steppable area was lost (share of the target area):", ""]
+    for e in evals:
+        sm = e.summary
+        lines.append(f"- {e.name}: not safe {_fmt('', '{:.3f}', sm.get('coverage_lost_unsafe'))}, "
+                     f"safe but outside the polygons (margin, dropped regions) "
+                     f"{_fmt('', '{:.3f}', sm.get('coverage_lost_outside_polygons'))}, in a "
+                     f"polygon but in no foothold (decomposition) "
+                     f"{_fmt('', '{:.3f}', sm.get('coverage_lost_in_polygons'))}")
     lines += ["", "Heights and jitter in the table are in cm; latency in ms (median unless p99).",
               "Per recording: frames.csv, latency.png, iou.png and frame_*.png pictures.", ""]
     for e in evals:

@@ -36,6 +36,9 @@ def test_short_curb_recording_meets_thresholds_near_the_targets(  # type: ignore
     # Issue 7 targets: precision 0.98, coverage 0.75, RMSE 1.5 cm, mask IoU 0.95.
     assert s["safe_precision"] >= 0.97
     assert s["coverage_recall"] >= 0.6
+    lost = (s["coverage_lost_unsafe"] + s["coverage_lost_outside_polygons"]
+            + s["coverage_lost_in_polygons"])
+    assert lost == pytest.approx(1.0 - s["coverage_recall"], abs=1e-9)
     assert s["height_rmse_m"] <= 0.015
     assert s["safe_mask_iou_mean"] >= 0.93
     assert s["void_area_share"] == pytest.approx(0.0, abs=1e-9)

@@ -240,3 +240,28 @@ def test_coverage_keeps_the_margin_from_the_unobserved() -> None:
     assert c.n_target == 18 * 18 and c.recall == pytest.approx(1.0)
     loose = coverage_metrics(fl, valid, grid, t, np.eye(4), shrink_observed=False)
     assert loose.n_target == 20 * 20 and loose.recall == pytest.approx(18 * 18 / 400)
+
+
+def test_coverage_losses_are_split_by_stage() -> None:
+    """Targets lost as unsafe, outside the polygons, or inside a polygon but in no foothold."""
+    from shapely.geometry import box
+
+    t = Terrain([Box((0.0, 0.0), (4.0, 4.0), z_top_m=0.0)])
+    grid = _grid_for(-1.0, -1.0, (40, 40))
+    valid = np.ones(grid.shape, bool)
+    X, Y = grid.centres()
+    safe = X < 0.5  # cells with x >= 0.5 unsafe
+    poly = box(-0.95, -0.95, 0.0, 0.95)  # the polygon stops at x = 0
+    fl = [_square(-0.95, -0.95, -0.5, 0.95)]  # the foothold stops at x = -0.5
+    c = coverage_metrics(fl, valid, grid, t, np.eye(4), safe=safe, polygons=[poly])
+    inner = (np.abs(X) < 0.95) & (np.abs(Y) < 0.95)
+    assert c.n_target == int(inner.sum()) == 38 * 38
+    rows = lambda lo, hi: int((inner & (X > lo) & (X < hi)).sum())  # noqa: E731
+    assert c.n_covered == rows(-0.95, -0.5)
+    assert c.n_missed_in_polygons == rows(-0.5, 0.0)
+    assert c.n_missed_outside_polygons == rows(0.0, 0.5)
+    assert c.n_missed_unsafe == rows(0.5, 0.95)
+    assert (c.n_covered + c.n_missed_in_polygons + c.n_missed_outside_polygons
+            + c.n_missed_unsafe) == c.n_target
+    plain = coverage_metrics(fl, valid, grid, t, np.eye(4))
+    assert plain.n_missed_unsafe == -1 and plain.recall == c.recall
