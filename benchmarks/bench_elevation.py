@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import math
+import multiprocessing
 import os
 import resource
 import time
@@ -61,6 +62,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quick", action="store_true",
                         help="fewer repeats and a 1,000-update soak")
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--omp-wait-policy", choices=("passive", "active", "inherit"),
+                        default="passive",
+                        help="OpenMP wait policy of the measuring process (passive: idle torch "
+                             "threads sleep instead of spinning; the measurement then runs in a "
+                             "fresh process, since the policy is read when OpenMP loads)")
 
 
 # --------------------------------------------------------------------------------------
@@ -332,7 +338,37 @@ def _cfg(cells: int) -> ElevationMapConfig:
                               preprocess=PreprocessConfig())
 
 
+_ARG_NAMES = ("points", "grids", "repeats", "anchor_repeats", "threads", "devices",
+              "soak_updates", "soak_points", "quick", "seed", "omp_wait_policy")
+
+
 def run(args: argparse.Namespace) -> BenchReport:
+    """Run the benchmark, in a fresh process when the OpenMP wait policy must change.
+
+    With the default (active) policy, an idle torch thread spins; on a machine
+    whose cores are shared with other processes two spinning threads slow
+    every update down by 10-50x (measured here: 100 k points, 2 threads, 187
+    ms median active vs 4.7 ms passive).
+    """
+    opts = {k: getattr(args, k) for k in _ARG_NAMES}
+    want = args.omp_wait_policy
+    if want == "inherit" or os.environ.get("OMP_WAIT_POLICY", "").lower() == want:
+        return _run_here(opts)
+    ctx = multiprocessing.get_context("spawn")
+    old = os.environ.get("OMP_WAIT_POLICY")
+    os.environ["OMP_WAIT_POLICY"] = want.upper()
+    try:
+        with ctx.Pool(1) as pool:
+            return pool.apply(_run_here, (opts,))
+    finally:
+        if old is None:
+            del os.environ["OMP_WAIT_POLICY"]
+        else:
+            os.environ["OMP_WAIT_POLICY"] = old
+
+
+def _run_here(opts: dict[str, Any]) -> BenchReport:
+    args = argparse.Namespace(**opts)
     torch.set_num_threads(args.threads)
     points = [int(p) for p in args.points.split(",") if p]
     grids = [int(g) for g in args.grids.split(",") if g]
@@ -346,6 +382,7 @@ def run(args: argparse.Namespace) -> BenchReport:
         "points": points, "grids": grids, "repeats": repeats, "anchor_repeats": anchor_repeats,
         "threads": args.threads, "devices": devices, "soak_updates": soak_n,
         "soak_points": args.soak_points, "quick": bool(args.quick), "map_length_m": 4.0,
+        "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "unset"),
         "note": "wall-clock on a shared machine; update_cpu_time is process CPU time",
     })
     for cells in grids:

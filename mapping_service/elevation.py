@@ -392,7 +392,6 @@ class ElevationMap:
         self._device = torch.device(device)
         self._dtype = torch.float32 if self._cfg.dtype == "float32" else torch.float64
         self._n = self._cfg.cells_per_side
-        self._c = self._n * self._n
         # Layers are stored on a grid padded by one cell on every side: a point or ray
         # sample outside the grid lands, by clamping its indices, in the ring of border
         # cells, which is never valid (cheaper than testing the bounds of every point).
