@@ -442,6 +442,42 @@ def _lattice_ring(cnt: np.ndarray, lat: np.ndarray) -> np.ndarray:
     return np.column_stack([p[keep], q[keep]]).astype(np.float64)
 
 
+def _break_diagonal_contacts(mask: np.ndarray) -> np.ndarray:
+    """Drop cells so that no two cells of ``mask`` (h, w) bool touch only at a corner.
+
+    Two cells touching only diagonally make the traced outline pass twice
+    through their shared corner: an invalid (self-touching) ring, which GEOS
+    repairs slowly (``make_valid`` took 40-70 ms on a porous 9000-cell
+    component of a terrain.png crop). Of each such pair the cell with fewer
+    4-neighbours in the mask is dropped, until no pair is left. Dropping
+    cells only shrinks the outline, so the margin guarantee holds; neither
+    cell of a pair is a core cell (each has an unsafe 4-neighbour), and the
+    pairs occur on ragged fringes, not along clean tread edges.
+    """
+    t = np.asarray(mask, dtype=bool)
+    for _ in range(64):
+        a, b, c, d = t[:-1, :-1], t[:-1, 1:], t[1:, :-1], t[1:, 1:]
+        main = a & d & ~b & ~c
+        anti = b & c & ~a & ~d
+        if not (main.any() or anti.any()):
+            return t
+        t = t.copy()
+        nb = np.zeros(t.shape, np.int8)
+        nb[1:] += t[:-1]
+        nb[:-1] += t[1:]
+        nb[:, 1:] += t[:, :-1]
+        nb[:, :-1] += t[:, 1:]
+        i, j = np.nonzero(main)
+        drop_a = nb[i, j] <= nb[i + 1, j + 1]
+        t[np.where(drop_a, i, i + 1), np.where(drop_a, j, j + 1)] = False
+        i, j = np.nonzero(anti)
+        still = t[i, j + 1] & t[i + 1, j]  # not already broken by a dropped cell
+        i, j = i[still], j[still]
+        drop_b = nb[i, j + 1] <= nb[i + 1, j]
+        t[np.where(drop_b, i, i + 1), np.where(drop_b, j + 1, j)] = False
+    return t
+
+
 def _lattice_rings(contours: tuple, lat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """:func:`_lattice_ring` of every contour at once.
 
@@ -784,7 +820,8 @@ def extract_regions(
                 new_lab = next_label
                 next_label += 1
                 out_labels[y0:y0 + h, x0:x0 + w][part_mask] = new_lab
-                trace = part_mask if near_crop is None else part_mask & near_crop
+                trace = part_mask if near_crop is None else part_mask & (near_crop > 0)
+                trace = _break_diagonal_contacts(trace)
                 if not trace.any():
                     continue
                 outline = _component_outline(trace, y0, x0, geometry)

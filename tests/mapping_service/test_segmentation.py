@@ -354,3 +354,31 @@ def test_vectorised_lattice_rings_match_the_per_ring_trace(seed: int) -> None:
     assert np.all(np.diff(rid) >= 0)
     for k, cnt in enumerate(contours):
         np.testing.assert_array_equal(pq[rid == k], seg._lattice_ring(cnt, lat))
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_diagonal_contacts_are_broken_and_outlines_valid(seed: int) -> None:
+    """After _break_diagonal_contacts no two cells touch only at a corner, and the
+    traced outline is a valid polygon without a make_valid repair."""
+    import mapping_service.segmentation as seg
+
+    rng = np.random.default_rng(seed)
+    mask = rng.random((60, 60)) < 0.6
+    t = seg._break_diagonal_contacts(mask)
+    assert not np.any(t & ~mask)  # only drops cells
+    assert (mask & ~t).sum() <= 0.2 * mask.sum()
+    a, b, c, d = t[:-1, :-1], t[:-1, 1:], t[1:, :-1], t[1:, 1:]
+    assert not np.any(a & d & ~b & ~c) and not np.any(b & c & ~a & ~d)
+    geom = GridGeometry.grid_map(t.shape, RES, (0.0, 0.0))
+    n, lab = cv2.connectedComponents(t.astype(np.uint8), connectivity=4)
+    big = np.argmax(np.bincount(lab.ravel())[1:]) + 1
+    comp = lab == big
+    calls = []
+    real = seg.shapely.make_valid
+    seg.shapely.make_valid = lambda g: calls.append(g) or real(g)
+    try:
+        out = seg._component_outline(comp, 0, 0, geom)
+    finally:
+        seg.shapely.make_valid = real
+    assert not calls and out.is_valid
+    assert out.area == pytest.approx(comp.sum() * RES * RES, rel=1e-12)
