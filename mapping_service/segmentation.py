@@ -677,10 +677,68 @@ class Regions:
     regions: list[PlanarRegion] = field(default_factory=list)
 
 
-def _plane_of(p: np.ndarray) -> tuple[np.ndarray, float, float, float]:
-    """PCA plane of points (N, 3): normal (z > 0), offset, RMS and max distance."""
-    n, b, rms = fit_plane(p)
-    return n, b, rms, float(np.abs(p @ n - b).max())
+def _label_planes(
+    labels: np.ndarray, keep: np.ndarray, z: np.ndarray, geometry: GridGeometry,
+    max_error_m: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """PCA plane of every kept component at once, from per-label moments.
+
+    The same plane as :func:`fit_plane` on the component's cell centres and
+    heights (smallest eigenvector of the covariance), but the sums come from
+    one ``np.bincount`` per moment over the whole map and the 3x3
+    eigenproblems are solved as one batch, instead of gathering each
+    component's points. Coordinates are centred on the map first so the
+    moments do not cancel.
+
+    Parameters
+    ----------
+    labels : (H, W) int32
+        Component labels (0 = none).
+    keep : (L,) bool
+        Labels to fit.
+    z : (H, W) float64
+        Heights, metres.
+    geometry : GridGeometry
+    max_error_m : float
+        Threshold of the largest point-to-plane distance.
+
+    Returns
+    -------
+    normals : (L, 3)
+        Unit normals with non-negative z (zero rows for labels not kept).
+    offsets, rms : (L,)
+        ``n . p = offset`` on the plane; RMS distance (metres).
+    bent : (L,) bool
+        Whether some cell of the label is farther than ``max_error_m``.
+    """
+    n_lab = keep.shape[0]
+    x, y = geometry.cell_centers()
+    lab = labels.ravel()
+    sel = keep[lab]
+    lab = lab[sel]
+    if lab.size == 0:
+        return np.zeros((n_lab, 3)), np.zeros(n_lab), np.zeros(n_lab), np.zeros(n_lab, bool)
+    ref = np.array([x.mean(), y.mean(), float(z.ravel()[sel].mean())])
+    p = np.stack([x.ravel()[sel] - ref[0], y.ravel()[sel] - ref[1], z.ravel()[sel] - ref[2]])
+    cnt = np.maximum(np.bincount(lab, minlength=n_lab), 1).astype(np.float64)
+    mean = np.stack([np.bincount(lab, weights=p[k], minlength=n_lab) for k in range(3)], 1)
+    mean /= cnt[:, None]
+    cov = np.empty((n_lab, 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            m2 = np.bincount(lab, weights=p[a] * p[b], minlength=n_lab) / cnt
+            cov[:, a, b] = cov[:, b, a] = m2 - mean[:, a] * mean[:, b]
+    cov[~keep] = np.eye(3)
+    w, v = np.linalg.eigh(cov)
+    n = v[:, :, 0]
+    n = np.where(n[:, 2:3] < 0, -n, n)
+    n[~keep] = 0.0
+    off_c = np.einsum("ij,ij->i", n, mean)
+    offsets = off_c + n @ ref
+    rms = np.sqrt(np.maximum(w[:, 0], 0.0))
+    resid = np.abs(np.einsum("ij,ji->i", n[lab], p) - off_c[lab])
+    bent = np.bincount(lab[resid > max_error_m], minlength=n_lab) > 0
+    return n, offsets, rms, bent
 
 
 def _split_planes(
@@ -788,23 +846,25 @@ def extract_regions(
         # component with too few of them cannot give a polygon of min_area_m2.
         n_core = np.bincount(labels.ravel(), weights=core.ravel(), minlength=n_lab)
         keep &= n_core >= max(core_min, 1)
+    keep[0] = False
     boxes = stats[:, :4].tolist()
+    normals, offsets, rmss, bent = _label_planes(labels, keep, z, geometry,
+                                                 cfg.max_plane_error_m)
     for lab in np.flatnonzero(keep).tolist():
-        if lab == 0:
-            continue
         x0, y0, w, h = boxes[lab]
         comp = labels[y0:y0 + h, x0:x0 + w] == lab
         near_crop = near[y0:y0 + h, x0:x0 + w] if near is not None else None
-        ii, jj = np.nonzero(comp)
-        xy = org + res * np.column_stack([ii + y0, jj + x0]) @ mat.T
-        pts = np.column_stack([xy, z[ii + y0, jj + x0]])
-        n, b, rms, worst = _plane_of(pts)
-        planes = [(np.arange(ii.size), n, b, rms)]
-        if worst > cfg.max_plane_error_m and normal_uv is not None:
+        n_comp = int(stats[lab, cv2.CC_STAT_AREA])
+        planes: list[tuple[np.ndarray | None, np.ndarray, float, float]] = [
+            (None, normals[lab], float(offsets[lab]), float(rmss[lab]))]
+        if bent[lab] and normal_uv is not None:
+            ii, jj = np.nonzero(comp)
+            xy = org + res * np.column_stack([ii + y0, jj + x0]) @ mat.T
+            pts = np.column_stack([xy, z[ii + y0, jj + x0]])
             nuv = normal_uv[ii + y0, jj + x0]
             nrm = np.column_stack([nuv[:, :2] @ mat.T, nuv[:, 2]])
             planes = _split_planes(pts, nrm, cfg, min_cells)
-        single = len(planes) == 1 and planes[0][0].size == ii.size
+        single = len(planes) == 1 and (planes[0][0] is None or planes[0][0].size == n_comp)
         for sel, n, b, rms in planes:
             if single:
                 parts = [comp]
@@ -814,7 +874,7 @@ def extract_regions(
                 k, sublab = cv2.connectedComponents(sub, connectivity=4)
                 parts = [sublab == q for q in range(1, k)]
             for part_mask in parts:
-                n_cells = int(ii.size) if single else int(np.count_nonzero(part_mask))
+                n_cells = n_comp if single else int(np.count_nonzero(part_mask))
                 if n_cells < min_cells:
                     continue
                 new_lab = next_label

@@ -382,3 +382,30 @@ def test_diagonal_contacts_are_broken_and_outlines_valid(seed: int) -> None:
         seg.shapely.make_valid = real
     assert not calls and out.is_valid
     assert out.area == pytest.approx(comp.sum() * RES * RES, rel=1e-12)
+
+
+def test_label_planes_match_fit_plane_per_component() -> None:
+    """Batched per-label moments give fit_plane's plane, RMS and the max-error flag."""
+    import mapping_service.segmentation as seg
+
+    rng = np.random.default_rng(4)
+    n = 80
+    geom = GridGeometry.grid_map((n, n), RES, (1.5, -2.0))
+    x, y = geom.cell_centers()
+    z = 0.3 + 0.2 * x - 0.1 * y + rng.normal(scale=0.004, size=(n, n))
+    z[40:, :] += 0.3 * (x[40:, :] - 1.0) ** 2  # a curved part
+    safe = (rng.random((n, n)) < 0.9).astype(np.uint8)
+    safe[39:41, :] = 0
+    k, labels = cv2.connectedComponents(safe, connectivity=4)
+    keep = np.bincount(labels.ravel(), minlength=k) >= 3
+    keep[0] = False
+    normals, offsets, rms, bent = seg._label_planes(labels, keep, z, geom, 0.025)
+    assert keep.sum() >= 2 and bent.any() and not bent[keep].all()
+    for lab in np.flatnonzero(keep):
+        m = labels == lab
+        pts = np.column_stack([x[m], y[m], z[m]])
+        nr, br, rr = seg.fit_plane(pts)
+        np.testing.assert_allclose(normals[lab], nr, atol=1e-9)
+        assert offsets[lab] == pytest.approx(br, abs=1e-9)
+        assert rms[lab] == pytest.approx(rr, abs=1e-9)
+        assert bent[lab] == (np.abs(pts @ nr - br).max() > 0.025)
