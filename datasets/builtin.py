@@ -39,8 +39,11 @@ log = logging.getLogger(__name__)
 #: The built-in recordings: short walks at the closed-loop camera resolution.
 BUILTIN: dict[str, RecordingConfig] = {
     "flat": RecordingConfig(terrain="flat", seconds=6.0),
-    "curb": RecordingConfig(terrain="curb", seconds=6.0),
-    "stairs": RecordingConfig(terrain="stairs", seconds=10.0),
+    # Issue 7's demo set: curb 9 cm up and down, stairs 15 cm x 0.5 m up and down.
+    "curb": RecordingConfig(terrain="curb", seconds=8.0, terrain_params={"direction": "up_down"}),
+    "stairs": RecordingConfig(terrain="stairs", seconds=13.0,
+                              terrain_params={"rise_m": 0.15, "tread_m": 0.5, "n_steps": 3,
+                                              "direction": "up_down"}),
     "stepping_stones": RecordingConfig(terrain="stepping_stones", terrain_seed=0, seconds=10.0),
     "slope": RecordingConfig(terrain="slope", seconds=8.0),
     "random": RecordingConfig(terrain="random", terrain_seed=0, seconds=12.0),

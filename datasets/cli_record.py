@@ -57,6 +57,10 @@ def _recording_config(args: argparse.Namespace) -> RecordingConfig:
     data.update({k: v for k, v in flags.items() if v is not None})
     if args.no_noise:
         data["noise"] = False
+    if args.set:
+        from sim.cli_sim import parse_assignments
+
+        data["terrain_params"] = {**data.get("terrain_params", {}), **parse_assignments(args.set)}
     return from_mapping(RecordingConfig, data)
 
 
@@ -159,6 +163,9 @@ def register(sub: Any) -> None:
     p.add_argument("--out", required=True, help="rosbag2 folder to create")
     p.add_argument("--terrain", help="flat, curb, stairs, stepping_stones, slope, random")
     p.add_argument("--terrain-seed", type=int, help="seed of stepping_stones / random terrains")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", default=[],
+                   help="terrain generator parameter (repeatable), e.g. tread_m=0.5 "
+                        "direction=up_down (see `footholds terrain`)")
     p.add_argument("--seconds", type=float, help="duration, simulated seconds (default 20)")
     p.add_argument("--seed", type=int, help="seed of the estimate drift and camera noise")
     p.add_argument("--speed", type=float, help="walking speed, m/s")

@@ -21,7 +21,7 @@ import logging
 import math
 import pathlib
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -63,6 +63,10 @@ class RecordingConfig:
         Camera resolution (160x90 closed-loop default, up to 848x480).
     noise : bool
         Camera noise model on (all parts at their defaults) or off.
+    terrain_params : mapping str -> value
+        Parameters of the terrain generator (for example ``rise_m``,
+        ``tread_m``, ``direction`` of ``stairs``); unknown keys are rejected
+        by :func:`sim.terrain.make_terrain` with the list of valid ones.
     """
 
     terrain: str = "stairs"
@@ -74,9 +78,16 @@ class RecordingConfig:
     width_px: int = 160
     height_px: int = 90
     noise: bool = True
+    terrain_params: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         o = "RecordingConfig"
+        if not isinstance(self.terrain_params, dict) or not all(
+            isinstance(k, str) for k in self.terrain_params
+        ):
+            raise ConfigError(f"{o}.terrain_params must be a mapping with string keys")
+        if "seed" in self.terrain_params:
+            raise ConfigError(f"{o}.terrain_params: set the seed with terrain_seed")
         if not isinstance(self.terrain, str) or not self.terrain:
             raise ConfigError(f"{o}.terrain must be a terrain name")
         check_nonnegative(o, "seconds", self.seconds)
@@ -138,7 +149,9 @@ def record_simulation(
     out = pathlib.Path(out)
     if out.exists():
         raise DatasetError(f"{out}: exists already; recordings are never overwritten")
-    params: dict[str, Any] = {} if cfg.terrain_seed is None else {"seed": cfg.terrain_seed}
+    params: dict[str, Any] = dict(cfg.terrain_params)
+    if cfg.terrain_seed is not None:
+        params["seed"] = cfg.terrain_seed
     terrain = make_terrain(cfg.terrain, **params)
     walk_cfg = WalkConfig(speed_mps=cfg.speed_mps)
     every = _camera_every(cfg, walk_cfg.time_step_s)
