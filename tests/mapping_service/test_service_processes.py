@@ -330,7 +330,7 @@ def test_curve_processes_admit_only_the_keyed_client(tmp_path: pathlib.Path) -> 
 
 @pytest.mark.slow
 def test_demo_command_prints_the_summary() -> None:
-    out = subprocess.run([PY, "-m", "footholds", "demo", "--duration-s", "2"],
+    out = subprocess.run([PY, "-m", "footholds", "demo", "--walk-only", "--duration-s", "2"],
                          capture_output=True, text=True, timeout=180, cwd=REPO, env=_env())
     assert out.returncode == 0, out.stdout + out.stderr
     for words in ("FootholdSets received", "footholds per set", "foothold heights seen (m): "
