@@ -12,6 +12,14 @@ keys are section names; unknown sections and keys are rejected).
 
 from __future__ import annotations
 
+import os
+
+# Process entry point: idle OpenMP threads must sleep, not spin, on small shared
+# CPUs (measured: 100 k points into the map took 187 ms instead of 4.7 ms with
+# two spinning threads on 2 cores). Set before torch is imported; a value the
+# user exported wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
 import argparse
 import importlib
 import json

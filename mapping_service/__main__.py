@@ -1,5 +1,13 @@
 """``python -m mapping_service``: the same as ``footholds map``."""
 
-from mapping_service.cli_map import main
+import os
+
+# Process entry point: idle OpenMP threads must sleep, not spin, on small shared
+# CPUs (measured: 100 k points into the map took 187 ms instead of 4.7 ms with
+# two spinning threads on 2 cores). Set before torch is imported; a value the
+# user exported wins.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+from mapping_service.cli_map import main  # noqa: E402
 
 raise SystemExit(main())
