@@ -8,6 +8,8 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 SYSLIBS := libusb-1.0-0 libgomp1 libgl1 libegl1 libx11-6
 PYTEST_ARGS ?=
+# Idle OpenMP threads sleep instead of spinning (torch on small shared CPUs).
+export OMP_WAIT_POLICY ?= PASSIVE
 
 .PHONY: demo test test-fast bench lint typecheck sysdeps clean
 
