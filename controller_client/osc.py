@@ -330,6 +330,16 @@ class OscQP:
         self.floating = floating_base
         self._osqp: dict = {}
         self.last_torques = np.zeros(len(self.act))
+        self._pyramids: dict[float, np.ndarray] = {}
+
+    def _pyramid(self, mu: float) -> np.ndarray:
+        """(5, 3) rows ``[f_z >= 0; +-f_x - mu f_z <= 0; +-f_y - mu f_z <= 0]`` (world axes)."""
+        got = self._pyramids.get(mu)
+        if got is None:
+            got = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, -mu], [-1.0, 0.0, -mu],
+                            [0.0, 1.0, -mu], [0.0, -1.0, -mu]])
+            self._pyramids[mu] = got
+        return got
 
     def solve(self, mass: np.ndarray, bias: np.ndarray, contacts: Sequence[ContactTerm],
               tasks: Sequence[TaskTerm], torque_target: Mapping[int, float] | None = None,
@@ -356,37 +366,49 @@ class OscQP:
         """
         cfg = self.config
         nv, nc = self.nv, len(contacts)
-        offs = np.cumsum([0] + [c.dim for c in contacts])
-        nf = int(offs[-1])
+        dims = [c.dim for c in contacts]
+        offs = [0]
+        for d in dims:
+            offs.append(offs[-1] + d)
+        nf = offs[-1]
         n = nv + nf
+        act = self.act
         tau_max = self.tau_max if torque_limits_nm is None else torque_limits_nm
-        jc = np.vstack([c.jacobian for c in contacts]) if nc else np.zeros((0, nv))
-        jcdv = np.concatenate([c.jdot_v for c in contacts]) if nc else np.zeros(0)
+        if nc:
+            jc = np.concatenate([c.jacobian for c in contacts])
+            jcdv = np.concatenate([c.jdot_v for c in contacts])
+        else:
+            jc, jcdv = np.zeros((0, nv)), np.zeros(0)
         # tau = T x + t0 with T = [M_act, -Jc_act^T]
-        t_mat = np.hstack([mass[self.act], -jc.T[self.act]])
-        t0 = bias[self.act]
-        hq = np.zeros((n, n))
-        fq = np.zeros(n)
+        na = len(act)
+        t_mat = np.empty((na, n))
+        t_mat[:, :nv] = mass[act]
+        t_mat[:, nv:] = -jc[:, act].T
+        t0 = bias[act]
+        hq = cfg.torque_reg * (t_mat.T @ t_mat)
+        fq = cfg.torque_reg * (t_mat.T @ t0)
+        hv = hq[:nv, :nv]  # a view: the qdd block
         if tasks:
-            j_all = np.vstack([t.jacobian for t in tasks])
+            j_all = np.concatenate([t.jacobian for t in tasks])
             w_all = np.concatenate([t.weight for t in tasks])
-            e_all = np.concatenate([t.jdot_v - t.accel for t in tasks])
+            e_all = np.concatenate([t.jdot_v for t in tasks]) - np.concatenate(
+                [t.accel for t in tasks])
             jw = j_all * w_all[:, None]
-            hq[:nv, :nv] += j_all.T @ jw
+            hv += j_all.T @ jw
             fq[:nv] += jw.T @ e_all
         if nc:
-            hq[:nv, :nv] += cfg.contact_weight * jc.T @ jc
-            fq[:nv] += cfg.contact_weight * jc.T @ jcdv
-        hq[:nv, :nv] += cfg.qdd_reg * np.eye(nv)
-        hq[nv:, nv:] += cfg.force_reg * np.eye(nf)
-        hq += cfg.torque_reg * t_mat.T @ t_mat
-        fq += cfg.torque_reg * t_mat.T @ t0
+            jcw = cfg.contact_weight * jc.T
+            hv += jcw @ jc
+            fq[:nv] += jcw @ jcdv
+        diag = np.einsum("ii->i", hq)  # a writable view of the diagonal
+        diag[:nv] += cfg.qdd_reg
+        diag[nv:] += cfg.force_reg
         if torque_target:
             for i, target in torque_target.items():
                 row = t_mat[i]
                 hq += cfg.ankle_ff_weight * np.outer(row, row)
-                fq += cfg.ankle_ff_weight * row * (t0[i] - target)
-        fz_cols = [nv + int(offs[k]) + 2 for k in range(nc)]
+                fq += cfg.ankle_ff_weight * (t0[i] - target) * row
+        fz_cols = [nv + offs[k] + 2 for k in range(nc)]
         if force_split is not None and nc:
             idx, alpha = force_split
             row = np.zeros(n)
@@ -394,29 +416,35 @@ class OscQP:
             for k in idx:
                 row[fz_cols[k]] += 1.0
             hq += cfg.ds_split_weight * np.outer(row, row)
-        hq = 2.0 * hq
-        fq = 2.0 * fq
-        rows, lo, hi = [], [], []
-        n_eq = 0
+        hq *= 2.0
+        fq *= 2.0
+        n_eq = 6 if self.floating else 0
+        n_fric = sum(5 if d == 3 else 11 for d in dims)
+        m_rows = n_eq + n_fric + na
+        a = np.zeros((m_rows, n))
+        lo_v = np.empty(m_rows)
+        hi_v = np.empty(m_rows)
         if self.floating:
-            eq = np.hstack([mass[:6], -jc.T[:6]])
-            rows.append(eq)
-            lo.append(-bias[:6])
-            hi.append(-bias[:6])
-            n_eq = 6
+            a[:6, :nv] = mass[:6]
+            a[:6, nv:] = -jc[:, :6].T
+            lo_v[:6] = hi_v[:6] = -bias[:6]
         mu = cfg.friction_coefficient
+        r0 = n_eq
         for k, c in enumerate(contacts):
-            o = nv + int(offs[k])
-            # Rows on the contact's own variables (local frame: f_l = R^T f, m_l = R^T m).
-            r_t = _EYE3 if c.rotation is None else np.asarray(c.rotation).T
-            small = np.zeros((5 if c.dim == 3 else 11, c.dim))
-            fz = r_t[2]
-            small[0, :3] = fz
-            small[1, :3] = r_t[0] - mu * fz
-            small[2, :3] = -r_t[0] - mu * fz
-            small[3, :3] = r_t[1] - mu * fz
-            small[4, :3] = -r_t[1] - mu * fz
-            if c.dim == 6:
+            o = nv + offs[k]
+            k_rows = 5 if c.dim == 3 else 11
+            if c.rotation is None:
+                a[r0:r0 + 5, o:o + 3] = self._pyramid(mu)
+            else:
+                # Rows on the contact's own variables (local frame: f_l = R^T f, m_l = R^T m).
+                r_t = np.asarray(c.rotation).T
+                fz = r_t[2]
+                small = a[r0:r0 + 11, o:o + 6]
+                small[0, :3] = fz
+                small[1, :3] = r_t[0] - mu * fz
+                small[2, :3] = -r_t[0] - mu * fz
+                small[3, :3] = r_t[1] - mu * fz
+                small[4, :3] = -r_t[1] - mu * fz
                 lx, wy = c.half_length_m, c.half_width_m
                 small[5, 3:], small[5, :3] = r_t[0], -wy * fz  # roll: CoP across the sole
                 small[6, 3:], small[6, :3] = -r_t[0], -wy * fz
@@ -424,23 +452,16 @@ class OscQP:
                 small[8, 3:], small[8, :3] = -r_t[1], -lx * fz
                 small[9, 3:], small[9, :3] = r_t[2], -mu * wy * fz  # yaw friction moment
                 small[10, 3:], small[10, :3] = -r_t[2], -mu * wy * fz
-            block = np.zeros((small.shape[0], n))
-            block[:, o:o + c.dim] = small
-            rows.append(block)
-            blo = np.full(small.shape[0], -np.inf)
-            bhi = np.zeros(small.shape[0])
-            blo[0], bhi[0] = 0.0, np.inf
-            lo.append(blo)
-            hi.append(bhi)
-        rows.append(t_mat)
-        lo.append(-tau_max - t0)
-        hi.append(tau_max - t0)
-        a = np.vstack(rows)
-        lo_v = np.concatenate(lo)
-        hi_v = np.concatenate(hi)
+            lo_v[r0:r0 + k_rows] = -np.inf
+            hi_v[r0:r0 + k_rows] = 0.0
+            lo_v[r0], hi_v[r0] = 0.0, np.inf
+            r0 += k_rows
+        a[r0:] = t_mat
+        lo_v[r0:] = -tau_max - t0
+        hi_v[r0:] = tau_max - t0
         big = 1e20  # DAQP and OSQP take large finite numbers for "no bound"
-        lo_v = np.maximum(lo_v, -big)
-        hi_v = np.minimum(hi_v, big)
+        np.clip(lo_v, -big, big, out=lo_v)
+        np.clip(hi_v, -big, big, out=hi_v)
         x, status = solve_qp(hq, fq, a, lo_v, hi_v, n_eq, cfg.solver, self._osqp)
         if x is None:
             logger.warning("OSC QP failed (%s): holding the last torques", status)

@@ -34,6 +34,7 @@ from controller_client.robot import (
     RobotSample,
     SimulatedRobot,
     matrix_to_quat_wxyz,
+    quat_wxyz_to_matrix,
     torque_vector,
 )
 from sim.biped import SIDES, BipedModel
@@ -42,6 +43,22 @@ from sim.world import SimBiped, World
 __all__ = ["PyBulletRobot"]
 
 log = logging.getLogger(__name__)
+
+
+def _quat_xyzw_of(r: np.ndarray) -> np.ndarray:
+    """Unit quaternion (x, y, z, w) of a (3, 3) rotation."""
+    w, x, y, z = matrix_to_quat_wxyz(r)
+    return np.array([x, y, z, w])
+
+
+def _quat_mul_xyzw(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product ``a b`` of two (x, y, z, w) quaternions (4,)."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return np.array([aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz])
 
 
 class PyBulletRobot(SimulatedRobot):
@@ -72,6 +89,14 @@ class PyBulletRobot(SimulatedRobot):
         self._applied = np.zeros(len(self._joints))
         self._pending_force: np.ndarray | None = None
         self._step0 = world.step_count
+        # read_state's fast path: PyBullet ids, the pelvis inertial offset, the frame links.
+        self._body = self.biped.body_id
+        self._jidx = [self.biped.joint_index(j) for j in self._joints]
+        t_li = self.biped._T_link_inertial
+        self._r_li_t = t_li[:3, :3].T.copy()
+        self._p_li = t_li[:3, 3].copy()
+        self._q_li_conj = _quat_xyzw_of(t_li[:3, :3]) * np.array([-1.0, -1.0, -1.0, 1.0])
+        self._frame_links = {s: self.biped.link_index(self._foot_frames[s]) for s in SIDES}
 
     @property
     def joint_names(self) -> tuple[str, ...]:
@@ -120,19 +145,23 @@ class PyBulletRobot(SimulatedRobot):
             self.world.step(1)
 
     def _contact_flags(self) -> dict[str, bool]:
-        pb, c, body = self._pb, self.world.client, self.biped.body_id
+        pb, c, body = self._pb, self.world.client, self._body
         out = {}
         for s in SIDES:
             pts = pb.getContactPoints(bodyA=body, linkIndexA=self._foot_links[s],
                                       physicsClientId=c)
             toe = heel = 0.0
             if pts:
-                t_foot = self.biped.link_pose(self._foot_frames[s])
+                st = pb.getLinkState(body, self._frame_links[s], computeForwardKinematics=True,
+                                     physicsClientId=c)
+                (ox, oy, oz), (x, y, z, w) = st[4], st[5]
+                # the foot frame's x axis (first column of its rotation)
+                ax, ay, az = 1 - 2 * (y * y + z * z), 2 * (x * y + z * w), 2 * (x * z - y * w)
                 for p in pts:
                     if p[2] == body:
                         continue
-                    x_local = (np.asarray(p[5]) - t_foot[:3, 3]) @ t_foot[:3, 0]
-                    if x_local >= 0.0:
+                    px, py, pz = p[5]
+                    if (px - ox) * ax + (py - oy) * ay + (pz - oz) * az >= 0.0:
                         toe += p[9]
                     else:
                         heel += p[9]
@@ -141,13 +170,26 @@ class PyBulletRobot(SimulatedRobot):
         return out
 
     def read_state(self) -> RobotSample:
-        q, qd = self.biped.joint_state()
-        pose = self.biped.base_pose()
-        tw = self.biped.base_twist()
+        pb, c, body = self._pb, self.world.client, self._body
+        states = pb.getJointStates(body, self._jidx, physicsClientId=c)
+        q = np.array([st[0] for st in states])
+        qd = np.array([st[1] for st in states])
+        pos, orn = pb.getBasePositionAndOrientation(body, physicsClientId=c)
+        v, w = pb.getBaseVelocity(body, physicsClientId=c)
+        # PyBullet reports the pelvis inertial frame: T_link = T_inertial T_li^-1.
+        q_link = _quat_mul_xyzw(np.array(orn, dtype=np.float64), self._q_li_conj)
+        r_link = quat_wxyz_to_matrix(q_link[[3, 0, 1, 2]])
+        off = r_link @ self._p_li
+        p_link = np.array(pos, dtype=np.float64) - off
+        w_arr = np.array(w, dtype=np.float64)
+        wx, wy, wz = w
+        ox, oy, oz = off
+        v_link = np.array((v[0] - (wy * oz - wz * oy), v[1] - (wz * ox - wx * oz),
+                           v[2] - (wx * oy - wy * ox)))
         return RobotSample(
-            time_s=self.step_count * self.time_step_s, base_position=pose[:3, 3],
-            base_quat_wxyz=matrix_to_quat_wxyz(pose[:3, :3]), base_linear_velocity=tw[:3],
-            base_angular_velocity=tw[3:], joint_names=self._joints, joint_positions=q,
+            time_s=self.step_count * self.time_step_s, base_position=p_link,
+            base_quat_wxyz=q_link[[3, 0, 1, 2]], base_linear_velocity=v_link,
+            base_angular_velocity=w_arr, joint_names=self._joints, joint_positions=q,
             joint_velocities=qd, contacts=self._contact_flags(),
             applied_torques=self._applied)
 
