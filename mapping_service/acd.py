@@ -92,13 +92,13 @@ def _seg_dist(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def hull_indices(v: np.ndarray) -> np.ndarray | None:
     """Indices into v (n, 2) of its convex hull's corners, counter-clockwise; None if flat.
 
-    Up to 64 points: Andrew's monotone chain in plain Python (a few
+    Up to 32 points: Andrew's monotone chain in plain Python (a few
     microseconds; the per-call set-up of GEOS or Qhull dominates at this
     size), with turns below 1e-12 of the squared extent counted as straight.
     Larger inputs: GEOS (much faster than Qhull for a few hundred points),
     whose corners are input points, looked up exactly.
     """
-    if v.shape[0] <= 64:
+    if v.shape[0] <= 32:
         return _monotone_chain(v)
     hull = shapely.convex_hull(shapely.multipoints(v))
     if not isinstance(hull, Polygon) or hull.is_empty:
