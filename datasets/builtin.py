@@ -44,7 +44,11 @@ BUILTIN: dict[str, RecordingConfig] = {
     "stairs": RecordingConfig(terrain="stairs", seconds=13.0,
                               terrain_params={"rise_m": 0.15, "tread_m": 0.5, "n_steps": 3,
                                               "direction": "up_down"}),
-    "stepping_stones": RecordingConfig(terrain="stepping_stones", terrain_seed=0, seconds=10.0),
+    # Stones as in issue 9's walking benchmark (sides 0.5-0.7 m, 0.2 m gaps), +-5 cm heights.
+    "stepping_stones": RecordingConfig(
+        terrain="stepping_stones", terrain_seed=0, seconds=10.0,
+        terrain_params={"stone_length_m": 0.55, "stone_width_m": 0.55, "gap_x_m": 0.2,
+                        "gap_y_m": 0.2, "height_jitter_m": 0.05}),
     "slope": RecordingConfig(terrain="slope", seconds=8.0),
     "random": RecordingConfig(terrain="random", terrain_seed=0, seconds=12.0),
 }
