@@ -167,7 +167,7 @@ def _write_ros2(path: pathlib.Path, scene: _Scene, storage: str) -> None:
                 w.write(c_st, t, store.serialize_cdr(static, "tf2_msgs/msg/TFMessage"))
 
 
-def _check(frames, scene: _Scene, organised: bool) -> None:
+def check_frames(frames, scene: _Scene, organised: bool) -> None:
     assert len(frames) == len(scene.cloud_idx)
     for i, f in enumerate(frames):
         assert f.stamp_ns == scene.tf_stamps[scene.cloud_idx[i]]
@@ -190,7 +190,7 @@ def test_rosbag1_with_realsense_names(tmp_path: pathlib.Path) -> None:
     bag = tmp_path / "realsense.bag"
     _write_ros1(bag, scene)
     frames = list(open_dataset(bag, topics={"cloud": "/camera/depth/color/points"}))
-    _check(frames, scene, organised=False)
+    check_frames(frames, scene, organised=False)
 
 
 @pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
@@ -201,10 +201,10 @@ def test_rosbag2_with_custom_topics_and_frames(tmp_path: pathlib.Path, storage: 
     topics = Topics(cloud="/robot/front/points", tf="/robot/tf", tf_static="/robot/tf_static",
                     odom_frame="map", base_frame="base_link")
     frames = list(RosbagReader(bag, BagReaderConfig(topics=topics)))
-    _check(frames, scene, organised=True)
+    check_frames(frames, scene, organised=True)
     # The storage file alone opens too (.db3 / .mcap).
     (single,) = [p for p in bag.iterdir() if p.suffix in (".db3", ".mcap")]
-    _check(list(RosbagReader(single, BagReaderConfig(topics=topics))), scene, organised=True)
+    check_frames(list(RosbagReader(single, BagReaderConfig(topics=topics))), scene, organised=True)
 
 
 def test_tf_interpolation_and_missing_poses(tmp_path: pathlib.Path) -> None:

@@ -223,7 +223,7 @@ def test_hand_written_foothold_set_frame_decodes_to_the_expected_geometry() -> N
 # ----------------------------------------------------------------------------- rejections
 
 
-def _rejects(data: object, *words: str) -> str:
+def check_rejected(data: object, *words: str) -> str:
     with pytest.raises(DecodeError) as info:
         codec.decode(data)  # type: ignore[arg-type]
     reason = str(info.value)
@@ -235,7 +235,7 @@ def _rejects(data: object, *words: str) -> str:
 @pytest.mark.parametrize("data", [b"", b"F", b"FH\x01\x00", b"FH\x01\x00\xc1", b"\x00" * 50,
                                   b"FH\x01\x00\x95\xa7Request", "not bytes", None, 12])
 def test_malformed_frames_are_rejected(data: object) -> None:
-    _rejects(data)
+    check_rejected(data)
 
 
 def test_every_truncation_of_every_type_is_rejected() -> None:
@@ -250,27 +250,28 @@ def test_every_truncation_of_every_type_is_rejected() -> None:
     for m in msgs:
         data = codec.encode(m)
         for n in range(len(data)):
-            _rejects(data[:n])
+            check_rejected(data[:n])
 
 
 def test_wrong_version_and_magic_are_rejected() -> None:
     good = codec.encode(Request(Header()))
-    _rejects(b"FH\x02\x00" + good[4:], "unsupported protocol version 2")
-    _rejects(b"FH\x00\x01" + good[4:], "unsupported protocol version 256")
-    _rejects(b"HF" + good[2:], "bad magic")
+    check_rejected(b"FH\x02\x00" + good[4:], "unsupported protocol version 2")
+    check_rejected(b"FH\x00\x01" + good[4:], "unsupported protocol version 256")
+    check_rejected(b"HF" + good[2:], "bad magic")
     # The hand-built frame with a future version too.
-    _rejects(_frame("RobotState", _robot_body(), version=2), "version")
+    check_rejected(_frame("RobotState", _robot_body(), version=2), "version")
 
 
 def test_oversized_frames_are_rejected_before_parsing_and_per_type() -> None:
-    _rejects(b"FH\x01\x00" + b"\x00" * codec.MAX_MESSAGE_BYTES, "exceed the cap")
+    check_rejected(b"FH\x01\x00" + b"\x00" * codec.MAX_MESSAGE_BYTES, "exceed the cap")
     # A Request frame is tiny; 3 kB of it is over the Request cap even if well formed.
-    _rejects(_frame("Request", {"kind": "s" * 3000}), "Request cap")
+    check_rejected(_frame("Request", {"kind": "s" * 3000}), "Request cap")
     # The type's cap applies before the body is parsed.
-    _rejects(b"FH\x01\x00\x95\xabFootholdSet" + b"\xc0" * (3 * 1024 * 1024), "FootholdSet cap")
+    check_rejected(b"FH\x01\x00\x95\xabFootholdSet" + b"\xc0" * (3 * 1024 * 1024),
+                   "FootholdSet cap")
     # Only the canonical one-byte array header and fixstr type let a decoder find the type.
-    _rejects(b"FH\x01\x00\xdc\x00\x05\xa7Request", "fixarray")
-    _rejects(b"FH\x01\x00\x95\xd9\x07Request", "fixstr")
+    check_rejected(b"FH\x01\x00\xdc\x00\x05\xa7Request", "fixarray")
+    check_rejected(b"FH\x01\x00\x95\xd9\x07Request", "fixstr")
     # A tighter cap from the caller.
     data = codec.encode(Request(Header()))
     with pytest.raises(DecodeError, match="exceed the cap"):
@@ -279,27 +280,27 @@ def test_oversized_frames_are_rejected_before_parsing_and_per_type() -> None:
 
 def test_caps_on_counts_and_strings() -> None:
     sq = _square_body()
-    _rejects(_frame("FootholdSet", _set_body([sq] * 257)), "max_array_len")
+    check_rejected(_frame("FootholdSet", _set_body([sq] * 257)), "max_array_len")
     big = np.zeros((65, 3))
-    _rejects(_frame("FootholdSet", _set_body([_square_body(vertices=_arr(big, "<f8"))])),
+    check_rejected(_frame("FootholdSet", _set_body([_square_body(vertices=_arr(big, "<f8"))])),
              "vertices.shape[0]")
     huge = {"dtype": "<f4", "shape": [4_000_001, 3], "data": b""}
-    _rejects(_frame("PointCloudFrame", {"points": huge, "sensor_pose": _arr(np.eye(4), "<f8"),
+    check_rejected(_frame("PointCloudFrame", {"points": huge, "sensor_pose": _arr(np.eye(4), "<f8"),
                                         "image_shape": None}), "points.shape[0]")
-    _rejects(_frame("RobotState", _robot_body(), frame_id="f" * 129), "frame_id")
-    _rejects(_frame("ErrorReply", {"code": "c", "reason": "r" * 4097}), "reason")
-    _rejects(_frame("ServiceStatus", {
+    check_rejected(_frame("RobotState", _robot_body(), frame_id="f" * 129), "frame_id")
+    check_rejected(_frame("ErrorReply", {"code": "c", "reason": "r" * 4097}), "reason")
+    check_rejected(_frame("ServiceStatus", {
         "state": "running", "uptime_s": 0.0, "counters": {f"k{i}": i for i in range(65)},
         "stage_latency_ms": {}, "drift_offset_m": 0.0, "drift_sigma_m": 0.0,
         "last_foothold_seq": -1}), "counters")
 
 
 def test_deep_nesting_is_rejected() -> None:
-    _rejects(b"FH\x01\x00" + b"\x91" * 100_000 + b"\xc0", "fixarray")
+    check_rejected(b"FH\x01\x00" + b"\x91" * 100_000 + b"\xc0", "fixarray")
     # Behind a valid start (a type whose cap allows 100 kB), the parser's depth limit acts.
     head = b"FH\x01\x00\x95\xafPointCloudFrame\x00\x00\xa4odom"
-    _rejects(head + b"\x91" * 100_000 + b"\xc0", "malformed msgpack")
-    _rejects(_frame("Request", {"kind": [[[[[["status"]]]]]]}), "Request.kind")
+    check_rejected(head + b"\x91" * 100_000 + b"\xc0", "malformed msgpack")
+    check_rejected(_frame("Request", {"kind": [[[[[["status"]]]]]]}), "Request.kind")
 
 
 @pytest.mark.parametrize("bad, words", [
@@ -308,17 +309,17 @@ def test_deep_nesting_is_rejected() -> None:
     (_robot_body(base_pose=_arr(_pose(np.nan, 0, 0), "<f8")), ["base_pose"]),
 ])
 def test_nan_and_inf_are_rejected(bad: dict[str, object], words: list[str]) -> None:
-    _rejects(_frame("RobotState", bad), *words)
+    check_rejected(_frame("RobotState", bad), *words)
 
 
 def test_nan_in_float_fields_and_footholds_is_rejected_but_allowed_in_point_pixels() -> None:
     sq = _square_body()
-    _rejects(_frame("FootholdSet", _set_body([sq], drift_offset_m=float("nan"))), "finite")
-    _rejects(_frame("FootholdSet", _set_body([sq], stage_latency_s={"a": float("inf")})),
+    check_rejected(_frame("FootholdSet", _set_body([sq], drift_offset_m=float("nan"))), "finite")
+    check_rejected(_frame("FootholdSet", _set_body([sq], stage_latency_s={"a": float("inf")})),
              "finite")
     V = np.array([[0, 0, np.nan], [1, 0, 0.3], [1, 1, 0.3], [0, 1, 0.3]])
-    _rejects(_frame("FootholdSet", _set_body([_square_body(vertices=_arr(V, "<f8"))])), "NaN")
-    _rejects(_frame("FootholdSet", _set_body([_square_body(offset=float("nan"))])), "finite")
+    check_rejected(_frame("FootholdSet", _set_body([_square_body(vertices=_arr(V, "<f8"))])), "NaN")
+    check_rejected(_frame("FootholdSet", _set_body([_square_body(offset=float("nan"))])), "finite")
     pts = np.array([[np.nan, 0, 0], [1, 2, 3]], np.float32)
     body = {"points": _arr(pts, "<f4"), "sensor_pose": _arr(np.eye(4), "<f8"),
             "image_shape": [1, 2]}
@@ -326,7 +327,7 @@ def test_nan_in_float_fields_and_footholds_is_rejected_but_allowed_in_point_pixe
     assert isinstance(msg, PointCloudFrame) and math.isnan(msg.points[0, 0])
     pts[0, 0] = np.inf
     body["points"] = _arr(pts, "<f4")
-    _rejects(_frame("PointCloudFrame", body), "inf")
+    check_rejected(_frame("PointCloudFrame", body), "inf")
 
 
 @pytest.mark.parametrize("over, words", [
@@ -344,22 +345,22 @@ def test_nan_in_float_fields_and_footholds_is_rejected_but_allowed_in_point_pixe
 ])
 def test_wrong_fields_are_rejected_with_a_reason(over: dict[str, object], words: list[str]
                                                  ) -> None:
-    _rejects(_frame("RobotState", _robot_body(**over)), *words)
+    check_rejected(_frame("RobotState", _robot_body(**over)), *words)
 
 
 def test_missing_keys_types_and_header_fields_are_rejected() -> None:
     body = _robot_body()
     del body["stance"]
-    _rejects(_frame("RobotState", body), "missing ['stance']")
-    _rejects(_frame("Telemetry", {}), "unknown message type")
-    _rejects(_frame("RobotState", _robot_body(), seq=-1), "header.seq")
-    _rejects(_frame("RobotState", _robot_body(), seq=True), "header.seq")  # type: ignore[arg-type]
-    _rejects(_frame("RobotState", _robot_body(), stamp=2**63), "header.stamp_ns")
-    _rejects(_frame("Request", {"kind": "shutdown"}), "Request.kind")
-    _rejects(_frame("FootholdSet", _set_body([_square_body(offset=1)])), "float64")
+    check_rejected(_frame("RobotState", body), "missing ['stance']")
+    check_rejected(_frame("Telemetry", {}), "unknown message type")
+    check_rejected(_frame("RobotState", _robot_body(), seq=-1), "header.seq")
+    check_rejected(_frame("RobotState", _robot_body(), seq=True), "header.seq")  # type: ignore[arg-type]
+    check_rejected(_frame("RobotState", _robot_body(), stamp=2**63), "header.stamp_ns")
+    check_rejected(_frame("Request", {"kind": "shutdown"}), "Request.kind")
+    check_rejected(_frame("FootholdSet", _set_body([_square_body(offset=1)])), "float64")
     data = b"FH\x01\x00" + msgpack.packb(["Request", 0, 0, "odom", {"kind": msgpack.ExtType(
         1, b"x")}], use_bin_type=True)
-    _rejects(data, "ext")
+    check_rejected(data, "ext")
     with pytest.raises(DecodeError, match="unexpected message type"):
         codec.decode(codec.encode(Request(Header())), expect=("RobotState",))
 
@@ -374,7 +375,7 @@ def test_invalid_geometry_is_rejected() -> None:
         ({"c": _arr(np.zeros(3), "<f8")}, "rows"),
         ({"id": -1}, "id"),
     ]:
-        _rejects(_frame("FootholdSet", _set_body([_square_body(**over)])), word)
+        check_rejected(_frame("FootholdSet", _set_body([_square_body(**over)])), word)
 
 
 def test_encode_refuses_non_messages() -> None:
