@@ -463,6 +463,12 @@ class OscQP:
         np.clip(lo_v, -big, big, out=lo_v)
         np.clip(hi_v, -big, big, out=hi_v)
         x, status = solve_qp(hq, fq, a, lo_v, hi_v, n_eq, cfg.solver, self._osqp)
+        if x is None and cfg.solver == "daqp":
+            # DAQP can cycle on a degenerate active set (exit flag -2, seen at hard impacts);
+            # OSQP, a different algorithm, solves the same QP.
+            logger.info("OSC QP: %s, retrying with OSQP", status)
+            x, status2 = solve_qp(hq, fq, a, lo_v, hi_v, n_eq, "osqp", self._osqp)
+            status = status2 if x is not None else f"{status}; {status2}"
         if x is None:
             logger.warning("OSC QP failed (%s): holding the last torques", status)
             return OscResult(self.last_torques.copy(), np.zeros(nv), np.zeros(nf), status,
@@ -511,6 +517,7 @@ class WholeBodyModel:
         self.q = pin.neutral(self.model)
         self.v = np.zeros(self.nv)
         self._zero = np.zeros(self.nv)
+        self._tril = np.tril_indices(self.nv, -1)
 
     def frame_id(self, name: str) -> int:
         """pinocchio frame id of ``name``."""
@@ -551,8 +558,10 @@ class WholeBodyModel:
     @property
     def mass_matrix(self) -> np.ndarray:
         """(nv, nv) symmetric mass matrix."""
-        m = self.data.M
-        return np.triu(m) + np.triu(m, 1).T
+        m = np.array(self.data.M)  # pinocchio fills the upper triangle
+        il = self._tril
+        m[il] = m.T[il]
+        return m
 
     @property
     def bias(self) -> np.ndarray:
@@ -751,7 +760,7 @@ class BipedOsc:
             # about the virtual CoP moving linearly to the new foot (paper eq. cop_input).
             p = np.asarray(ref.stance_foot, dtype=np.float64)
             if ref.double_stance and ref.ds_next_foot is not None:
-                a = float(np.clip(ref.ds_alpha, 0.0, 1.0))
+                a = min(1.0, max(0.0, float(ref.ds_alpha)))
                 p = (1 - a) * p + a * np.asarray(ref.ds_next_foot, dtype=np.float64)
             g = 9.81
             a_s = g / ref.com_height_m * (r_y.T @ (w.com - p))[:2]
@@ -841,10 +850,10 @@ class BipedOsc:
             limits[i_ank] = min(limits[i_ank], lim)
             # ALIP: L_y' = m g x + u, and the ground moment on the robot is minus the
             # ankle joint torque on the (fixed) foot, so tau_ankle = -u.
-            target[i_ank] = float(np.clip(-ref.stance_ankle_torque_nm, -lim, lim))
+            target[i_ank] = min(lim, max(-lim, -float(ref.stance_ankle_torque_nm)))
         split = None
         if ref.double_stance and ref.ds_new_side is not None:
             idx = [k for k, c in enumerate(contacts) if c.name.startswith(ref.ds_new_side)]
-            split = (idx, float(np.clip(ref.ds_alpha, 0.0, 1.0)))
+            split = (idx, min(1.0, max(0.0, float(ref.ds_alpha))))
         return self.qp.solve(self.wbm.mass_matrix, self.wbm.bias, contacts, tasks, target,
                              limits, split)

@@ -83,6 +83,12 @@ class SwingConfig:
             raise ConfigError(f"{o}.target_offset_z_m must be within +-0.05 m")
 
 
+#: ``_PVA_FACTOR[d, k] t^_PVA_POWER[d, k]`` is the d-th derivative of ``t^k`` (d = 0, 1, 2).
+_PVA_FACTOR = np.array([[float(math.perm(k, d)) if k >= d else 0.0 for k in range(_NC)]
+                        for d in range(3)])
+_PVA_POWER = np.array([[max(k - d, 0) for k in range(_NC)] for d in range(3)])
+
+
 def _basis(t: float, d: int) -> np.ndarray:
     """Row r with r @ c = d-th derivative at t of sum c_k t^k (k = 0..7)."""
     out = np.zeros(_NC)
@@ -233,10 +239,8 @@ class SwingTrajectory:
         t = min(max(t_s, 0.0), self.duration_s)
         seg = 0 if t < t_seg else 1
         tl = t - seg * t_seg
-        c = self.coefficients[seg]
-        p = _basis(tl, 0) @ c
-        v = _basis(tl, 1) @ c
-        a = _basis(tl, 2) @ c
-        if t_s > self.duration_s:
-            a = np.zeros(3)
-        return p, v, a
+        pw = np.cumprod(np.full(_NC, tl))  # t^1 .. t^8
+        pw = np.concatenate(([1.0], pw[:-1]))  # t^0 .. t^7
+        pva = (_PVA_FACTOR * pw[_PVA_POWER]) @ self.coefficients[seg]  # rows p, v, a
+        a = np.zeros(3) if t_s > self.duration_s else pva[2]
+        return pva[0], pva[1], a

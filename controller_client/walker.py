@@ -99,6 +99,22 @@ class WalkerConfig:
         touchdown fell 15-20 % short of the MPFC's prediction each step, the
         swing leg and pelvis carrying centroidal momentum); ``"com"`` stepped
         in place 3/3 and walked 0/3; ``"hybrid"`` 0/3 for both.
+    mpfc_reset_hold : {"zoh", "foh"}
+        Double-stance CoP profile the MPFC's reset map assumes (passed to
+        ``MPFCParams.reset_hold`` by :func:`make_walker`). The paper uses the
+        first-order hold; here the zero-order hold (the CoP at the new foot
+        from the start of double stance) with a fast OSC load transfer
+        (``ds_load_transfer_s``) matched what the robot does: measured on
+        flat ground at 0.75 m/s, "foh" fell after 3-5 s on every seed, "zoh"
+        walked 10 s on 5/5 seeds (docs/walking.md).
+    ds_load_transfer_s : float
+        Time over which the OSC moves the vertical load onto the new stance
+        foot at the start of double stance (the share grows linearly, then
+        stays 1). Two thirds of ``T_ds``, measured: with the whole ``T_ds``
+        the zero-order-hold MPFC overshot the command (0.595 m/s at 0.5,
+        0.815 at 0.75); with a third of it the speed was right at 0.5 m/s
+        (0.507) but every 0.75 m/s walk fell; with two thirds 0.536 and 0.792
+        m/s, no falls.
     ds_alip_task : bool
         In double stance, also ask the OSC for the ALIP CoM acceleration about
         the virtual CoP moving to the new foot (the MPFC's reset model). Off
@@ -137,6 +153,8 @@ class WalkerConfig:
     alip_momentum: str = "contact"
     foothold_margin_m: float = 0.11
     ds_alip_task: bool = False
+    mpfc_reset_hold: str = "zoh"
+    ds_load_transfer_s: float = 0.066
     speed_ramp_mps2: float = 0.5
     touchdown_min_fraction: float = 0.5
     touchdown_late_s: float = 0.05
@@ -157,6 +175,8 @@ class WalkerConfig:
         check_range(o, "contact_edge_offset_m", self.contact_edge_offset_m, 0.0, 0.1)
         check_range(o, "foothold_margin_m", self.foothold_margin_m, 0.0, 0.5)
         check_choice(o, "alip_momentum", self.alip_momentum, ("com", "contact", "hybrid"))
+        check_choice(o, "mpfc_reset_hold", self.mpfc_reset_hold, ("zoh", "foh"))
+        check_positive(o, "ds_load_transfer_s", self.ds_load_transfer_s)
         check_range(o, "touchdown_min_fraction", self.touchdown_min_fraction, 0.0, 1.0)
         check_range(o, "weight_shift_fraction", self.weight_shift_fraction, 0.0, 1.0)
         ratio = self.control_rate_hz / self.mpfc_rate_hz
@@ -574,7 +594,7 @@ class Walker:
             stance_ankle_torque_nm=self.ankle_u,
             com_xy_target=self._stand_com_target() if self.phase == "stand" else None,
             ds_new_side=_other(self.stance) if self.phase == "double" else None,
-            ds_alpha=self.ticks_in_phase * self.dt / self.t_ds,
+            ds_alpha=min(1.0, self.ticks_in_phase * self.dt / self.config.ds_load_transfer_s),
             ds_next_foot=(self._contact_point(_other(self.stance))
                           if self.phase == "double" and self.config.ds_alip_task else None))
         t0 = self.clock()
@@ -650,7 +670,8 @@ def make_walker(robot: SimulatedRobot, urdf_xml: str, footholds: FootholdSource,
     each stance foot as a flat sole (see :class:`~controller_client.osc.BipedOsc`).
     """
     cfg = config or WalkerConfig()
-    params = mpfc_params or MPFCParams(mass_kg=mass_kg, com_height_m=cfg.com_height_m)
+    params = mpfc_params or MPFCParams(mass_kg=mass_kg, com_height_m=cfg.com_height_m,
+                                       reset_hold=cfg.mpfc_reset_hold)
     osc = BipedOsc(urdf_xml, robot.joint_names, robot.torque_limits(), osc_config,
                    sole_half_length_m=sole_half_size_m[0],
                    sole_half_width_m=sole_half_size_m[1])
