@@ -118,6 +118,9 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
+_EYE4 = np.eye(4)
+_EYE4.setflags(write=False)
+
 
 @dataclass(frozen=True)
 class MPFCParams:
@@ -624,12 +627,26 @@ class TailStructure:
     start of mode 2 and ``C`` collects the effect of the inputs of modes
     2..N and of the footsteps. Built once by :class:`MPFC`; used by
     :func:`condense` to skip the generic recursion.
+
+    With ``T = Mfree A_r`` the tail is ``X[1:] = T x_{1,K} + C z``, and
+    ``x_{1,K} = Phi_0 x0 + g z_{u_1}`` depends on the solve only through mode
+    1's ``g``. The cost rows of the tail (``Lw`` the knot weights' square
+    roots) are then ``LC z + LT x_{1,K}``; their Gram blocks ``CC = LC' LC +
+    P`` (``P`` the input and slack weights), ``CT = LC' LT`` and ``TT = LT' LT``
+    are precomputed so condensing never forms the tail's cost rows.
     """
 
     Mfree: np.ndarray
     C: np.ndarray
     A_r: np.ndarray
     key: tuple[bytes, bytes, bytes, int, int, bool]
+    T: np.ndarray | None = field(default=None, repr=False)
+    LT: np.ndarray | None = field(default=None, repr=False)
+    LC: np.ndarray | None = field(default=None, repr=False)
+    CC: np.ndarray | None = field(default=None, repr=False)
+    CT: np.ndarray | None = field(default=None, repr=False)
+    TT: np.ndarray | None = field(default=None, repr=False)
+    Lw: np.ndarray | None = field(default=None, repr=False)
 
 
 def _layout(prob: MPFCProblem) -> tuple[int, int, np.ndarray, int | None]:
@@ -687,23 +704,77 @@ def tail_structure(prob: MPFCProblem) -> TailStructure:
     _, Gx = _states_generic(zero)
     key = (prob.Ad[1].tobytes(), prob.Bd[1].tobytes(), prob.A_r.tobytes() + prob.B_r.tobytes(),
            N, K, prob.has_slack)
-    return TailStructure(Mfree=Mfree, C=Gx[1:], A_r=prob.A_r, key=key)
+    C = Gx[1:]
+    T = Mfree @ prob.A_r
+    Lw = prob.sqrt_weights()
+    LT = (Lw[1:] @ T).reshape(-1, 4)
+    LC = (Lw[1:] @ C).reshape(-1, nz)
+    st = _static_rows(prob.params, prob.sides, N, K)
+    CC = LC.T @ LC + st.P_diag
+    CT = LC.T @ LT
+    TT = LT.T @ LT
+    for a in (C, T, LT, LC, CC, CT, TT):
+        a.setflags(write=False)
+    return TailStructure(Mfree=Mfree, C=C, A_r=prob.A_r, key=key, T=T, LT=LT, LC=LC, CC=CC,
+                         CT=CT, TT=TT, Lw=Lw)
 
 
-def _states_fast(prob: MPFCProblem, tail: TailStructure) -> tuple[np.ndarray, np.ndarray]:
+def _mode1_response(prob: MPFCProblem) -> tuple[np.ndarray, np.ndarray]:
+    """``Phi0`` (K, 4, 4) and ``Gam0`` (K, 4, K-1) of mode 1 (``x_k = Phi0[k] x0 + Gam0[k] u``)."""
+    K = prob.K
+    if prob.phi0 is not None:
+        Phi0 = prob.phi0
+        PB = Phi0[:-1] @ prob.Bd[0]  # (K-1, 4): Ad0^i Bd0
+        Gam0 = np.zeros((K, 4, K - 1))
+        k_idx, l_idx, d_idx = _tril(K - 1)
+        Gam0[k_idx + 1, :, l_idx] = PB[d_idx]
+        return Phi0, Gam0
+    return _propagators(prob.Ad[0], prob.Bd[0], K, cache=False)
+
+
+def _states_fast(prob: MPFCProblem, tail: TailStructure,
+                 mode1: tuple[np.ndarray, np.ndarray] | None = None,
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """Same as :func:`_states_generic`, using the precomputed tail (modes 2..N)."""
     N, K = prob.N, prob.K
-    _, nz, _, _ = _layout(prob)
-    Phi0, Gam0 = _propagators(prob.Ad[0], prob.Bd[0], K, cache=False, Phi=prob.phi0)
+    nz = tail.C.shape[-1]
+    Phi0, Gam0 = mode1 if mode1 is not None else _mode1_response(prob)
     X0 = np.empty((N, K, 4))
     Gx = np.empty((N, K, 4, nz))
     X0[0] = Phi0 @ prob.x0
     Gx[0] = 0.0
     Gx[0, :, :, : K - 1] = Gam0
-    X0[1:] = tail.Mfree @ (tail.A_r @ X0[0, K - 1])
+    T = tail.T if tail.T is not None else tail.Mfree @ tail.A_r
+    X0[1:] = T @ X0[0, K - 1]
     Gx[1:] = tail.C
-    Gx[1:, :, :, : K - 1] += tail.Mfree @ (tail.A_r @ Gam0[K - 1])
+    Gx[1:, :, :, : K - 1] += T @ Gam0[K - 1]
     return X0, Gx
+
+
+def _cost_fast(prob: MPFCProblem, tail: TailStructure, X0: np.ndarray,
+               Gam0: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """``(H, f, r)`` of the condensed cost from the tail's precomputed Gram blocks.
+
+    Equal to forming every cost row ``Lw (X0 + Gx z - x_ref)`` and its Gram
+    matrix (as :func:`condense` does without them), at a fraction of the work.
+    """
+    assert tail.LT is not None and tail.LC is not None and tail.CC is not None
+    assert tail.CT is not None and tail.TT is not None
+    K = prob.K
+    Lw = tail.Lw if tail.Lw is not None else prob.sqrt_weights()
+    g = Gam0[K - 1]  # (4, K-1): effect of mode 1's inputs on its last state
+    Y0 = (Lw[0] @ Gam0).reshape(4 * K, K - 1)
+    e0 = (Lw[0] @ (X0[0] - prob.x_ref[0])[..., None]).reshape(-1)
+    et = tail.LT @ X0[0, K - 1] - (Lw[1:] @ prob.x_ref[1:, ..., None]).reshape(-1)
+    half = tail.CC.copy()
+    B1 = tail.CT @ g
+    half[:, : K - 1] += B1
+    half[: K - 1] += B1.T
+    half[: K - 1, : K - 1] += g.T @ tail.TT @ g + Y0.T @ Y0
+    H = half + half.T
+    ft = tail.LC.T @ et
+    ft[: K - 1] += g.T @ (tail.LT.T @ et) + Y0.T @ e0
+    return H, 2.0 * ft, float(e0 @ e0 + et @ et)
 
 
 @dataclass(frozen=True)
@@ -773,20 +844,24 @@ def condense(prob: MPFCProblem, tail: TailStructure | None = None) -> Condensed:
     par = prob.params
     N, K, S = prob.N, prob.K, prob.n_steps
     n_u, nz, p_cols, slack_col = _layout(prob)
-    if tail is not None and N > 1:
-        X0, Gx = _states_fast(prob, tail)
-    else:
-        X0, Gx = _states_generic(prob)
-
     st = _static_rows(par, prob.sides, N, K)
-    Lw = prob.sqrt_weights()
-    Y = (Lw @ Gx).reshape(N * K * 4, nz)
-    e = (Lw @ (X0 - prob.x_ref)[..., None]).reshape(-1)
-    P = Y.T @ Y
-    P += st.P_diag
-    H = P + P.T
-    f = 2.0 * (Y.T @ e)
-    r = float(e @ e)
+    if tail is not None and N > 1 and tail.CC is not None:
+        mode1 = _mode1_response(prob)
+        X0, Gx = _states_fast(prob, tail, mode1)
+        H, f, r = _cost_fast(prob, tail, X0, mode1[1])
+    else:
+        if tail is not None and N > 1:
+            X0, Gx = _states_fast(prob, tail)
+        else:
+            X0, Gx = _states_generic(prob)
+        Lw = prob.sqrt_weights()
+        Y = (Lw @ Gx).reshape(N * K * 4, nz)
+        e = (Lw @ (X0 - prob.x_ref)[..., None]).reshape(-1)
+        P = Y.T @ Y
+        P += st.P_diag
+        H = P + P.T
+        f = 2.0 * (Y.T @ e)
+        r = float(e @ e)
 
     lb, ub = st.lb.copy(), st.ub.copy()
     if S and prob.eos_center is not None:
@@ -978,10 +1053,19 @@ class MPFC:
         self._sqrt_w[:, : p.n_knots - 1] = np.linalg.cholesky(self.Q).T
         self._sqrt_w[-1, -1] = np.linalg.cholesky(self.Qf).T
         self._orbit_cache: dict[tuple[float, float], ReferenceOrbit] = {}
-        self._ref_cache: dict[
-            tuple[float, float, str], tuple[tuple[str, ...], np.ndarray, np.ndarray, np.ndarray]
-        ] = {}
         self._knot_index = np.arange(p.n_knots, dtype=float)
+        self._B_r_xy = self.reset_map.B_r[:, :2].copy()
+        self._B_r_xy.setflags(write=False)
+        self._Ad_template = np.empty((p.n_modes, 4, 4))
+        self._Ad_template[1:] = self.Ad_ss
+        self._Bd_template = np.empty((p.n_modes, 4))
+        self._Bd_template[1:] = self.Bd_ss
+        self._ref_maps = {side: self._reference_maps(side) for side in ("left", "right")}
+        # Knot times of modes 2..N relative to the end of mode 1 (row 0 is overwritten).
+        mode = np.arange(p.n_modes, dtype=float)[:, None]
+        self._knot_times_tail = ((mode - 1.0) * (p.t_ss_s + p.t_ds_s) + p.t_ds_s
+                                 + self.dt_ss * self._knot_index)
+        self._knot_times_tail.setflags(write=False)
         self._memory: _Memory | None = None
         self._tail: TailStructure | None = None
         self._stack_cache: tuple[tuple[int, ...], tuple[ConvexFoothold, ...],
@@ -1058,25 +1142,29 @@ class MPFC:
         if not (math.isfinite(t_rem) and -1e-9 <= t_rem <= p.t_ss_s + 1e-9):
             raise ValueError(f"t_remaining_s must be in [0, {p.t_ss_s}], got {t_remaining_s!r}")
         t_rem = min(max(t_rem, 0.0), p.t_ss_s)
-        if not all(isinstance(f, ConvexFoothold) for f in footholds):
-            raise TypeError("footholds must be foothold_api.messages.ConvexFoothold objects")
+        stacked = self._stacked(footholds)
 
         N, K = p.n_modes, p.n_knots
         sides, x_start0, x_ref_tail, p_ref = self._reference(v, stance_side)
         dt0 = t_rem / (K - 1)
-        Ad0, Bd0 = self.alip.discretize(dt0)
-        Ad = np.empty((N, 4, 4))
-        Ad[0] = Ad0
-        Ad[1:] = self.Ad_ss
-        Bd = np.empty((N, 4))
-        Bd[0] = Bd0[:, 0]
-        Bd[1:] = self.Bd_ss
+        # Mode 1 in closed form: expm(A t) = cosh(w t) I + sinh(w t) / w A (A A = w^2 I).
+        w = self.alip.omega
+        A = self.alip.A
+        t0 = dt0 * self._knot_index
+        phi0 = np.multiply.outer(np.cosh(w * t0), _EYE4)
+        phi0 += np.multiply.outer(np.sinh(w * t0) / w, A)  # Ad0^k
+        Ad = self._Ad_template.copy()
+        Ad[0] = phi0[1]
+        Bd = self._Bd_template.copy()
+        # B_d = A^-1 (A_d - I) B with B = e_4: (cosh - 1) / w^2 A e_4 + sinh / w e_4.
+        Bd[0] = ((phi0[1, 0, 0] - 1.0) / (w * w)) * A[:, 3]
+        Bd[0, 3] += math.sinh(w * dt0) / w
         dt = np.full(N, self.dt_ss)
         dt[0] = dt0
         x_ref = np.empty((N, K, 4))
-        tau0 = p.t_ss_s - t_rem
-        x_ref[0] = self.alip.expm(tau0 + dt0 * self._knot_index) @ x_start0
-        phi0 = self.alip.expm(dt0 * self._knot_index)  # Ad0^k in closed form
+        tau = (p.t_ss_s - t_rem) + t0
+        x_ref[0] = np.multiply.outer(np.cosh(w * tau), x_start0)
+        x_ref[0] += np.multiply.outer(np.sinh(w * tau) / w, A @ x_start0)
         x_ref[1:] = x_ref_tail
 
         R = rot_z(float(yaw_rad))
@@ -1090,46 +1178,65 @@ class MPFC:
         else:
             anchor = p_ref[0, :2] if N > 1 else np.zeros(2)
         kept, _ = select_footholds(footholds, foot, R, anchor, p.reach_radius_m,
-                                   p.max_footholds, self._stacked(footholds))
+                                   p.max_footholds, stacked)
         return MPFCProblem(
             params=p, x0=x0v, sides=sides, dt=dt, Ad=Ad, Bd=Bd,
-            A_r=self.reset_map.A_r, B_r=self.reset_map.B_r[:, :2].copy(),
-            x_ref=x_ref, p_ref=p_ref.copy(), Q=self.Q, Qf=self.Qf, fh=kept, eos_center=eos,
+            A_r=self.reset_map.A_r, B_r=self._B_r_xy,
+            x_ref=x_ref, p_ref=p_ref, Q=self.Q, Qf=self.Qf, fh=kept, eos_center=eos,
             sqrt_w=self._sqrt_w, phi0=phi0,
         )
 
     def _reference(
         self, v: np.ndarray, stance_side: str
     ) -> tuple[tuple[str, ...], np.ndarray, np.ndarray, np.ndarray]:
-        """Sides, mode-1 start state, reference of modes 2..N and footsteps (cached)."""
-        key = (float(v[0]), float(v[1]), stance_side)
-        hit = self._ref_cache.get(key)
-        if hit is not None:
-            return hit
+        """Sides, mode-1 start state, reference of modes 2..N and footsteps.
+
+        All are affine in ``v``: one product with the maps precomputed by
+        :meth:`_reference_maps`.
+        """
+        sides, xs, tail, pref = self._ref_maps[stance_side]
+        w3 = np.array([v[0], v[1], 1.0])
+        return sides, xs @ w3, tail @ w3, pref @ w3
+
+    def _reference_maps(
+        self, stance_side: str
+    ) -> tuple[tuple[str, ...], np.ndarray, np.ndarray, np.ndarray]:
+        """The reference pieces of :meth:`_reference` as linear maps of ``(v_x, v_y, 1)``.
+
+        The orbit solves a linear system whose right-hand side is affine in
+        ``v`` (the step vectors are), so evaluating at ``v = 0`` and the two
+        unit velocities gives the maps exactly (up to rounding).
+        """
         p = self.params
         N = p.n_modes
-        orb = self.reference_orbit(v)
         other = "right" if stance_side == "left" else "left"
         sides = tuple(stance_side if n % 2 == 0 else other for n in range(N))
-        phi = self._phi_ss
-        tail = np.stack([phi @ orb.start_state(sides[n]) for n in range(1, N)]) if N > 1 \
-            else np.zeros((0, p.n_knots, 4))
-        p_ref = np.cumsum([orb.step(sides[j]) for j in range(N - 1)], axis=0) if N > 1 \
-            else np.zeros((0, 3))
-        out = (sides, orb.start_state(sides[0]), tail, np.asarray(p_ref, dtype=float))
-        if len(self._ref_cache) > 128:
-            self._ref_cache.clear()
-        self._ref_cache[key] = out
-        return out
+        parts = []
+        for v in ((0.0, 0.0), (1.0, 0.0), (0.0, 1.0)):
+            orb = self._orbit(np.array(v))
+            tail = np.stack([self._phi_ss @ orb.start_state(sides[n]) for n in range(1, N)]) \
+                if N > 1 else np.zeros((0, p.n_knots, 4))
+            p_ref = np.cumsum([orb.step(sides[j]) for j in range(N - 1)], axis=0) if N > 1 \
+                else np.zeros((0, 3))
+            parts.append((orb.start_state(sides[0]), tail, np.asarray(p_ref, dtype=float)))
+        maps = []
+        for i in range(3):
+            c, ex, ey = parts[0][i], parts[1][i], parts[2][i]
+            m = np.stack([ex - c, ey - c, c], axis=-1)
+            m.setflags(write=False)
+            maps.append(m)
+        return sides, maps[0], maps[1], maps[2]
 
     def _stacked(self, footholds: Sequence[ConvexFoothold]) -> StackedFootholds | None:
         """Stacked footholds, reused while the caller passes the same foothold objects."""
         if not footholds:
             return None
-        key = tuple(id(f) for f in footholds)
+        key = tuple(map(id, footholds))
         hit = self._stack_cache
         if hit is not None and hit[0] == key:
             return hit[2]
+        if not all(isinstance(f, ConvexFoothold) for f in footholds):
+            raise TypeError("footholds must be foothold_api.messages.ConvexFoothold objects")
         stacked = stack_footholds(footholds)
         # Keep the objects referenced so their ids cannot be reused while cached.
         self._stack_cache = (key, tuple(footholds), stacked)
@@ -1268,11 +1375,7 @@ class MPFC:
         )
 
     def _knot_times(self, prob: MPFCProblem) -> np.ndarray:
-        p = self.params
-        K = prob.K
-        out = np.empty((prob.N, K))
-        start = 0.0
-        for n in range(prob.N):
-            out[n] = start + prob.dt[n] * np.arange(K)
-            start = out[n, -1] + p.t_ds_s
+        """Knot times (N, K) from now: mode 1 over ``dt[0]``, then the fixed modes shifted."""
+        out = self._knot_times_tail + prob.dt[0] * (self.params.n_knots - 1)
+        out[0] = prob.dt[0] * self._knot_index
         return out
