@@ -291,6 +291,9 @@ class FootholdArrays:
         Corners recomputed from the half-spaces
         (:func:`~controller_client.mpfc_bnb.corners_from_halfspaces`).
     corners_ok : (nf,) bool array, optional
+    corner_source : callable, optional
+        Returns ``(corners, corners_ok)`` on demand when they are not given
+        (only a branch-and-bound that branches needs them).
     """
 
     Fs: np.ndarray
@@ -304,6 +307,8 @@ class FootholdArrays:
     source_index: np.ndarray
     corners: np.ndarray | None = None
     corners_ok: np.ndarray | None = None
+    corner_source: Callable[[], tuple[np.ndarray, np.ndarray]] | None = field(
+        default=None, repr=False, compare=False)
 
     @property
     def n(self) -> int:
@@ -344,7 +349,11 @@ def rot_z(yaw_rad: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class StackedFootholds:
-    """``odom`` footholds stacked once (rows, corners, per-edge data) for fast selection."""
+    """``odom`` footholds stacked once (rows, per-edge data) for fast selection.
+
+    The polygon corners recomputed from the half-spaces are computed on first
+    use (:meth:`corner_data`) and kept with the stack.
+    """
 
     A: np.ndarray
     c: np.ndarray
@@ -358,8 +367,25 @@ class StackedFootholds:
     nxt: np.ndarray
     inv_len2: np.ndarray
     ids: np.ndarray
-    corners: np.ndarray
-    corners_ok: np.ndarray
+    _cache: dict[str, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
+
+    def corner_data(self) -> tuple[np.ndarray, np.ndarray]:
+        """:func:`~controller_client.mpfc_bnb.corners_from_halfspaces` of the stack (cached)."""
+        if "corners" not in self._cache:
+            V, ok = corners_from_halfspaces(self.A, self.c, self.rows)
+            self._cache["corners"], self._cache["ok"] = V, ok
+        return self._cache["corners"], self._cache["ok"]
+
+
+def _stance_corners(W: StackedFootholds, stance_foot: np.ndarray, R: np.ndarray,
+                    within: np.ndarray | None, row_mask: np.ndarray | None,
+                    ) -> tuple[np.ndarray, np.ndarray]:
+    """Corners of the kept footholds in the stance frame (for ``FootholdArrays.corner_source``)."""
+    V, ok = W.corner_data()
+    V_s = (V - stance_foot[:2]) @ R[:2, :2]
+    if within is None or row_mask is None:
+        return V_s, ok
+    return V_s[row_mask], ok[within]
 
 
 def stack_footholds(footholds: Sequence[ConvexFoothold]) -> StackedFootholds:
@@ -383,11 +409,10 @@ def stack_footholds(footholds: Sequence[ConvexFoothold]) -> StackedFootholds:
     len2 = np.einsum("ij,ij->i", edge, edge)
     inv = np.where(len2 > 0, 1.0 / np.where(len2 > 0, len2, 1.0), 0.0)
     A_all, c_all = np.concatenate(A), np.concatenate(c)
-    corners, ok = corners_from_halfspaces(A_all, c_all, rows)
     return StackedFootholds(A=A_all, c=c_all, V=Vs,
                             normals=np.array(nrm), offsets=np.array(off), nrows=nrows,
                             nverts=nverts, rows=rows, verts=verts, nxt=nxt, inv_len2=inv,
-                            ids=np.array(ids, dtype=np.int64), corners=corners, corners_ok=ok)
+                            ids=np.array(ids, dtype=np.int64))
 
 
 def select_footholds(
@@ -434,7 +459,6 @@ def select_footholds(
     V_s = (W.V - stance_foot) @ R
     n_s = W.normals @ R
     offsets = W.offsets - W.normals @ stance_foot
-    corners_s = (W.corners - stance_foot[:2]) @ R[:2, :2]
     rows, verts = W.rows, W.verts
     # Distance from the anchor to each polygon: 0 inside, else to the nearest edge.
     inside = np.maximum.reduceat(F_s @ anchor_xy - c_s, rows[:-1]) <= 0.0
@@ -451,8 +475,9 @@ def select_footholds(
     if within.shape[0] == n:
         kept = FootholdArrays(Fs=F_s, cs=c_s, row_start=rows, normal=n_s, offset=offsets,
                               vertices=V_s, vert_start=verts, foothold_id=W.ids,
-                              source_index=np.arange(n), corners=corners_s,
-                              corners_ok=W.corners_ok)
+                              source_index=np.arange(n),
+                              corner_source=functools.partial(_stance_corners, W, stance_foot,
+                                                              R, None, None))
         return kept, dist
     mask = np.zeros(n, dtype=bool)
     mask[within] = True
@@ -464,7 +489,7 @@ def select_footholds(
         normal=n_s[within], offset=offsets[within], vertices=V_s[vert_mask],
         vert_start=np.concatenate([[0], np.cumsum(W.nverts[within])]).astype(np.intp),
         foothold_id=W.ids[within], source_index=within.astype(np.intp),
-        corners=corners_s[row_mask], corners_ok=W.corners_ok[within],
+        corner_source=functools.partial(_stance_corners, W, stance_foot, R, within, row_mask),
     )
     return kept, dist
 
@@ -887,6 +912,7 @@ def condense(prob: MPFCProblem, tail: TailStructure | None = None) -> Condensed:
         normal=prob.fh.normal, offset=prob.fh.offset,
         big_m=par.big_m, primal_tol=par.qp_primal_tol_m,
         corners_xy=prob.fh.corners, corners_ok=prob.fh.corners_ok,
+        corner_source=prob.fh.corner_source,
         step_rows=np.arange(G.shape[0] - S, G.shape[0]),
     )
     return Condensed(miqp=miqp, X0=X0, Gx=Gx, n_u=n_u, p_cols=p_cols, slack_col=slack_col)

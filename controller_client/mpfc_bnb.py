@@ -158,6 +158,8 @@ class CondensedMIQP:
         Feasibility tolerance of DAQP and of the containment tests (m).
     corners_xy, corners_ok : arrays, optional
         :func:`corners_from_halfspaces` of the footholds, when already known.
+    corner_source : callable, optional
+        Returns ``(corners_xy, corners_ok)`` on demand (used when they are not given).
     step_rows : int array, optional
         Indices of the rows of ``G`` that involve footsteps only (detected
         when absent).
@@ -182,6 +184,8 @@ class CondensedMIQP:
     corners_xy: np.ndarray | None = None
     corners_ok: np.ndarray | None = None
     step_rows: np.ndarray | None = None
+    corner_source: Callable[[], tuple[np.ndarray, np.ndarray]] | None = field(
+        default=None, repr=False)
     _rows: dict[str, np.ndarray] = field(default_factory=dict, init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -339,7 +343,10 @@ class CondensedMIQP:
         if self.corners_xy is not None and self.corners_ok is not None:
             return self.corners_xy, self.corners_ok
         if "corners" not in self._rows:
-            V, ok = corners_from_halfspaces(self.Fs, self.cs, self.row_start)
+            if self.corner_source is not None:
+                V, ok = self.corner_source()
+            else:
+                V, ok = corners_from_halfspaces(self.Fs, self.cs, self.row_start)
             self._rows["corners"] = V
             self._rows["corners_ok"] = ok
         return self._rows["corners"], self._rows["corners_ok"]
@@ -527,12 +534,6 @@ def solve_assignment(
     return None, float("inf")
 
 
-def _row_curvatures(prob: CondensedMIQP, S_metric: np.ndarray) -> np.ndarray:
-    """``a' S_j a`` for every stacked half-space row ``a`` and step ``j``, shape (S, rows)."""
-    F = prob.Fs
-    return np.stack([np.sum((F @ Sj) * F, axis=1) for Sj in S_metric])
-
-
 def _chol_of_inverse_2x2(S: np.ndarray) -> np.ndarray:
     """Lower ``L`` with ``L L' = S^-1`` for a symmetric positive-definite 2x2 ``S``."""
     a, b, d = float(S[0, 0]), float(S[0, 1]), float(S[1, 1])
@@ -542,17 +543,6 @@ def _chol_of_inverse_2x2(S: np.ndarray) -> np.ndarray:
     l11 = math.sqrt(p)
     l21 = q / l11
     return np.array([[l11, 0.0], [l21, math.sqrt(max(r - l21 * l21, 0.0))]])
-
-
-def _child_deltas(prob: CondensedMIQP, curv: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """Lower bounds (nf,) on the cost increase of moving step position ``p`` into each foothold.
-
-    ``curv`` holds ``a' S_j a`` of each stacked row for this step (the
-    one-half-space bound of the module docstring, maximised over the rows).
-    """
-    viol = np.maximum(prob.Fs @ p - prob.cs, 0.0)
-    per_row = 0.5 * viol * viol / curv
-    return np.maximum.reduceat(per_row, prob.row_start[:-1])
 
 
 class _Geometry:
@@ -565,7 +555,9 @@ class _Geometry:
       filtered.
     * ``delta(j, p)``: ``1/2`` the squared ``S_j^-1``-distance from ``p`` to
       each polygon, the exact minimum of the quadratic lower model over the
-      polygon (at least the one-half-space bound).
+      polygon (at least the one-half-space bound). The corners and edges in
+      the metric of each step are computed once here, so a call only shifts
+      them by the step's position.
     * ``feasible(assign, j)``: which footholds can host step ``j`` given the
       other assigned steps, by the rows of ``G`` that involve footsteps only
       (no crossing) and the simple bounds on footsteps (end-of-swing box),
@@ -575,23 +567,22 @@ class _Geometry:
 
     def __init__(self, prob: CondensedMIQP, S_metric: np.ndarray) -> None:
         self.prob = prob
-        nf = prob.n_footholds
+        nf, S = prob.n_footholds, prob.n_steps
         V, self.ok = prob.corners()
-        self.ball: tuple[list[float], float] | None = None
-        if np.all(self.ok) and nf:
-            owner = np.repeat(np.arange(nf), np.diff(prob.row_start))
-            n = prob.normal[owner]
-            h = (prob.offset[owner] - np.einsum("ij,ij->i", n[:, :2], V)) / n[:, 2]
-            P3 = np.column_stack([V, h])
-            centre = 0.5 * (P3.min(axis=0) + P3.max(axis=0))
-            self.ball = (centre.tolist(),
-                         float(np.sqrt(np.max(np.sum((P3 - centre) ** 2, axis=1)))))
+        self.all_ok = bool(np.all(self.ok))
         self.V = V
         self.nxt = prob.next_row()
         self.starts = prob.row_start[:-1]
-        self.curv = _row_curvatures(prob, S_metric)
+        F = prob.Fs
+        # a' S_j a of every stacked row for every step: the one-half-space bound's curvature.
+        self.inv_curv = 0.5 / np.einsum("ri,sij,rj->sr", F, S_metric, F)
         # S_j^-1 = L_j L_j'; the metric distance is |(q - p) L_j| (2x2 closed form).
         self.L = np.stack([_chol_of_inverse_2x2(Sj) for Sj in S_metric])
+        # Corners and edges in each step's metric (S, rows, 2).
+        self.VL = np.einsum("rk,skl->srl", V, self.L)
+        self.ab = self.VL[:, self.nxt] - self.VL
+        den = np.einsum("srk,srk->sr", self.ab, self.ab)
+        self.inv_den = np.divide(1.0, den, out=np.zeros_like(den), where=den > 0)
         # Footstep-only rows of G and their per-step coefficients.
         if prob.step_rows is not None:
             rows = prob.step_rows
@@ -603,47 +594,66 @@ class _Geometry:
                                   & np.any(prob.G[:, pc] != 0.0, axis=1))
         self.fs_bl, self.fs_bu = prob.bl[rows], prob.bu[rows]
         # mn/mx[r, j, i]: extremes of row r's step-j term over polygon i.
-        S = prob.n_steps
-        self.uses = np.zeros((rows.shape[0], S), dtype=bool)
-        self.mn = np.zeros((rows.shape[0], S, nf))
-        self.mx = np.zeros((rows.shape[0], S, nf))
-        for j in range(S):
-            w = prob.G[np.ix_(rows, prob.p_cols[j])]  # (R, 2)
-            self.uses[:, j] = np.any(w != 0.0, axis=1)
-            vals = w @ V.T  # (R, mt)
-            self.mn[:, j] = np.minimum.reduceat(vals, self.starts, axis=1)
-            self.mx[:, j] = np.maximum.reduceat(vals, self.starts, axis=1)
-        self.mn[:, :, ~self.ok] = -np.inf
-        self.mx[:, :, ~self.ok] = np.inf
+        w = prob.G[np.ix_(rows, prob.p_cols.reshape(-1))].reshape(rows.shape[0], S, 2)
+        self.uses = np.any(w != 0.0, axis=2)
+        vals = np.einsum("rsk,mk->rsm", w, V)
+        self.mn = np.minimum.reduceat(vals, self.starts, axis=2)
+        self.mx = np.maximum.reduceat(vals, self.starts, axis=2)
         self.ext_min = np.minimum.reduceat(V, self.starts, axis=0)  # (nf, 2)
         self.ext_max = np.maximum.reduceat(V, self.starts, axis=0)
-        self.ext_min[~self.ok] = -np.inf
-        self.ext_max[~self.ok] = np.inf
+        if not self.all_ok:
+            bad = ~self.ok
+            self.mn[:, :, bad] = -np.inf
+            self.mx[:, :, bad] = np.inf
+            self.ext_min[bad] = -np.inf
+            self.ext_max[bad] = np.inf
+        self._ball: tuple[list[float], float] | None = None
+        self._ball_done = nf == 0
+
+    @property
+    def ball(self) -> tuple[list[float], float] | None:
+        """``(centre, radius)`` of a ball holding every foothold corner in 3D (None if unusable)."""
+        if not self._ball_done:
+            self._ball_done = True
+            if self.all_ok:
+                prob = self.prob
+                owner = np.repeat(np.arange(prob.n_footholds), np.diff(prob.row_start))
+                n = prob.normal[owner]
+                h = (prob.offset[owner] - np.einsum("ij,ij->i", n[:, :2], self.V)) / n[:, 2]
+                P3 = np.column_stack([self.V, h])
+                centre = 0.5 * (P3.min(axis=0) + P3.max(axis=0))
+                self._ball = (centre.tolist(),
+                              float(np.sqrt(np.max(np.sum((P3 - centre) ** 2, axis=1)))))
+        return self._ball
 
     def delta(self, j: int, p: np.ndarray) -> np.ndarray:
         """Lower bounds (nf,) on the cost increase of putting step ``j`` (now at ``p``) in each."""
         prob = self.prob
-        half = _child_deltas(prob, self.curv[j], p)
-        w = (self.V - p) @ self.L[j]
-        ab = w[self.nxt] - w
-        den = np.einsum("ij,ij->i", ab, ab)
-        t = np.clip(-np.einsum("ij,ij->i", w, ab) / np.where(den > 0, den, 1.0), 0.0, 1.0)
-        d2 = np.sum((w + t[:, None] * ab) ** 2, axis=1)
-        proj = 0.5 * np.minimum.reduceat(d2, self.starts)
-        inside = half <= 0.0
-        proj[inside] = 0.0
-        out = np.where(self.ok, np.maximum(proj, half), half)
+        viol = prob.Fs @ p - prob.cs
+        np.maximum(viol, 0.0, out=viol)
+        half = np.maximum.reduceat(viol * viol * self.inv_curv[j], self.starts)
+        w = self.VL[j] - p @ self.L[j]
+        ab = self.ab[j]
+        t = np.einsum("ij,ij->i", w, ab)
+        t *= -self.inv_den[j]
+        np.clip(t, 0.0, 1.0, out=t)
+        w += t[:, None] * ab
+        proj = 0.5 * np.minimum.reduceat(np.einsum("ij,ij->i", w, w), self.starts)
+        proj[half <= 0.0] = 0.0
+        out = np.maximum(proj, half) if self.all_ok else np.where(self.ok, np.maximum(proj, half),
+                                                                   half)
         # Guard the bound against the QP's own tolerance.
-        return np.maximum(out * (1.0 - 1e-7) - 1e-12, 0.0)
+        out *= 1.0 - 1e-7
+        out -= 1e-12
+        return np.maximum(out, 0.0, out=out)
 
     def feasible(self, assign: Sequence[int], j: int) -> np.ndarray:
         """Footholds (nf,) bool that step ``j`` may use given the assigned steps."""
         prob = self.prob
         tol = 1e-9
-        ok = np.ones(prob.n_footholds, dtype=bool)
         cols = prob.p_cols[j]
         lb, ub = prob.lb[cols], prob.ub[cols]
-        ok &= np.all(self.ext_min <= ub + tol, axis=1) & np.all(self.ext_max >= lb - tol, axis=1)
+        ok = np.all(self.ext_min <= ub + tol, axis=1) & np.all(self.ext_max >= lb - tol, axis=1)
         if self.fs_bl.shape[0]:
             lo = np.zeros(self.fs_bl.shape[0])
             hi = np.zeros(self.fs_bl.shape[0])
