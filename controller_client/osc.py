@@ -658,6 +658,9 @@ class OscReference:
     ds_next_foot : (3,) array or None
         In double stance, the new stance contact point (the virtual CoP of
         the ALIP CoM task moves to it linearly with ``ds_alpha``).
+    swing_pitch_rad : float or None
+        Swing-foot pitch target in the yaw frame (positive: toe down); None
+        uses ``-atan(plane_kx)`` (the CoM plane's slope, the authors' rule).
     """
 
     stance_side: str
@@ -676,6 +679,7 @@ class OscReference:
     ds_new_side: str | None = None
     ds_alpha: float = 0.0
     ds_next_foot: np.ndarray | None = None
+    swing_pitch_rad: float | None = None
 
 
 class BipedOsc:
@@ -824,7 +828,8 @@ class BipedOsc:
             rf = pose[:3, :3]
             xf = r_y.T @ rf[:, 0]
             pitch = math.atan2(-xf[2], math.hypot(xf[0], xf[1]))
-            pitch_des = -math.atan(ref.plane_kx)
+            pitch_des = (-math.atan(ref.plane_kx) if ref.swing_pitch_rad is None
+                         else float(ref.swing_pitch_rad))
             jang = (r_y.T @ jf[3:])[1:2]
             om_f = (r_y.T @ vf[3:])[1]
             acc = cfg.swing_toe.accel(np.array([pitch_des - pitch]), np.array([-om_f]))

@@ -62,6 +62,17 @@ class SwingConfig:
     target_offset_z_m : float
         Offset added to the target height (negative aims slightly into the
         ground so touchdown happens on time on rigid contact).
+    mid_fraction : float
+        Where along the start-target segment the raised mid waypoint lies
+        (0.5 in the authors' code, ANCHOR_FACTS); larger moves the foot
+        forward earlier in the swing.
+    step_up_mid_fraction : float
+        ``mid_fraction`` when stepping up (``h >= step_height_threshold_m``):
+        smaller lifts the foot before it moves forward, so a toe standing
+        close to a riser clears its nosing (0.2: with 0.5 the toe of a foot
+        11 cm before a 15 cm riser hit the nosing in every stairs run; with
+        0.2 the spline first moves the foot back ~3 cm while lifting it, and
+        the step up landed on the tread).
     """
 
     apex_height_m: float = 0.14
@@ -70,6 +81,8 @@ class SwingConfig:
     step_height_threshold_m: float = 0.025
     end_velocity_z_mps: float = -0.2
     target_offset_z_m: float = -0.01
+    mid_fraction: float = 0.5
+    step_up_mid_fraction: float = 0.2
 
     def __post_init__(self) -> None:
         o = "SwingConfig"
@@ -81,6 +94,9 @@ class SwingConfig:
             raise ConfigError(f"{o}.end_velocity_z_mps must be <= 0 (downward)")
         if not math.isfinite(self.target_offset_z_m) or abs(self.target_offset_z_m) > 0.05:
             raise ConfigError(f"{o}.target_offset_z_m must be within +-0.05 m")
+        for name in ("mid_fraction", "step_up_mid_fraction"):
+            if not 0.1 <= getattr(self, name) <= 0.9:
+                raise ConfigError(f"{o}.{name} must be in [0.1, 0.9]")
 
 
 #: ``_PVA_FACTOR[d, k] t^_PVA_POWER[d, k]`` is the d-th derivative of ``t^k`` (d = 0, 1, 2).
@@ -227,7 +243,9 @@ class SwingTrajectory:
             raise_m += config.step_up_gain * h
         elif h <= -config.step_height_threshold_m:
             raise_m += config.step_down_gain * -h
-        mid = 0.5 * (start + target) + raise_m * normal
+        frac = (config.step_up_mid_fraction if h >= config.step_height_threshold_m
+                else config.mid_fraction)
+        mid = start + frac * (target - start) + raise_m * normal
         v2 = np.array([0.0, 0.0, config.end_velocity_z_mps])
         c = min_snap_two_segments(start, mid, target, duration_s, np.zeros(3), v2)
         return SwingTrajectory(coefficients=c, duration_s=float(duration_s), start=start,

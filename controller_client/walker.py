@@ -115,6 +115,13 @@ class WalkerConfig:
         0.815 at 0.75); with a third of it the speed was right at 0.5 m/s
         (0.507) but every 0.75 m/s walk fell; with two thirds 0.536 and 0.792
         m/s, no falls.
+    swing_pitch : {"plane", "foothold"}
+        Swing-foot pitch target: ``"plane"`` ``-atan(k_x)`` of the CoM plane
+        (the authors' rule), ``"foothold"`` the slope of the chosen
+        foothold along the heading (default: flat on a stair tread, so the
+        blade lands on its whole length instead of the heel first; measured
+        on the 15 cm x 0.5 m stairs, the first step up then landed on the
+        tread instead of 2 cm above it on its heel).
     ds_alip_task : bool
         In double stance, also ask the OSC for the ALIP CoM acceleration about
         the virtual CoP moving to the new foot (the MPFC's reset model). Off
@@ -153,6 +160,7 @@ class WalkerConfig:
     alip_momentum: str = "contact"
     foothold_margin_m: float = 0.11
     ds_alip_task: bool = False
+    swing_pitch: str = "foothold"
     mpfc_reset_hold: str = "zoh"
     ds_load_transfer_s: float = 0.066
     speed_ramp_mps2: float = 0.5
@@ -176,6 +184,7 @@ class WalkerConfig:
         check_range(o, "foothold_margin_m", self.foothold_margin_m, 0.0, 0.5)
         check_choice(o, "alip_momentum", self.alip_momentum, ("com", "contact", "hybrid"))
         check_choice(o, "mpfc_reset_hold", self.mpfc_reset_hold, ("zoh", "foh"))
+        check_choice(o, "swing_pitch", self.swing_pitch, ("plane", "foothold"))
         check_positive(o, "ds_load_transfer_s", self.ds_load_transfer_s)
         check_range(o, "touchdown_min_fraction", self.touchdown_min_fraction, 0.0, 1.0)
         check_range(o, "weight_shift_fraction", self.weight_shift_fraction, 0.0, 1.0)
@@ -400,6 +409,7 @@ class Walker:
         self.swing_t0 = 0.0
         self.ankle_u = 0.0
         self.kx = self.ky = 0.0
+        self.swing_pitch: float | None = None
         self.yaw = 0.0
         self.heading = 0.0
         self.v_cmd = np.zeros(2)
@@ -525,6 +535,12 @@ class Walker:
         inward = r_y @ np.array([0.0, -1.0 if swing == "left" else 1.0, 0.0])
         self.target = contact - self.config.contact_edge_offset_m * inward
         self.kx, self.ky = least_inclined_plane(step)
+        self.swing_pitch = None
+        if self.config.swing_pitch == "foothold" and sol.chosen_foothold_indices:
+            n = np.asarray(fhs[sol.chosen_foothold_indices[0]].normal, dtype=np.float64)
+            n_y = yaw_rotation(self.yaw).T @ n
+            # the face's slope along the heading, dz/dx = -n_x / n_z; toe down on a descent
+            self.swing_pitch = math.atan2(n_y[0], n_y[2])
         self.swing = SwingTrajectory.plan(self.swing_start, self.target,
                                           self.t_ss - self.swing_t0, self.swing_config)
 
@@ -538,6 +554,7 @@ class Walker:
         self.yaw = self._pelvis_yaw()
         self.target = None
         self.swing = None
+        self.swing_pitch = None
         self._solve_mpfc(t_s)
         if self.target is None:  # no plan at all: a reference step in place
             self.target = self.swing_start.copy()
@@ -589,7 +606,7 @@ class Walker:
             stance_side=self.stance, double_stance=self.phase != "single",
             stance_foot=self.stance_foot, com_height_m=self.config.com_height_m,
             plane_kx=self.kx, plane_ky=self.ky, yaw_rad=self.yaw, yaw_rate_radps=0.0,
-            heading_rad=self.heading,
+            heading_rad=self.heading, swing_pitch_rad=self.swing_pitch,
             swing=self.swing, swing_time_s=self.ticks_in_phase * self.dt - self.swing_t0,
             stance_ankle_torque_nm=self.ankle_u,
             com_xy_target=self._stand_com_target() if self.phase == "stand" else None,

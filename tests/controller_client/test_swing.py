@@ -18,7 +18,7 @@ def _deriv(c: np.ndarray, t: float, d: int) -> float:
 
 
 def test_waypoints_and_boundary_conditions() -> None:
-    cfg = SwingConfig(target_offset_z_m=0.0)
+    cfg = SwingConfig(target_offset_z_m=0.0, step_up_mid_fraction=0.5)  # the authors' rule
     start, target = np.array([0.1, 0.15, 0.0]), np.array([0.5, 0.12, 0.15])
     tr = SwingTrajectory.plan(start, target, 0.32, cfg)
     p0, v0, a0 = tr.evaluate(0.0)
@@ -94,3 +94,26 @@ def test_bad_input() -> None:
     with pytest.raises(ValueError):
         min_snap_two_segments(np.zeros(1), np.zeros(1), np.zeros(1), 0.0, np.zeros(1),
                               np.zeros(1))
+
+
+def test_mid_waypoint_fraction_when_stepping_up_only() -> None:
+    cfg = SwingConfig(target_offset_z_m=0.0, step_up_mid_fraction=0.2)
+    start = np.array([0.0, 0.1, 0.0])
+    up = SwingTrajectory.plan(start, np.array([0.4, 0.1, 0.15]), 0.32, cfg)
+    flat = SwingTrajectory.plan(start, np.array([0.4, 0.1, 0.0]), 0.32, cfg)
+    down = SwingTrajectory.plan(start, np.array([0.4, 0.1, -0.15]), 0.32, cfg)
+    step = np.array([0.4, 0.0, 0.15])
+    normal = np.array([-step[2], 0.0, step[0]]) / np.hypot(step[0], step[2])
+    np.testing.assert_allclose(up.mid, start + 0.2 * step + (0.14 + 0.4 * 0.15) * normal,
+                               atol=1e-12)
+    np.testing.assert_allclose(flat.mid, [0.2, 0.1, 0.14], atol=1e-12)
+    step_d = np.array([0.4, 0.0, -0.15])
+    normal_d = np.array([0.15, 0.0, 0.4]) / np.hypot(0.4, 0.15)
+    np.testing.assert_allclose(down.mid, start + 0.5 * step_d + (0.14 + 0.2 * 0.15) * normal_d,
+                               atol=1e-12)
+    # the foot rises before it moves forward: at a quarter of the swing it is lifted but
+    # still behind where the symmetric rule has it
+    sym = SwingTrajectory.plan(start, np.array([0.4, 0.1, 0.15]), 0.32,
+                               SwingConfig(target_offset_z_m=0.0, step_up_mid_fraction=0.5))
+    p_up, p_sym = up.evaluate(0.08)[0], sym.evaluate(0.08)[0]
+    assert p_up[2] > 0.05 and p_up[0] < p_sym[0] - 0.03
