@@ -335,7 +335,12 @@ def least_inclined_plane(step_s: np.ndarray) -> tuple[float, float]:
 
 @dataclass
 class Touchdown:
-    """A recorded touchdown: time (s), side, foot-frame position (3,) and the MPFC target (3,)."""
+    """A recorded touchdown: time (s), side, foot-frame position (3,) and the MPFC target (3,).
+
+    Time and position are those of the first toe or heel contact; when the
+    stance switched on the time fallback with the foot still in the air, of the
+    first contact in the double stance that follows (or at its end without one).
+    """
 
     time_s: float
     side: str
@@ -410,6 +415,7 @@ class Walker:
         self.ankle_u = 0.0
         self.kx = self.ky = 0.0
         self.swing_pitch: float | None = None
+        self._pending_touchdown: tuple[str, np.ndarray] | None = None
         self.yaw = 0.0
         self.heading = 0.0
         self.v_cmd = np.zeros(2)
@@ -595,13 +601,23 @@ class Walker:
             if (touched and t_sw >= self.config.touchdown_min_fraction * self.t_ss) or late:
                 pos = self._foot(swing_side)
                 tgt = self.target if self.target is not None else pos
-                self.log.touchdowns.append(Touchdown(t, swing_side, pos, tgt.copy()))
+                if touched:
+                    self.log.touchdowns.append(Touchdown(t, swing_side, pos, tgt.copy()))
+                else:  # time fallback in the air: log where the foot really lands (below)
+                    self._pending_touchdown = (swing_side, tgt.copy())
                 self.phase = "double"
                 self.ticks_in_phase = 0
             elif self.ticks_in_phase % self.mpfc_every == 0 and self.ticks_in_phase > 0:
                 self._solve_mpfc(t)
-        elif self.phase == "double" and self.ticks_in_phase * self.dt >= self.t_ds:
-            self._start_single(_other(self.stance), t)
+        elif self.phase == "double":
+            pend = self._pending_touchdown
+            ds_over = self.ticks_in_phase * self.dt >= self.t_ds
+            if pend is not None and (ds_over or s.in_contact(f"{pend[0]}_toe")
+                                     or s.in_contact(f"{pend[0]}_heel")):
+                self.log.touchdowns.append(Touchdown(t, pend[0], self._foot(pend[0]), pend[1]))
+                self._pending_touchdown = None
+            if ds_over:
+                self._start_single(_other(self.stance), t)
         ref = OscReference(
             stance_side=self.stance, double_stance=self.phase != "single",
             stance_foot=self.stance_foot, com_height_m=self.config.com_height_m,
