@@ -288,6 +288,12 @@ class CondensedMIQP:
         n = self.normal[a]
         return float((self.offset[a] - n[:2] @ p) / n[2])
 
+    def containing_all(self, z: np.ndarray) -> np.ndarray:
+        """(nf, S) bool: whether foothold ``i``'s half-spaces contain step ``j``'s xy position."""
+        P = z[self.p_cols]  # (S, 2)
+        viol = self.Fs @ P.T - self.cs[:, None]
+        return np.maximum.reduceat(viol, self.row_start[:-1], axis=0) <= self.primal_tol
+
     def containing(self, j: int, z: np.ndarray) -> list[int]:
         """Footholds whose half-spaces contain step ``j``'s xy position."""
         viol = self.max_violation(z[self.p_cols[j]])
@@ -735,11 +741,14 @@ def solve_bnb(
     def completion(assign: tuple[int, ...], z: np.ndarray) -> tuple[int, ...] | None:
         """A full assignment that ``z`` satisfies, or None."""
         choices = []
+        contained: np.ndarray | None = None
         for j, a in enumerate(assign):
             if a >= 0:
                 choices.append([a])
             else:
-                inside = prob.containing(j, z)
+                if contained is None:
+                    contained = prob.containing_all(z)
+                inside = np.flatnonzero(contained[:, j]).tolist()
                 if not inside:
                     return None
                 choices.append(inside)
@@ -837,12 +846,13 @@ def solve_bnb(
         # Branch on the step that is farthest (in cost) from every foothold.
         j = max(free, key=lambda jj: (float(np.min(bounds[jj])), -jj))
         can = geo.feasible(assign, j)
-        keys = bounds[j]
-        for i in np.argsort(keys, kind="stable"):
-            key = float(keys[i])
-            if key >= limit or not can[i]:
+        keys = bounds[j].tolist()
+        allowed = can.tolist()
+        for i in sorted(range(nf), key=keys.__getitem__):
+            key = keys[i]
+            if key >= limit or not allowed[i]:
                 continue
-            child = assign[:j] + (int(i),) + assign[j + 1:]
+            child = assign[:j] + (i,) + assign[j + 1:]
             counter += 1
             heapq.heappush(heap, (key, counter, child, warm, bounds))
 
