@@ -364,3 +364,25 @@ def test_binding_big_m_rows_stay_exact() -> None:
         if not base or sol.cost > base.cost * (1 + 1e-6) + 1e-9:
             changed += 1
     assert changed >= 3  # the tight rows really changed those optima
+
+
+def test_lazy_corners_and_containment_match_direct_computation() -> None:
+    """Corners given on demand by the selection equal those recomputed in the stance frame."""
+    from controller_client.mpfc_bnb import corners_from_halfspaces
+
+    mpfc = MPFC(PARAMS)
+    rng = np.random.default_rng(17)
+    for inst in random_instances(7, 6, seed=13):
+        prob = mpfc.build_problem(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
+                                  inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
+        miqp = condense(prob).miqp
+        V, ok = miqp.corners()
+        V_ref, ok_ref = corners_from_halfspaces(prob.fh.Fs, prob.fh.cs, prob.fh.row_start)
+        np.testing.assert_array_equal(ok, ok_ref)
+        np.testing.assert_allclose(V, V_ref, atol=1e-9)
+        z = rng.normal(0.0, 0.5, miqp.nz)
+        z[miqp.p_cols[0]] = V_ref[0] * 0.999 + V_ref[1] * 0.001  # near a corner, inside
+        inside = miqp.containing_all(z)
+        for j in range(miqp.n_steps):
+            assert np.flatnonzero(inside[:, j]).tolist() == miqp.containing(j, z)
+        assert inside[0, 0] == bool(ok_ref[0])
