@@ -52,6 +52,7 @@ __all__ = [
     "extract_regions",
     "fit_plane",
     "shift_mask",
+    "recover_edge_cells",
 ]
 
 log = logging.getLogger(__name__)
@@ -104,6 +105,16 @@ class SteppabilityConfig:
         stay within ``(1 + hysteresis)`` times each threshold (0 = off).
     opening_cells : int
         Morphological opening of the safe mask with a square kernel (0 = off).
+    edge_recovery_cells : int
+        Rings of unsafe cells next to the safe mask given back when they lie
+        on a safe neighbour's plane (0 = off); see
+        :func:`recover_edge_cells`. A cell next to a riser or stone edge
+        fails the window tests only because its window reaches over the
+        edge, so without this the safe mask ends a cell inside the true edge
+        and the margin is applied from there.
+    edge_recovery_tolerance_m : float
+        Largest distance of a recovered cell's height from the plane of the
+        safe neighbour it joins.
     """
 
     window_cells: int = 3
@@ -117,6 +128,8 @@ class SteppabilityConfig:
     max_curvature_per_m: float = 5.0
     hysteresis: float = 0.0
     opening_cells: int = 0
+    edge_recovery_cells: int = 2
+    edge_recovery_tolerance_m: float = 0.015
 
     def __post_init__(self) -> None:
         o = "SteppabilityConfig"
@@ -132,6 +145,9 @@ class SteppabilityConfig:
         check_range(o, "hysteresis", self.hysteresis, 0.0, 10.0)
         if not 0 <= self.opening_cells <= 15:
             raise ConfigError(f"{o}.opening_cells must be in [0, 15]")
+        if not 0 <= self.edge_recovery_cells <= 4:
+            raise ConfigError(f"{o}.edge_recovery_cells must be in [0, 4]")
+        check_positive(o, "edge_recovery_tolerance_m", self.edge_recovery_tolerance_m)
 
 
 @dataclass(frozen=True)
@@ -344,7 +360,9 @@ def steppability(
         lap = cv2.Laplacian(g, cv2.CV_64F, ksize=1, borderType=cv2.BORDER_REPLICATE) / (res * res)
         curv = np.maximum(lap, 0.0)
     safe = passes(1.0)
+    strict = safe
     if prev is not None:
+        strict = safe.copy()
         safe |= prev & passes(relax)
 
     jump = np.zeros(z.shape, dtype=bool)
@@ -361,10 +379,130 @@ def steppability(
         _mark_pairs(crease, dot_x < cos_lim, dot_y < cos_lim)
     safe &= ~(jump | crease)
     safe &= np.asarray(valid, dtype=bool)
+    if cfg.edge_recovery_cells > 0:
+        # Height change per cell of each local plane: -n_uv / n_z = (a, b) / nz.
+        with np.errstate(invalid="ignore", divide="ignore"):
+            inv_z = np.where(nz > 0, res / nz, 0.0)
+        slope = np.stack([a * inv_z, b * inv_z], axis=-1)
+        # Only cells that pass the strict thresholds lend their plane: grown from the
+        # hysteresis cells, the mask would creep over a slope frame after frame.
+        src = strict & ~(jump | crease) & np.asarray(valid, dtype=bool)
+        safe |= recover_edge_cells(src, zc, mean, slope, np.asarray(step_heights, np.float64),
+                                   np.asarray(valid, dtype=bool) & ~safe,
+                                   cfg.edge_recovery_cells, cfg.edge_recovery_tolerance_m,
+                                   cfg.max_step_m)
     if cfg.opening_cells >= 2:
         kern = np.ones((cfg.opening_cells, cfg.opening_cells), np.uint8)
         safe = cv2.morphologyEx(safe.astype(np.uint8), cv2.MORPH_OPEN, kern).astype(bool)
     return Steppability(incl, rough, normal_uv, curv, jump, crease, safe)
+
+
+def recover_edge_cells(
+    safe: np.ndarray,
+    heights: np.ndarray,
+    plane_height: np.ndarray,
+    slope: np.ndarray,
+    step_heights: np.ndarray,
+    valid: np.ndarray,
+    rings: int,
+    tolerance_m: float,
+    max_step_m: float,
+) -> np.ndarray:
+    """Give back unsafe cells that lie on the plane of an adjacent safe cell.
+
+    A cell whose classification window straddles a riser or a stone edge
+    fails the roughness test although its own surface is the tread's. Per
+    ring, an observed unsafe cell with a safe 4-neighbour ``n`` becomes safe
+    when its height is within ``tolerance_m`` of ``n``'s local plane
+    extrapolated to its centre (the neighbour with the smallest such error
+    gives it its plane, so later rings extend the same plane, not the
+    straddling window's). A cell over the edge (its height on the other
+    side) differs from that plane by the step and stays unsafe. The step
+    test still holds afterwards: a recovered cell whose ``step_heights``
+    differ by more than ``max_step_m`` from a safe 4-neighbour is dropped,
+    and of two recovered neighbours across such a jump the lower one, so no
+    two 4-adjacent safe cells straddle a step.
+
+    Parameters
+    ----------
+    safe : (H, W) bool
+        Safe mask from the window tests.
+    heights : (H, W) float
+        Heights the planes are fitted to (metres, any common offset).
+    plane_height : (H, W) float
+        Height of each cell's local plane at its centre (same offset).
+    slope : (H, W, 2) float
+        Height change of each cell's local plane per cell along rows and columns (metres).
+    step_heights : (H, W) float
+        Heights of the step test (metres).
+    valid : (H, W) bool
+        Cells that may be recovered (observed and not yet safe).
+    rings : int
+        Rings grown at most.
+    tolerance_m, max_step_m : float
+        Plane tolerance; step limit (0 = no step test).
+
+    Returns
+    -------
+    (H, W) bool
+        ``safe`` with the recovered cells set.
+    """
+    out = np.asarray(safe, dtype=bool).copy()
+    h, w = out.shape
+    # Flat views: np.take on 1-D arrays is much faster than 2-D fancy indexing.
+    pz = np.ascontiguousarray(plane_height, dtype=np.float64).ravel()
+    su = np.ascontiguousarray(slope[..., 0], dtype=np.float64).ravel()
+    sv = np.ascontiguousarray(slope[..., 1], dtype=np.float64).ravel()
+    z = np.ascontiguousarray(heights, dtype=np.float64).ravel()
+    d = np.ascontiguousarray(step_heights, dtype=np.float64).ravel()
+    of = out.ravel()
+    free = np.asarray(valid, dtype=bool) & ~out
+    cross = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)
+    di = np.array([1, -1, 0, 0])[:, None]
+    dj = np.array([0, 0, 1, -1])[:, None]
+    copied = False
+    for _ in range(rings):
+        # The ring: free cells with a safe 4-neighbour (sparse from here on).
+        ring = cv2.dilate(out.view(np.uint8), cross, borderType=cv2.BORDER_CONSTANT,
+                          borderValue=0).view(bool) & free
+        ii, jj = np.nonzero(ring)
+        if ii.size == 0:
+            break
+        # (4, n): the four neighbours of every ring cell.
+        ni = ii + di
+        nj = jj + dj
+        inside = (ni >= 0) & (ni < h) & (nj >= 0) & (nj < w)
+        fi = ii * w + jj
+        fn = np.clip(ni, 0, h - 1) * w + np.clip(nj, 0, w - 1)
+        n_su = su.take(fn)
+        n_sv = sv.take(fn)
+        pred = pz.take(fn) - n_su * di - n_sv * dj
+        n_safe = inside & of.take(fn)
+        err = np.where(n_safe, np.abs(z.take(fi) - pred), np.inf)
+        k = np.argmin(err, axis=0)
+        col = np.arange(ii.size)
+        cand = err[k, col] <= tolerance_m
+        if max_step_m > 0 and cand.any():
+            cflat = np.zeros(h * w, dtype=bool)
+            cflat[fi[cand]] = True
+            dc = d.take(fi)
+            dn = d.take(fn)
+            jump = inside & (np.abs(dn - dc) > max_step_m)
+            # Across a jump: never next to a safe cell; of two candidates the lower goes.
+            drop = (jump & (n_safe | (cflat.take(fn) & (dc < dn)))).any(axis=0)
+            cand &= ~drop
+        if not cand.any():
+            break
+        if not copied:
+            pz, su, sv = pz.copy(), su.copy(), sv.copy()
+            copied = True
+        fc, kc, cc = fi[cand], k[cand], col[cand]
+        of[fc] = True
+        free.ravel()[fc] = False
+        pz[fc] = pred[kc, cc]
+        su[fc] = n_su[kc, cc]
+        sv[fc] = n_sv[kc, cc]
+    return out
 
 
 def _mark_pairs(out: np.ndarray, along_rows: np.ndarray, along_cols: np.ndarray) -> None:

@@ -11,7 +11,12 @@ import pytest
 
 from footholds.cli import main
 from mapping_service.elevation_image import GridGeometry, HeightGrid, load_height_grid
-from mapping_service.segmentation import SteppabilityConfig, shift_mask, steppability
+from mapping_service.segmentation import (
+    SteppabilityConfig,
+    recover_edge_cells,
+    shift_mask,
+    steppability,
+)
 from mapping_service.terrain_segmentation import (
     TerrainSegmentationConfig,
     TerrainSegmenter,
@@ -106,9 +111,75 @@ def test_inclination_of_a_plane(deg: float) -> None:
 def test_jump_marks_both_sides_of_a_step() -> None:
     z = np.zeros((10, 10))
     z[:, 5:] = 0.06
-    st = steppability(z, z, np.ones(z.shape, bool), RES)
+    st = steppability(z, z, np.ones(z.shape, bool), RES, SteppabilityConfig(edge_recovery_cells=0))
     assert st.jump[:, 4].all() and st.jump[:, 5].all() and not st.jump[:, :4].any()
     assert not st.safe[:, 4:6].any()
+    # With edge recovery (default) the upper cell of the pair is given back, the lower not.
+    st = steppability(z, z, np.ones(z.shape, bool), RES)
+    assert st.jump[:, 4].all() and st.jump[:, 5].all()
+    assert st.safe[:, 5].all() and not st.safe[:, 4].any()
+    assert st.safe[:, :4].all() and st.safe[:, 6:].all()
+
+
+def _safe_pairs_across_jumps(safe: np.ndarray, z: np.ndarray, max_step: float) -> int:
+    rows = safe[1:] & safe[:-1] & (np.abs(np.diff(z, axis=0)) > max_step)
+    cols = safe[:, 1:] & safe[:, :-1] & (np.abs(np.diff(z, axis=1)) > max_step)
+    return int(rows.sum() + cols.sum())
+
+
+def test_edge_recovery_keeps_a_straddling_cell_unsafe() -> None:
+    # The riser lies inside column 8: its cell reads the mean of both sides.
+    z = np.zeros((16, 16))
+    z[:, 8] = 0.075
+    z[:, 9:] = 0.15
+    ok = np.ones(z.shape, bool)
+    off = steppability(z, z, ok, RES, SteppabilityConfig(edge_recovery_cells=0)).safe
+    on = steppability(z, z, ok, RES).safe
+    # Without recovery the window and crease tests lose two cells on each side of the
+    # mixed one.
+    assert not off[:, 6:11].any() and off[:, :6].all() and off[:, 11:].all()
+    # With it (two rings), every tread cell comes back and the mixed cell stays unsafe.
+    assert on[:, :8].all() and on[:, 9:].all() and not on[:, 8].any()
+    assert _safe_pairs_across_jumps(on, z, 0.04) == 0
+
+
+def test_edge_recovery_follows_the_neighbour_plane() -> None:
+    # A 10 degree ramp known safe in columns < 6; rings to the right continue its plane.
+    n = 12
+    g = math.tan(math.radians(10.0)) * RES
+    j = np.arange(n, dtype=float)[None, :] * np.ones((n, 1))
+    z = g * j
+    safe = np.zeros((n, n), bool)
+    safe[:, :6] = True
+    slope = np.zeros((n, n, 2))
+    slope[..., 1] = g
+    valid = np.ones((n, n), bool)
+    out = recover_edge_cells(safe, z, z, slope, z, valid, 3, 0.005, 0.04)
+    assert out[:, :9].all() and not out[:, 9:].any()
+    # Heights 6 mm off the plane in column 7: ring 1 (column 6) only.
+    z2 = z.copy()
+    z2[:, 7:] += 0.006
+    out = recover_edge_cells(safe, z2, z, slope, z2, valid, 3, 0.005, 0.04)
+    assert out[:, :7].all() and not out[:, 7:].any()
+    # Unobserved cells are never recovered.
+    valid[:, 6] = False
+    out = recover_edge_cells(safe, z, z, slope, z, valid, 3, 0.005, 0.04)
+    assert not out[:, 6:].any()
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_edge_recovery_never_joins_a_jump(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    # Random blocks of random heights 0-0.2 m: every recovered mask is free of safe
+    # 4-neighbour pairs across a jump, and only grows the window-test mask.
+    z = np.kron(rng.uniform(0.0, 0.2, (6, 6)), np.ones((7, 7)))
+    z += rng.normal(0.0, 0.002, z.shape)
+    ok = np.ones(z.shape, bool)
+    off = steppability(z, z, ok, RES, SteppabilityConfig(edge_recovery_cells=0)).safe
+    on = steppability(z, z, ok, RES).safe
+    assert not (off & ~on).any()
+    assert on.sum() > off.sum()
+    assert _safe_pairs_across_jumps(on, z, 0.04) == 0
 
 
 def test_hysteresis_keeps_previously_safe_cells() -> None:
