@@ -381,16 +381,15 @@ def steppability(
     safe &= np.asarray(valid, dtype=bool)
     if cfg.edge_recovery_cells > 0:
         # Height change per cell of each local plane: -n_uv / n_z = (a, b) / nz.
-        with np.errstate(invalid="ignore", divide="ignore"):
-            inv_z = np.where(nz > 0, res / nz, 0.0)
-        slope = np.stack([a * inv_z, b * inv_z], axis=-1)
+        inv_z = np.divide(res, nz, out=np.zeros_like(nz), where=nz > 0)
         # Only cells that pass the strict thresholds lend their plane: grown from the
         # hysteresis cells, the mask would creep over a slope frame after frame.
-        src = strict & ~(jump | crease) & np.asarray(valid, dtype=bool)
-        safe |= recover_edge_cells(src, zc, mean, slope, np.asarray(step_heights, np.float64),
-                                   np.asarray(valid, dtype=bool) & ~safe,
-                                   cfg.edge_recovery_cells, cfg.edge_recovery_tolerance_m,
-                                   cfg.max_step_m)
+        ok = np.asarray(valid, dtype=bool)
+        src = safe if prev is None else strict & ~(jump | crease) & ok
+        safe = safe | recover_edge_cells(src, zc, mean, a * inv_z, b * inv_z,
+                                         np.asarray(step_heights, np.float64), ok & ~safe,
+                                         cfg.edge_recovery_cells, cfg.edge_recovery_tolerance_m,
+                                         cfg.max_step_m)
     if cfg.opening_cells >= 2:
         kern = np.ones((cfg.opening_cells, cfg.opening_cells), np.uint8)
         safe = cv2.morphologyEx(safe.astype(np.uint8), cv2.MORPH_OPEN, kern).astype(bool)
@@ -401,7 +400,8 @@ def recover_edge_cells(
     safe: np.ndarray,
     heights: np.ndarray,
     plane_height: np.ndarray,
-    slope: np.ndarray,
+    slope_u: np.ndarray,
+    slope_v: np.ndarray,
     step_heights: np.ndarray,
     valid: np.ndarray,
     rings: int,
@@ -431,8 +431,9 @@ def recover_edge_cells(
         Heights the planes are fitted to (metres, any common offset).
     plane_height : (H, W) float
         Height of each cell's local plane at its centre (same offset).
-    slope : (H, W, 2) float
-        Height change of each cell's local plane per cell along rows and columns (metres).
+    slope_u, slope_v : (H, W) float
+        Height change of each cell's local plane per cell along rows and along columns
+        (metres).
     step_heights : (H, W) float
         Heights of the step test (metres).
     valid : (H, W) bool
@@ -451,8 +452,8 @@ def recover_edge_cells(
     h, w = out.shape
     # Flat views: np.take on 1-D arrays is much faster than 2-D fancy indexing.
     pz = np.ascontiguousarray(plane_height, dtype=np.float64).ravel()
-    su = np.ascontiguousarray(slope[..., 0], dtype=np.float64).ravel()
-    sv = np.ascontiguousarray(slope[..., 1], dtype=np.float64).ravel()
+    su = np.ascontiguousarray(slope_u, dtype=np.float64).ravel()
+    sv = np.ascontiguousarray(slope_v, dtype=np.float64).ravel()
     z = np.ascontiguousarray(heights, dtype=np.float64).ravel()
     d = np.ascontiguousarray(step_heights, dtype=np.float64).ravel()
     of = out.ravel()
@@ -491,6 +492,13 @@ def recover_edge_cells(
             # Across a jump: never next to a safe cell; of two candidates the lower goes.
             drop = (jump & (n_safe | (cflat.take(fn) & (dc < dn)))).any(axis=0)
             cand &= ~drop
+        if cand.any():
+            # A recovered cell with a single safe 4-neighbour is a one-cell tooth: it adds
+            # outline vertices and, one cell wide, no foothold area after the margin.
+            cflat = np.zeros(h * w, dtype=bool)
+            cflat[fi[cand]] = True
+            n_held = (inside & (of.take(fn) | cflat.take(fn))).sum(axis=0)
+            cand &= n_held >= 2
         if not cand.any():
             break
         if not copied:

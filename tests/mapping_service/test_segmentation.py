@@ -151,19 +151,19 @@ def test_edge_recovery_follows_the_neighbour_plane() -> None:
     z = g * j
     safe = np.zeros((n, n), bool)
     safe[:, :6] = True
-    slope = np.zeros((n, n, 2))
-    slope[..., 1] = g
+    su = np.zeros((n, n))
+    sv = np.full((n, n), g)
     valid = np.ones((n, n), bool)
-    out = recover_edge_cells(safe, z, z, slope, z, valid, 3, 0.005, 0.04)
+    out = recover_edge_cells(safe, z, z, su, sv, z, valid, 3, 0.005, 0.04)
     assert out[:, :9].all() and not out[:, 9:].any()
     # Heights 6 mm off the plane in column 7: ring 1 (column 6) only.
     z2 = z.copy()
     z2[:, 7:] += 0.006
-    out = recover_edge_cells(safe, z2, z, slope, z2, valid, 3, 0.005, 0.04)
+    out = recover_edge_cells(safe, z2, z, su, sv, z2, valid, 3, 0.005, 0.04)
     assert out[:, :7].all() and not out[:, 7:].any()
     # Unobserved cells are never recovered.
     valid[:, 6] = False
-    out = recover_edge_cells(safe, z, z, slope, z, valid, 3, 0.005, 0.04)
+    out = recover_edge_cells(safe, z, z, su, sv, z, valid, 3, 0.005, 0.04)
     assert not out[:, 6:].any()
 
 
