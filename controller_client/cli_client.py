@@ -14,8 +14,7 @@ import sys
 from typing import Any
 
 from controller_client.client import ClientConfig, FootholdClient
-from foothold_api.config import from_mapping, load_file
-from foothold_api.errors import ConfigError, FootholdsError, TransportError
+from foothold_api.errors import FootholdsError, TransportError
 from foothold_api.messages import ErrorReply, ServiceStatus
 from foothold_api.transport import ChannelEndpoints, CurveClientKeys, RequestTimeout
 
@@ -44,21 +43,9 @@ def add_client_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def _load_sections(path: str | None, mine: dict[str, type]) -> dict[str, Any]:
-    """This command's config sections from FILE; other sections must be known ones.
+    from footholds.cli import load_command_sections
 
-    A misspelled section is an error, as in ``footholds config show``; the
-    full section list is only imported when the file has foreign sections.
-    """
-    data = load_file(path) if path else {}
-    foreign = set(data) - set(mine)
-    if foreign:
-        from footholds.cli import config_sections
-
-        unknown = sorted(foreign - set(config_sections()))
-        if unknown:
-            raise ConfigError(f"{path}: unknown section(s) {unknown}; this command reads "
-                              f"{sorted(mine)}")
-    return {name: from_mapping(cls, data.get(name)) for name, cls in mine.items()}
+    return load_command_sections(path, mine)
 
 
 def load_client_keys(secret_file: str | None, server_file: str | None) -> CurveClientKeys | None:

@@ -75,6 +75,22 @@ def load_sections(path: str | None) -> dict[str, Any]:
     return {name: from_mapping(cls, data.get(name)) for name, cls in sections.items()}
 
 
+def load_command_sections(path: str | None, mine: dict[str, type]) -> dict[str, Any]:
+    """A command's own config sections from FILE; other sections must be known ones.
+
+    A misspelled section is an error, as in ``footholds config show``; the
+    full section list is only collected when the file has foreign sections.
+    """
+    data = load_file(path) if path else {}
+    foreign = set(data) - set(mine)
+    if foreign:
+        unknown = sorted(foreign - set(config_sections()))
+        if unknown:
+            raise ConfigError(f"{path}: unknown section(s) {unknown}; this command reads "
+                              f"{sorted(mine)}")
+    return {name: from_mapping(cls, data.get(name)) for name, cls in mine.items()}
+
+
 def _cmd_config_show(args: argparse.Namespace) -> int:
     cfgs = load_sections(args.config)
     out = {name: to_dict(cfg) for name, cfg in cfgs.items()}
