@@ -170,7 +170,7 @@ def test_fake_robot_process_watchdog() -> None:
     """A separate process: torques apply while commands flow and drop to zero when they stop."""
     proc = subprocess.Popen(
         [sys.executable, "-m", "controller_client.fake_robot", "--joints", ",".join(JOINTS),
-         "--contacts", ",".join(CONTACTS), "--duration-s", "3", "--watchdog-s", "0.05"],
+         "--contacts", ",".join(CONTACTS), "--duration-s", "5", "--watchdog-s", "0.25"],
         stdout=subprocess.PIPE, text=True)
     try:
         assert proc.stdout is not None
@@ -190,7 +190,9 @@ def test_fake_robot_process_watchdog() -> None:
         assert s is not None
         np.testing.assert_array_equal(s.applied_torques, [2.0, 0.0, -1.0])
         assert s.qd("hip") > 0 and s.qd("ankle") < 0
-        time.sleep(0.3)  # silence: 6x the watchdog timeout
+        # Silence: 6x the watchdog timeout (0.25 s, long enough that a busy CI
+        # machine descheduling this process does not trip it while commands flow).
+        time.sleep(1.5)
         tripped = None
         for _ in range(50):
             client.read_state()
