@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import subprocess
 import sys
 import time
@@ -172,12 +173,14 @@ def test_fake_robot_process_watchdog() -> None:
         [sys.executable, "-m", "controller_client.fake_robot", "--joints", ",".join(JOINTS),
          "--contacts", ",".join(CONTACTS), "--duration-s", "5", "--watchdog-s", "0.25"],
         stdout=subprocess.PIPE, text=True)
+    stack = contextlib.ExitStack()
     try:
         assert proc.stdout is not None
         line = proc.stdout.readline()
         assert line.startswith("PORT ")
         port = int(line.split()[1])
         client = UdpRobot(JOINTS, CONTACTS, ("127.0.0.1", port), timeout_s=0.5)
+        stack.callback(client.close)  # closed even when an assertion fails
         s = None
         for _ in range(300):  # ~0.3 s of commands at ~1 kHz
             client.send_torques({"hip": 2.0, "ankle": -1.0})
@@ -204,8 +207,8 @@ def test_fake_robot_process_watchdog() -> None:
             time.sleep(0.005)
         assert tripped is not None
         np.testing.assert_array_equal(tripped.sample.applied_torques, 0.0)
-        client.close()
     finally:
+        stack.close()
         out, _ = proc.communicate(timeout=10)
     assert proc.returncode == 0
     assert "trips=1" in out
