@@ -57,7 +57,7 @@ def test_state_round_trip() -> None:
 def _corruptions(good: bytes) -> list[tuple[str, bytes]]:
     flipped = bytearray(good)
     flipped[30] ^= 0x10
-    bad_magic = b"XXXX" + good[4:]
+    bad_magic = b"ZZZZ" + good[4:]
     bad_version = good[:4] + bytes([99]) + good[5:]
     return [
         ("empty", b""),

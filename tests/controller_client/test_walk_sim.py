@@ -37,7 +37,7 @@ def test_stepping_in_place() -> None:
     assert abs(s["mean_velocity_mps"]) < 0.2, s
 
 
-def _push_walk(impulse_ns: float, seed: int, walker: WalkerConfig | None = None) -> None:
+def check_push_recovery(impulse_ns: float, seed: int, walker: WalkerConfig | None = None) -> None:
     res = simulate_walk(WalkSetup(speed_mps=0.5, duration_s=8.0, seed=seed,
                                   push=(4.0, np.array([0.0, impulse_ns, 0.0])),
                                   walker=walker or WalkerConfig()))
@@ -57,14 +57,14 @@ def test_recovers_from_lateral_push() -> None:
     """A 7 N s lateral impulse on the pelvis (0.22 m/s of the 32 kg robot's velocity) at
     4 s while walking at 0.5 m/s with the default (zero-order-hold) MPFC: no fall, the walk
     goes on at the commanded speed (3/3 seeds measured; 10 N s fell, docs/walking.md)."""
-    _push_walk(7.0, seed=1)
+    check_push_recovery(7.0, seed=1)
 
 
 @pytest.mark.timeout(240)
 def test_recovers_from_larger_lateral_push_with_first_order_hold() -> None:
     """10 N s (0.31 m/s) with the paper's first-order-hold reset and the load moved over the
     whole double stance: 3/3 seeds measured (this setting falls at 0.75 m/s)."""
-    _push_walk(10.0, seed=1, walker=WalkerConfig(mpfc_reset_hold="foh", ds_load_transfer_s=0.1))
+    check_push_recovery(10.0, seed=1, walker=WalkerConfig(mpfc_reset_hold="foh", ds_load_transfer_s=0.1))
 
 
 @pytest.mark.timeout(240)
