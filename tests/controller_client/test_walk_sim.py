@@ -64,7 +64,8 @@ def test_recovers_from_lateral_push() -> None:
 def test_recovers_from_larger_lateral_push_with_first_order_hold() -> None:
     """10 N s (0.31 m/s) with the paper's first-order-hold reset and the load moved over the
     whole double stance: 3/3 seeds measured (this setting falls at 0.75 m/s)."""
-    check_push_recovery(10.0, seed=1, walker=WalkerConfig(mpfc_reset_hold="foh", ds_load_transfer_s=0.1))
+    check_push_recovery(10.0, seed=1,
+                        walker=WalkerConfig(mpfc_reset_hold="foh", ds_load_transfer_s=0.1))
 
 
 @pytest.mark.timeout(240)
