@@ -41,6 +41,9 @@ import shapely
 from shapely.geometry import LineString, MultiLineString, Polygon
 from shapely.geometry.polygon import orient
 
+from mapping_service._ring import ring_next as _nxt
+from mapping_service._ring import ring_prev as _prv
+
 __all__ = [
     "approximate_convex_decomposition",
     "vertex_concavity",
@@ -51,15 +54,6 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-
-def _nxt(a: np.ndarray) -> np.ndarray:
-    """``a`` rotated by one element: ``a[1], ..., a[-1], a[0]`` (faster than np.roll)."""
-    return np.concatenate((a[1:], a[:1]))
-
-
-def _prv(a: np.ndarray) -> np.ndarray:
-    """``a[-1], a[0], ..., a[-2]``."""
-    return np.concatenate((a[-1:], a[:-1]))
 
 _MAX_CUTS = 512
 _N_HOLE_DIRECTIONS = 8

@@ -40,6 +40,8 @@ from shapely.geometry import MultiPolygon, Polygon
 
 from foothold_api.config import check_choice, check_nonnegative, check_positive, check_range
 from foothold_api.errors import ConfigError
+from mapping_service._ring import ring_next as _nxt
+from mapping_service._ring import ring_prev as _prv
 from mapping_service.elevation_image import GridGeometry
 
 __all__ = [
@@ -56,16 +58,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-
-def _nxt(a: np.ndarray) -> np.ndarray:
-    """``a`` rotated by one element: ``a[1], ..., a[-1], a[0]`` (faster than np.roll)."""
-    return np.concatenate((a[1:], a[:1]))
-
-
-def _prv(a: np.ndarray) -> np.ndarray:
-    """``a[-1], a[0], ..., a[-2]``."""
-    return np.concatenate((a[-1:], a[:-1]))
 
 
 @dataclass(frozen=True)

@@ -56,6 +56,8 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
+from mapping_service._ring import ring_next as _nxt
+from mapping_service._ring import ring_prev as _prv
 from mapping_service.acd import hull_indices
 
 __all__ = [
@@ -70,16 +72,6 @@ __all__ = [
 ]
 
 log = logging.getLogger(__name__)
-
-
-def _nxt(a: np.ndarray) -> np.ndarray:
-    """``a`` rotated by one element: ``a[1], ..., a[-1], a[0]`` (faster than np.roll)."""
-    return np.concatenate((a[1:], a[:1]))
-
-
-def _prv(a: np.ndarray) -> np.ndarray:
-    """``a[-1], a[0], ..., a[-2]``."""
-    return np.concatenate((a[-1:], a[:-1]))
 
 
 def squared_hinge_loss(a: np.ndarray, d: np.ndarray) -> np.ndarray:
