@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from foothold_api.errors import FootholdsError
+from foothold_api.geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix
 
 __all__ = [
     "RobotError",
@@ -157,38 +158,6 @@ class RobotSample:
         return t
 
 
-def quat_wxyz_to_matrix(q: np.ndarray) -> np.ndarray:
-    """(3, 3) rotation matrix of the unit quaternion ``q = (w, x, y, z)``."""
-    w, x, y, z = (float(v) for v in q)
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
-def matrix_to_quat_wxyz(r: np.ndarray) -> np.ndarray:
-    """Unit quaternion (w, x, y, z), ``w >= 0``, of the (3, 3) rotation ``r``."""
-    r = np.asarray(r, dtype=np.float64)
-    tr = r[0, 0] + r[1, 1] + r[2, 2]
-    if tr > 0:
-        s = 2.0 * math.sqrt(tr + 1.0)
-        q = np.array([0.25 * s, (r[2, 1] - r[1, 2]) / s, (r[0, 2] - r[2, 0]) / s,
-                      (r[1, 0] - r[0, 1]) / s])
-    elif r[0, 0] > r[1, 1] and r[0, 0] > r[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + r[0, 0] - r[1, 1] - r[2, 2])
-        q = np.array([(r[2, 1] - r[1, 2]) / s, 0.25 * s, (r[0, 1] + r[1, 0]) / s,
-                      (r[0, 2] + r[2, 0]) / s])
-    elif r[1, 1] > r[2, 2]:
-        s = 2.0 * math.sqrt(1.0 + r[1, 1] - r[0, 0] - r[2, 2])
-        q = np.array([(r[0, 2] - r[2, 0]) / s, (r[0, 1] + r[1, 0]) / s, 0.25 * s,
-                      (r[1, 2] + r[2, 1]) / s])
-    else:
-        s = 2.0 * math.sqrt(1.0 + r[2, 2] - r[0, 0] - r[1, 1])
-        q = np.array([(r[1, 0] - r[0, 1]) / s, (r[0, 2] + r[2, 0]) / s,
-                      (r[1, 2] + r[2, 1]) / s, 0.25 * s])
-    q /= np.linalg.norm(q)
-    return -q if q[0] < 0 else q
 
 
 def torque_vector(joint_names: Sequence[str], torques: Mapping[str, float]) -> np.ndarray:

@@ -31,6 +31,7 @@ import numpy as np
 import numpy.typing as npt
 
 from datasets.errors import DatasetError
+from foothold_api.geometry import matrix_to_quat_wxyz, quat_wxyz_to_matrix
 
 __all__ = [
     "pose_matrix",
@@ -64,14 +65,7 @@ def quat_to_matrix(q_wxyz: npt.ArrayLike) -> np.ndarray:
     n = float(np.linalg.norm(q))
     if n < 1e-9:
         raise DatasetError(f"quaternion has zero norm: {q_wxyz!r}")
-    w, x, y, z = q / n
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    return quat_wxyz_to_matrix(q / n)
 
 
 def matrix_to_quat(rot: npt.ArrayLike) -> np.ndarray:
@@ -79,26 +73,7 @@ def matrix_to_quat(rot: npt.ArrayLike) -> np.ndarray:
 
     Uses the largest-diagonal branch (Shepperd 1978) for numerical stability.
     """
-    R = np.asarray(rot, dtype=np.float64)
-    tr = R[0, 0] + R[1, 1] + R[2, 2]
-    if tr > 0:
-        s = 2.0 * np.sqrt(tr + 1.0)
-        q = np.array([0.25 * s, (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s,
-                      (R[1, 0] - R[0, 1]) / s])
-    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2])
-        q = np.array([(R[2, 1] - R[1, 2]) / s, 0.25 * s, (R[0, 1] + R[1, 0]) / s,
-                      (R[0, 2] + R[2, 0]) / s])
-    elif R[1, 1] > R[2, 2]:
-        s = 2.0 * np.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2])
-        q = np.array([(R[0, 2] - R[2, 0]) / s, (R[0, 1] + R[1, 0]) / s, 0.25 * s,
-                      (R[1, 2] + R[2, 1]) / s])
-    else:
-        s = 2.0 * np.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1])
-        q = np.array([(R[1, 0] - R[0, 1]) / s, (R[0, 2] + R[2, 0]) / s,
-                      (R[1, 2] + R[2, 1]) / s, 0.25 * s])
-    q /= np.linalg.norm(q)
-    return -q if q[0] < 0 else q
+    return matrix_to_quat_wxyz(rot)
 
 
 def pose_matrix(position: npt.ArrayLike, q_wxyz: npt.ArrayLike) -> np.ndarray:
