@@ -108,7 +108,11 @@ def test_service_sensor_subscriber_and_a_killed_sensor(recording: pathlib.Path) 
             silent = _collect(sub, 2.5)
             assert silent, "no heartbeat while the sensor is silent"
             assert max(fs.source_age_s for _, fs in silent) > 1.0
-            assert len({fs.map_stamp_ns for _, fs in silent}) <= 2  # nothing new processed
+            # Nothing new is processed once the frames queued before the kill (and
+            # those still in the socket) are drained: no new stamp after the first second.
+            late = [fs for t, fs in silent if t > silent[0][0] + 1_000_000_000]
+            assert late, "no heartbeat late in the silence"
+            assert len({fs.map_stamp_ns for fs in late}) == 1, [fs.map_stamp_ns for fs in late]
             assert _status(req).state == "stale"
 
             # Restart the sensor: fresh sets again, no crash.
