@@ -36,6 +36,8 @@ import logging
 import math
 import struct
 from collections.abc import Callable, Collection
+from itertools import accumulate
+from operator import itemgetter
 from typing import Any
 
 import msgpack
@@ -109,9 +111,19 @@ _U64_MAX = 2**64 - 1
 # --------------------------------------------------------------------------- encode
 
 
+_LE_F8 = np.dtype("<f8")
+
+
 def _arr(a: np.ndarray, dtype: str) -> dict[str, Any]:
     a = np.ascontiguousarray(a, dtype=np.dtype(dtype))
     return {"dtype": dtype, "shape": list(a.shape), "data": a.tobytes()}
+
+
+def _f8(a: np.ndarray) -> dict[str, Any]:
+    """``_arr(a, "<f8")``; a message's arrays are float64 already, so usually one copy."""
+    if a.dtype != _LE_F8:
+        return _arr(a, "<f8")
+    return {"dtype": "<f8", "shape": list(a.shape), "data": a.tobytes()}  # C order
 
 
 def _enc_header(h: Header) -> tuple[int, int, str]:
@@ -121,11 +133,11 @@ def _enc_header(h: Header) -> tuple[int, int, str]:
 def _enc_foothold(f: ConvexFoothold) -> dict[str, Any]:
     return {
         "id": f.foothold_id,
-        "normal": _arr(f.normal, "<f8"),
+        "normal": _f8(f.normal),
         "offset": float(f.offset),
-        "A": _arr(f.A, "<f8"),
-        "c": _arr(f.c, "<f8"),
-        "vertices": _arr(f.vertices, "<f8"),
+        "A": _f8(f.A),
+        "c": _f8(f.c),
+        "vertices": _f8(f.vertices),
         "area_m2": float(f.area_m2),
     }
 
@@ -330,6 +342,9 @@ _MAXV = ConvexFoothold.MAX_VERTICES
 #: Tolerance on unit norms, as in foothold_api.messages.
 _UNIT_TOL = 1e-6
 _NEXT_INDEX = {k: np.r_[1:k, 0] for k in range(3, _MAXV + 1)}
+#: ids, offsets, areas; normal, A, c and vertices data; half-space and vertex rows per foothold.
+_Columns = tuple[list[int], list[float], list[float], bytes, bytes, bytes, bytes, list[int],
+                 list[int]]
 
 
 def _raw_rows(where: str, v: Any, dtype: str, ncols: int | None, lo: int, hi: int
@@ -350,28 +365,81 @@ def _raw_rows(where: str, v: Any, dtype: str, ncols: int | None, lo: int, hi: in
     raise _fail(where, f"need {lo}..{hi} rows, got {arr.shape[0]}")
 
 
-def _first_bad_foothold(bad_rows: np.ndarray, starts: np.ndarray) -> int:
-    """Index of the foothold that owns the first True row of ``bad_rows``."""
-    row = int(np.flatnonzero(bad_rows)[0])
-    return int(np.searchsorted(starts, row, side="right") - 1)
+_FOOTHOLD_FIELDS = itemgetter("id", "normal", "offset", "A", "c", "vertices", "area_m2")
+_ARRAY_FIELDS = itemgetter("dtype", "shape", "data")
+_F8 = frozenset({"<f8"})
+_INT = frozenset({int})
+_FLOAT = frozenset({float})
+_DICT = frozenset({dict})
+_LIST = frozenset({list})
+_BYTES = frozenset({bytes})
 
 
-def _dec_footholds(fl: list[Any]) -> tuple[ConvexFoothold, ...]:
-    """Decode the footholds of a set, checking every invariant of ``ConvexFoothold``.
+def _same(values: Any, kind: frozenset[Any]) -> bool:
+    """Whether every item of ``values`` has exactly the type in ``kind`` (no subclasses)."""
+    return set(map(type, values)) == kind
 
-    The checks are those of ``ConvexFoothold.__post_init__`` with the same
-    tolerances, evaluated for all footholds of the set at once on zero-copy,
-    read-only arrays; the objects are then assembled without re-running the
-    constructor, whose per-object validation costs several times more (a
-    set carries up to 256 footholds). Where a batched sum could round
-    differently from the constructor's (a polygon area near zero), the
-    constructor's own formula decides. ``tests/foothold_api/test_codec.py``
-    checks on random and corrupted footholds that this path accepts exactly
-    what the constructor accepts and yields equal objects.
+
+def _column(maps: tuple[Any, ...], ncols: int | None, lo: int, hi: int
+            ) -> tuple[bytes, list[int]] | None:
+    """The array maps of one foothold field, checked all at once: (joined data, rows).
+
+    Each map must be ``{"dtype": "<f8", "shape": [rows] or [rows, ncols], "data": bin}``
+    with ``lo <= rows <= hi`` and ``8 * rows * (ncols or 1)`` data bytes. Returns None
+    when any map is not (the per-foothold path then finds and names the culprit); the
+    checks run as C-level ``map``/``set`` passes over the column, not a Python loop.
     """
-    F = len(fl)
-    if F == 0:
-        return ()
+    if not _same(maps, _DICT) or set(map(len, maps)) != {3}:
+        return None
+    dtypes, shapes, datas = zip(*map(_ARRAY_FIELDS, maps), strict=True)
+    if set(dtypes) != _F8 or not _same(shapes, _LIST) or not _same(datas, _BYTES):
+        return None
+    if ncols is None:
+        if set(map(len, shapes)) != {1}:
+            return None
+        (rows,) = zip(*shapes, strict=True)
+        width = 8
+    else:
+        if set(map(len, shapes)) != {2}:
+            return None
+        rows, cols = zip(*shapes, strict=True)
+        if not _same(cols, _INT) or set(cols) != {ncols}:
+            return None
+        width = 8 * ncols
+    if not _same(rows, _INT) or min(rows) < lo or max(rows) > hi:
+        return None
+    if list(map(len, datas)) != [width * r for r in rows]:
+        return None
+    return b"".join(datas), list(rows)
+
+
+def _columns_fast(fl: list[Any]) -> _Columns | None:
+    """The footholds' fields as columns when every foothold is well formed, else None.
+
+    Accepts exactly what :func:`_columns_checked` accepts (``test_codec`` checks it
+    on corrupted footholds), in C-level passes over each field instead of a Python
+    loop over footholds; None hands the set to :func:`_columns_checked` for the
+    reason, so errors are the same either way.
+    """
+    if not _same(fl, _DICT) or set(map(len, fl)) != {len(_FOOTHOLD_KEYS)}:
+        return None
+    ids, nm, offsets, As, cs, Vs, areas = zip(*map(_FOOTHOLD_FIELDS, fl), strict=True)
+    if not _same(ids, _INT) or min(ids) < 0 or max(ids) > 2**63 - 1:
+        return None
+    if not (_same(offsets, _FLOAT) and _same(areas, _FLOAT)
+            and all(map(math.isfinite, offsets)) and all(map(math.isfinite, areas))):
+        return None
+    n = _column(nm, None, 3, 3)
+    a = _column(As, 2, 3, _MAXV)
+    c = _column(cs, None, 0, _MAXV)
+    v = _column(Vs, 3, 3, _MAXV)
+    if n is None or a is None or c is None or v is None or c[1] != a[1]:
+        return None
+    return list(ids), list(offsets), list(areas), n[0], a[0], c[0], v[0], a[1], v[1]
+
+
+def _columns_checked(fl: list[Any]) -> _Columns:
+    """As :func:`_columns_fast`, one foothold at a time, raising the first problem found."""
     ids: list[int] = []
     offsets: list[float] = []
     areas: list[float] = []
@@ -400,37 +468,81 @@ def _dec_footholds(fl: list[Any]) -> tuple[ConvexFoothold, ...]:
         offsets.append(_float(f"{w}.offset", v["offset"]))
         areas.append(_float(f"{w}.area_m2", v["area_m2"]))
         ids.append(_int(f"{w}.id", v["id"], 0, 2**63 - 1))
-    normals = np.frombuffer(b"".join(nb), dtype="<f8").reshape(F, 3)
-    A_all = np.frombuffer(b"".join(ab), dtype="<f8").reshape(-1, 2)
-    c_all = np.frombuffer(b"".join(cb), dtype="<f8")
-    V_all = np.frombuffer(b"".join(vb), dtype="<f8").reshape(-1, 3)
-    a_start = np.zeros(F + 1, dtype=np.intp)
-    np.cumsum(m_rows, out=a_start[1:])
-    v_start = np.zeros(F + 1, dtype=np.intp)
-    np.cumsum(k_rows, out=v_start[1:])
+    return (ids, offsets, areas, b"".join(nb), b"".join(ab), b"".join(cb), b"".join(vb),
+            m_rows, k_rows)
+
+
+def _first_bad_foothold(bad_rows: np.ndarray, starts: np.ndarray) -> int:
+    """Index of the foothold that owns the first True row of ``bad_rows``."""
+    row = int(np.flatnonzero(bad_rows)[0])
+    return int(np.searchsorted(starts, row, side="right") - 1)
+
+
+def _dec_footholds(fl: list[Any]) -> tuple[ConvexFoothold, ...]:
+    """Decode the footholds of a set, checking every invariant of ``ConvexFoothold``.
+
+    The checks are those of ``ConvexFoothold.__post_init__`` with the same
+    tolerances, evaluated for all footholds of the set at once on zero-copy,
+    read-only arrays; the objects are then assembled without re-running the
+    constructor, whose per-object validation costs several times more (a
+    set carries up to 256 footholds). Where a batched sum could round
+    differently from the constructor's (a polygon area near zero), the
+    constructor's own formula decides. ``tests/foothold_api/test_codec.py``
+    checks on random and corrupted footholds that this path accepts exactly
+    what the constructor accepts and yields equal objects.
+    """
+    F = len(fl)
+    if F == 0:
+        return ()
+    try:
+        cols = _columns_fast(fl)
+    except (KeyError, TypeError):  # a missing key, an unhashable dtype: let the slow path say
+        cols = None
+    if cols is None:
+        cols = _columns_checked(fl)
+    ids, offsets, areas, nbytes, abytes, cbytes, vbytes, m_rows, k_rows = cols
+    # One buffer, four zero-copy read-only views: one finiteness pass for all fields.
+    M, K = len(abytes) // 16, len(vbytes) // 24
+    flat = np.frombuffer(nbytes + abytes + cbytes + vbytes, dtype="<f8")
+    normals = flat[:3 * F].reshape(F, 3)
+    A_all = flat[3 * F:3 * F + 2 * M].reshape(M, 2)
+    c_all = flat[3 * F + 2 * M:3 * F + 3 * M]
+    V_all = flat[3 * F + 3 * M:].reshape(K, 3)
+    a_idx = [0, *accumulate(m_rows)]
+    v_idx = [0, *accumulate(k_rows)]
+    a_start = np.array(a_idx, dtype=np.intp)
+    v_start = np.array(v_idx, dtype=np.intp)
 
     def bad(field: str, j: int, what: str) -> DecodeError:
         return _fail(f"FootholdSet.footholds[{j}].{field}", what)
 
-    fin = np.isfinite(normals).all(axis=1)
-    if not fin.all():
-        raise bad("normal", int(np.flatnonzero(~fin)[0]), "contains NaN or inf")
+    # The checks and their order (which error a frame with several gets) are the
+    # constructor's: normal finite, normal unit with n_z > 0, A / c / vertices finite,
+    # A rows unit, counter-clockwise with positive area.
+    finite = bool(np.isfinite(flat).all())
+    if not finite:
+        fin = np.isfinite(normals).all(axis=1)
+        if not fin.all():
+            raise bad("normal", int(np.flatnonzero(~fin)[0]), "contains NaN or inf")
     nn = np.linalg.norm(normals, axis=1)
     badn = (np.abs(nn - 1.0) > _UNIT_TOL) | (normals[:, 2] <= 0.0)
     if badn.any():
         raise bad("normal", int(np.flatnonzero(badn)[0]), "must be a unit vector with positive z")
-    for arr, field, starts in ((A_all, "A", a_start), (c_all, "c", a_start),
-                               (V_all, "vertices", v_start)):
-        fin = np.isfinite(arr)
-        if fin.ndim == 2:
-            fin = fin.all(axis=1)
-        if not fin.all():
-            raise bad(field, _first_bad_foothold(~fin, starts), "contains NaN or inf")
+    if not finite:
+        for arr, field, starts in ((A_all, "A", a_start), (c_all, "c", a_start),
+                                   (V_all, "vertices", v_start)):
+            fin = np.isfinite(arr)
+            if fin.ndim == 2:
+                fin = fin.all(axis=1)
+            if not fin.all():
+                raise bad(field, _first_bad_foothold(~fin, starts), "contains NaN or inf")
     badr = np.abs(np.linalg.norm(A_all, axis=1) - 1.0) > _UNIT_TOL
     if badr.any():
         raise bad("A", _first_bad_foothold(badr, a_start), "rows must have unit norm")
-    # Twice the signed xy area per polygon: sum x_i y_{i+1} - sum x_{i+1} y_i.
-    nxt = np.concatenate([_NEXT_INDEX[k] + s for k, s in zip(k_rows, v_start[:-1], strict=True)])
+    # Twice the signed xy area per polygon: sum x_i y_{i+1} - sum x_{i+1} y_i, where the
+    # next of a polygon's last vertex is its first.
+    nxt = np.arange(1, len(V_all) + 1)
+    nxt[v_start[1:] - 1] = v_start[:-1]
     x, y = V_all[:, 0], V_all[:, 1]
     s1 = np.add.reduceat(x * y[nxt], v_start[:-1])
     s2 = np.add.reduceat(x[nxt] * y, v_start[:-1])
@@ -444,7 +556,6 @@ def _dec_footholds(fl: list[Any]) -> tuple[ConvexFoothold, ...]:
             raise bad("vertices", int(j), "must be counter-clockwise with positive area")
     out = []
     new = object.__new__
-    a_idx, v_idx = a_start.tolist(), v_start.tolist()
     for i in range(F):
         f = new(ConvexFoothold)
         a0, a1, v0, v1 = a_idx[i], a_idx[i + 1], v_idx[i], v_idx[i + 1]

@@ -448,6 +448,95 @@ def test_foothold_decoding_accepts_exactly_what_the_constructor_accepts(
         assert not got.footholds[pos].vertices.flags.writeable
 
 
+_STRUCT_MUTATIONS = ["none", "dtype_f4", "dtype_list", "shape_bool", "shape_float",
+                     "shape_tuple_len", "short_data", "data_str", "missing_key", "extra_key",
+                     "array_extra_key", "id_float", "id_bool", "id_negative", "offset_int",
+                     "area_nan", "c_rows", "too_many_rows", "not_a_map", "cols"]
+
+
+def _mutate_structure(body: dict[str, object], mutation: str, rng: np.random.Generator
+                      ) -> object:
+    """One structural corruption of a foothold map (or of one of its array maps)."""
+    b: dict[str, object] = {k: (dict(v) if isinstance(v, dict) else v) for k, v in body.items()}
+    field = str(rng.choice(["normal", "A", "c", "vertices"]))
+    arr = b[field]
+    assert isinstance(arr, dict)
+    shape = list(arr["shape"])  # type: ignore[call-overload]
+    if mutation == "dtype_f4":
+        arr["dtype"] = "<f4"
+    elif mutation == "dtype_list":
+        arr["dtype"] = ["<f8"]  # unhashable
+    elif mutation == "shape_bool":
+        arr["shape"] = [True, *shape[1:]] if field == "normal" else [shape[0], True][:len(shape)]
+    elif mutation == "shape_float":
+        arr["shape"] = [float(shape[0]), *shape[1:]]
+    elif mutation == "shape_tuple_len":
+        arr["shape"] = [*shape, 1]
+    elif mutation == "short_data":
+        arr["data"] = arr["data"][:-8]  # type: ignore[index]
+    elif mutation == "data_str":
+        arr["data"] = "x" * len(arr["data"])  # type: ignore[arg-type]
+    elif mutation == "missing_key":
+        del b[str(rng.choice(sorted(b)))]
+    elif mutation == "extra_key":
+        b["extra"] = 1
+    elif mutation == "array_extra_key":
+        arr["order"] = "C"
+    elif mutation == "id_float":
+        b["id"] = 1.0
+    elif mutation == "id_bool":
+        b["id"] = True
+    elif mutation == "id_negative":
+        b["id"] = -1
+    elif mutation == "offset_int":
+        b["offset"] = 0
+    elif mutation == "area_nan":
+        b["area_m2"] = math.nan
+    elif mutation == "c_rows":
+        c = b["c"]
+        assert isinstance(c, dict)
+        b["c"] = {**c, "shape": [c["shape"][0] - 1], "data": c["data"][8:]}  # type: ignore[index]
+    elif mutation == "too_many_rows":
+        k = ConvexFoothold.MAX_VERTICES + 1
+        arr["shape"], arr["data"] = [k, *shape[1:]], bytes(8 * k * (shape[1:] or [1])[0])
+    elif mutation == "not_a_map":
+        return [1, 2, 3]
+    elif mutation == "cols":
+        if len(shape) == 2:
+            arr["shape"] = [shape[0] * shape[1] // 1, 1]
+    return b
+
+
+@SETTINGS
+@given(st.lists(footholds(), min_size=1, max_size=5), st.sampled_from(_STRUCT_MUTATIONS),
+       st.integers(0, 2**32 - 1))
+def test_fast_structure_check_accepts_exactly_what_the_checked_path_accepts(
+    fs: list[ConvexFoothold], mutation: str, seed: int
+) -> None:
+    """codec._columns_fast (column passes) vs codec._columns_checked (one foothold at a time)."""
+    rng = np.random.default_rng(seed)
+    bodies: list[object] = [
+        {"id": f.foothold_id, "normal": _arr(f.normal, "<f8"), "offset": f.offset,
+         "A": _arr(f.A, "<f8"), "c": _arr(f.c, "<f8"), "vertices": _arr(f.vertices, "<f8"),
+         "area_m2": f.area_m2} for f in fs]
+    pos = int(rng.integers(len(bodies)))
+    bodies[pos] = _mutate_structure(bodies[pos], mutation, rng)  # type: ignore[arg-type]
+    try:
+        checked = codec._columns_checked(bodies)
+    except DecodeError as exc:
+        checked = None
+        assert f"footholds[{pos}]" in str(exc), exc
+    try:
+        fast = codec._columns_fast(bodies)
+    except (KeyError, TypeError):  # decode() hands these to the checked path
+        fast = None
+    assert fast == checked
+    if mutation == "none":
+        assert checked is not None
+        back = codec.decode(_frame("FootholdSet", _set_body(bodies)))
+        assert isinstance(back, FootholdSet) and list(back.footholds) == fs
+
+
 # ----------------------------------------------------------------------------- fuzz
 
 
