@@ -3,11 +3,28 @@
 Cases (issue 9): flat ground at 0.75 m/s; stairs up and down, 15 cm x 1 m at
 0.75 m/s and 15 cm x 0.5 m at 0.5 m/s; a 9 cm curb up and down at 0.5 m/s;
 random stepping stones (sides 0.5-0.7 m drawn per trial, gaps 0.2 m) at
-0.5 m/s. Each trial is seeded (initial joint perturbation, stone sizes). A
-trial succeeds when the pelvis passes 1 m beyond the last height change of
-the course without a fall and every touchdown lies on a true steppable face
-(2 cm tolerance). Ground-truth footholds in-process (the service's wire adds
-nothing to these figures; ``footholds walk --footholds service`` runs it).
+0.5 m/s. Trial ``k`` of every case uses seed ``k`` (initial joint
+perturbation, stone sizes), so a trial's outcome depends on its case and seed
+only. A trial succeeds when the pelvis passes 1 m beyond the last height
+change of the course without a fall and every touchdown lies on a true
+steppable face (2 cm tolerance). Ground-truth footholds in-process (the
+service's wire adds nothing to these figures; ``footholds walk --footholds
+service`` runs it).
+
+Trials run in ``--jobs`` worker processes (spawned, one PyBullet client
+each). Everything but the timings is identical to a serial run (``--jobs
+1``): each trial is a fresh simulation seeded by its seed, and the results are
+put back in (case, seed) order. The real-time factor of a trial is its
+simulated time over the wall time of its control loop (``simulate_walk``'s
+``real_time_factor``); with several jobs the trials share the machine's cores
+with each other (and with whatever else runs), so the JSON records the number
+of jobs, the CPU count and the load average at each trial's start, and a
+CPU-time real-time factor (simulated time over the trial process's CPU time,
+world and controller setup included), which other processes disturb less.
+
+Besides the standard rows and ratios the JSON has a ``"trials"`` list: one
+record per trial (case, seed, success, fall time, touchdowns off faces with
+their positions, real-time factors, OSC tick and MPFC solve statistics).
 
 The anchor is the paper's reported behaviour (success on these stairs in
 simulation) and ANCHOR_FACTS' measured closed-loop real-time factor (about
@@ -18,12 +35,19 @@ reported.
 from __future__ import annotations
 
 import argparse
+import concurrent.futures as cf
 import logging
+import math
+import multiprocessing
+import os
+import sys
+import time
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
-from .common import BenchReport
+from .common import BenchReport, stats
 
 NAME = "walk"
 HELP = "walking success over seeded trials, real-time factor, OSC and MPFC times"
@@ -42,6 +66,11 @@ CASES: dict[str, dict[str, Any]] = {
 log = logging.getLogger(__name__)
 
 
+def default_jobs() -> int:
+    """Worker processes by default: ``min(2, cpu count)``."""
+    return max(1, min(2, os.cpu_count() or 1))
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Options of ``footholds bench walk``."""
     parser.add_argument("--trials", type=int, default=20, help="seeded trials per case")
@@ -49,28 +78,146 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"comma-separated subset of {', '.join(CASES)}")
     parser.add_argument("--max-time", type=float, default=30.0,
                         help="simulated seconds per trial before it counts as a failure")
+    parser.add_argument("--jobs", type=int, default=default_jobs(),
+                        help="trials run in this many worker processes at once "
+                             "(default min(2, cpus); 1: in this process)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
-def _trial(case: dict[str, Any], seed: int, max_time_s: float) -> dict[str, Any]:
+@dataclass
+class TrialResult:
+    """One trial: its JSON record and the raw tick times (pooled into the case rows)."""
+
+    record: dict[str, Any]
+    osc_ms: list[float] = field(default_factory=list)
+    mpfc_ms: list[float] = field(default_factory=list)
+
+
+def _tick_stats(samples: list[float]) -> dict[str, float | int] | None:
+    return stats(samples) if samples else None
+
+
+def run_trial(case_name: str, seed: int, max_time_s: float) -> TrialResult:
+    """Run trial ``seed`` of case ``case_name`` (a fresh simulation; any process).
+
+    Parameters
+    ----------
+    case_name : str
+        Key of :data:`CASES`.
+    seed : int
+        Seeds the initial joint perturbation and, on stepping stones, the stone sizes.
+    max_time_s : float
+        Simulated time limit, s.
+
+    Returns
+    -------
+    TrialResult
+        ``record`` is JSON-ready; an exception inside the trial is recorded in
+        ``record["error"]`` and counts as a failure.
+    """
     from controller_client.cli_walk import WalkSetup, course_end_x, simulate_walk, terrain_params
     from sim.terrain import make_terrain
 
+    case = CASES[case_name]
     overrides: dict[str, Any] = {}
     if case["terrain"] == "stepping_stones":
         rng = np.random.default_rng(seed)
         overrides = {"stone_length_m": float(rng.uniform(0.5, 0.7)),
                      "stone_width_m": float(rng.uniform(0.5, 0.7)), "seed": seed}
-    name, params = terrain_params(case["terrain"])
-    params.update(overrides)
-    goal = course_end_x(make_terrain(name, **params)) + 1.0
-    res = simulate_walk(WalkSetup(terrain=case["terrain"], speed_mps=case["speed"],
-                                  duration_s=max_time_s, seed=seed, goal_x_m=goal,
-                                  terrain_overrides=overrides))
+    record: dict[str, Any] = {"case": case_name, "seed": seed, "speed_mps": case["speed"],
+                              "terrain_overrides": overrides,
+                              "loadavg_1min_start": os.getloadavg()[0]}
+    cpu0, wall0 = time.process_time(), time.perf_counter()
+    try:
+        name, params = terrain_params(case["terrain"])
+        params.update(overrides)
+        goal = course_end_x(make_terrain(name, **params)) + 1.0
+        res = simulate_walk(WalkSetup(terrain=case["terrain"], speed_mps=case["speed"],
+                                      duration_s=max_time_s, seed=seed, goal_x_m=goal,
+                                      terrain_overrides=overrides))
+    except Exception as exc:  # noqa: BLE001 - one broken trial must not end the benchmark
+        log.warning("%s seed %d raised %s: %s", case_name, seed, type(exc).__name__, exc)
+        record.update(success=False, error=f"{type(exc).__name__}: {exc}")
+        return TrialResult(record)
+    cpu_s, wall_s = time.process_time() - cpu0, time.perf_counter() - wall0
     s = res.summary
-    s["success"] = bool(s["reached_goal"] and s["touchdowns_off_footholds"] == 0)
-    s["osc_ms"] = res.log.osc_times_ms
-    s["mpfc_ms"] = res.log.mpfc_times_ms
-    return s
+    off = [[round(float(v), 4) for v in td.position] for td in res.log.touchdowns
+           if not res.terrain.is_on_steppable_face(td.position, tol_m=0.02)]
+    record.update(
+        success=bool(s["reached_goal"] and s["touchdowns_off_footholds"] == 0),
+        reached_goal=bool(s["reached_goal"]), goal_x_m=goal, fell=bool(s["fell"]),
+        fall_time_s=s["fall_time_s"] if s["fell"] else None, sim_time_s=s["sim_time_s"],
+        distance_m=s["distance_m"],
+        mean_velocity_mps=s["mean_velocity_mps"], touchdowns=s["touchdowns"],
+        touchdowns_off_footholds=s["touchdowns_off_footholds"], touchdowns_off_xyz_m=off,
+        mpfc_failures=s["mpfc_failures"], osc_failures=s["osc_failures"],
+        real_time_factor=s["real_time_factor"],
+        real_time_factor_cpu=s["sim_time_s"] / cpu_s if cpu_s > 0 else math.nan,
+        trial_wall_s=wall_s, trial_cpu_s=cpu_s,
+        osc_tick_ms=_tick_stats(res.log.osc_times_ms),
+        mpfc_solve_ms=_tick_stats(res.log.mpfc_times_ms))
+    return TrialResult(record, list(res.log.osc_times_ms), list(res.log.mpfc_times_ms))
+
+
+def _worker_init(log_level: int) -> None:
+    logging.basicConfig(level=log_level,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+def run_trials(tasks: list[tuple[str, int]], max_time_s: float, jobs: int,
+               progress: bool = False) -> list[TrialResult]:
+    """Run ``(case, seed)`` trials, ``jobs`` at a time; results in ``tasks`` order.
+
+    ``jobs == 1`` runs them in this process; otherwise in spawned worker
+    processes (no state shared with this one). The outcome of every trial
+    does not depend on ``jobs`` (only its timings do).
+    """
+    if jobs < 1:
+        raise ValueError(f"jobs must be >= 1, got {jobs}")
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(tasks), desc="bench walk", unit="trial", file=sys.stderr,
+               disable=not progress, dynamic_ncols=True)
+    out: list[TrialResult | None] = [None] * len(tasks)
+    ok = 0
+
+    def done(i: int, r: TrialResult) -> None:
+        nonlocal ok
+        out[i] = r
+        ok += bool(r.record["success"])
+        bar.set_postfix_str(f"{ok} ok, last {r.record['case']} seed {r.record['seed']}")
+        bar.update(1)
+
+    try:
+        if jobs == 1:
+            for i, (name, seed) in enumerate(tasks):
+                done(i, run_trial(name, seed, max_time_s))
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx,
+                                        initializer=_worker_init,
+                                        initargs=(logging.getLogger().getEffectiveLevel(),)
+                                        ) as pool:
+                futures = {pool.submit(run_trial, name, seed, max_time_s): i
+                           for i, (name, seed) in enumerate(tasks)}
+                for fut in cf.as_completed(futures):
+                    done(futures[fut], fut.result())
+    finally:
+        bar.close()
+    return [r for r in out if r is not None]
+
+
+class WalkReport(BenchReport):
+    """The standard report plus a ``"trials"`` list of per-trial records."""
+
+    def __init__(self, benchmark: str, params: dict[str, Any]) -> None:
+        super().__init__(benchmark, params)
+        self.trials: list[dict[str, Any]] = []
+
+    def to_json(self) -> dict[str, Any]:
+        out = super().to_json()
+        out["trials"] = self.trials
+        return out
 
 
 def _osc_solver_comparison(report: BenchReport, n: int = 300) -> None:
@@ -112,36 +259,71 @@ def _osc_solver_comparison(report: BenchReport, n: int = 300) -> None:
                          else "osqp", "osc_tick", "ms", time_calls(tick, n))
 
 
+def _case_rows(report: BenchReport, name: str, rows: list[TrialResult]) -> None:
+    case = CASES[name]
+    key = {"case": name, "speed_mps": case["speed"]}
+    recs = [r.record for r in rows]
+    n_ok = sum(bool(r["success"]) for r in recs)
+    report.add_value(key, "footholds", "trials", "count", len(recs))
+    report.add_value(key, "footholds", "successes", "count", n_ok)
+    report.add_value(key, "footholds", "success_rate", "1", n_ok / len(recs))
+    report.add_value(key, "footholds", "falls", "count", sum(bool(r.get("fell")) for r in recs))
+    report.add_value(key, "footholds", "trials_with_touchdowns_off_faces", "count",
+                     sum(r.get("touchdowns_off_footholds", 0) > 0 for r in recs))
+    report.add_value(key, "footholds", "touchdowns_off_footholds", "count",
+                     sum(r.get("touchdowns_off_footholds", 0) for r in recs))
+    report.add_value(key, "footholds", "errors", "count", sum("error" in r for r in recs))
+    fall_t = [r["fall_time_s"] for r in recs if r.get("fell") and r.get("fall_time_s")]
+    if fall_t:
+        report.add_stats(key, "footholds", "fall_time", "s", fall_t)
+    rtf = [r["real_time_factor"] for r in recs if "real_time_factor" in r]
+    if rtf:
+        report.add_stats(key, "footholds", "real_time_factor", "x", rtf)
+        report.add_stats(key, "footholds", "real_time_factor_cpu", "x",
+                         [r["real_time_factor_cpu"] for r in recs if "real_time_factor" in r])
+        report.add_ratio(key, "footholds median real_time_factor / anchor 1.6x",
+                         float(np.median(rtf)) / ANCHOR_RTF)
+    osc = [t for r in rows for t in r.osc_ms]
+    if osc:
+        report.add_stats(key, "footholds", "osc_tick", "ms", osc)
+    mp = [t for r in rows for t in r.mpfc_ms]
+    if mp:
+        report.add_stats(key, "footholds", "mpfc_solve", "ms", mp)
+    log.info("%s: %d/%d succeeded", name, n_ok, len(recs))
+
+
 def run(args: argparse.Namespace) -> BenchReport:
     """Run the trials of every selected case."""
     names = [c for c in args.cases.split(",") if c]
     unknown = [c for c in names if c not in CASES]
     if unknown:
         raise ValueError(f"unknown cases {unknown}; valid: {list(CASES)}")
-    report = BenchReport(NAME, params={"trials": args.trials, "max_time_s": args.max_time,
-                                       "cases": names, "physics_hz": 1000, "osc_hz": 1000,
-                                       "mpfc_hz": 100})
+    if args.trials < 1:
+        raise ValueError(f"--trials must be >= 1, got {args.trials}")
+    jobs = int(getattr(args, "jobs", default_jobs()))
+    if jobs < 1:
+        raise ValueError(f"--jobs must be >= 1, got {jobs}")
+    tasks = [(name, seed) for name in names for seed in range(args.trials)]
+    report = WalkReport(NAME, params={
+        "trials": args.trials, "max_time_s": args.max_time, "cases": names,
+        "physics_hz": 1000, "osc_hz": 1000, "mpfc_hz": 100, "seeds": f"0..{args.trials - 1}",
+        "jobs": jobs, "concurrent_trials": min(jobs, len(tasks)), "cpu_count": os.cpu_count(),
+        "loadavg_start": list(os.getloadavg()),
+        "real_time_factor": "per trial: simulated time / wall time of its control loop, "
+                            "with concurrent_trials trials running at once",
+        "real_time_factor_cpu": "per trial: simulated time / CPU time of the trial "
+                                "(setup included)"})
+    # The solver comparison first, before the workers load the machine.
     _osc_solver_comparison(report)
     rows_osc = {r["method"]: r for r in report.results if r["metric"] == "osc_tick"}
     report.add_ratio({"case": "osc_single_stance"}, "osqp/footholds(daqp) median osc_tick",
                      rows_osc["osqp"]["median"] / rows_osc["footholds"]["median"])
+    t0 = time.perf_counter()
+    results = run_trials(tasks, args.max_time, jobs,
+                         progress=not getattr(args, "no_progress", False))
+    report.params["wall_s"] = time.perf_counter() - t0
+    report.params["loadavg_end"] = list(os.getloadavg())
+    report.trials = [r.record for r in results]
     for name in names:
-        case = CASES[name]
-        rows = [_trial(case, seed, args.max_time) for seed in range(args.trials)]
-        key = {"case": name, "speed_mps": case["speed"]}
-        n_ok = sum(r["success"] for r in rows)
-        report.add_value(key, "footholds", "success_rate", "1", n_ok / len(rows))
-        report.add_value(key, "footholds", "falls", "count", sum(bool(r["fell"]) for r in rows))
-        report.add_value(key, "footholds", "touchdowns_off_footholds", "count",
-                         sum(r["touchdowns_off_footholds"] for r in rows))
-        report.add_stats(key, "footholds", "real_time_factor", "x",
-                         [r["real_time_factor"] for r in rows])
-        report.add_stats(key, "footholds", "osc_tick", "ms",
-                         [t for r in rows for t in r["osc_ms"]])
-        mp = [t for r in rows for t in r["mpfc_ms"]]
-        if mp:
-            report.add_stats(key, "footholds", "mpfc_solve", "ms", mp)
-        rtf = float(np.median([r["real_time_factor"] for r in rows]))
-        report.add_ratio(key, "footholds median real_time_factor / anchor 1.6x", rtf / ANCHOR_RTF)
-        log.info("%s: %d/%d succeeded", name, n_ok, len(rows))
+        _case_rows(report, name, [r for r in results if r.record["case"] == name])
     return report

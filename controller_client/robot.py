@@ -49,19 +49,32 @@ class RobotError(FootholdsError, ValueError):
     """Misuse of a robot backend: unknown joint names, bad shapes, NaN torques."""
 
 
-def _vec(owner: str, name: str, value: object, n: int) -> np.ndarray:
-    arr = np.array(value, dtype=np.float64, copy=True)
+def _checked(owner: str, name: str, value: object, n: int) -> np.ndarray:
+    """``value`` as a float64 array of shape (n,) (no finiteness check: the caller does it)."""
+    try:
+        arr = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise RobotError(f"{owner}.{name}: not an array of numbers ({exc})") from None
     if arr.shape != (n,):
         raise RobotError(f"{owner}.{name}: expected shape ({n},), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
-        raise RobotError(f"{owner}.{name}: contains NaN or inf")
-    arr.setflags(write=False)
     return arr
+
+
+#: Layout of a sample's float buffer: the base fields in this order, then the
+#: joint positions, joint velocities and (when reported) applied torques.
+_BASE_FIELDS = (("base_position", 3), ("base_quat_wxyz", 4), ("base_linear_velocity", 3),
+                ("base_angular_velocity", 3))
+_BASE_SIZE = 13
 
 
 @dataclass(frozen=True, eq=False)
 class RobotSample:
     """One reading of the robot's state.
+
+    Every array is a read-only float64 view into one buffer owned by the
+    sample. The constructor validates its input (shapes, finiteness, a
+    quaternion of norm near 1, unique joint names); a backend that builds
+    the arrays itself can skip that with :meth:`trusted`.
 
     Parameters
     ----------
@@ -99,32 +112,86 @@ class RobotSample:
 
     def __post_init__(self) -> None:
         o = "RobotSample"
-        if not math.isfinite(self.time_s):
+        try:
+            t = float(self.time_s)
+        except (TypeError, ValueError):
+            raise RobotError(f"{o}.time_s: not a number: {self.time_s!r}") from None
+        if not math.isfinite(t):
             raise RobotError(f"{o}.time_s: not finite")
-        object.__setattr__(self, "time_s", float(self.time_s))
-        for name in ("base_position", "base_linear_velocity", "base_angular_velocity"):
-            object.__setattr__(self, name, _vec(o, name, getattr(self, name), 3))
-        quat = _vec(o, "base_quat_wxyz", self.base_quat_wxyz, 4)
-        norm = float(np.linalg.norm(quat))
-        if not 0.5 < norm < 2.0:
-            raise RobotError(f"{o}.base_quat_wxyz: norm {norm} is not close to 1")
-        quat = quat / norm
-        quat.setflags(write=False)
-        object.__setattr__(self, "base_quat_wxyz", quat)
         names = tuple(self.joint_names)
         if len(set(names)) != len(names):
             raise RobotError(f"{o}.joint_names: duplicate names")
-        object.__setattr__(self, "joint_names", names)
         n = len(names)
-        object.__setattr__(self, "joint_positions",
-                           _vec(o, "joint_positions", self.joint_positions, n))
-        object.__setattr__(self, "joint_velocities",
-                           _vec(o, "joint_velocities", self.joint_velocities, n))
+        fields: list[tuple[str, int]] = [*_BASE_FIELDS, ("joint_positions", n),
+                                         ("joint_velocities", n)]
         if self.applied_torques is not None:
-            object.__setattr__(self, "applied_torques",
-                               _vec(o, "applied_torques", self.applied_torques, n))
-        object.__setattr__(self, "contacts", {str(k): bool(v) for k, v in self.contacts.items()})
-        object.__setattr__(self, "_index", {nm: i for i, nm in enumerate(names)})
+            fields.append(("applied_torques", n))
+        buf = np.empty(_BASE_SIZE + len(fields[4:]) * n)
+        i = 0
+        for name, size in fields:
+            buf[i:i + size] = _checked(o, name, getattr(self, name), size)
+            i += size
+        if not np.isfinite(buf).all():
+            bad = [name for name, size in fields
+                   if not np.isfinite(np.asarray(getattr(self, name), dtype=np.float64)).all()]
+            raise RobotError(f"{o}.{bad[0] if bad else 'arrays'}: contains NaN or inf")
+        quat = buf[3:7]
+        norm = math.sqrt(float(quat @ quat))
+        if not 0.5 < norm < 2.0:
+            raise RobotError(f"{o}.base_quat_wxyz: norm {norm} is not close to 1")
+        quat /= norm
+        contacts = {str(k): bool(v) for k, v in self.contacts.items()}
+        self._fill(t, buf, names, contacts, self.applied_torques is not None,
+                   {nm: j for j, nm in enumerate(names)})
+
+    def _fill(self, time_s: float, buf: np.ndarray, names: tuple[str, ...],
+              contacts: dict[str, bool], has_applied: bool, index: Mapping[str, int]) -> None:
+        """Set every field as a read-only view of ``buf`` (layout of ``_BASE_FIELDS``)."""
+        buf.setflags(write=False)
+        n = len(names)
+        put = object.__setattr__
+        put(self, "time_s", time_s)
+        put(self, "base_position", buf[0:3])
+        put(self, "base_quat_wxyz", buf[3:7])
+        put(self, "base_linear_velocity", buf[7:10])
+        put(self, "base_angular_velocity", buf[10:13])
+        put(self, "joint_names", names)
+        put(self, "joint_positions", buf[13:13 + n])
+        put(self, "joint_velocities", buf[13 + n:13 + 2 * n])
+        put(self, "applied_torques", buf[13 + 2 * n:13 + 3 * n] if has_applied else None)
+        put(self, "contacts", contacts)
+        put(self, "_index", index)
+        put(self, "_rotation", None)
+
+    @classmethod
+    def trusted(cls, time_s: float, buffer: np.ndarray, joint_names: tuple[str, ...],
+                contacts: dict[str, bool], joint_index: Mapping[str, int],
+                has_applied_torques: bool) -> RobotSample:
+        """A sample from a buffer the backend built itself, without re-validation.
+
+        For backends only (the simulator): external input goes through the
+        validating constructor. The caller guarantees what that constructor
+        would check: ``buffer`` is a float64 array of ``13 + k n`` finite
+        values (``k = 3`` with applied torques, else 2) laid out as position
+        (3), unit quaternion (w, x, y, z) (4), linear velocity (3), angular
+        velocity (3), joint positions (n), joint velocities (n) [, applied
+        torques (n)]; ``joint_names`` has no duplicates; ``contacts`` maps
+        str -> bool and is not kept by the caller; ``joint_index`` maps each
+        name to its position (it may be shared by many samples, never
+        modified). The sample takes ``buffer`` over and makes it read-only.
+
+        Raises
+        ------
+        RobotError
+            If the buffer's size does not match ``joint_names``.
+        """
+        n = len(joint_names)
+        if buffer.shape != (_BASE_SIZE + (3 if has_applied_torques else 2) * n,):
+            raise RobotError(f"RobotSample.trusted: buffer of shape {buffer.shape} does not "
+                             f"match {n} joints")
+        obj = cls.__new__(cls)
+        obj._fill(time_s, buffer, joint_names, contacts, has_applied_torques, joint_index)
+        return obj
 
     def _i(self, name: str) -> int:
         try:
@@ -146,8 +213,13 @@ class RobotSample:
 
     @property
     def base_rotation(self) -> np.ndarray:
-        """(3, 3) rotation world <- base."""
-        return quat_wxyz_to_matrix(self.base_quat_wxyz)
+        """(3, 3) rotation world <- base (read-only; computed once per sample)."""
+        r: np.ndarray | None = self._rotation  # type: ignore[attr-defined]
+        if r is None:
+            r = quat_wxyz_to_matrix(self.base_quat_wxyz)
+            r.setflags(write=False)
+            object.__setattr__(self, "_rotation", r)
+        return r
 
     @property
     def base_pose(self) -> np.ndarray:

@@ -25,6 +25,7 @@ Examples
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Mapping
 
 import numpy as np
@@ -34,7 +35,6 @@ from controller_client.robot import (
     RobotSample,
     SimulatedRobot,
     matrix_to_quat_wxyz,
-    quat_wxyz_to_matrix,
     torque_vector,
 )
 from sim.biped import SIDES, BipedModel
@@ -49,16 +49,6 @@ def _quat_xyzw_of(r: np.ndarray) -> np.ndarray:
     """Unit quaternion (x, y, z, w) of a (3, 3) rotation."""
     w, x, y, z = matrix_to_quat_wxyz(r)
     return np.array([x, y, z, w])
-
-
-def _quat_mul_xyzw(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product ``a b`` of two (x, y, z, w) quaternions (4,)."""
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return np.array([aw * bx + ax * bw + ay * bz - az * by,
-                     aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw,
-                     aw * bw - ax * bx - ay * by - az * bz])
 
 
 class PyBulletRobot(SimulatedRobot):
@@ -93,10 +83,14 @@ class PyBulletRobot(SimulatedRobot):
         self._body = self.biped.body_id
         self._jidx = [self.biped.joint_index(j) for j in self._joints]
         t_li = self.biped._T_link_inertial
-        self._r_li_t = t_li[:3, :3].T.copy()
-        self._p_li = t_li[:3, 3].copy()
-        self._q_li_conj = _quat_xyzw_of(t_li[:3, :3]) * np.array([-1.0, -1.0, -1.0, 1.0])
+        self._p_li = tuple(float(v) for v in t_li[:3, 3])
+        qx, qy, qz, qw = _quat_xyzw_of(t_li[:3, :3])
+        self._q_li_conj = (-float(qx), -float(qy), -float(qz), float(qw))
         self._frame_links = {s: self.biped.link_index(self._foot_frames[s]) for s in SIDES}
+        self._frame_of_foot = {self._foot_links[s]: self._frame_links[s] for s in SIDES}
+        self._foot_side = {self._foot_links[s]: (f"{s}_toe", f"{s}_heel") for s in SIDES}
+        self._joint_index = {nm: i for i, nm in enumerate(self._joints)}
+        self._limits = np.array([self.model.torque_limits_nm[j] for j in self._joints])
 
     @property
     def joint_names(self) -> tuple[str, ...]:
@@ -134,9 +128,14 @@ class PyBulletRobot(SimulatedRobot):
         self._pending_force = imp / self.time_step_s
 
     def step(self, n: int = 1) -> None:
-        pb, c, body = self._pb, self.world.client, self.biped.body_id
+        pb, c, body = self._pb, self.world.client, self._body
+        lim = self._limits
         for _ in range(n):
-            self._applied = self.biped.set_torques(self._tau)
+            # The torques were checked finite by send_torques: saturate and apply them in
+            # one call (SimBiped.set_torques without re-validation), keep what was applied.
+            np.clip(self._tau, -lim, lim, out=self._applied)
+            pb.setJointMotorControlArray(body, self._jidx, pb.TORQUE_CONTROL,
+                                         forces=self._applied.tolist(), physicsClientId=c)
             if self._pending_force is not None:
                 pos, _ = pb.getBasePositionAndOrientation(body, physicsClientId=c)
                 pb.applyExternalForce(body, -1, self._pending_force.tolist(), list(pos),
@@ -145,53 +144,76 @@ class PyBulletRobot(SimulatedRobot):
             self.world.step(1)
 
     def _contact_flags(self) -> dict[str, bool]:
+        """Toe and heel flags from one contact query over the whole body."""
         pb, c, body = self._pb, self.world.client, self._body
-        out = {}
-        for s in SIDES:
-            pts = pb.getContactPoints(bodyA=body, linkIndexA=self._foot_links[s],
-                                      physicsClientId=c)
-            toe = heel = 0.0
-            if pts:
-                st = pb.getLinkState(body, self._frame_links[s], computeForwardKinematics=True,
-                                     physicsClientId=c)
+        pts = pb.getContactPoints(bodyA=body, physicsClientId=c)
+        force = {link: [0.0, 0.0] for link in self._foot_side}
+        axes: dict[int, tuple[float, ...]] = {}
+        for p in pts:
+            link = p[3]
+            f = force.get(link)
+            if f is None or p[2] == body:
+                continue
+            ax = axes.get(link)
+            if ax is None:
+                st = pb.getLinkState(body, self._frame_of_foot[link],
+                                     computeForwardKinematics=True, physicsClientId=c)
                 (ox, oy, oz), (x, y, z, w) = st[4], st[5]
-                # the foot frame's x axis (first column of its rotation)
-                ax, ay, az = 1 - 2 * (y * y + z * z), 2 * (x * y + z * w), 2 * (x * z - y * w)
-                for p in pts:
-                    if p[2] == body:
-                        continue
-                    px, py, pz = p[5]
-                    if (px - ox) * ax + (py - oy) * ay + (pz - oz) * az >= 0.0:
-                        toe += p[9]
-                    else:
-                        heel += p[9]
-            out[f"{s}_toe"] = toe > self._threshold
-            out[f"{s}_heel"] = heel > self._threshold
+                # the foot frame's origin and x axis (first column of its rotation)
+                ax = axes[link] = (ox, oy, oz, 1 - 2 * (y * y + z * z), 2 * (x * y + z * w),
+                                   2 * (x * z - y * w))
+            px, py, pz = p[5]
+            if (px - ax[0]) * ax[3] + (py - ax[1]) * ax[4] + (pz - ax[2]) * ax[5] >= 0.0:
+                f[0] += p[9]
+            else:
+                f[1] += p[9]
+        thr = self._threshold
+        out = {}
+        for link, (toe_key, heel_key) in self._foot_side.items():
+            toe, heel = force[link]
+            out[toe_key] = toe > thr
+            out[heel_key] = heel > thr
         return out
 
     def read_state(self) -> RobotSample:
+        """The state after the last step (see :class:`~controller_client.robot.RobotSample`).
+
+        Raises
+        ------
+        RobotError
+            If the simulation produced a non-finite state.
+        """
         pb, c, body = self._pb, self.world.client, self._body
         states = pb.getJointStates(body, self._jidx, physicsClientId=c)
-        q = np.array([st[0] for st in states])
-        qd = np.array([st[1] for st in states])
-        pos, orn = pb.getBasePositionAndOrientation(body, physicsClientId=c)
-        v, w = pb.getBaseVelocity(body, physicsClientId=c)
-        # PyBullet reports the pelvis inertial frame: T_link = T_inertial T_li^-1.
-        q_link = _quat_mul_xyzw(np.array(orn, dtype=np.float64), self._q_li_conj)
-        r_link = quat_wxyz_to_matrix(q_link[[3, 0, 1, 2]])
-        off = r_link @ self._p_li
-        p_link = np.array(pos, dtype=np.float64) - off
-        w_arr = np.array(w, dtype=np.float64)
-        wx, wy, wz = w
-        ox, oy, oz = off
-        v_link = np.array((v[0] - (wy * oz - wz * oy), v[1] - (wz * ox - wx * oz),
-                           v[2] - (wx * oy - wy * ox)))
-        return RobotSample(
-            time_s=self.step_count * self.time_step_s, base_position=p_link,
-            base_quat_wxyz=q_link[[3, 0, 1, 2]], base_linear_velocity=v_link,
-            base_angular_velocity=w_arr, joint_names=self._joints, joint_positions=q,
-            joint_velocities=qd, contacts=self._contact_flags(),
-            applied_torques=self._applied)
+        (px, py, pz), (ix, iy, iz, iw) = pb.getBasePositionAndOrientation(body,
+                                                                         physicsClientId=c)
+        (vx, vy, vz), (wx, wy, wz) = pb.getBaseVelocity(body, physicsClientId=c)
+        # PyBullet reports the pelvis inertial frame: T_link = T_inertial T_li^-1, so the
+        # link quaternion is q_inertial * conj(q_li) and its origin p - R_link p_li.
+        bx, by, bz, bw = self._q_li_conj
+        x = iw * bx + ix * bw + iy * bz - iz * by
+        y = iw * by - ix * bz + iy * bw + iz * bx
+        z = iw * bz + ix * by - iy * bx + iz * bw
+        w = iw * bw - ix * bx - iy * by - iz * bz
+        norm = math.sqrt(w * w + x * x + y * y + z * z)
+        if not 0.5 < norm < 2.0:
+            raise RobotError(f"PyBulletRobot.read_state: base quaternion norm {norm}")
+        w, x, y, z = w / norm, x / norm, y / norm, z / norm
+        lx, ly, lz = self._p_li
+        ox = (1 - 2 * (y * y + z * z)) * lx + 2 * (x * y - w * z) * ly + 2 * (x * z + w * y) * lz
+        oy = 2 * (x * y + w * z) * lx + (1 - 2 * (x * x + z * z)) * ly + 2 * (y * z - w * x) * lz
+        oz = 2 * (x * z - w * y) * lx + 2 * (y * z + w * x) * ly + (1 - 2 * (x * x + y * y)) * lz
+        vals = [px - ox, py - oy, pz - oz, w, x, y, z,
+                vx - (wy * oz - wz * oy), vy - (wz * ox - wx * oz), vz - (wx * oy - wy * ox),
+                wx, wy, wz]
+        vals += [st[0] for st in states]
+        vals += [st[1] for st in states]
+        vals += self._applied.tolist()
+        if not math.isfinite(sum(vals)):
+            raise RobotError("PyBulletRobot.read_state: the simulation state is not finite")
+        return RobotSample.trusted(self.step_count * self.world.config.time_step_s,
+                                   np.array(vals), self._joints, self._contact_flags(),
+                                   self._joint_index, True)
 
     def foot_position(self, side: str) -> np.ndarray:
         """(3,) world position of the ``side`` foot frame (contact midpoint), for evaluation."""
