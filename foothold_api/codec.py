@@ -36,7 +36,7 @@ import logging
 import math
 import struct
 from collections.abc import Callable, Collection
-from itertools import accumulate
+from itertools import accumulate, chain
 from operator import itemgetter
 from typing import Any
 
@@ -342,9 +342,9 @@ _MAXV = ConvexFoothold.MAX_VERTICES
 #: Tolerance on unit norms, as in foothold_api.messages.
 _UNIT_TOL = 1e-6
 _NEXT_INDEX = {k: np.r_[1:k, 0] for k in range(3, _MAXV + 1)}
-#: ids, offsets, areas; normal, A, c and vertices data; half-space and vertex rows per foothold.
-_Columns = tuple[list[int], list[float], list[float], bytes, bytes, bytes, bytes, list[int],
-                 list[int]]
+#: ids, offsets, areas; the normal, A, c and vertices data of all footholds, in that order;
+#: half-space and vertex rows per foothold.
+_Columns = tuple[list[int], list[float], list[float], bytes, list[int], list[int]]
 
 
 def _raw_rows(where: str, v: Any, dtype: str, ncols: int | None, lo: int, hi: int
@@ -380,47 +380,15 @@ def _same(values: Any, kind: frozenset[Any]) -> bool:
     return set(map(type, values)) == kind
 
 
-def _column(maps: tuple[Any, ...], ncols: int | None, lo: int, hi: int
-            ) -> tuple[bytes, list[int]] | None:
-    """The array maps of one foothold field, checked all at once: (joined data, rows).
-
-    Each map must be ``{"dtype": "<f8", "shape": [rows] or [rows, ncols], "data": bin}``
-    with ``lo <= rows <= hi`` and ``8 * rows * (ncols or 1)`` data bytes. Returns None
-    when any map is not (the per-foothold path then finds and names the culprit); the
-    checks run as C-level ``map``/``set`` passes over the column, not a Python loop.
-    """
-    if not _same(maps, _DICT) or set(map(len, maps)) != {3}:
-        return None
-    dtypes, shapes, datas = zip(*map(_ARRAY_FIELDS, maps), strict=True)
-    if set(dtypes) != _F8 or not _same(shapes, _LIST) or not _same(datas, _BYTES):
-        return None
-    if ncols is None:
-        if set(map(len, shapes)) != {1}:
-            return None
-        (rows,) = zip(*shapes, strict=True)
-        width = 8
-    else:
-        if set(map(len, shapes)) != {2}:
-            return None
-        rows, cols = zip(*shapes, strict=True)
-        if not _same(cols, _INT) or set(cols) != {ncols}:
-            return None
-        width = 8 * ncols
-    if not _same(rows, _INT) or min(rows) < lo or max(rows) > hi:
-        return None
-    if list(map(len, datas)) != [width * r for r in rows]:
-        return None
-    return b"".join(datas), list(rows)
-
-
 def _columns_fast(fl: list[Any]) -> _Columns | None:
     """The footholds' fields as columns when every foothold is well formed, else None.
 
     Accepts exactly what :func:`_columns_checked` accepts (``test_codec`` checks it
-    on corrupted footholds), in C-level passes over each field instead of a Python
-    loop over footholds; None hands the set to :func:`_columns_checked` for the
-    reason, so errors are the same either way.
+    on corrupted footholds), in C-level ``map`` / ``set`` passes over all footholds
+    instead of a Python loop over them; None hands the set to
+    :func:`_columns_checked` for the reason, so errors are the same either way.
     """
+    F = len(fl)
     if not _same(fl, _DICT) or set(map(len, fl)) != {len(_FOOTHOLD_KEYS)}:
         return None
     ids, nm, offsets, As, cs, Vs, areas = zip(*map(_FOOTHOLD_FIELDS, fl), strict=True)
@@ -429,13 +397,29 @@ def _columns_fast(fl: list[Any]) -> _Columns | None:
     if not (_same(offsets, _FLOAT) and _same(areas, _FLOAT)
             and all(map(math.isfinite, offsets)) and all(map(math.isfinite, areas))):
         return None
-    n = _column(nm, None, 3, 3)
-    a = _column(As, 2, 3, _MAXV)
-    c = _column(cs, None, 0, _MAXV)
-    v = _column(Vs, 3, 3, _MAXV)
-    if n is None or a is None or c is None or v is None or c[1] != a[1]:
+    # Every array map of every foothold: {"dtype": "<f8", "shape": [int, ...], "data": bin}.
+    arrays = nm + As + cs + Vs
+    if not _same(arrays, _DICT) or set(map(len, arrays)) != {3}:
         return None
-    return list(ids), list(offsets), list(areas), n[0], a[0], c[0], v[0], a[1], v[1]
+    dtypes, shapes, datas = zip(*map(_ARRAY_FIELDS, arrays), strict=True)
+    if (set(dtypes) != _F8 or not _same(shapes, _LIST) or not _same(datas, _BYTES)
+            or not _same(chain.from_iterable(shapes), _INT)):
+        return None
+    # Shapes: normal [3], A [m, 2], c [m], vertices [k, 3], with 3 <= m, k <= MAX_VERTICES.
+    s_n, s_a, s_c, s_v = shapes[:F], shapes[F:2 * F], shapes[2 * F:3 * F], shapes[3 * F:]
+    if set(map(tuple, s_n)) != {(3,)} or set(map(len, s_a)) != {2} \
+            or set(map(len, s_c)) != {1} or set(map(len, s_v)) != {2}:
+        return None
+    m_rows, a_cols = zip(*s_a, strict=True)
+    (c_rows,) = zip(*s_c, strict=True)
+    k_rows, v_cols = zip(*s_v, strict=True)
+    if (set(a_cols) != {2} or set(v_cols) != {3} or c_rows != m_rows
+            or min(m_rows) < 3 or max(m_rows) > _MAXV or min(k_rows) < 3 or max(k_rows) > _MAXV):
+        return None
+    want = [24] * F + [16 * m for m in m_rows] + [8 * m for m in m_rows] + [24 * k for k in k_rows]
+    if list(map(len, datas)) != want:
+        return None
+    return list(ids), list(offsets), list(areas), b"".join(datas), list(m_rows), list(k_rows)
 
 
 def _columns_checked(fl: list[Any]) -> _Columns:
@@ -468,11 +452,15 @@ def _columns_checked(fl: list[Any]) -> _Columns:
         offsets.append(_float(f"{w}.offset", v["offset"]))
         areas.append(_float(f"{w}.area_m2", v["area_m2"]))
         ids.append(_int(f"{w}.id", v["id"], 0, 2**63 - 1))
-    return (ids, offsets, areas, b"".join(nb), b"".join(ab), b"".join(cb), b"".join(vb),
-            m_rows, k_rows)
+    return ids, offsets, areas, b"".join(nb + ab + cb + vb), m_rows, k_rows
 
 
-def _first_bad_foothold(bad_rows: np.ndarray, starts: np.ndarray) -> int:
+def _row_norms(a: np.ndarray) -> np.ndarray:
+    """``np.linalg.norm(a, axis=1)`` of a real 2-D array, by its own formula, minus overhead."""
+    return np.sqrt(np.add.reduce(a * a, axis=1))
+
+
+def _first_bad_foothold(bad_rows: np.ndarray, starts: list[int]) -> int:
     """Index of the foothold that owns the first True row of ``bad_rows``."""
     row = int(np.flatnonzero(bad_rows)[0])
     return int(np.searchsorted(starts, row, side="right") - 1)
@@ -500,17 +488,16 @@ def _dec_footholds(fl: list[Any]) -> tuple[ConvexFoothold, ...]:
         cols = None
     if cols is None:
         cols = _columns_checked(fl)
-    ids, offsets, areas, nbytes, abytes, cbytes, vbytes, m_rows, k_rows = cols
+    ids, offsets, areas, data, m_rows, k_rows = cols
     # One buffer, four zero-copy read-only views: one finiteness pass for all fields.
-    M, K = len(abytes) // 16, len(vbytes) // 24
-    flat = np.frombuffer(nbytes + abytes + cbytes + vbytes, dtype="<f8")
+    M, K = sum(m_rows), sum(k_rows)
+    flat = np.frombuffer(data, dtype="<f8")
     normals = flat[:3 * F].reshape(F, 3)
     A_all = flat[3 * F:3 * F + 2 * M].reshape(M, 2)
     c_all = flat[3 * F + 2 * M:3 * F + 3 * M]
     V_all = flat[3 * F + 3 * M:].reshape(K, 3)
     a_idx = [0, *accumulate(m_rows)]
     v_idx = [0, *accumulate(k_rows)]
-    a_start = np.array(a_idx, dtype=np.intp)
     v_start = np.array(v_idx, dtype=np.intp)
 
     def bad(field: str, j: int, what: str) -> DecodeError:
@@ -524,21 +511,21 @@ def _dec_footholds(fl: list[Any]) -> tuple[ConvexFoothold, ...]:
         fin = np.isfinite(normals).all(axis=1)
         if not fin.all():
             raise bad("normal", int(np.flatnonzero(~fin)[0]), "contains NaN or inf")
-    nn = np.linalg.norm(normals, axis=1)
+    nn = _row_norms(normals)
     badn = (np.abs(nn - 1.0) > _UNIT_TOL) | (normals[:, 2] <= 0.0)
     if badn.any():
         raise bad("normal", int(np.flatnonzero(badn)[0]), "must be a unit vector with positive z")
     if not finite:
-        for arr, field, starts in ((A_all, "A", a_start), (c_all, "c", a_start),
-                                   (V_all, "vertices", v_start)):
+        for arr, field, starts in ((A_all, "A", a_idx), (c_all, "c", a_idx),
+                                   (V_all, "vertices", v_idx)):
             fin = np.isfinite(arr)
             if fin.ndim == 2:
                 fin = fin.all(axis=1)
             if not fin.all():
                 raise bad(field, _first_bad_foothold(~fin, starts), "contains NaN or inf")
-    badr = np.abs(np.linalg.norm(A_all, axis=1) - 1.0) > _UNIT_TOL
+    badr = np.abs(_row_norms(A_all) - 1.0) > _UNIT_TOL
     if badr.any():
-        raise bad("A", _first_bad_foothold(badr, a_start), "rows must have unit norm")
+        raise bad("A", _first_bad_foothold(badr, a_idx), "rows must have unit norm")
     # Twice the signed xy area per polygon: sum x_i y_{i+1} - sum x_{i+1} y_i, where the
     # next of a polygon's last vertex is its first.
     nxt = np.arange(1, len(V_all) + 1)
@@ -546,9 +533,10 @@ def _dec_footholds(fl: list[Any]) -> tuple[ConvexFoothold, ...]:
     x, y = V_all[:, 0], V_all[:, 1]
     s1 = np.add.reduceat(x * y[nxt], v_start[:-1])
     s2 = np.add.reduceat(x[nxt] * y, v_start[:-1])
-    twice = s1 - s2
-    unsure = ~(np.abs(twice) > 1e-9 * (np.abs(s1) + np.abs(s2)))  # also non-finite sums
-    for j in np.flatnonzero(unsure | (twice <= 0.0)):
+    # Surely positive where it exceeds the rounding guard; elsewhere (near zero, negative,
+    # non-finite) the constructor's formula decides.
+    sure = (s1 - s2) > 1e-9 * (np.abs(s1) + np.abs(s2))
+    for j in np.flatnonzero(~sure):
         xs, ys = x[v_start[j]:v_start[j + 1]], y[v_start[j]:v_start[j + 1]]
         nx = _NEXT_INDEX[k_rows[j]]
         exact = float(np.dot(xs, ys[nx]) - np.dot(xs[nx], ys))  # the constructor's formula
