@@ -46,6 +46,7 @@ from mapping_service._ring import ring_prev as _prv
 
 __all__ = [
     "approximate_convex_decomposition",
+    "acd_rings",
     "vertex_concavity",
     "ring_of",
     "is_tau_convex",
@@ -482,13 +483,21 @@ def approximate_convex_decomposition(
     ValueError
         On an empty or invalid polygon or a negative ``tau_m``.
     """
+    return [Polygon(v) for v in acd_rings(poly, tau_m, min_area_m2)]
+
+
+def acd_rings(poly: Polygon, tau_m: float, min_area_m2: float = 0.0) -> list[np.ndarray]:
+    """:func:`approximate_convex_decomposition` returning the pieces' CCW rings (n, 2).
+
+    The same pieces, as coordinate arrays (no shapely object per piece).
+    """
     if not isinstance(poly, Polygon) or poly.is_empty:
         raise ValueError("approximate_convex_decomposition: expected a non-empty Polygon")
     if not tau_m >= 0:
         raise ValueError(f"approximate_convex_decomposition: tau_m must be >= 0, got {tau_m}")
     if not poly.is_valid:
         raise ValueError("approximate_convex_decomposition: polygon is not valid")
-    out: list[Polygon] = []
+    out: list[np.ndarray] = []
     # A hole-free input goes on the stack as its CCW ring (no shapely round trip).
     stack: list[Polygon | np.ndarray] = [orient(poly, 1.0) if len(poly.interiors) > 0
                                          else ring_of(poly)]
@@ -507,6 +516,12 @@ def approximate_convex_decomposition(
             v = item
             if _ring_area(v) < max(min_area_m2, 0.0) or v.shape[0] < 3:
                 continue
+        if v.shape[0] <= _SCALAR_MAX_VERTICES:
+            w = _small_tau_convex(v, tau_m)
+            if w is not None:
+                if w.shape[0] >= 3:
+                    out.append(w)
+                continue
         v = _drop_duplicates(v)
         if v.shape[0] < 3:
             continue
@@ -518,17 +533,89 @@ def approximate_convex_decomposition(
         if cr.size == 0 or cr.max() <= tau_m or cuts >= _MAX_CUTS:
             if cuts >= _MAX_CUTS and cr.size and cr.max() > tau_m:
                 log.warning("ACD: cut budget exhausted; piece left with concavity %.3f", cr.max())
-            out.append(Polygon(v))
+            out.append(v)
             continue
         r = int(np.argmax(cr))
         rings = _cut_notch(v, conc, reflex, r)
         if not rings:
             log.warning("ACD: no valid cut at notch %d (concavity %.3f)", r, cr[r])
-            out.append(Polygon(v))
+            out.append(v)
             continue
         cuts += 1
         stack.extend(rings)
     return out
+
+
+_SCALAR_MAX_VERTICES = 32
+
+
+def _small_tau_convex(v: np.ndarray, tau_m: float) -> np.ndarray | None:
+    """Ring v (n, 2) without repeated vertices when it is tau-convex, else None (small rings).
+
+    The test of the ACD loop (:func:`_drop_duplicates`, :func:`vertex_concavity`
+    of the reflex vertices against ``tau_m``) on Python floats: most pieces
+    and regions pass it, and at a few vertices NumPy's per-call cost is most
+    of the time. A ring with fewer than 3 distinct vertices comes back as it
+    is (the caller drops it).
+    """
+    xs = v[:, 0].tolist()
+    ys = v[:, 1].tolist()
+    n = len(xs)
+    scale = max(max(xs) - min(xs), max(ys) - min(ys), 1e-12)
+    lim = 1e-12 * scale
+    keep = []
+    for k in range(n):
+        k1 = k + 1 if k + 1 < n else 0
+        if math.hypot(xs[k] - xs[k1], ys[k] - ys[k1]) > lim:
+            keep.append(k)
+    if len(keep) < n:
+        if len(keep) < 3:
+            return v[keep]
+        xs = [xs[k] for k in keep]
+        ys = [ys[k] for k in keep]
+        n = len(xs)
+        w = v[keep]
+    else:
+        w = v
+    scale2 = max(max(xs) - min(xs), max(ys) - min(ys), 1e-12) ** 2
+    reflex = []
+    for k in range(n):
+        kp = k - 1
+        k1 = k + 1 if k + 1 < n else 0
+        t = ((xs[k] - xs[kp]) * (ys[k1] - ys[k]) - (ys[k] - ys[kp]) * (xs[k1] - xs[k]))
+        if t < -1e-12 * scale2:
+            reflex.append(k)
+    if not reflex:
+        return w
+    if n < 4:
+        return w  # vertex_concavity is zero below 4 vertices
+    hull = _monotone_chain(w)
+    if hull is None:
+        return w
+    hv = sorted(hull.tolist())
+    on_hull = set(hv)
+    m = len(hv)
+    j = 0
+    for k in reflex:
+        if k in on_hull:
+            continue
+        while j + 1 < m and hv[j + 1] <= k:
+            j += 1
+        if hv[j] <= k:
+            a, b = hv[j], hv[(j + 1) % m]
+        else:
+            a, b = hv[-1], hv[0]
+        ax, ay = xs[a], ys[a]
+        bx, by = xs[b], ys[b]
+        ex, ey = bx - ax, by - ay
+        ll = ex * ex + ey * ey
+        t = ((xs[k] - ax) * ex + (ys[k] - ay) * ey) / ll if ll > 0 else 0.0
+        t = min(max(t, 0.0), 1.0)
+        dx = xs[k] - (ax + t * ex)
+        dy = ys[k] - (ay + t * ey)
+        if math.sqrt(dx * dx + dy * dy) > tau_m:
+            return None
+    return w
 
 
 def _ring_area(v: np.ndarray) -> float:

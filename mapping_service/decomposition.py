@@ -30,6 +30,7 @@ True
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 from collections.abc import Sequence
@@ -45,8 +46,8 @@ from foothold_api.errors import ConfigError
 from foothold_api.messages import ConvexFoothold
 from mapping_service._ring import ring_next as _nxt
 from mapping_service._ring import ring_prev as _prv
-from mapping_service.acd import approximate_convex_decomposition
-from mapping_service.whittling import whittle
+from mapping_service.acd import acd_rings
+from mapping_service.whittling import whittle, whittle_ring
 
 __all__ = [
     "DecompositionConfig",
@@ -124,17 +125,23 @@ class DecomposedPolygon:
 
     Attributes
     ----------
-    pieces : list of Polygon
-        ACD pieces that passed the area and vertex filters.
+    piece_rings : list of (n, 2) arrays or Polygon
+        ACD pieces that passed the area and vertex filters, as CCW rings
+        (the ACD's output; Polygons for ``acd_method="coacd"``/``"none"``).
     convex : list of (k, 2) arrays
         Whittled convex polygons (CCW), one per kept piece.
     raw_not_contained : int
         Pieces whose raw whittling output left the piece (then repaired).
     """
 
-    pieces: list[Polygon] = field(default_factory=list)
+    piece_rings: list[np.ndarray | Polygon] = field(default_factory=list)
     convex: list[np.ndarray] = field(default_factory=list)
     raw_not_contained: int = 0
+
+    @functools.cached_property
+    def pieces(self) -> list[Polygon]:
+        """The kept ACD pieces as shapely Polygons (built on first use)."""
+        return [p if isinstance(p, Polygon) else Polygon(p) for p in self.piece_rings]
 
 
 def clean_convex(v: np.ndarray, max_vertices: int = ConvexFoothold.MAX_VERTICES) -> np.ndarray:
@@ -182,15 +189,19 @@ def _polygon_parts(geom: object) -> list[Polygon]:
 def decompose_polygon_detailed(poly: Polygon, config: DecompositionConfig) -> DecomposedPolygon:
     """ACD, filters and whittling of one polygon (map-frame metres); see the module docstring."""
     cfg = config
+    kept: list[np.ndarray | Polygon]
     if cfg.acd_method == "acd":
-        pieces = approximate_convex_decomposition(poly, cfg.concavity_tau_m,
-                                                  min_area_m2=cfg.min_piece_area_m2)
-    elif cfg.acd_method == "coacd":
-        pieces = coacd_pieces(poly, cfg.coacd_threshold, cfg.coacd_thickness_m)
+        # Rings straight from the ACD (CCW, so the shoelace area is the area).
+        rings = acd_rings(poly, cfg.concavity_tau_m, min_area_m2=cfg.min_piece_area_m2)
+        kept = [v for v in rings if v.shape[0] >= cfg.min_piece_vertices
+                and _area(v) >= cfg.min_piece_area_m2]
     else:
-        pieces = [orient(Polygon(poly.exterior), 1.0)] if len(poly.interiors) == 0 else []
-    kept = [p for p in pieces if p.area >= cfg.min_piece_area_m2
-            and len(p.exterior.coords) - 1 >= cfg.min_piece_vertices]
+        if cfg.acd_method == "coacd":
+            pieces = coacd_pieces(poly, cfg.coacd_threshold, cfg.coacd_thickness_m)
+        else:
+            pieces = [orient(Polygon(poly.exterior), 1.0)] if len(poly.interiors) == 0 else []
+        kept = [p for p in pieces if p.area >= cfg.min_piece_area_m2
+                and len(p.exterior.coords) - 1 >= cfg.min_piece_vertices]
     fallback = not kept
     if fallback:
         # The authors' fallback: whittle the hull of the whole region.
@@ -198,7 +209,11 @@ def decompose_polygon_detailed(poly: Polygon, config: DecompositionConfig) -> De
     convex: list[np.ndarray] = []
     raw_bad = 0
     for piece in kept:
-        r = whittle(piece, normalisation=cfg.whittle_normalisation, order=cfg.whittle_order)
+        if isinstance(piece, Polygon):
+            r = whittle(piece, normalisation=cfg.whittle_normalisation, order=cfg.whittle_order)
+        else:
+            r = whittle_ring(piece, normalisation=cfg.whittle_normalisation,
+                             order=cfg.whittle_order)
         raw_bad += not r.contained
         v = clean_convex(r.vertices)
         if v.shape[0] >= 3 and _area(v) >= max(cfg.min_foothold_area_m2, 1e-12):

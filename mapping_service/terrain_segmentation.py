@@ -17,6 +17,7 @@ Examples
 
 from __future__ import annotations
 
+import functools
 import logging
 from dataclasses import dataclass, field
 
@@ -79,8 +80,8 @@ class SegmentationResult:
         Connected-component labels of the safe mask.
     regions : list of PlanarRegion
         Polygons with holes after the margin, with their planes.
-    pieces : list of list of Polygon
-        ACD pieces kept per region.
+    piece_rings : list of list of (n, 2) arrays
+        ACD pieces kept per region, as CCW rings (``pieces`` gives Polygons).
     convex : list of list of (k, 2) arrays
         Whittled polygons per region (the footholds' xy, in order).
     raw_not_contained : int
@@ -92,9 +93,15 @@ class SegmentationResult:
     classification: Steppability
     labels: np.ndarray
     regions: list[PlanarRegion]
-    pieces: list[list[Polygon]]
+    piece_rings: list[list[np.ndarray | Polygon]]
     convex: list[list[np.ndarray]]
     raw_not_contained: int
+
+    @functools.cached_property
+    def pieces(self) -> list[list[Polygon]]:
+        """ACD pieces kept per region, as shapely Polygons (built on first use)."""
+        return [[p if isinstance(p, Polygon) else Polygon(p) for p in rs]
+                for rs in self.piece_rings]
 
     @property
     def safe(self) -> np.ndarray:
@@ -137,12 +144,12 @@ def segment_terrain(
     regs = extract_regions(cls.safe, filt.denoised, grid.geometry, cfg.regions, cls.normal_uv)
     polys: list[np.ndarray] = []
     planes: list[tuple[np.ndarray, float]] = []
-    pieces: list[list[Polygon]] = []
+    pieces: list[list[np.ndarray | Polygon]] = []
     convex: list[list[np.ndarray]] = []
     raw_bad = 0
     for reg in regs.regions:
         d = decompose_polygon_detailed(reg.polygon, cfg.decomposition)
-        pieces.append(d.pieces)
+        pieces.append(d.piece_rings)
         convex.append(d.convex)
         raw_bad += d.raw_not_contained
         for v in d.convex:

@@ -63,6 +63,7 @@ from mapping_service.acd import hull_indices
 __all__ = [
     "WhittleResult",
     "whittle",
+    "whittle_ring",
     "make_cut",
     "make_cut_linear",
     "make_cut_unit",
@@ -393,6 +394,45 @@ def whittle(
                          "['linear', 'unit']")
     ext = np.asarray(poly.exterior.coords)[:-1]
     holes = [np.asarray(r.coords)[:-1] for r in poly.interiors]
+    if (not holes and normalisation == "linear" and not measure
+            and ext.shape[0] <= _SCALAR_MAX_VERTICES):
+        return _whittle_scalar(ext, order, repair)
+    return _whittle_arrays(poly, ext, holes, normalisation, order, repair, measure)
+
+
+def whittle_ring(
+    ring: np.ndarray, normalisation: str = "linear", order: str = "deepest",
+    repair: bool = True,
+) -> WhittleResult:
+    """:func:`whittle` of a hole-free polygon given as its ring (n, 2), without shapely.
+
+    Same result as ``whittle(Polygon(ring), ...)``; small rings take the
+    scalar path directly (no shapely object is built).
+
+    Raises
+    ------
+    ValueError
+        On a ring that is not (n >= 3, 2) finite with positive area, or an unknown option.
+    """
+    v = np.asarray(ring, dtype=np.float64)
+    if v.ndim != 2 or v.shape[0] < 3 or v.shape[1] != 2 or not np.isfinite(v).all():
+        raise ValueError("whittle_ring: expected a finite (n >= 3, 2) ring")
+    if order not in ("deepest", "sequential"):
+        raise ValueError(f"whittle: order {order!r} is not one of ['deepest', 'sequential']")
+    if normalisation not in ("linear", "unit"):
+        raise ValueError(f"whittle: normalisation {normalisation!r} is not one of "
+                         "['linear', 'unit']")
+    if _area(v) == 0:
+        raise ValueError("whittle_ring: ring has zero area")
+    if normalisation == "linear" and v.shape[0] <= _SCALAR_MAX_VERTICES:
+        return _whittle_scalar(v, order, repair)
+    return whittle(Polygon(v), normalisation=normalisation, order=order, repair=repair)
+
+
+def _whittle_arrays(poly: Polygon, ext: np.ndarray, holes: list[np.ndarray],
+                    normalisation: str, order: str, repair: bool, measure: bool
+                    ) -> WhittleResult:
+    """:func:`whittle` on NumPy arrays (any size, holes, both normalisations)."""
     scale = float(np.ptp(ext, axis=0).max())
     eps = 1e-9 * scale
     if not holes:
@@ -479,3 +519,392 @@ def whittle(
     if p.shape[0] >= 3 and _area(p) <= 0:
         p = np.zeros((0, 2))
     return WhittleResult(p, raw, bool(contained), out_area, out_dist, cuts, repair_cuts)
+
+
+# --------------------------------------------------------------------------- scalar path
+#
+# ACD pieces and region polygons have 4-30 vertices, where each NumPy call
+# costs more than the arithmetic it does (about 850 calls for one whittled
+# stairs tread). The functions below are the same algorithm on Python lists
+# of floats, written out vertex by vertex: same formulas, same order of the
+# cuts, same tolerances; `whittle` uses them for hole-free inputs of up to
+# `_SCALAR_MAX_VERTICES` vertices (tests compare both paths on random
+# polygons).
+
+_SCALAR_MAX_VERTICES = 32
+
+
+def _s_area(xs: list[float], ys: list[float]) -> float:
+    n = len(xs)
+    s = 0.0
+    for k in range(n):
+        k1 = k + 1 if k + 1 < n else 0
+        s += xs[k] * ys[k1] - ys[k] * xs[k1]
+    return 0.5 * s
+
+
+def _s_centroid(xs: list[float], ys: list[float]) -> tuple[float, float]:
+    n = len(xs)
+    sa = sx = sy = 0.0
+    for k in range(n):
+        k1 = k + 1 if k + 1 < n else 0
+        cr = xs[k] * ys[k1] - xs[k1] * ys[k]
+        sa += cr
+        sx += (xs[k] + xs[k1]) * cr
+        sy += (ys[k] + ys[k1]) * cr
+    a = 0.5 * sa
+    if abs(a) <= 1e-300:
+        return sum(xs) / n, sum(ys) / n
+    return sx / (6.0 * a), sy / (6.0 * a)
+
+
+def _s_halfspaces(xs: list[float], ys: list[float]
+                  ) -> tuple[list[float], list[float], list[float]]:
+    """Outward unit normals (nx, ny) and offsets c of a CCW convex ring (zero edges skipped)."""
+    n = len(xs)
+    nx: list[float] = []
+    ny: list[float] = []
+    cs: list[float] = []
+    for k in range(n):
+        k1 = k + 1 if k + 1 < n else 0
+        ex = xs[k1] - xs[k]
+        ey = ys[k1] - ys[k]
+        ln = math.hypot(ex, ey)
+        if ln > 0:
+            ax = ey / ln
+            ay = -ex / ln
+            nx.append(ax)
+            ny.append(ay)
+            cs.append(ax * xs[k] + ay * ys[k])
+    return nx, ny, cs
+
+
+def _s_clip(xs: list[float], ys: list[float], ax: float, ay: float, b: float
+            ) -> tuple[list[float], list[float]]:
+    """:func:`clip_convex` on lists."""
+    n = len(xs)
+    s = [xs[k] * ax + ys[k] * ay - b for k in range(n)]
+    ox: list[float] = []
+    oy: list[float] = []
+    for k in range(n):
+        k1 = k + 1 if k + 1 < n else 0
+        sk = s[k]
+        if sk <= 0:
+            ox.append(xs[k])
+            oy.append(ys[k])
+        s2 = s[k1]
+        if sk * s2 < 0:
+            t = sk / (sk - s2)
+            ox.append(xs[k] + t * (xs[k1] - xs[k]))
+            oy.append(ys[k] + t * (ys[k1] - ys[k]))
+    return ox, oy
+
+
+def _s_newton(alpha: list[float], beta: list[float]) -> float | None:
+    """:func:`_newton_hinge` on lists."""
+    s = 0.0
+    prev: list[bool] | None = None
+    n = len(alpha)
+    for _ in range(16):
+        act = [alpha[k] + s * beta[k] > 0 for k in range(n)]
+        if act == prev:
+            return s
+        sab = sbb = 0.0
+        for k in range(n):
+            if act[k]:
+                sab += alpha[k] * beta[k]
+                sbb += beta[k] * beta[k]
+        if sbb <= 0:
+            return None
+        s = -sab / sbb
+        prev = act
+    return None
+
+
+def _s_sweep_hinge(alpha: list[float], beta: list[float]) -> float | None:
+    """Exact minimiser of ``sum max(alpha + s beta, 0)^2`` by bisection over its breakpoints.
+
+    The half derivative ``g(s) = sum max(alpha + s beta, 0) beta`` is
+    continuous, piecewise linear and non-decreasing: bisection on the sorted
+    breakpoints ``-alpha_k / beta_k`` finds the interval holding its zero
+    (each g evaluated afresh, O(n log n) in all), where g is linear and its
+    zero is the stationary point of that interval's active set. Used when
+    Newton on the active set cycles. None when g has no zero (not for a
+    vertex inside the polygon).
+    """
+    n = len(alpha)
+    bps = sorted(-alpha[k] / beta[k] for k in range(n)
+                 if abs(beta[k]) > 1e-15 * (abs(alpha[k]) + 1.0))
+
+    def g(t: float) -> float:
+        tot = 0.0
+        for k in range(n):
+            r = alpha[k] + t * beta[k]
+            if r > 0:
+                tot += r * beta[k]
+        return tot
+
+    lo_i, hi_i = 0, len(bps)  # first breakpoint with g >= 0, by bisection
+    while lo_i < hi_i:
+        mid = (lo_i + hi_i) // 2
+        if g(bps[mid]) >= 0:
+            hi_i = mid
+        else:
+            lo_i = mid + 1
+    lo = bps[lo_i - 1] if lo_i > 0 else -math.inf
+    hi = bps[lo_i] if lo_i < len(bps) else math.inf
+    if lo == -math.inf and hi == math.inf:
+        probe = 0.0
+    elif lo == -math.inf:
+        probe = hi - 1.0
+    elif hi == math.inf:
+        probe = lo + 1.0
+    else:
+        probe = 0.5 * (lo + hi)
+    sab = sbb = 0.0
+    for k in range(n):
+        if alpha[k] + probe * beta[k] > 0:
+            sab += alpha[k] * beta[k]
+            sbb += beta[k] * beta[k]
+    if sbb > 0:
+        return min(max(-sab / sbb, lo), hi)
+    if math.isfinite(hi):
+        return hi
+    return None
+
+
+def _s_make_cut(vx: float, vy: float, xs: list[float], ys: list[float]) -> tuple[float, float]:
+    """:func:`make_cut` with the linear normalisation on lists: unit normal (ax, ay)."""
+    cx, cy = _s_centroid(xs, ys)
+    gx = vx - cx
+    gy = vy - cy
+    scale = max(max(xs) - min(xs), max(ys) - min(ys))
+    if math.hypot(gx, gy) <= 1e-9 * max(scale, 1e-12):
+        a = make_cut_unit(np.array([vx, vy]), np.column_stack([xs, ys]))
+        return float(a[0]), float(a[1])
+    gg = gx * gx + gy * gy
+    a0x = gx / gg
+    a0y = gy / gg
+    rg = math.sqrt(gg)
+    wx = -gy / rg
+    wy = gx / rg
+    n = len(xs)
+    alpha = [0.0] * n
+    beta = [0.0] * n
+    for k in range(n):
+        dx = xs[k] - vx
+        dy = ys[k] - vy
+        alpha[k] = dx * a0x + dy * a0y
+        beta[k] = dx * wx + dy * wy
+    s = _s_newton(alpha, beta)
+    if s is None:
+        s = _s_sweep_hinge(alpha, beta)
+    if s is None:
+        s = _enumerate_hinge(np.asarray(alpha), np.asarray(beta))
+    ax = a0x + s * wx
+    ay = a0y + s * wy
+    ln = math.hypot(ax, ay)
+    return ax / ln, ay / ln
+
+
+def _s_chord(x0: float, y0: float, x1: float, y1: float,
+             nx: list[float], ny: list[float], cs: list[float]) -> float:
+    """:func:`_chord_lengths` of one segment against {x : n_k . x <= c_k}."""
+    dx = x1 - x0
+    dy = y1 - y0
+    enter = -math.inf
+    leave = math.inf
+    for k in range(len(cs)):
+        num = cs[k] - (x0 * nx[k] + y0 * ny[k])
+        den = dx * nx[k] + dy * ny[k]
+        if den < 0:
+            t = num / den
+            if t > enter:
+                enter = t
+        elif den > 0:
+            t = num / den
+            if t < leave:
+                leave = t
+        elif num < 0:
+            return 0.0  # parallel to a half-plane's line and outside it
+    t0 = max(enter, 0.0)
+    t1 = min(leave, 1.0)
+    return max(t1 - t0, 0.0) * math.hypot(dx, dy)
+
+
+def _s_inside(xs: list[float], ys: list[float], px: float, py: float) -> bool:
+    """Crossing-number test of (px, py) against one closed ring."""
+    n = len(xs)
+    inside = False
+    for k in range(n):
+        k1 = k + 1 if k + 1 < n else 0
+        ya = ys[k]
+        yb = ys[k1]
+        if (ya > py) != (yb > py):
+            xc = xs[k] + (py - ya) * (xs[k1] - xs[k]) / (yb - ya)
+            if xc > px:
+                inside = not inside
+    return inside
+
+
+def _monotone_hull(xs: list[float], ys: list[float]) -> list[int] | None:
+    """Hull corner indices, CCW from the lowest (x, y); as :func:`acd.hull_indices`."""
+    n = len(xs)
+    ext = max(max(xs) - min(xs), max(ys) - min(ys))
+    if not ext > 0:
+        return None
+    tol = 1e-12 * ext * ext
+    order = sorted(range(n), key=lambda i: (xs[i], ys[i]))
+
+    def chain(seq: list[int]) -> list[int]:
+        out: list[int] = []
+        for i in seq:
+            xi, yi = xs[i], ys[i]
+            while len(out) >= 2:
+                a, b = out[-2], out[-1]
+                cr = (xs[b] - xs[a]) * (yi - ys[a]) - (ys[b] - ys[a]) * (xi - xs[a])
+                if cr > tol:
+                    break
+                out.pop()
+            out.append(i)
+        return out
+
+    lower = chain(order)
+    upper = chain(order[::-1])
+    hull = lower[:-1] + upper[:-1]
+    return hull if len(hull) >= 3 else None
+
+
+def _whittle_scalar(ext: np.ndarray, order: str, repair: bool) -> WhittleResult:
+    """:func:`whittle` of a hole-free ring ext (n, 2) with the linear normalisation, on lists."""
+    xs0 = ext[:, 0].tolist()
+    ys0 = ext[:, 1].tolist()
+    n = len(xs0)
+    scale = max(max(xs0) - min(xs0), max(ys0) - min(ys0))
+    eps = 1e-9 * scale
+    area0 = _s_area(xs0, ys0)
+    # Convex input: its own hull (as in `whittle`).
+    if area0 > 0:
+        cx, cy = xs0, ys0
+    else:
+        cx, cy = xs0[::-1], ys0[::-1]
+    keep_x: list[float] = []
+    keep_y: list[float] = []
+    lim = 1e-12 * scale
+    for k in range(n):
+        k1 = k + 1 if k + 1 < n else 0
+        if max(abs(cx[k1] - cx[k]), abs(cy[k1] - cy[k])) > lim:
+            keep_x.append(cx[k])
+            keep_y.append(cy[k])
+    m = len(keep_x)
+    if m >= 3:
+        tol = 1e-12 * scale * scale
+        convex = True
+        hx: list[float] = []
+        hy: list[float] = []
+        for k in range(m):
+            kp = k - 1
+            k1 = k + 1 if k + 1 < m else 0
+            t = ((keep_x[k] - keep_x[kp]) * (keep_y[k1] - keep_y[k])
+                 - (keep_y[k] - keep_y[kp]) * (keep_x[k1] - keep_x[k]))
+            if t < -tol:
+                convex = False
+                break
+            if t > tol:
+                hx.append(keep_x[k])
+                hy.append(keep_y[k])
+        if convex and len(hx) >= 3:
+            hull = np.column_stack([hx, hy])
+            return WhittleResult(hull, hull.copy(), True, 0.0, 0.0, 0, 0)
+    hidx = _monotone_hull(xs0, ys0)
+    if hidx is None:
+        raise ValueError("whittle: degenerate polygon")
+    px = [xs0[i] for i in hidx]
+    py = [ys0[i] for i in hidx]
+    nx, ny, cs = _s_halfspaces(px, py)
+    ninf = -math.inf
+    depth = [0.0] * n
+    for i in range(n):
+        d = math.inf
+        for k in range(len(cs)):
+            s = cs[k] - (xs0[i] * nx[k] + ys0[i] * ny[k])
+            if s < d:
+                d = s
+        depth[i] = d if d > eps else ninf
+    cuts = 0
+    for _ in range(4 * n + 8):
+        if len(px) < 3:
+            break
+        if order == "deepest":
+            best = ninf
+            i = -1
+            for k in range(n):
+                if depth[k] > best:
+                    best = depth[k]
+                    i = k
+            if i < 0 or best <= eps:
+                break
+        else:
+            i = next((k for k in range(n) if depth[k] > eps), -1)
+            if i < 0:
+                break
+        vx, vy = xs0[i], ys0[i]
+        ax, ay = _s_make_cut(vx, vy, px, py)
+        b = ax * vx + ay * vy
+        px, py = _s_clip(px, py, ax, ay, b)
+        for k in range(n):
+            dk = depth[k]
+            if dk != ninf:
+                s = b - (xs0[k] * ax + ys0[k] * ay)
+                if s < dk:
+                    dk = s
+                depth[k] = dk if dk > eps else ninf
+        depth[i] = ninf
+        cuts += 1
+    raw = np.column_stack([px, py]) if px else np.zeros((0, 2))
+    # Input edges with the inside on their left.
+    ex, ey = (xs0, ys0) if area0 > 0 else (xs0[::-1], ys0[::-1])
+    repair_cuts = 0
+    contained = True
+    for _ in range(n + 1):
+        if len(px) < 3:
+            break
+        nx, ny, cs = _s_halfspaces(px, py)
+        cs_in = [c - 1e-9 * scale for c in cs]
+        crossing = []
+        for k in range(n):
+            k1 = k + 1 if k + 1 < n else 0
+            if _s_chord(ex[k], ey[k], ex[k1], ey[k1], nx, ny, cs_in) > 1e-7 * scale:
+                crossing.append(k)
+        if not crossing:
+            break
+        contained = False
+        if not repair:
+            break
+        best_area = -1.0
+        bx, by = px, py
+        for k in crossing:
+            k1 = k + 1 if k + 1 < n else 0
+            dx = ex[k1] - ex[k]
+            dy = ey[k1] - ey[k]
+            ln = math.hypot(dx, dy)
+            nxk = dy / ln
+            nyk = -dx / ln
+            qx, qy = _s_clip(px, py, nxk, nyk, nxk * ex[k] + nyk * ey[k])
+            ar = _s_area(qx, qy) if len(qx) >= 3 else 0.0
+            if ar > best_area:
+                best_area, bx, by = ar, qx, qy
+        px, py = bx, by
+        repair_cuts += 1
+    empty = False
+    if contained and len(raw) >= 3 and not _s_inside(ex, ey, *_s_centroid(raw[:, 0].tolist(),
+                                                                          raw[:, 1].tolist())):
+        contained = False
+        empty = True
+    if not empty and repair and len(px) >= 3 and repair_cuts:
+        if not _s_inside(ex, ey, *_s_centroid(px, py)):
+            empty = True
+    if not empty and len(px) >= 3 and _s_area(px, py) <= 0:
+        empty = True
+    out = np.zeros((0, 2)) if empty or not px else np.column_stack([px, py])
+    return WhittleResult(out, raw, bool(contained), 0.0, 0.0, cuts, repair_cuts)

@@ -142,3 +142,32 @@ def test_small_hull_matches_geos(seed: int) -> None:
         e1 = hv - np.roll(hv, 1, axis=0)
         e2 = np.roll(hv, -1, axis=0) - hv
         assert np.all(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0] > 0)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_small_ring_tau_test_matches_vertex_concavity(seed: int) -> None:
+    """The scalar tau test of small rings decides as the NumPy concavity does."""
+    from mapping_service.acd import _drop_duplicates, _small_tau_convex, _turn
+
+    rng = np.random.default_rng(seed)
+    n_pass = n_fail = 0
+    for k in range(300):
+        poly = star_polygon(rng, int(rng.integers(4, 30)))
+        if not poly.is_valid:
+            continue
+        v = ring_of(poly)
+        if k % 4 == 0:
+            v = np.repeat(v, 2, axis=0)  # repeated vertices are dropped
+        tau = float(rng.uniform(0.01, 0.5))
+        w = _drop_duplicates(v)
+        conc = vertex_concavity(w)
+        scale2 = max(float(np.ptp(w[:, 0])), float(np.ptp(w[:, 1]))) ** 2
+        reflex = _turn(w) < -1e-12 * scale2
+        expect = not reflex.any() or float(conc[reflex].max()) <= tau
+        got = _small_tau_convex(v, tau)
+        assert (got is not None) == expect
+        if got is not None:
+            assert np.array_equal(got, w)
+        n_pass += expect
+        n_fail += not expect
+    assert n_pass > 20 and n_fail > 20

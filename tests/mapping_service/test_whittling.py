@@ -186,3 +186,76 @@ def test_bad_input() -> None:
         whittle(box(0, 0, 1, 1), normalisation="l2")
     with pytest.raises(ValueError):
         whittle(box(0, 0, 1, 1), order="random")
+
+
+def test_scalar_path_matches_the_array_path() -> None:
+    """The list-based whittling of small rings gives the NumPy path's polygons.
+
+    Same algorithm and tolerances, different rounding: on random star
+    polygons (no ties) every output agrees to 1e-9 of the input's area, in
+    shape, containment flag and cut count.
+    """
+    from mapping_service.whittling import _whittle_arrays, _whittle_scalar
+
+    rng = np.random.default_rng(23)
+    n = 0
+    for _ in range(150):
+        poly = star_polygon(rng, int(rng.integers(4, 30)))
+        if not poly.is_valid:
+            continue
+        ext = np.asarray(poly.exterior.coords)[:-1]
+        if n % 2:
+            ext = ext[::-1].copy()  # clockwise input too
+        n += 1
+        for order in ("deepest", "sequential"):
+            for repair in (True, False):
+                a = _whittle_arrays(poly, ext, [], "linear", order, repair, False)
+                b = _whittle_scalar(ext, order, repair)
+                assert (a.contained, a.cuts, a.repair_cuts) == (b.contained, b.cuts,
+                                                               b.repair_cuts)
+                assert a.polygon.symmetric_difference(b.polygon).area <= 1e-9 * poly.area
+                assert Polygon(a.raw_vertices).symmetric_difference(
+                    Polygon(b.raw_vertices)).area <= 1e-9 * poly.area
+    assert n > 100
+
+
+def test_whittle_ring_equals_whittle_of_the_polygon() -> None:
+    from mapping_service.whittling import whittle_ring
+
+    rng = np.random.default_rng(29)
+    for _ in range(40):
+        poly = star_polygon(rng, int(rng.integers(5, 20)))
+        if not poly.is_valid:
+            continue
+        ring = np.asarray(poly.exterior.coords)[:-1]
+        a, b = whittle(poly), whittle_ring(ring)
+        assert np.array_equal(a.vertices, b.vertices) and a.contained == b.contained
+    with pytest.raises(ValueError):
+        whittle_ring(np.zeros((2, 2)))
+    with pytest.raises(ValueError):
+        whittle_ring(np.array([[0.0, 0.0], [1.0, np.nan], [0.0, 1.0]]))
+    with pytest.raises(ValueError):
+        whittle_ring(np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]]))
+
+
+def test_bisection_hinge_minimiser_matches_enumeration() -> None:
+    from mapping_service.whittling import _enumerate_hinge, _s_sweep_hinge
+
+    rng = np.random.default_rng(31)
+    for k in range(300):
+        n = int(rng.integers(2, 25))
+        alpha = rng.normal(size=n)
+        beta = rng.normal(size=n)
+        if k % 3 == 0:
+            beta[rng.random(n) < 0.3] = 0.0  # terms that never switch
+        if not ((beta > 0).any() and (beta < 0).any()):
+            continue  # unbounded below only when the loss can vanish on one side
+
+        def f(s: float, a: np.ndarray = alpha, b: np.ndarray = beta) -> float:
+            return float(np.sum(np.maximum(a + s * b, 0.0) ** 2))
+
+        s1 = _s_sweep_hinge(alpha.tolist(), beta.tolist())
+        s2 = _enumerate_hinge(alpha, beta)
+        assert s1 is not None
+        assert f(s1) <= f(s2) + 1e-12 * (1.0 + f(s2))
+        assert f(s2) <= f(s1) + 1e-12 * (1.0 + f(s1))
