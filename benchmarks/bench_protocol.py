@@ -7,29 +7,50 @@ The message is a ``FootholdSet`` of 20 footholds with 8 vertices each
   (decode validates everything);
 - ``round_trip``: a ``latest_footholds`` request over loopback TCP to a server
   in another process, until the decoded reply is in hand
-  (``RequestClient`` -> ``RequestServer``);
+  (``RequestClient`` -> ``RequestServer``: the server decodes the request and
+  encodes the set for every request, the client decodes it);
 - ``max_sustained_rate_hz``: the highest publish rate (of the ones tried) at
   which a subscriber in another process that decodes every set loses none
   and keeps up over a ``--trial-s`` trial (its publish-to-decoded delay grows
   by less than 5 % of the trial from the first to the last quarter), with
   the default queue bounds (HWM 100 per end). Each trial also reports the
-  received rate and the delay statistics.
+  received rate, the delay statistics, the machine's load and the
+  subscriber's CPU time per set (all its threads, and its Python thread).
 
-Anchor (same run, same object): plain ``pickle`` (``dumps`` + ``loads``, no
-validation), and pickle bytes over a bare ZeroMQ REQ/REP pair for the round
-trip. Ratios are anchor / footholds, so a ratio below 1 means the validated
-codec is slower than pickle. Targets: round trip p99 < 1 ms; >= 1 kHz
-sustained.
+Anchors (same run, same object): plain ``pickle`` (``dumps`` + ``loads``, no
+validation) for encode / decode; for the round trip, pickle bytes over a bare
+ZeroMQ REQ/REP pair (``pickle+zmq``) and over a plain TCP socket
+(``pickle+tcp``: no ZeroMQ I/O threads, so one thread wake-up per direction
+instead of three). The three round trips are interleaved sample by sample, so
+they see the same load of the shared machine. Ratios are anchor / footholds,
+so a ratio below 1 means the validated codec is slower than the anchor.
+Targets: round trip p99 < 1 ms; >= 1 kHz sustained.
+
+Where the round-trip time goes, per sample and method (same samples as
+``round_trip``): ``round_trip_runqueue_wait`` is the time the threads of both
+processes (Python and ZeroMQ threads) spent runnable but waiting for a CPU
+(``/proc/PID/task/TID/schedstat``; summed over threads, so overlapping waits
+count twice), ``round_trip_minus_wait`` the round trip less that wait,
+``round_trip_cpu`` their CPU time (including work that overlaps the next
+sample). ``over_1ms_without_wait`` counts round trips over 1 ms that stay
+over 1 ms after their wait is taken off. The garbage collector's pauses in
+both processes (``gc.callbacks``) and the machine's CPU steal fraction
+(``/proc/stat``) during the round trips are reported too.
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import math
+import os
 import pathlib
 import pickle
+import socket
+import struct
 import subprocess
 import sys
+import threading
 import time
 from typing import Any
 
@@ -51,6 +72,7 @@ NAME = "protocol"
 #: Largest growth of the publish-to-decode delay over a trial, as a fraction of its length,
 #: for the subscriber to count as keeping up.
 _KEEP_UP_GROWTH = 0.05
+_LEN = struct.Struct("<I")
 HELP = "codec encode/decode, loopback round trip and sustained publish rate (vs pickle)"
 
 __all__ = ["NAME", "HELP", "add_arguments", "run", "make_foothold_set"]
@@ -101,18 +123,44 @@ def _stop(proc: subprocess.Popen[bytes]) -> None:
         proc.wait(10)
 
 
-def _reply_server(ep_codec: str, ep_pickle: str, n_f: int, n_v: int, seed: int,
+class _GcTimer:
+    """Pauses of the cyclic garbage collector in this process (``gc.callbacks``)."""
+
+    def __init__(self) -> None:
+        self.pauses_ms: list[tuple[int, float]] = []
+        self._t0 = 0.0
+        gc.callbacks.append(self._cb)
+
+    def _cb(self, phase: str, info: dict[str, Any]) -> None:
+        if phase == "start":
+            self._t0 = time.perf_counter()
+        else:
+            self.pauses_ms.append((int(info["generation"]), (time.perf_counter() - self._t0) * 1e3))
+
+    def stop(self) -> None:
+        gc.callbacks.remove(self._cb)
+
+
+def _reply_server(ep_codec: str, ep_pickle: str, tcp_port: int, n_f: int, n_v: int, seed: int,
                   max_s: float) -> None:
-    """Serves ``latest_footholds`` (codec) on one socket and pickle bytes on a bare REP."""
+    """Serves ``latest_footholds`` (codec) and pickle bytes (bare REP, plain TCP).
+
+    On ``quit`` (pickle REP) it answers with its garbage-collector pauses, pickled.
+    """
     fs = make_foothold_set(n_f, n_v, seed)
     ctx = zmq.Context()
     srv = RequestServer(lambda req: fs, ep_codec, context=ctx)
     raw = ctx.socket(zmq.REP)
     raw.setsockopt(zmq.LINGER, 0)
     raw.bind(ep_pickle)
+    lsock = socket.create_connection(("127.0.0.1", tcp_port), timeout=30.0)
+    lsock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    lsock.settimeout(None)
     poller = zmq.Poller()
     poller.register(srv.socket, zmq.POLLIN)
     poller.register(raw, zmq.POLLIN)
+    poller.register(lsock.fileno(), zmq.POLLIN)
+    gct = _GcTimer()
     end = time.monotonic() + max_s
     try:
         while time.monotonic() < end:
@@ -122,10 +170,17 @@ def _reply_server(ep_codec: str, ep_pickle: str, n_f: int, n_v: int, seed: int,
             if raw in ev:
                 msg = raw.recv()
                 if msg == b"quit":
-                    raw.send(b"bye")
+                    raw.send(pickle.dumps(gct.pauses_ms))
                     break
                 raw.send(pickle.dumps(fs, protocol=pickle.HIGHEST_PROTOCOL))
+            if lsock.fileno() in ev:
+                if not lsock.recv(1):
+                    break
+                blob = pickle.dumps(fs, protocol=pickle.HIGHEST_PROTOCOL)
+                lsock.sendall(_LEN.pack(len(blob)) + blob)
     finally:
+        gct.stop()
+        lsock.close()
         srv.close()
         raw.close(0)
         ctx.term()
@@ -191,16 +246,59 @@ def _bound(ctx: zmq.Context[Any]) -> str:
     return f"tcp://127.0.0.1:{port}"
 
 
+class _SchedStat:
+    """CPU and run-queue wait time of every thread of some processes (``/proc``).
+
+    ``/proc/PID/task/TID/schedstat`` holds a thread's time on a CPU and its time
+    runnable but waiting for one (ns). The calling thread's CPU time comes from
+    ``time.thread_time_ns`` (its ``schedstat`` is not current while it runs).
+    """
+
+    def __init__(self, pids: list[int]) -> None:
+        me = threading.get_native_id()
+        self._fds: list[tuple[int, bool]] = []
+        for pid in pids:
+            for tid in sorted(int(t) for t in os.listdir(f"/proc/{pid}/task")):
+                fd = os.open(f"/proc/{pid}/task/{tid}/schedstat", os.O_RDONLY)
+                self._fds.append((fd, tid == me))
+        self.threads = len(self._fds)
+
+    def read(self) -> tuple[int, int]:
+        """(CPU ns, run-queue wait ns) summed over the threads."""
+        cpu = wait = 0
+        for fd, mine in self._fds:
+            run, delay, _ = os.pread(fd, 128, 0).split()
+            cpu += time.thread_time_ns() if mine else int(run)
+            wait += int(delay)
+        return cpu, wait
+
+    def close(self) -> None:
+        for fd, _ in self._fds:
+            os.close(fd)
+
+
+def _steal_jiffies() -> tuple[int, int]:
+    """(steal, total) CPU jiffies of the machine from ``/proc/stat``."""
+    with open("/proc/stat") as f:
+        fields = [int(x) for x in f.readline().split()[1:]]
+    return fields[7], sum(fields[:8])
+
+
 def _round_trips(args: argparse.Namespace, report: BenchReport, case: dict[str, Any]) -> None:
     ctx = zmq.Context()
     ep_codec, ep_pickle = _bound(ctx), _bound(ctx)
-    proc = _spawn("_reply_server", ep_codec, ep_pickle, args.footholds, args.vertices,
-                  args.seed, 300.0)
+    listener = socket.create_server(("127.0.0.1", 0))
+    proc = _spawn("_reply_server", ep_codec, ep_pickle, listener.getsockname()[1],
+                  args.footholds, args.vertices, args.seed, 300.0)
     try:
         cli = RequestClient(ep_codec, context=ctx)
         raw = ctx.socket(zmq.REQ)
         raw.setsockopt(zmq.LINGER, 0)
         raw.connect(ep_pickle)
+        listener.settimeout(60.0)
+        tcp, _ = listener.accept()
+        tcp.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        tcp.settimeout(None)
         ref = make_foothold_set(args.footholds, args.vertices, args.seed)
         got = cli.request("latest_footholds", timeout_s=1.0, retries=60)  # start-up
         if got != ref:
@@ -213,21 +311,83 @@ def _round_trips(args: argparse.Namespace, report: BenchReport, case: dict[str, 
             raw.send(b"get")
             pickle.loads(raw.recv())
 
-        rt = time_calls(codec_rt, args.n, warmup=50)
-        rt_p = time_calls(pickle_rt, args.n, warmup=50)
-        report.add_stats(case, "footholds", "round_trip", "ms", rt)
-        report.add_stats(case, "pickle+zmq", "round_trip", "ms", rt_p)
-        report.add_ratio(case, "pickle+zmq/footholds median round_trip",
-                         float(np.median(rt_p) / np.median(rt)))
-        report.add_ratio(case, "pickle+zmq/footholds p99 round_trip",
-                         float(np.percentile(rt_p, 99) / np.percentile(rt, 99)))
+        def tcp_rt() -> None:
+            tcp.sendall(b"g")
+            (n,) = _LEN.unpack(_recv_exact(tcp, _LEN.size))
+            pickle.loads(_recv_exact(tcp, n))
+
+        methods = {"footholds": codec_rt, "pickle+zmq": pickle_rt, "pickle+tcp": tcp_rt}
+        for fn in methods.values():
+            for _ in range(50):
+                fn()
+        # Threads of both processes (main and ZeroMQ I/O threads), found after start-up.
+        sched = _SchedStat([os.getpid(), proc.pid])
+        rt: dict[str, list[float]] = {m: [] for m in methods}
+        cpu: dict[str, list[float]] = {m: [] for m in methods}
+        wait: dict[str, list[float]] = {m: [] for m in methods}
+        gc_hits = {m: 0 for m in methods}
+        gct = _GcTimer()
+        steal0 = _steal_jiffies()
+        # Interleaved, so that the three methods see the same load of the shared machine.
+        for _ in range(args.n):
+            for name, fn in methods.items():
+                n_gc = len(gct.pauses_ms)
+                c0, w0 = sched.read()
+                t0 = time.perf_counter()
+                fn()
+                t1 = time.perf_counter()
+                c1, w1 = sched.read()
+                rt[name].append((t1 - t0) * 1e3)
+                cpu[name].append((c1 - c0) * 1e-6)
+                wait[name].append((w1 - w0) * 1e-6)
+                gc_hits[name] += len(gct.pauses_ms) > n_gc
+        steal1 = _steal_jiffies()
+        gct.stop()
+        sched.close()
         raw.send(b"quit")
-        raw.poll(5000)
+        server_gc = pickle.loads(raw.recv()) if raw.poll(5000) else []
+        for name in methods:
+            r, w = np.array(rt[name]), np.array(wait[name])
+            report.add_stats(case, name, "round_trip", "ms", r)
+            report.add_stats(case, name, "round_trip_cpu", "ms", cpu[name])
+            report.add_stats(case, name, "round_trip_runqueue_wait", "ms", w)
+            report.add_stats(case, name, "round_trip_minus_wait", "ms", r - w)
+            report.add_value(case, name, "round_trips_over_1ms", "1", int((r > 1.0).sum()))
+            report.add_value(case, name, "over_1ms_without_wait", "1",
+                             int(((r > 1.0) & (r - w > 1.0)).sum()))
+            report.add_value(case, name, "round_trips_with_gc", "1", gc_hits[name])
+        for who, pauses in (("client", gct.pauses_ms), ("server", server_gc)):
+            ms = [p for _, p in pauses]
+            report.add_value(case, who, "gc_pauses", "1", len(ms))
+            report.add_value(case, who, "gc_pause_max", "ms", max(ms, default=0.0))
+            report.add_value(case, who, "gc_pause_total", "ms", sum(ms))
+        d_steal, d_total = steal1[0] - steal0[0], steal1[1] - steal0[1]
+        report.add_value(case, "machine", "cpu_steal_fraction", "1",
+                         d_steal / d_total if d_total else 0.0)
+        report.params["round_trip_threads_sampled"] = sched.threads
+        for anchor in ("pickle+zmq", "pickle+tcp"):
+            report.add_ratio(case, f"{anchor}/footholds median round_trip",
+                             float(np.median(rt[anchor]) / np.median(rt["footholds"])))
+            report.add_ratio(case, f"{anchor}/footholds p99 round_trip",
+                             float(np.percentile(rt[anchor], 99)
+                                   / np.percentile(rt["footholds"], 99)))
         cli.close()
         raw.close(0)
+        tcp.close()
     finally:
+        listener.close()
         _stop(proc)
         ctx.destroy(linger=0)
+
+
+def _recv_exact(sock: socket.socket, n: int) -> bytes:
+    buf = bytearray()
+    while len(buf) < n:
+        chunk = sock.recv(n - len(buf))
+        if not chunk:
+            raise RuntimeError("reply server closed the connection")
+        buf += chunk
+    return bytes(buf)
 
 
 def _sustained(args: argparse.Namespace, report: BenchReport, case: dict[str, Any]) -> None:
@@ -247,6 +407,7 @@ def _sustained(args: argparse.Namespace, report: BenchReport, case: dict[str, An
                 break
         else:
             raise RuntimeError("subscriber never received the publisher")
+        sched = _SchedStat([os.getpid()])
         for trial, rate in enumerate(rates, start=1):
             n = max(200, int(rate * args.trial_s))
             while sub.receive(0.0) is not None:
@@ -258,6 +419,9 @@ def _sustained(args: argparse.Namespace, report: BenchReport, case: dict[str, An
             seqs: list[int] = []
             recv_ns: list[int] = []
             t0_ns = None
+            load_1min = os.getloadavg()[0]
+            cpu0, _ = sched.read()
+            main0 = time.thread_time_ns()
             deadline = time.monotonic() + 30.0 + 2 * n / rate
             while time.monotonic() < deadline:
                 fs = sub.receive(0.5)
@@ -268,10 +432,18 @@ def _sustained(args: argparse.Namespace, report: BenchReport, case: dict[str, An
                     break
                 recv_ns.append(time.monotonic_ns())
                 seqs.append(fs.header.seq)
+            cpu1, _ = sched.read()
+            main1 = time.thread_time_ns()
             lost = n - len(set(seqs))
             in_order = seqs == sorted(seqs)
             c = {**case, "rate_hz": rate}
             report.add_value(c, "footholds", "lost_messages", "1", lost)
+            report.add_value(c, "machine", "load_avg_1min", "1", load_1min)
+            if seqs:  # CPU of the subscriber process per set received: all threads, Python's
+                report.add_value(c, "footholds", "subscriber_cpu_per_set", "ms",
+                                 (cpu1 - cpu0) * 1e-6 / len(seqs))
+                report.add_value(c, "footholds", "subscriber_main_cpu_per_set", "ms",
+                                 (main1 - main0) * 1e-6 / len(seqs))
             if len(seqs) > 1:
                 span_s = (recv_ns[-1] - recv_ns[0]) * 1e-9
                 report.add_value(c, "footholds", "received_rate_hz", "Hz",
@@ -292,6 +464,7 @@ def _sustained(args: argparse.Namespace, report: BenchReport, case: dict[str, An
                 best = max(best, rate)
             else:
                 break  # higher rates only fall further behind
+        sched.close()
         ctl.send_string("quit")
         ctl.poll(5000)
         sub.close()
@@ -329,6 +502,8 @@ def run(args: argparse.Namespace) -> BenchReport:
     report.add_stats(case, "pickle", "encode+decode", "ms", p_both)
     report.add_ratio(case, "pickle/footholds median encode+decode",
                      stats(p_both)["median"] / stats(both)["median"])
+    report.params["load_avg_start"] = list(os.getloadavg())
     _round_trips(args, report, case)
     _sustained(args, report, case)
+    report.params["load_avg_end"] = list(os.getloadavg())
     return report
