@@ -419,8 +419,9 @@ class ElevationMap:
         self._origin_idx = (-half, -half)
         self._t_last: float | None = None
         self._n_updates = 0
-        self._lane_cache = torch.zeros(0, dtype=torch.int64, device=self._device)
-        self._ones_cache = torch.zeros(0, dtype=self._dtype, device=self._device)
+        self._lane_cache = torch.zeros(0, dtype=torch.int32, device=self._device)
+        self._side_t = torch.tensor(self._side, dtype=torch.int32, device=self._device)
+        self._ws: dict[str, torch.Tensor] = {}
 
     @property
     def config(self) -> ElevationMapConfig:
@@ -459,16 +460,45 @@ class ElevationMap:
         return self._t_last
 
     def _lanes(self, n: int) -> torch.Tensor:
-        """``arange(n) % _LANES``, cached (it grows to the largest frame seen, no further)."""
+        """``2 (arange(n) % _LANES)`` (int32), cached (grows to the largest frame, no further)."""
         if self._lane_cache.shape[0] < n:
-            self._lane_cache = torch.arange(n, device=self._device) % _LANES
+            self._lane_cache = (torch.arange(n, dtype=torch.int32, device=self._device)
+                                % _LANES) * 2
         return self._lane_cache[:n]
 
-    def _ones(self, n: int) -> torch.Tensor:
-        """``n`` ones of the map's dtype, cached like :meth:`_lanes`."""
-        if self._ones_cache.shape[0] < n:
-            self._ones_cache = torch.ones(n, dtype=self._dtype, device=self._device)
-        return self._ones_cache[:n]
+    def _work(self, name: str, n: int, dtype: torch.dtype) -> torch.Tensor:
+        """A reusable flat buffer of ``n`` elements (contents undefined).
+
+        Per-point temporaries are written into these (``out=``) instead of
+        being allocated every frame: a fresh multi-megabyte allocation is
+        returned to the OS when freed and page-faulted in again on the next
+        frame (measured: 5 ms of system time per 1 M-point update). A buffer
+        grows to the largest frame seen and no further; :meth:`reset` frees
+        them.
+        """
+        buf = self._ws.get(name)
+        if buf is None or buf.numel() < n or buf.dtype != dtype:
+            buf = torch.empty(n, dtype=dtype, device=self._device)
+            self._ws[name] = buf
+        return buf[:n]
+
+    def _offset(self, ox: float, oy: float) -> torch.Tensor:
+        """``(2, 1)`` tensor ``(ox, oy)`` of the map's dtype, to add to the grid-coordinate rows."""
+        return torch.tensor([[ox], [oy]], dtype=self._dtype, device=self._device)
+
+    def _frame_matrix(self, rot: np.ndarray) -> torch.Tensor:
+        """``(4, 3)`` map from sensor-frame points to (grid x, grid y, height, depth) rows.
+
+        Grid coordinates are in cells, unshifted; the height is relative to the
+        sensor; the last row picks the depth (sensor x).
+        """
+        r = self._cfg.resolution_m
+        lin = np.empty((4, 3))
+        lin[0] = rot[0] / r
+        lin[1] = rot[1] / r
+        lin[2] = rot[2]
+        lin[3] = (1.0, 0.0, 0.0)
+        return torch.as_tensor(lin, dtype=self._dtype, device=self._device)
 
     def _grid(self, flat: torch.Tensor) -> torch.Tensor:
         return flat.view(self._side, self._side)[1:-1, 1:-1]
@@ -625,36 +655,43 @@ class ElevationMap:
         if pcfg.voxel_size_m is None:
             pts = points_tensor(frame.points, dev, dtype)
             weights = None
-            depth = pts[:, 0].contiguous()  # read four times: one strided pass instead
-            keep = depth_band_mask(pts, frame.image_shape, pcfg, depth)
+            image_shape = frame.image_shape
             crop_feet = pcfg.crop_feet
         else:
             cloud = preprocess(frame, robot_state, pcfg, device=dev, dtype=dtype)
             pts, weights = cloud.points, cloud.weights
-            depth = pts[:, 0].contiguous()
-            keep = torch.ones(pts.shape[0], dtype=torch.bool, device=dev)
+            image_shape = None
             crop_feet = False  # preprocess() has cropped the feet already
         n_input = int(frame.points.shape[0])
         if pts.shape[0] == 0:
             return UpdateStats(n_input, 0, 0, 0, 0, 0, 0, self._drop_uncertain())
 
-        # Grid coordinates (in cells) and height relative to the sensor, one product for all.
-        lin = torch.as_tensor(np.column_stack([rot[0] / res, rot[1] / res, rot[2]]),
-                              dtype=dtype, device=dev)
-        rows = torch.mm(pts, lin)
-        gx, gy, zr = rows.unbind(1)
-        # Padded grid coordinates: the grid's cells are 1..n (see __init__). Per column:
-        # a broadcast add over (N, 3) is several times slower.
-        gx += sgx + 1.0
-        gy += sgy + 1.0
-        n = self._n
-        # A comparison with NaN is false; NaN, inf and far points convert to indices that
-        # clamp into the border ring.
-        keep &= zr <= cfg.max_height_above_sensor_m
-        cell = gx.to(torch.int64).clamp_(0, n + 1)
-        cell *= self._side
-        cell += gy.to(torch.int64).clamp_(0, n + 1)
-        cell = torch.where(keep, cell, 0)  # 0 is a border cell
+        # One product gives every per-point quantity as a contiguous row: grid coordinates in
+        # cells (x, y), height relative to the sensor, and the depth (the row (1, 0, 0)
+        # reproduces the x coordinate exactly for finite points). Per-point arrays live in
+        # buffers reused from frame to frame (see _work).
+        n_pts = pts.shape[0]
+        rows = self._work("rows", 4 * n_pts, dtype).view(4, n_pts)
+        torch.mm(self._frame_matrix(rot), pts.T, out=rows)
+        gx, gy, zr, depth = rows.unbind(0)
+        flags = self._work("flags", 2 * n_pts, torch.bool).view(2, n_pts)
+        keep, scratch = flags.unbind(0)
+        if weights is None:
+            depth_band_mask(pts, image_shape, pcfg, depth, out=keep, scratch=scratch)
+        else:  # preprocess() has applied the band and the depth range
+            keep.fill_(True)
+        # A comparison with NaN is false; a NaN coordinate makes the depth row NaN.
+        keep &= torch.le(zr, cfg.max_height_above_sensor_m, out=scratch)
+        # Padded grid coordinates: the grid's cells are 1..n (see __init__). NaN, inf and far
+        # points convert to indices that clamp into the border ring. Indices are int32 (half
+        # the memory traffic of int64; index_select, index_add_ and bincount take them).
+        rows[:2] += self._offset(sgx + 1.0, sgy + 1.0)
+        ints = self._work("ints", 3 * n_pts, torch.int32).view(3, n_pts)
+        ij = ints[:2]
+        ij.copy_(rows[:2])  # truncation toward zero, as .to(torch.int32)
+        ij.clamp_(0, self._n + 1)
+        cell = torch.addcmul(ij[1], ij[0], self._side_t, out=ints[2])
+        cell *= keep  # dropped points go to cell 0, a border cell
         if crop_feet:
             self._crop_feet(pts, cell, keep, pose, robot_state)
 
@@ -664,8 +701,9 @@ class ElevationMap:
         # Cells whose variance grew (time, visibility) beyond the limit are dropped.
         n_dropped = self._drop_uncertain()
 
-        r = cfg.noise.height_variance_m2(depth, float(rot[2, 0]))
-        w = torch.reciprocal(r)
+        r = cfg.noise.height_variance_m2(depth, float(rot[2, 0]),
+                                         out=self._work("r", n_pts, dtype))
+        w = torch.reciprocal(r, out=self._work("w", n_pts, dtype))
         if weights is not None:
             w *= weights
         n_acc, n_fused, n_reseed, n_kept = self._fuse(cell, zr, r, w, weights, t, tz)
@@ -775,34 +813,43 @@ class ElevationMap:
         cfg = self._cfg
         c1 = self._c1
         g2 = cfg.mahalanobis_gate**2
-        ne = (self._h - tz).index_select(0, cell)
-        ne -= zr  # h - z: minus the innovation
-        # Gate (h - z)^2 <= g^2 (P + r), evaluated as (h - z)^2 / g^2 - P <= r in two passes.
-        lhs = torch.addcmul(self._p.neg().index_select(0, cell), ne, ne, value=1.0 / g2)
-        acc = lhs <= r
-        w_acc = torch.where(acc, w, 0.0)
-        n_acc = acc.to(self._dtype) if weights is None else torch.where(acc, weights, 0.0)
-        # Scatter-adds into interleaved copies of the grid, summed afterwards: consecutive
-        # points mostly share a cell, and adding them into one slot is a chain of dependent
-        # read-modify-writes that runs ~2.5x slower on a CPU. Only worth it for dense frames.
         n_pts = cell.shape[0]
+        pair = self._work("pair", 2 * n_pts, self._dtype).view(2, n_pts)
+        ne = torch.index_select(self._h - tz, 0, cell, out=pair[0])
+        ne -= zr  # h - z: minus the innovation
+        # Gate (h - z)^2 <= g^2 (P + r), evaluated as (h - z)^2 / g^2 - P <= r.
+        lhs = torch.index_select(self._p.neg(), 0, cell, out=pair[1])
+        lhs.addcmul_(ne, ne, value=1.0 / g2)
+        acc = torch.le(lhs, r, out=self._work("flags", 2 * n_pts, torch.bool)[n_pts:])
+        # One index per point carries its cell, a lane and the gate decision: bin
+        # 2 (lanes cell + lane) + accepted. The sums over accepted and rejected points come
+        # out of the same pass, and the counts of one bincount. Lanes are interleaved copies
+        # of the grid, added up afterwards, used when the frame is dense: consecutive points
+        # mostly share a cell, and adding them into one slot is a chain of dependent
+        # read-modify-writes (~2.5x slower on a CPU).
         lanes = _LANES if n_pts >= 8 * c1 else 1
+        bins = 2 * lanes * c1
+        idx = self._work("ints", 3 * n_pts, torch.int32)[:n_pts]  # the ij rows are dead here
         if lanes > 1:
-            cell_l = cell * lanes
-            cell_l += self._lanes(n_pts)
+            torch.add(self._lanes(n_pts), acc, out=idx)
         else:
-            cell_l = cell
+            idx.copy_(acc)
+        idx.add_(cell, alpha=2 * lanes)
 
-        def cell_sum(src: torch.Tensor) -> torch.Tensor:
-            out = torch.zeros(c1 * lanes, dtype=self._dtype, device=self._device)
-            out.scatter_add_(0, cell_l, src)
-            return out if lanes == 1 else out.view(c1, lanes).sum(dim=1)
+        def cell_sum(src: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+            """Per-cell sums of ``src`` (None: counts), (all points, accepted points)."""
+            if src is None:
+                out = torch.bincount(idx, minlength=bins).to(self._dtype)
+            else:
+                out = self._work("bins", bins, self._dtype)
+                out.zero_()
+                out.index_add_(0, idx, src)
+            by_gate = out.view(c1, lanes, 2).sum(dim=1) if lanes > 1 else out.view(c1, 2)
+            return by_gate.sum(dim=1), by_gate[:, 1].contiguous()
 
-        n_all_c = cell_sum(self._ones(n_pts) if weights is None else weights)
-        n_acc_c = cell_sum(n_acc)
-        w_acc_c = cell_sum(w_acc)
-        w_acc *= ne
-        wne_c = cell_sum(w_acc)
+        n_all_c, n_acc_c = cell_sum(weights)
+        w_acc_c = cell_sum(w)[1]
+        wne_c = cell_sum(ne.mul_(w))[1]  # ne is not needed afterwards
         # The cell logic runs on the cells this frame touched only (K of them).
         seen = ((n_all_c > 0) & self._inner).nonzero().squeeze(1)
         n_all, n_acc_k = n_all_c[seen], n_acc_c[seen]

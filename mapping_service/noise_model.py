@@ -94,7 +94,8 @@ class StructuredLightNoise:
         """Standard deviation across the optical axis at ``depth_m``, metres."""
         return (self.scale * self.lateral_factor) * depth_m
 
-    def height_variance_m2(self, depth_m: torch.Tensor, r_zx: float) -> torch.Tensor:
+    def height_variance_m2(self, depth_m: torch.Tensor, r_zx: float, *,
+                           out: torch.Tensor | None = None) -> torch.Tensor:
         """Variance of a point's odom height, m^2.
 
         Parameters
@@ -104,19 +105,26 @@ class StructuredLightNoise:
         r_zx : float
             Entry (z, x) of ``R_odom_sensor``: the odom-vertical component of
             the optical axis (-1 looking straight down).
+        out : (N,) tensor, optional
+            Where to write the result (same dtype and device as ``depth_m``,
+            not overlapping it); a new tensor when None.
 
         Returns
         -------
         (N,) tensor
-            ``sigma_n^2 R_zx^2 + sigma_l^2 (1 - R_zx^2)``.
+            ``sigma_n^2 R_zx^2 + sigma_l^2 (1 - R_zx^2)``, computed in four
+            passes over the points as ``s^2 + k^2 d^2`` with
+            ``s = |R_zx| sigma_n`` (the factor folded into the coefficients).
         """
         alpha = min(max(float(r_zx) ** 2, 0.0), 1.0)
-        sc = self.scale
-        dc = depth_m - self.normal_c_m
-        a = torch.tensor(sc * self.normal_a_m, dtype=depth_m.dtype, device=depth_m.device)
-        sn = torch.addcmul(a, dc, dc, value=sc * self.normal_b_per_m)  # sigma_n, one pass
-        kl2 = (sc * self.lateral_factor) ** 2 * (1.0 - alpha)
+        root = alpha**0.5 * self.scale
+        kl2 = (self.scale * self.lateral_factor) ** 2 * (1.0 - alpha)
+        if out is None:
+            out = torch.empty_like(depth_m)
+        a = torch.tensor(root * self.normal_a_m, dtype=depth_m.dtype, device=depth_m.device)
+        torch.sub(depth_m, self.normal_c_m, out=out)
+        torch.addcmul(a, out, out, value=root * self.normal_b_per_m, out=out)  # |R_zx| sigma_n
+        out.mul_(out)
         if kl2 > 0.0:
-            var = torch.mul(depth_m, depth_m).mul_(kl2)
-            return var.addcmul_(sn, sn, value=alpha)
-        return sn.mul_(sn).mul_(alpha)
+            out.addcmul_(depth_m, depth_m, value=kl2)
+        return out

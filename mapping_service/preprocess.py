@@ -191,22 +191,27 @@ def points_tensor(points: np.ndarray, device: torch.device, dtype: torch.dtype) 
 
 def depth_band_mask(
     points: torch.Tensor, image_shape: tuple[int, int] | None, cfg: PreprocessConfig,
-    depth: torch.Tensor | None = None,
+    depth: torch.Tensor | None = None, *, out: torch.Tensor | None = None,
+    scratch: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """Points inside the depth range and outside the near band, ``(N,)`` bool.
 
     A NaN depth fails the depth test. The band is cut in image rows when
     ``image_shape`` is given (points are row-major pixels), else by angle
     in the sensor's x-z plane. ``depth`` may pass ``points[:, 0]`` as a
-    contiguous copy the caller already holds.
+    contiguous copy the caller already holds; ``out`` and ``scratch`` are
+    optional ``(N,)`` bool buffers for the result and an intermediate (a
+    caller that runs every frame reuses them instead of allocating).
     """
     if points.ndim != 2 or points.shape[1] != 3:
         raise PreprocessError(f"points: expected shape (N, 3), got {tuple(points.shape)}")
     n = points.shape[0]
     if depth is None:
         depth = points[:, 0]
-    keep = depth >= cfg.min_depth_m
-    keep &= depth <= cfg.max_depth_m
+    keep = torch.ge(depth, cfg.min_depth_m, out=out) if out is not None \
+        else depth >= cfg.min_depth_m
+    keep &= torch.le(depth, cfg.max_depth_m, out=scratch) if scratch is not None \
+        else depth <= cfg.max_depth_m
     if image_shape is not None:
         rows, cols = image_shape
         if rows * cols != n:
