@@ -24,7 +24,10 @@ world and controller setup included), which other processes disturb less.
 
 Besides the standard rows and ratios the JSON has a ``"trials"`` list: one
 record per trial (case, seed, success, fall time, touchdowns off faces with
-their positions, real-time factors, OSC tick and MPFC solve statistics).
+their positions, real-time factors, OSC tick and MPFC solve statistics);
+``--records PATH`` also appends each record to a JSON-lines file as its trial
+ends. Trials are submitted seed by seed across the cases, so an interrupted
+run holds about as many trials of every case.
 
 The anchor is the paper's reported behaviour (success on these stairs in
 simulation) and ANCHOR_FACTS' measured closed-loop real-time factor (about
@@ -36,6 +39,7 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
+import json
 import logging
 import math
 import multiprocessing
@@ -82,6 +86,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="trials run in this many worker processes at once "
                              "(default min(2, cpus); 1: in this process)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--records", metavar="PATH",
+                        help="also append each trial's record to this JSON-lines file as the "
+                             "trial finishes (kept if the run is interrupted)")
 
 
 @dataclass
@@ -165,12 +172,14 @@ def _worker_init(log_level: int) -> None:
 
 
 def run_trials(tasks: list[tuple[str, int]], max_time_s: float, jobs: int,
-               progress: bool = False) -> list[TrialResult]:
+               progress: bool = False, records_path: str | None = None
+               ) -> list[TrialResult]:
     """Run ``(case, seed)`` trials, ``jobs`` at a time; results in ``tasks`` order.
 
     ``jobs == 1`` runs them in this process; otherwise in spawned worker
     processes (no state shared with this one). The outcome of every trial
-    does not depend on ``jobs`` (only its timings do).
+    does not depend on ``jobs`` (only its timings do). With ``records_path``
+    each record is appended to that JSON-lines file as soon as its trial ends.
     """
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
@@ -184,6 +193,9 @@ def run_trials(tasks: list[tuple[str, int]], max_time_s: float, jobs: int,
     def done(i: int, r: TrialResult) -> None:
         nonlocal ok
         out[i] = r
+        if records_path is not None:
+            with open(records_path, "a") as f:
+                f.write(json.dumps(r.record) + "\n")
         ok += bool(r.record["success"])
         bar.set_postfix_str(f"{ok} ok, last {r.record['case']} seed {r.record['seed']}")
         bar.update(1)
@@ -303,12 +315,16 @@ def run(args: argparse.Namespace) -> BenchReport:
     jobs = int(getattr(args, "jobs", default_jobs()))
     if jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {jobs}")
-    tasks = [(name, seed) for name in names for seed in range(args.trials)]
+    # Seed-major order: an interrupted run has about as many trials of every case.
+    tasks = [(name, seed) for seed in range(args.trials) for name in names]
+    import controller_client
+
     report = WalkReport(NAME, params={
         "trials": args.trials, "max_time_s": args.max_time, "cases": names,
         "physics_hz": 1000, "osc_hz": 1000, "mpfc_hz": 100, "seeds": f"0..{args.trials - 1}",
         "jobs": jobs, "concurrent_trials": min(jobs, len(tasks)), "cpu_count": os.cpu_count(),
         "loadavg_start": list(os.getloadavg()),
+        "controller_code": os.path.dirname(os.path.abspath(controller_client.__file__)),
         "real_time_factor": "per trial: simulated time / wall time of its control loop, "
                             "with concurrent_trials trials running at once",
         "real_time_factor_cpu": "per trial: simulated time / CPU time of the trial "
@@ -320,9 +336,11 @@ def run(args: argparse.Namespace) -> BenchReport:
                      rows_osc["osqp"]["median"] / rows_osc["footholds"]["median"])
     t0 = time.perf_counter()
     results = run_trials(tasks, args.max_time, jobs,
-                         progress=not getattr(args, "no_progress", False))
+                         progress=not getattr(args, "no_progress", False),
+                         records_path=getattr(args, "records", None))
     report.params["wall_s"] = time.perf_counter() - t0
     report.params["loadavg_end"] = list(os.getloadavg())
+    results.sort(key=lambda r: (names.index(r.record["case"]), r.record["seed"]))
     report.trials = [r.record for r in results]
     for name in names:
         _case_rows(report, name, [r for r in results if r.record["case"] == name])
