@@ -86,6 +86,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="trials run in this many worker processes at once "
                              "(default min(2, cpus); 1: in this process)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.add_argument("--max-wall", type=float, default=0.0,
+                        help="start no trial after this many wall-clock seconds (0: no limit); "
+                             "the report then covers the finished trials")
     parser.add_argument("--records", metavar="PATH",
                         help="also append each trial's record to this JSON-lines file as the "
                              "trial finishes (kept if the run is interrupted)")
@@ -172,14 +175,16 @@ def _worker_init(log_level: int) -> None:
 
 
 def run_trials(tasks: list[tuple[str, int]], max_time_s: float, jobs: int,
-               progress: bool = False, records_path: str | None = None
-               ) -> list[TrialResult]:
+               progress: bool = False, records_path: str | None = None,
+               max_wall_s: float = 0.0) -> list[TrialResult]:
     """Run ``(case, seed)`` trials, ``jobs`` at a time; results in ``tasks`` order.
 
     ``jobs == 1`` runs them in this process; otherwise in spawned worker
     processes (no state shared with this one). The outcome of every trial
     does not depend on ``jobs`` (only its timings do). With ``records_path``
     each record is appended to that JSON-lines file as soon as its trial ends.
+    With ``max_wall_s > 0`` no trial starts once that much wall time has passed
+    (trials already running finish); the result then holds the finished ones.
     """
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
@@ -200,9 +205,12 @@ def run_trials(tasks: list[tuple[str, int]], max_time_s: float, jobs: int,
         bar.set_postfix_str(f"{ok} ok, last {r.record['case']} seed {r.record['seed']}")
         bar.update(1)
 
+    deadline = time.perf_counter() + max_wall_s if max_wall_s > 0 else math.inf
     try:
         if jobs == 1:
             for i, (name, seed) in enumerate(tasks):
+                if time.perf_counter() >= deadline:
+                    break
                 done(i, run_trial(name, seed, max_time_s))
         else:
             ctx = multiprocessing.get_context("spawn")
@@ -213,7 +221,12 @@ def run_trials(tasks: list[tuple[str, int]], max_time_s: float, jobs: int,
                 futures = {pool.submit(run_trial, name, seed, max_time_s): i
                            for i, (name, seed) in enumerate(tasks)}
                 for fut in cf.as_completed(futures):
+                    if fut.cancelled():
+                        continue
                     done(futures[fut], fut.result())
+                    if time.perf_counter() >= deadline:
+                        for other in futures:
+                            other.cancel()  # only those not yet started
     finally:
         bar.close()
     return [r for r in out if r is not None]
@@ -337,11 +350,16 @@ def run(args: argparse.Namespace) -> BenchReport:
     t0 = time.perf_counter()
     results = run_trials(tasks, args.max_time, jobs,
                          progress=not getattr(args, "no_progress", False),
-                         records_path=getattr(args, "records", None))
+                         records_path=getattr(args, "records", None),
+                         max_wall_s=float(getattr(args, "max_wall", 0.0)))
     report.params["wall_s"] = time.perf_counter() - t0
+    report.params["trials_finished"] = len(results)
+    report.params["stopped_by_max_wall"] = len(results) < len(tasks)
     report.params["loadavg_end"] = list(os.getloadavg())
     results.sort(key=lambda r: (names.index(r.record["case"]), r.record["seed"]))
     report.trials = [r.record for r in results]
     for name in names:
-        _case_rows(report, name, [r for r in results if r.record["case"] == name])
+        rows = [r for r in results if r.record["case"] == name]
+        if rows:
+            _case_rows(report, name, rows)
     return report
