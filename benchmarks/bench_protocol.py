@@ -21,10 +21,13 @@ Anchors (same run, same object): plain ``pickle`` (``dumps`` + ``loads``, no
 validation) for encode / decode; for the round trip, pickle bytes over a bare
 ZeroMQ REQ/REP pair (``pickle+zmq``) and over a plain TCP socket
 (``pickle+tcp``: no ZeroMQ I/O threads, so one thread wake-up per direction
-instead of three). The three round trips are interleaved sample by sample, so
-they see the same load of the shared machine. Ratios are anchor / footholds,
-so a ratio below 1 means the validated codec is slower than the anchor.
-Targets: round trip p99 < 1 ms; >= 1 kHz sustained.
+instead of three); and the same encoded frame as bytes over a bare ZeroMQ
+REQ/REP pair, neither encoded per request nor decoded (``bytes+zmq``: what
+the transport and the machine cost alone). The four round trips are
+interleaved sample by sample, so they see the same load of the shared
+machine. Ratios are anchor / footholds, so a ratio below 1 means the
+validated codec is slower than the anchor. Targets: round trip p99 < 1 ms;
+>= 1 kHz sustained.
 
 Where the round-trip time goes, per sample and method (same samples as
 ``round_trip``): ``round_trip_runqueue_wait`` is the time the threads of both
@@ -148,6 +151,7 @@ def _reply_server(ep_codec: str, ep_pickle: str, tcp_port: int, n_f: int, n_v: i
     On ``quit`` (pickle REP) it answers with its garbage-collector pauses, pickled.
     """
     fs = make_foothold_set(n_f, n_v, seed)
+    frame = codec.encode(fs)
     ctx = zmq.Context()
     srv = RequestServer(lambda req: fs, ep_codec, context=ctx)
     raw = ctx.socket(zmq.REP)
@@ -172,6 +176,9 @@ def _reply_server(ep_codec: str, ep_pickle: str, tcp_port: int, n_f: int, n_v: i
                 if msg == b"quit":
                     raw.send(pickle.dumps(gct.pauses_ms))
                     break
+                if msg == b"bytes":  # the encoded set, encoded once: transport and OS only
+                    raw.send(frame)
+                    continue
                 raw.send(pickle.dumps(fs, protocol=pickle.HIGHEST_PROTOCOL))
             if lsock.fileno() in ev:
                 if not lsock.recv(1):
@@ -316,7 +323,12 @@ def _round_trips(args: argparse.Namespace, report: BenchReport, case: dict[str, 
             (n,) = _LEN.unpack(_recv_exact(tcp, _LEN.size))
             pickle.loads(_recv_exact(tcp, n))
 
-        methods = {"footholds": codec_rt, "pickle+zmq": pickle_rt, "pickle+tcp": tcp_rt}
+        def bytes_rt() -> None:
+            raw.send(b"bytes")
+            raw.recv()
+
+        methods = {"footholds": codec_rt, "pickle+zmq": pickle_rt, "pickle+tcp": tcp_rt,
+                   "bytes+zmq": bytes_rt}
         for fn in methods.values():
             for _ in range(50):
                 fn()
@@ -365,7 +377,7 @@ def _round_trips(args: argparse.Namespace, report: BenchReport, case: dict[str, 
         report.add_value(case, "machine", "cpu_steal_fraction", "1",
                          d_steal / d_total if d_total else 0.0)
         report.params["round_trip_threads_sampled"] = sched.threads
-        for anchor in ("pickle+zmq", "pickle+tcp"):
+        for anchor in ("pickle+zmq", "pickle+tcp", "bytes+zmq"):
             report.add_ratio(case, f"{anchor}/footholds median round_trip",
                              float(np.median(rt[anchor]) / np.median(rt["footholds"])))
             report.add_ratio(case, f"{anchor}/footholds p99 round_trip",
