@@ -580,6 +580,42 @@ def _lattice_ring(cnt: np.ndarray, lat: np.ndarray) -> np.ndarray:
     return np.column_stack([p[keep], q[keep]]).astype(np.float64)
 
 
+def _lattice_ring_list(cnt: np.ndarray, lat: np.ndarray) -> np.ndarray:
+    """:func:`_lattice_ring` on Python ints, for the few corners of a compressed contour.
+
+    With ``CHAIN_APPROX_SIMPLE`` a contour keeps only the ends of its
+    straight runs (a tread's ring: about 10 points instead of several
+    hundred), and every diagonal step is still a single lattice step (all
+    edges of the dilated lattice are at least 2 steps long), so the same
+    corner fix applies; at this size a loop beats a dozen NumPy calls.
+    """
+    pts = cnt.reshape(-1, 2).tolist()
+    n = len(pts)
+    ps: list[int] = []
+    qs: list[int] = []
+    for k in range(n):
+        q, p = pts[k]
+        q1, p1 = pts[k + 1 if k + 1 < n else 0]
+        ps.append(p)
+        qs.append(q)
+        dp = p1 - p
+        dq = q1 - q
+        if dp != 0 and dq != 0:
+            if lat[p + dp, q] > 0:
+                ps.append(p + dp)
+                qs.append(q)
+            else:
+                ps.append(p)
+                qs.append(q + dq)
+    m = len(ps)
+    out: list[tuple[int, int]] = []
+    for k in range(m):
+        k1 = k + 1 if k + 1 < m else 0
+        if ((ps[k1] - ps[k]) * (qs[k] - qs[k - 1]) - (qs[k1] - qs[k]) * (ps[k] - ps[k - 1])) != 0:
+            out.append((ps[k], qs[k]))
+    return np.array(out, dtype=np.float64).reshape(-1, 2)
+
+
 def _break_diagonal_contacts(mask: np.ndarray) -> np.ndarray:
     """Drop cells so that no two cells of ``mask`` (h, w) bool touch only at a corner.
 
@@ -686,13 +722,15 @@ def _component_outline(
     lat = np.zeros((2 * h + 3, 2 * w + 3), np.uint8)
     lat[2:-1:2, 2:-1:2] = comp
     lat = cv2.dilate(lat, np.ones((3, 3), np.uint8))
-    contours, hier = cv2.findContours(lat, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    # Compressed contours (run ends only): the corner fix holds for them (see
+    # _lattice_ring_list) and gives the same rings as the full pixel chains.
+    contours, hier = cv2.findContours(lat, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
     if hier is None:
         return None
     hier = hier[0]
     if len(contours) == 1:
-        # One ring (the usual tread): the per-ring version has less overhead.
-        pq = _lattice_ring(contours[0], lat)
+        # One ring (the usual tread): a loop over its few corners.
+        pq = _lattice_ring_list(contours[0], lat)
         rid = np.zeros(pq.shape[0], dtype=np.int64)
     else:
         pq, rid = _lattice_rings(contours, lat)
@@ -988,6 +1026,7 @@ def extract_regions(
     boxes = stats[:, :4].tolist()
     normals, offsets, rmss, bent = _label_planes(labels, keep, z, geometry,
                                                  cfg.max_plane_error_m)
+    pending: list[tuple[int, Polygon | MultiPolygon, np.ndarray, float, float, int]] = []
     for lab in np.flatnonzero(keep).tolist():
         x0, y0, w, h = boxes[lab]
         comp = labels[y0:y0 + h, x0:x0 + w] == lab
@@ -1025,19 +1064,31 @@ def extract_regions(
                 outline = _component_outline(trace, y0, x0, geometry)
                 if outline is None:
                     continue
-                simple = outline.simplify(tol, preserve_topology=True) if tol > 0 else outline
-                shrunk = simple.buffer(-erode, join_style="mitre", mitre_limit=2.0) \
-                    if erode > 0 else simple
-                for part in _polygons_of(shrunk):
-                    if part.area < max(cfg.min_area_m2, 1e-12):
-                        continue
-                    out.append(PlanarRegion(
-                        label=new_lab,
-                        polygon=shapely.geometry.polygon.orient(part, 1.0),
-                        outline=outline,
-                        normal=np.asarray(n, dtype=np.float64).copy(),
-                        offset=float(b),
-                        rms_m=float(rms),
-                        n_cells=n_cells,
-                    ))
+                pending.append((new_lab, outline, n, b, rms, n_cells))
+    if pending:
+        # Simplification, margin and orientation of every outline in one GEOS call each
+        # (the same operations as one at a time, without the per-call overhead).
+        outlines = np.array([q[1] for q in pending], dtype=object)
+        simple = shapely.simplify(outlines, tol, preserve_topology=True) if tol > 0 else outlines
+        shrunk = shapely.buffer(simple, -erode, join_style="mitre", mitre_limit=2.0) \
+            if erode > 0 else simple
+        min_area = max(cfg.min_area_m2, 1e-12)
+        flat = []
+        for (new_lab, outline, n, b, rms, n_cells), geom in zip(pending, shrunk.tolist(),
+                                                                strict=True):
+            for part in _polygons_of(geom):
+                if part.area >= min_area:
+                    flat.append((new_lab, outline, n, b, rms, n_cells, part))
+        oriented = shapely.orient_polygons(np.array([q[6] for q in flat], dtype=object))
+        for (new_lab, outline, n, b, rms, n_cells, _), poly in zip(flat, oriented.tolist(),
+                                                                  strict=True):
+            out.append(PlanarRegion(
+                label=new_lab,
+                polygon=poly,
+                outline=outline,
+                normal=np.asarray(n, dtype=np.float64).copy(),
+                offset=float(b),
+                rms_m=float(rms),
+                n_cells=n_cells,
+            ))
     return Regions(out_labels, out)

@@ -480,3 +480,28 @@ def test_label_planes_match_fit_plane_per_component() -> None:
         assert offsets[lab] == pytest.approx(br, abs=1e-9)
         assert rms[lab] == pytest.approx(rr, abs=1e-9)
         assert bent[lab] == (np.abs(pts @ nr - br).max() > 0.025)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_compressed_contours_give_the_full_trace_rings(seed: int) -> None:
+    """CHAIN_APPROX_SIMPLE contours (run ends) give the same lattice rings as the full
+    pixel chains, with the loop version and the vectorised one."""
+    import mapping_service.segmentation as seg
+
+    rng = np.random.default_rng(seed)
+    comp = rng.random((40, 50)) < (0.75 if seed % 2 else 0.9)
+    if seed >= 2:
+        comp = seg._break_diagonal_contacts(comp)
+    h, w = comp.shape
+    lat = np.zeros((2 * h + 3, 2 * w + 3), np.uint8)
+    lat[2:-1:2, 2:-1:2] = comp
+    lat = cv2.dilate(lat, np.ones((3, 3), np.uint8))
+    full, _ = cv2.findContours(lat, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_NONE)
+    simple, _ = cv2.findContours(lat, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+    assert len(full) == len(simple) > 10
+    assert sum(c.shape[0] for c in simple) < sum(c.shape[0] for c in full)
+    pq, rid = seg._lattice_rings(simple, lat)
+    for k, (cf, cs) in enumerate(zip(full, simple, strict=True)):
+        ref = seg._lattice_ring(cf, lat)
+        np.testing.assert_array_equal(seg._lattice_ring_list(cs, lat), ref)
+        np.testing.assert_array_equal(pq[rid == k], ref)
