@@ -14,8 +14,11 @@ The message is a ``FootholdSet`` of 20 footholds with 8 vertices each
   and keeps up over a ``--trial-s`` trial (its publish-to-decoded delay grows
   by less than 5 % of the trial from the first to the last quarter), with
   the default queue bounds (HWM 100 per end). Each trial also reports the
-  received rate, the delay statistics, the machine's load and the
-  subscriber's CPU time per set (all its threads, and its Python thread).
+  received rate, the delay statistics, the machine's load, the subscriber's
+  CPU time per set (all its threads, and its Python thread) and the rate the
+  publisher achieved with its largest lag behind its schedule (it sleeps
+  until 0.1 ms before each send time, then spins, and catches up after a
+  late wake-up).
 
 Anchors (same run, same object): plain ``pickle`` (``dumps`` + ``loads``, no
 validation) for encode / decode; for the round trip, pickle bytes over a bare
@@ -202,6 +205,7 @@ def _publisher(ep_pub: str, ep_ctl: str, n_f: int, n_v: int, seed: int, max_s: f
     ctl.setsockopt(zmq.LINGER, 0)
     ctl.bind(ep_ctl)
     warm = codec.encode(FootholdSet(Header(seq=0, frame_id="warmup"), ()))
+    span_ns = max_lag_ns = 0
     end = time.monotonic() + max_s
     try:
         while time.monotonic() < end:
@@ -212,6 +216,9 @@ def _publisher(ep_pub: str, ep_ctl: str, n_f: int, n_v: int, seed: int, max_s: f
             if cmd[0] == "quit":
                 ctl.send_string("bye")
                 break
+            if cmd[0] == "stats":  # of the last trial: send span (s), largest lag (ms)
+                ctl.send_string(f"{span_ns * 1e-9} {max_lag_ns * 1e-6}")
+                continue
             rate, n, trial = float(cmd[1]), int(cmd[2]), int(cmd[3])
             # Frames are encoded in advance: encoding must not limit the publish rate.
             # map_stamp_ns carries the trial number, so late markers of a trial are ignored.
@@ -224,14 +231,17 @@ def _publisher(ep_pub: str, ep_ctl: str, n_f: int, n_v: int, seed: int, max_s: f
             # subscriber can compute each set's delay from its scheduled send time.
             t0 = time.monotonic_ns()
             period_ns = 1e9 / rate
+            max_lag_ns = 0
             for i, data in enumerate(frames):
                 target = t0 + int(i * period_ns)
                 wait_s = (target - time.monotonic_ns()) * 1e-9
                 if wait_s > 2e-4:  # sleep, not spin: the subscriber shares the cores
                     time.sleep(wait_s - 1e-4)
-                while time.monotonic_ns() < target:
+                while (now := time.monotonic_ns()) < target:
                     pass
+                max_lag_ns = max(max_lag_ns, now - target)
                 pub.publish_bytes(data)
+            span_ns = time.monotonic_ns() - t0
             done = codec.encode(FootholdSet(Header(seq=n, stamp_ns=t0, frame_id="done"), (),
                                             map_stamp_ns=trial))
             for _ in range(20):
@@ -446,11 +456,18 @@ def _sustained(args: argparse.Namespace, report: BenchReport, case: dict[str, An
                 seqs.append(fs.header.seq)
             cpu1, _ = sched.read()
             main1 = time.thread_time_ns()
+            ctl.send_string("stats")
+            if not ctl.poll(60_000):
+                raise RuntimeError("publisher did not answer")
+            pub_span_s, pub_lag_ms = (float(x) for x in ctl.recv_string().split())
             lost = n - len(set(seqs))
             in_order = seqs == sorted(seqs)
             c = {**case, "rate_hz": rate}
             report.add_value(c, "footholds", "lost_messages", "1", lost)
             report.add_value(c, "machine", "load_avg_1min", "1", load_1min)
+            # Did the publisher keep its schedule (sleep granularity, its own CPU share)?
+            report.add_value(c, "publisher", "sent_rate_hz", "Hz", (n - 1) / max(pub_span_s, 1e-9))
+            report.add_value(c, "publisher", "max_schedule_lag", "ms", pub_lag_ms)
             if seqs:  # CPU of the subscriber process per set received: all threads, Python's
                 report.add_value(c, "footholds", "subscriber_cpu_per_set", "ms",
                                  (cpu1 - cpu0) * 1e-6 / len(seqs))
