@@ -152,6 +152,8 @@ log = logging.getLogger(__name__)
 _SQRT2 = math.sqrt(2.0)
 #: Interleaved accumulators per cell in the scatter-adds (see ElevationMap._fuse).
 _LANES = 4
+#: Complex type whose real and imaginary parts carry two sums in one index_add_ pass.
+_COMPLEX = {torch.float32: torch.complex64, torch.float64: torch.complex128}
 
 
 class MapInputError(FootholdsError, ValueError):
@@ -460,10 +462,10 @@ class ElevationMap:
         return self._t_last
 
     def _lanes(self, n: int) -> torch.Tensor:
-        """``2 (arange(n) % _LANES)`` (int32), cached (grows to the largest frame, no further)."""
+        """``2 c1 (arange(n) % _LANES)`` (int32), cached (grows to the largest frame only)."""
         if self._lane_cache.shape[0] < n:
             self._lane_cache = (torch.arange(n, dtype=torch.int32, device=self._device)
-                                % _LANES) * 2
+                                % _LANES) * (2 * self._c1)
         return self._lane_cache[:n]
 
     def _work(self, name: str, n: int, dtype: torch.dtype) -> torch.Tensor:
@@ -703,10 +705,11 @@ class ElevationMap:
 
         r = cfg.noise.height_variance_m2(depth, float(rot[2, 0]),
                                          out=self._work("r", n_pts, dtype))
-        w = torch.reciprocal(r, out=self._work("w", n_pts, dtype))
+        wc = self._work("wc", 2 * n_pts, dtype).view(n_pts, 2)
+        torch.reciprocal(r, out=wc[:, 0])
         if weights is not None:
-            w *= weights
-        n_acc, n_fused, n_reseed, n_kept = self._fuse(cell, zr, r, w, weights, t, tz)
+            wc[:, 0] *= weights
+        n_acc, n_fused, n_reseed, n_kept = self._fuse(cell, zr, r, wc, weights, t, tz)
         return UpdateStats(n_input=n_input, n_kept=n_kept, n_accepted=n_acc,
                            n_rejected=n_kept - n_acc, n_fused_cells=n_fused,
                            n_reseeded_cells=n_reseed, n_visibility_cells=n_vis,
@@ -804,16 +807,19 @@ class ElevationMap:
             self._p.add_(hit.to(self._dtype), alpha=cfg.visibility_variance_m2)
         return n_hit
 
-    def _fuse(self, cell: torch.Tensor, zr: torch.Tensor, r: torch.Tensor, w: torch.Tensor,
+    def _fuse(self, cell: torch.Tensor, zr: torch.Tensor, r: torch.Tensor, wc: torch.Tensor,
               weights: torch.Tensor | None, t: float, tz: float) -> tuple[int, int, int, int]:
         """Gate against the prior, fuse in information form, re-seed changed or empty cells.
 
-        ``zr`` are point heights relative to the sensor height ``tz``.
+        ``zr`` are point heights relative to the sensor height ``tz``; ``wc`` is
+        an ``(N, 2)`` buffer whose column 0 holds the weights ``w`` (column 1 is
+        written here).
         """
         cfg = self._cfg
         c1 = self._c1
         g2 = cfg.mahalanobis_gate**2
         n_pts = cell.shape[0]
+        w = wc[:, 0]
         pair = self._work("pair", 2 * n_pts, self._dtype).view(2, n_pts)
         ne = torch.index_select(self._h - tz, 0, cell, out=pair[0])
         ne -= zr  # h - z: minus the innovation
@@ -821,67 +827,73 @@ class ElevationMap:
         lhs = torch.index_select(self._p.neg(), 0, cell, out=pair[1])
         lhs.addcmul_(ne, ne, value=1.0 / g2)
         acc = torch.le(lhs, r, out=self._work("flags", 2 * n_pts, torch.bool)[n_pts:])
-        # One index per point carries its cell, a lane and the gate decision: bin
-        # 2 (lanes cell + lane) + accepted. The sums over accepted and rejected points come
-        # out of the same pass, and the counts of one bincount. Lanes are interleaved copies
-        # of the grid, added up afterwards, used when the frame is dense: consecutive points
-        # mostly share a cell, and adding them into one slot is a chain of dependent
-        # read-modify-writes (~2.5x slower on a CPU).
+        # One bin index per point carries its cell, a lane and the gate decision:
+        # cell + c1 (2 lane + accepted). One bincount gives the counts, one complex
+        # index_add_ the sums of w and w (h - z), of accepted and rejected points alike.
+        # Lanes are interleaved copies of the grid, added up afterwards, used when the
+        # frame is dense: consecutive points mostly share a cell, and adding them into one
+        # slot is a chain of dependent read-modify-writes (~2.5x slower on a CPU).
         lanes = _LANES if n_pts >= 8 * c1 else 1
         bins = 2 * lanes * c1
         idx = self._work("ints", 3 * n_pts, torch.int32)[:n_pts]  # the ij rows are dead here
         if lanes > 1:
-            torch.add(self._lanes(n_pts), acc, out=idx)
+            torch.add(self._lanes(n_pts), acc, alpha=c1, out=idx)
         else:
-            idx.copy_(acc)
-        idx.add_(cell, alpha=2 * lanes)
+            torch.mul(acc, c1, out=idx)
+        idx += cell
+        torch.mul(w, ne, out=wc[:, 1])
+        sums = self._work("bins", bins, _COMPLEX[self._dtype])
+        sums.zero_()
+        sums.index_add_(0, idx, torch.view_as_complex(wc))
+        by_bin = torch.view_as_real(sums)  # (bins, 2): sum w, sum w (h - z)
+        if weights is None:
+            counts = torch.bincount(idx, minlength=bins).to(self._dtype)
+        else:
+            counts = torch.zeros(bins, dtype=self._dtype, device=self._device)
+            counts.index_add_(0, idx, weights)
 
-        def cell_sum(src: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
-            """Per-cell sums of ``src`` (None: counts), (all points, accepted points)."""
-            if src is None:
-                out = torch.bincount(idx, minlength=bins).to(self._dtype)
-            else:
-                out = self._work("bins", bins, self._dtype)
-                out.zero_()
-                out.index_add_(0, idx, src)
-            by_gate = out.view(c1, lanes, 2).sum(dim=1) if lanes > 1 else out.view(c1, 2)
-            return by_gate.sum(dim=1), by_gate[:, 1].contiguous()
+        def by_gate(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+            """(all points, accepted points) per cell from per-bin sums ``x`` (bins, ...)."""
+            x = x.view(lanes, 2, c1, *x.shape[1:])
+            x = x.sum(dim=0) if lanes > 1 else x[0]
+            return x[0] + x[1], x[1]
 
-        n_all_c, n_acc_c = cell_sum(weights)
-        w_acc_c = cell_sum(w)[1]
-        wne_c = cell_sum(ne.mul_(w))[1]  # ne is not needed afterwards
-        # The cell logic runs on the cells this frame touched only (K of them).
+        n_all_c, n_acc_c = by_gate(counts)
+        w_acc_c, wne_c = by_gate(by_bin)[1].unbind(1)
+        # The cell logic runs on the cells this frame touched only (K of them), and writes
+        # every touched cell back (unchanged where it neither fuses nor re-seeds).
         seen = ((n_all_c > 0) & self._inner).nonzero().squeeze(1)
-        n_all, n_acc_k = n_all_c[seen], n_acc_c[seen]
-        w_acc_k, wne_k = w_acc_c[seen], wne_c[seen]
-        p_k, h_k = self._p[seen], self._h[seen]
+
+        def at(x: torch.Tensor) -> torch.Tensor:
+            return x.index_select(0, seen)
+
+        n_all, n_acc_k, w_acc_k, wne_k = at(n_all_c), at(n_acc_c), at(w_acc_c), at(wne_c)
+        p_k, h_k = at(self._p), at(self._h)
         valid = torch.isfinite(p_k)
         n_rej = n_all - n_acc_k
         # Frames in a row in which the rejected points outnumbered the accepted ones, and
         # the rejected points of those frames.
         disagree = n_rej > n_acc_k
-        rej = torch.where(disagree, self._rej[seen] + n_rej, 0.0)
-        rej_frames = torch.where(disagree, self._rej_frames[seen] + 1, 0)
-        self._rej[seen] = rej
-        self._rej_frames[seen] = rej_frames
+        rej = torch.where(disagree, at(self._rej) + n_rej, 0.0)
+        rej_frames = torch.where(disagree, at(self._rej_frames) + 1, 0)
+        self._rej.index_copy_(0, seen, rej)
+        self._rej_frames.index_copy_(0, seen, rej_frames)
         changed = (rej_frames >= cfg.reseed_frames) & (rej >= cfg.reseed_min_points)
         reseed = ~valid | changed
         fuse = valid & (n_acc_k > 0) & ~reseed
-        fc = seen[fuse]
-        info = torch.reciprocal(p_k[fuse]) + w_acc_k[fuse]
-        self._h[fc] = h_k[fuse] - wne_k[fuse] / info
-        self._p[fc] = torch.reciprocal(info).clamp_min_(cfg.min_variance_m2)
-        n_acc_f = n_acc_k[fuse]
-        self._count[fc] += n_acc_f.round().to(torch.int32)
-        self._t_cell[fc] = t
-        n_fused = int(fc.shape[0])
-        n_accepted = int(n_acc_f.sum().round())
-        rc = seen[reseed]
-        n_reseed = int(rc.shape[0])
-        n_kept = int(n_all.sum().round())
+        info = torch.reciprocal(p_k) + w_acc_k
+        self._h.index_copy_(0, seen, torch.where(fuse, h_k - wne_k / info, h_k))
+        p_new = torch.reciprocal(info).clamp_min_(cfg.min_variance_m2)
+        self._p.index_copy_(0, seen, torch.where(fuse, p_new, p_k))
+        n_acc_f = torch.where(fuse, n_acc_k, 0.0)
+        self._count.index_add_(0, seen, n_acc_f.round().to(torch.int32))
+        self._t_cell.index_copy_(0, seen, torch.where(fuse, t, at(self._t_cell)))
+        tally = torch.stack([fuse.sum().to(self._dtype), n_acc_f.sum(),
+                             reseed.sum().to(self._dtype), n_all.sum()])
+        n_fused, n_accepted, n_reseed, n_kept = (int(round(v)) for v in tally.tolist())
         if n_reseed:
             reseed_flat = torch.zeros(c1, dtype=torch.bool, device=self._device)
-            reseed_flat[rc] = True
+            reseed_flat.index_copy_(0, seen, reseed)
             n_accepted += self._reseed(reseed_flat, cell, zr, r, w, weights, t, tz)
         return n_accepted, n_fused, n_reseed, n_kept
 
