@@ -29,8 +29,10 @@ larger than the exact Minkowski erosion.
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
@@ -191,11 +193,19 @@ class Steppability:
 
     Attributes
     ----------
+    cos_inclination : float array
+        Cosine of each local plane's inclination (the normal's z component).
+    variance_m2 : float array
+        Smallest eigenvalue of each window's covariance (squared plane RMS).
+    normal_x_uv, normal_y_uv : float arrays
+        First two components of the unit upward normal (see ``normal_uv``).
     inclination_rad, roughness_m : float arrays
+        ``arccos(cos_inclination)`` and ``sqrt(variance_m2)``, computed on first use (the
+        thresholds compare the cosine and the variance directly).
     normal_uv : (H, W, 3) float array
         Unit upward normal of each cell's local plane in index space: the
         first two components along the row and column axes (see
-        :meth:`GridGeometry.matrix`), the third along z.
+        :meth:`GridGeometry.matrix`), the third along z; stacked on first use.
     curvature_per_m : float array or None
         Positive part of the LoG (only with ``use_curvature``).
     jump : bool array
@@ -207,13 +217,29 @@ class Steppability:
         Steppable cells.
     """
 
-    inclination_rad: np.ndarray
-    roughness_m: np.ndarray
-    normal_uv: np.ndarray
+    cos_inclination: np.ndarray
+    variance_m2: np.ndarray
+    normal_x_uv: np.ndarray
+    normal_y_uv: np.ndarray
     curvature_per_m: np.ndarray | None
     jump: np.ndarray
     crease: np.ndarray
     safe: np.ndarray
+
+    @functools.cached_property
+    def inclination_rad(self) -> np.ndarray:
+        """(H, W) inclination of each local plane, radians."""
+        return np.arccos(np.clip(self.cos_inclination, 0.0, 1.0))
+
+    @functools.cached_property
+    def roughness_m(self) -> np.ndarray:
+        """(H, W) RMS distance of each window's heights to its plane, metres."""
+        return np.sqrt(self.variance_m2)
+
+    @functools.cached_property
+    def normal_uv(self) -> np.ndarray:
+        """(H, W, 3) unit upward normals in index space (rows, columns, z)."""
+        return np.stack([self.normal_x_uv, self.normal_y_uv, self.cos_inclination], axis=-1)
 
 
 @dataclass(frozen=True, eq=False)
@@ -320,14 +346,11 @@ def steppability(
     # Eigenvector (a, b, lam - s): see the module docstring.
     nz = s - lam
     nrm = np.sqrt(a * a + b * b + nz * nz)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        cos_incl = np.where(nrm > 0, nz / nrm, 0.0)
-    incl = np.arccos(np.clip(cos_incl, 0.0, 1.0))
-    rough = np.sqrt(lam)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        inv_n = np.where(nrm > 0, 1.0 / nrm, 0.0)
-    # Upward eigenvector: -(a, b, lam - s).
-    normal_uv = np.stack([-a * inv_n, -b * inv_n, nz * inv_n], axis=-1)
+    inv_n = np.divide(1.0, nrm, out=np.zeros_like(nrm), where=nrm > 0)
+    # Upward unit eigenvector: -(a, b, lam - s) / |.|; its z is the inclination's cosine.
+    nx = -a * inv_n
+    ny = -b * inv_n
+    cos_incl = nz * inv_n
 
     curv = None
     relax = 1.0
@@ -339,9 +362,9 @@ def steppability(
         relax = 1.0 + cfg.hysteresis
 
     def passes(factor: float) -> np.ndarray:
-        ok = (incl <= math.radians(min(cfg.max_inclination_deg * factor, 89.9))) & (
-            rough <= cfg.max_roughness_m * factor
-        )
+        # incl <= limit and rms <= limit, as cos(incl) >= cos(limit) and variance <= limit^2.
+        cos_lim = math.cos(math.radians(min(cfg.max_inclination_deg * factor, 89.9)))
+        ok = (cos_incl >= cos_lim) & (lam <= (cfg.max_roughness_m * factor) ** 2)
         if curv is not None:
             ok &= curv <= cfg.max_curvature_per_m * factor
         return ok
@@ -364,7 +387,7 @@ def steppability(
                     np.abs(np.diff(d, axis=1)) > cfg.max_step_m)
     crease = np.zeros(z.shape, dtype=bool)
     if cfg.max_normal_change_deg > 0:
-        nx, ny, nzz = normal_uv[..., 0], normal_uv[..., 1], normal_uv[..., 2]
+        nzz = cos_incl
         cos_lim = math.cos(math.radians(cfg.max_normal_change_deg))
         dot_x = nx[1:] * nx[:-1] + ny[1:] * ny[:-1] + nzz[1:] * nzz[:-1]
         dot_y = nx[:, 1:] * nx[:, :-1] + ny[:, 1:] * ny[:, :-1] + nzz[:, 1:] * nzz[:, :-1]
@@ -385,7 +408,7 @@ def steppability(
     if cfg.opening_cells >= 2:
         kern = np.ones((cfg.opening_cells, cfg.opening_cells), np.uint8)
         safe = cv2.morphologyEx(safe.astype(np.uint8), cv2.MORPH_OPEN, kern).astype(bool)
-    return Steppability(incl, rough, normal_uv, curv, jump, crease, safe)
+    return Steppability(cos_incl, lam, nx, ny, curv, jump, crease, safe)
 
 
 def recover_edge_cells(
@@ -440,43 +463,51 @@ def recover_edge_cells(
     (H, W) bool
         ``safe`` with the recovered cells set.
     """
-    out = np.asarray(safe, dtype=bool).copy()
-    h, w = out.shape
-    # Flat views: np.take on 1-D arrays is much faster than 2-D fancy indexing.
-    pz = np.ascontiguousarray(plane_height, dtype=np.float64).ravel()
-    su = np.ascontiguousarray(slope_u, dtype=np.float64).ravel()
-    sv = np.ascontiguousarray(slope_v, dtype=np.float64).ravel()
-    z = np.ascontiguousarray(heights, dtype=np.float64).ravel()
-    d = np.ascontiguousarray(step_heights, dtype=np.float64).ravel()
-    of = out.ravel()
-    free = np.asarray(valid, dtype=bool) & ~out
+    h, w = np.shape(safe)
+    # Padded by one cell (outside the map: never safe, never free, flagged by `inmap`) so
+    # the four neighbours of any cell are flat offsets, without bounds checks; flat
+    # arrays because np.take on 1-D arrays is much faster than 2-D fancy indexing.
+    w2 = w + 2
+
+    def pad(a: np.ndarray, dtype: type) -> np.ndarray:
+        out = np.zeros((h + 2, w2), dtype=dtype)
+        out[1:-1, 1:-1] = a
+        return out
+
+    outp = pad(safe, bool)
+    of = outp.ravel()
+    pz = pad(plane_height, np.float64).ravel()
+    su = pad(slope_u, np.float64).ravel()
+    sv = pad(slope_v, np.float64).ravel()
+    z = pad(heights, np.float64).ravel()
+    d = pad(step_heights, np.float64).ravel() if max_step_m > 0 else z
+    inmap = pad(np.ones((h, w), bool), bool).ravel()
+    free = pad(np.asarray(valid, dtype=bool) & ~np.asarray(safe, dtype=bool), bool)
+    free_f = free.ravel()
     cross = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)
     di = np.array([1, -1, 0, 0])[:, None]
     dj = np.array([0, 0, 1, -1])[:, None]
-    copied = False
+    off = np.array([w2, -w2, 1, -1])[:, None]
     for _ in range(rings):
         # The ring: free cells with a safe 4-neighbour (sparse from here on).
-        ring = cv2.dilate(out.view(np.uint8), cross, borderType=cv2.BORDER_CONSTANT,
+        ring = cv2.dilate(outp.view(np.uint8), cross, borderType=cv2.BORDER_CONSTANT,
                           borderValue=0).view(bool) & free
-        ii, jj = np.nonzero(ring)
-        if ii.size == 0:
+        fi = np.flatnonzero(ring)
+        if fi.size == 0:
             break
         # (4, n): the four neighbours of every ring cell.
-        ni = ii + di
-        nj = jj + dj
-        inside = (ni >= 0) & (ni < h) & (nj >= 0) & (nj < w)
-        fi = ii * w + jj
-        fn = np.clip(ni, 0, h - 1) * w + np.clip(nj, 0, w - 1)
+        fn = fi + off
+        inside = inmap.take(fn)
         n_su = su.take(fn)
         n_sv = sv.take(fn)
         pred = pz.take(fn) - n_su * di - n_sv * dj
-        n_safe = inside & of.take(fn)
+        n_safe = of.take(fn)  # False outside the map
         err = np.where(n_safe, np.abs(z.take(fi) - pred), np.inf)
         k = np.argmin(err, axis=0)
-        col = np.arange(ii.size)
+        col = np.arange(fi.size)
         cand = err[k, col] <= tolerance_m
         if max_step_m > 0 and cand.any():
-            cflat = np.zeros(h * w, dtype=bool)
+            cflat = np.zeros(of.size, dtype=bool)
             cflat[fi[cand]] = True
             dc = d.take(fi)
             dn = d.take(fn)
@@ -487,22 +518,19 @@ def recover_edge_cells(
         if cand.any():
             # A recovered cell with a single safe 4-neighbour is a one-cell tooth: it adds
             # outline vertices and, one cell wide, no foothold area after the margin.
-            cflat = np.zeros(h * w, dtype=bool)
+            cflat = np.zeros(of.size, dtype=bool)
             cflat[fi[cand]] = True
-            n_held = (inside & (of.take(fn) | cflat.take(fn))).sum(axis=0)
+            n_held = (of.take(fn) | cflat.take(fn)).sum(axis=0)
             cand &= n_held >= 2
         if not cand.any():
             break
-        if not copied:
-            pz, su, sv = pz.copy(), su.copy(), sv.copy()
-            copied = True
         fc, kc, cc = fi[cand], k[cand], col[cand]
         of[fc] = True
-        free.ravel()[fc] = False
+        free_f[fc] = False
         pz[fc] = pred[kc, cc]
         su[fc] = n_su[kc, cc]
         sv[fc] = n_sv[kc, cc]
-    return out
+    return outp[1:-1, 1:-1].copy()
 
 
 def _mark_pairs(out: np.ndarray, along_rows: np.ndarray, along_cols: np.ndarray) -> None:
@@ -972,7 +1000,7 @@ def extract_regions(
     heights: np.ndarray,
     geometry: GridGeometry,
     config: RegionConfig | None = None,
-    normal_uv: np.ndarray | None = None,
+    normal_uv: np.ndarray | Callable[[], np.ndarray] | None = None,
 ) -> Regions:
     """Connected safe components -> planar polygons with holes, shrunk by the margin.
 
@@ -984,9 +1012,10 @@ def extract_regions(
         Dense heights used for the plane fits (the median-filtered map).
     geometry : GridGeometry
     config : RegionConfig, optional
-    normal_uv : (H, W, 3) array, optional
+    normal_uv : (H, W, 3) array or a callable returning it, optional
         Local normals (:attr:`Steppability.normal_uv`); without them a
-        non-planar component is kept whole.
+        non-planar component is kept whole. A callable is evaluated once, when
+        the first component needs a planar split.
 
     Returns
     -------
@@ -1038,6 +1067,8 @@ def extract_regions(
             ii, jj = np.nonzero(comp)
             xy = org + res * np.column_stack([ii + y0, jj + x0]) @ mat.T
             pts = np.column_stack([xy, z[ii + y0, jj + x0]])
+            if callable(normal_uv):
+                normal_uv = normal_uv()
             nuv = normal_uv[ii + y0, jj + x0]
             nrm = np.column_stack([nuv[:, :2] @ mat.T, nuv[:, 2]])
             planes = _split_planes(pts, nrm, cfg, min_cells)

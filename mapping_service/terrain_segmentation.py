@@ -141,7 +141,9 @@ def segment_terrain(
     step_h = filt.filled if cfg.steppability.step_test_on == "filled" else filt.denoised
     cls = steppability(filt.smoothed, step_h, filt.valid, grid.geometry.resolution_m,
                        cfg.steppability, previous_safe)
-    regs = extract_regions(cls.safe, filt.denoised, grid.geometry, cfg.regions, cls.normal_uv)
+    # The stacked normals are only needed for a planar split: built on demand.
+    regs = extract_regions(cls.safe, filt.denoised, grid.geometry, cfg.regions,
+                           lambda: cls.normal_uv)
     polys: list[np.ndarray] = []
     planes: list[tuple[np.ndarray, float]] = []
     pieces: list[list[np.ndarray | Polygon]] = []
