@@ -84,8 +84,10 @@ branch-and-bound. :meth:`MPFC.reset` forgets it.
 
 from __future__ import annotations
 
+import dataclasses
 import enum
 import functools
+import itertools
 import logging
 import math
 import time
@@ -367,6 +369,7 @@ class StackedFootholds:
     nxt: np.ndarray
     inv_len2: np.ndarray
     ids: np.ndarray
+    source: np.ndarray | None = None
     _cache: dict[str, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
 
     def corner_data(self) -> tuple[np.ndarray, np.ndarray]:
@@ -390,29 +393,26 @@ def _stance_corners(W: StackedFootholds, stance_foot: np.ndarray, R: np.ndarray,
 
 def stack_footholds(footholds: Sequence[ConvexFoothold]) -> StackedFootholds:
     """Stack ``footholds`` (non-empty) for :func:`select_footholds`."""
-    A, c, V, nrm, off, ids = [], [], [], [], [], []
-    for f in footholds:
-        A.append(f.A)
-        c.append(f.c)
-        V.append(f.vertices)
-        nrm.append(f.normal)
-        off.append(f.offset)
-        ids.append(f.foothold_id)
-    nrows = np.array([a.shape[0] for a in A])
-    nverts = np.array([v.shape[0] for v in V])
-    Vs = np.concatenate(V)
-    rows = np.concatenate([[0], np.cumsum(nrows)]).astype(np.intp)
-    verts = np.concatenate([[0], np.cumsum(nverts)]).astype(np.intp)
+    As = [f.A for f in footholds]
+    Vl = [f.vertices for f in footholds]
+    nrows_l = [a.shape[0] for a in As]
+    nverts_l = [v.shape[0] for v in Vl]
+    n = len(As)
+    rows = np.array([0, *itertools.accumulate(nrows_l)], dtype=np.intp)
+    verts = np.array([0, *itertools.accumulate(nverts_l)], dtype=np.intp)
+    Vs = np.concatenate(Vl)
     nxt = np.arange(1, Vs.shape[0] + 1)
     nxt[verts[1:] - 1] = verts[:-1]
     edge = Vs[nxt, :2] - Vs[:, :2]
     len2 = np.einsum("ij,ij->i", edge, edge)
-    inv = np.where(len2 > 0, 1.0 / np.where(len2 > 0, len2, 1.0), 0.0)
-    A_all, c_all = np.concatenate(A), np.concatenate(c)
-    return StackedFootholds(A=A_all, c=c_all, V=Vs,
-                            normals=np.array(nrm), offsets=np.array(off), nrows=nrows,
-                            nverts=nverts, rows=rows, verts=verts, nxt=nxt, inv_len2=inv,
-                            ids=np.array(ids, dtype=np.int64))
+    inv = np.divide(1.0, len2, out=np.zeros_like(len2), where=len2 > 0)
+    return StackedFootholds(A=np.concatenate(As), c=np.concatenate([f.c for f in footholds]),
+                            V=Vs, normals=np.array([f.normal for f in footholds]),
+                            offsets=np.array([f.offset for f in footholds], dtype=float),
+                            nrows=np.array(nrows_l), nverts=np.array(nverts_l), rows=rows,
+                            verts=verts, nxt=nxt, inv_len2=inv,
+                            ids=np.array([f.foothold_id for f in footholds], dtype=np.int64),
+                            source=np.arange(n, dtype=np.intp))
 
 
 def select_footholds(
@@ -451,31 +451,60 @@ def select_footholds(
     distances_m : (len(footholds),) array
         Distance of every given foothold to the anchor.
     """
+    kept, dist = _select(footholds, stance_foot, R, anchor_xy, radius_m, max_count, stacked,
+                         need_distances=True)
+    assert dist is not None
+    return kept, dist
+
+
+def _select(
+    footholds: Sequence[ConvexFoothold],
+    stance_foot: np.ndarray,
+    R: np.ndarray,
+    anchor_xy: np.ndarray,
+    radius_m: float,
+    max_count: int,
+    stacked: StackedFootholds | None,
+    need_distances: bool,
+) -> tuple[FootholdArrays, np.ndarray | None]:
+    """:func:`select_footholds`; without ``need_distances`` the distances may be skipped.
+
+    They are skipped when no more than ``max_count`` footholds are given and
+    every vertex lies within ``radius_m`` of the anchor: every polygon is then
+    within reach and all are kept, as the rule says.
+    """
     if not footholds:
         return FootholdArrays.empty(), np.zeros(0)
     W = stacked if stacked is not None else stack_footholds(footholds)
-    F_s = W.A @ R[:2, :2]
+    n = len(footholds)
+    R2 = R[:2, :2]
+    F_s = W.A @ R2
     c_s = W.c - W.A @ stance_foot[:2]
     V_s = (W.V - stance_foot) @ R
     n_s = W.normals @ R
     offsets = W.offsets - W.normals @ stance_foot
     rows, verts = W.rows, W.verts
-    # Distance from the anchor to each polygon: 0 inside, else to the nearest edge.
-    inside = np.maximum.reduceat(F_s @ anchor_xy - c_s, rows[:-1]) <= 0.0
+    dist: np.ndarray | None = None
     a = V_s[:, :2]
-    ab = a[W.nxt] - a
-    t = np.clip(np.einsum("ij,ij->i", anchor_xy - a, ab) * W.inv_len2, 0.0, 1.0)
-    d = np.sqrt(np.sum((a + t[:, None] * ab - anchor_xy) ** 2, axis=1))
-    dist = np.minimum.reduceat(d, verts[:-1])
-    dist[inside] = 0.0
-    n = len(footholds)
-    within = np.flatnonzero(dist <= radius_m)
-    if within.shape[0] > max_count:
-        within = np.sort(within[np.argsort(dist[within], kind="stable")[:max_count]])
-    if within.shape[0] == n:
+    if need_distances or n > max_count or float(
+            np.max(np.sum((a - anchor_xy) ** 2, axis=1))) > radius_m * radius_m:
+        # Distance from the anchor to each polygon: 0 inside, else to the nearest edge.
+        inside = np.maximum.reduceat(F_s @ anchor_xy - c_s, rows[:-1]) <= 0.0
+        ab = a[W.nxt] - a
+        t = np.clip(np.einsum("ij,ij->i", anchor_xy - a, ab) * W.inv_len2, 0.0, 1.0)
+        d = np.sqrt(np.sum((a + t[:, None] * ab - anchor_xy) ** 2, axis=1))
+        dist = np.minimum.reduceat(d, verts[:-1])
+        dist[inside] = 0.0
+        within = np.flatnonzero(dist <= radius_m)
+        if within.shape[0] > max_count:
+            within = np.sort(within[np.argsort(dist[within], kind="stable")[:max_count]])
+        n_within = within.shape[0]
+    else:
+        n_within = n
+    if n_within == n:
         kept = FootholdArrays(Fs=F_s, cs=c_s, row_start=rows, normal=n_s, offset=offsets,
                               vertices=V_s, vert_start=verts, foothold_id=W.ids,
-                              source_index=np.arange(n),
+                              source_index=W.source if W.source is not None else np.arange(n),
                               corner_source=functools.partial(_stance_corners, W, stance_foot,
                                                               R, None, None))
         return kept, dist
@@ -593,15 +622,70 @@ class Condensed:
     """Condensed QP data plus the affine map back to states.
 
     ``X = X0 + Gx @ z`` with ``X`` of shape (N, K, 4) flattened; ``z`` holds
-    ``[u (N (K-1)), p_xy (2 (N-1)), slack (0 or 1)]``.
+    ``[u (N (K-1)), p_xy (2 (N-1)), slack (0 or 1)]``. The fast path of
+    :func:`condense` does not form ``Gx``; :meth:`states` evaluates the map
+    directly and ``X0`` / ``Gx`` are computed on first access.
     """
 
     miqp: CondensedMIQP
-    X0: np.ndarray
-    Gx: np.ndarray
     n_u: int
     p_cols: np.ndarray
     slack_col: int | None
+    _X0: np.ndarray | None = field(default=None, repr=False)
+    _Gx: np.ndarray | None = field(default=None, repr=False)
+    _parts: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = field(
+        default=None, repr=False)
+    _cache: dict[str, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
+
+    def _expand(self) -> None:
+        # Mode 1: X1 = X1free + Gam0 u1; tail: T x_{1,K} + C z (see TailStructure).
+        assert self._parts is not None
+        X1free, Gam0, T, C, Xt_free = self._parts
+        N = C.shape[0] + 1
+        K = Gam0.shape[0]
+        nz = C.shape[-1]
+        X0 = np.empty((N, K, 4))
+        X0[0] = X1free
+        X0[1:] = Xt_free.reshape(N - 1, K, 4)
+        Gx = np.empty((N, K, 4, nz))
+        Gx[0] = 0.0
+        Gx[0, :, :, : K - 1] = Gam0
+        Gx[1:] = C
+        Gx[1:, :, :, : K - 1] += T @ Gam0[K - 1]
+        self._cache["X0"], self._cache["Gx"] = X0, Gx
+
+    @property
+    def X0(self) -> np.ndarray:  # noqa: N802 - the module's symbol
+        """(N, K, 4) free response."""
+        if self._X0 is not None:
+            return self._X0
+        if "X0" not in self._cache:
+            self._expand()
+        return self._cache["X0"]
+
+    @property
+    def Gx(self) -> np.ndarray:  # noqa: N802 - the module's symbol
+        """(N, K, 4, nz) forced response."""
+        if self._Gx is not None:
+            return self._Gx
+        if "Gx" not in self._cache:
+            self._expand()
+        return self._cache["Gx"]
+
+    def states(self, z: np.ndarray) -> np.ndarray:
+        """ALIP states (N, K, 4) of the plan ``z`` (nz,)."""
+        if self._parts is None or self._X0 is not None:
+            nz = self.Gx.shape[-1]
+            return (self.X0.reshape(-1) + self.Gx.reshape(-1, nz) @ z).reshape(self.X0.shape)
+        X1free, Gam0, T, C, Xt_free = self._parts
+        N, K = C.shape[0] + 1, Gam0.shape[0]
+        out = np.empty((N, K, 4))
+        out[0] = X1free
+        out[0] += Gam0 @ z[: K - 1]
+        xt = T.reshape(-1, 4) @ out[0, K - 1]
+        xt += C.reshape(xt.shape[0], -1) @ z
+        out[1:] = xt.reshape(N - 1, K, 4)
+        return out
 
 
 def _propagators(Ad: np.ndarray, Bd: np.ndarray, K: int, cache: bool = True,
@@ -672,6 +756,12 @@ class TailStructure:
     CT: np.ndarray | None = field(default=None, repr=False)
     TT: np.ndarray | None = field(default=None, repr=False)
     Lw: np.ndarray | None = field(default=None, repr=False)
+    #: CoM position rows of the tail, (2, (N-1) K, 4) of ``T`` and (2, (N-1) K, nz) of ``C``.
+    T_pos: np.ndarray | None = field(default=None, repr=False)
+    C_pos: np.ndarray | None = field(default=None, repr=False)
+    #: ``Lw[1:]`` as one (rows, 4) block per tail knot, for the reference's cost rows.
+    static: dict[tuple[str, ...], _StaticRows] = field(default_factory=dict, repr=False,
+                                                       compare=False)
 
 
 def _layout(prob: MPFCProblem) -> tuple[int, int, np.ndarray, int | None]:
@@ -738,10 +828,12 @@ def tail_structure(prob: MPFCProblem) -> TailStructure:
     CC = LC.T @ LC + st.P_diag
     CT = LC.T @ LT
     TT = LT.T @ LT
-    for a in (C, T, LT, LC, CC, CT, TT):
+    T_pos = np.ascontiguousarray(T.reshape(-1, 4, 4)[:, :2].transpose(1, 0, 2))
+    C_pos = np.ascontiguousarray(C.reshape(-1, 4, nz)[:, :2].transpose(1, 0, 2))
+    for a in (C, T, LT, LC, CC, CT, TT, T_pos, C_pos):
         a.setflags(write=False)
     return TailStructure(Mfree=Mfree, C=C, A_r=prob.A_r, key=key, T=T, LT=LT, LC=LC, CC=CC,
-                         CT=CT, TT=TT, Lw=Lw)
+                         CT=CT, TT=TT, Lw=Lw, T_pos=T_pos, C_pos=C_pos)
 
 
 def _mode1_response(prob: MPFCProblem) -> tuple[np.ndarray, np.ndarray]:
@@ -814,6 +906,8 @@ class _StaticRows:
     bl_tail: np.ndarray
     bu_tail: np.ndarray
     bl_all: np.ndarray
+    #: CoM-box and no-crossing rows with the tail's constant part (set by ``_box_template``).
+    G_box: np.ndarray | None = None
 
 
 @functools.lru_cache(maxsize=32)
@@ -868,25 +962,22 @@ def condense(prob: MPFCProblem, tail: TailStructure | None = None) -> Condensed:
     """
     par = prob.params
     N, K, S = prob.N, prob.K, prob.n_steps
+    if tail is not None and N > 1 and tail.CC is not None and tail.C_pos is not None:
+        return _condense_fast(prob, tail)
     n_u, nz, p_cols, slack_col = _layout(prob)
     st = _static_rows(par, prob.sides, N, K)
-    if tail is not None and N > 1 and tail.CC is not None:
-        mode1 = _mode1_response(prob)
-        X0, Gx = _states_fast(prob, tail, mode1)
-        H, f, r = _cost_fast(prob, tail, X0, mode1[1])
+    if tail is not None and N > 1:
+        X0, Gx = _states_fast(prob, tail)
     else:
-        if tail is not None and N > 1:
-            X0, Gx = _states_fast(prob, tail)
-        else:
-            X0, Gx = _states_generic(prob)
-        Lw = prob.sqrt_weights()
-        Y = (Lw @ Gx).reshape(N * K * 4, nz)
-        e = (Lw @ (X0 - prob.x_ref)[..., None]).reshape(-1)
-        P = Y.T @ Y
-        P += st.P_diag
-        H = P + P.T
-        f = 2.0 * (Y.T @ e)
-        r = float(e @ e)
+        X0, Gx = _states_generic(prob)
+    Lw = prob.sqrt_weights()
+    Y = (Lw @ Gx).reshape(N * K * 4, nz)
+    e = (Lw @ (X0 - prob.x_ref)[..., None]).reshape(-1)
+    P = Y.T @ Y
+    P += st.P_diag
+    H = P + P.T
+    f = 2.0 * (Y.T @ e)
+    r = float(e @ e)
 
     lb, ub = st.lb.copy(), st.ub.copy()
     if S and prob.eos_center is not None:
@@ -905,7 +996,15 @@ def condense(prob: MPFCProblem, tail: TailStructure | None = None) -> Condensed:
         G[: 2 * g.shape[0], slack_col] = -1.0
         bl = st.bl_all
         bu = np.concatenate([st.lim - x0d, st.lim + x0d, st.bu_tail])
-    miqp = CondensedMIQP(
+    miqp = _miqp(prob, H, f, r, lb, ub, G, bl, bu, p_cols)
+    return Condensed(miqp=miqp, n_u=n_u, p_cols=p_cols, slack_col=slack_col, _X0=X0, _Gx=Gx)
+
+
+def _miqp(prob: MPFCProblem, H: np.ndarray, f: np.ndarray, r: float, lb: np.ndarray,
+          ub: np.ndarray, G: np.ndarray, bl: np.ndarray, bu: np.ndarray,
+          p_cols: np.ndarray) -> CondensedMIQP:
+    par, S = prob.params, prob.n_steps
+    return CondensedMIQP(
         H=H, f=f, r=r, lb=lb, ub=ub, G=G, bl=bl, bu=bu,
         p_cols=p_cols,
         Fs=prob.fh.Fs, cs=prob.fh.cs, row_start=prob.fh.row_start,
@@ -915,7 +1014,72 @@ def condense(prob: MPFCProblem, tail: TailStructure | None = None) -> Condensed:
         corner_source=prob.fh.corner_source,
         step_rows=np.arange(G.shape[0] - S, G.shape[0]),
     )
-    return Condensed(miqp=miqp, X0=X0, Gx=Gx, n_u=n_u, p_cols=p_cols, slack_col=slack_col)
+
+
+def _box_template(prob: MPFCProblem, tail: TailStructure, st: _StaticRows) -> _StaticRows:
+    """``st`` with the CoM-box rows' constant part (the tail's ``C``) filled in (cached)."""
+    hit = tail.static.get(prob.sides)
+    if hit is not None:
+        return hit
+    assert tail.C_pos is not None
+    N, K = prob.N, prob.K
+    n_u, nz, p_cols, slack_col = _layout(prob)
+    nb = N * K - 1
+    gpos = np.zeros((2, nb, nz))
+    gpos[:, K - 1:] = tail.C_pos
+    g = gpos.reshape(2 * nb, nz)
+    if slack_col is None:
+        G = np.concatenate([g, st.G_tail])
+    else:
+        G = np.concatenate([g, -g, st.G_tail])
+        G[: 4 * nb, slack_col] = -1.0
+    G.setflags(write=False)
+    out = dataclasses.replace(st, G_box=G)
+    tail.static[prob.sides] = out
+    return out
+
+
+def _condense_fast(prob: MPFCProblem, tail: TailStructure) -> Condensed:
+    """:func:`condense` with the precomputed tail: only mode 1 is formed per solve."""
+    par = prob.params
+    N, K, S = prob.N, prob.K, prob.n_steps
+    n_u, nz, p_cols, slack_col = _layout(prob)
+    st = _box_template(prob, tail, _static_rows(par, prob.sides, N, K))
+    assert tail.T is not None and tail.T_pos is not None and st.G_box is not None
+    Phi0, Gam0 = _mode1_response(prob)
+    X1free = Phi0 @ prob.x0  # (K, 4)
+    x1K = X1free[K - 1]
+    Xt_free = tail.T.reshape(-1, 4) @ x1K  # ((N-1) K 4,)
+    X0 = np.empty((N, K, 4))
+    X0[0] = X1free
+    X0[1:] = Xt_free.reshape(N - 1, K, 4)
+    H, f, r = _cost_fast(prob, tail, X0, Gam0)
+
+    lb, ub = st.lb, st.ub
+    if S and prob.eos_center is not None:
+        lb, ub = lb.copy(), ub.copy()
+        lb[p_cols[0]] = prob.eos_center - par.end_of_swing_box_m
+        ub[p_cols[0]] = prob.eos_center + par.end_of_swing_box_m
+
+    # CoM box rows (x rows, then y rows, knots 2.. of the horizon): the tail's part is in
+    # the template; mode 1's inputs act on mode 1's knots through Gam0 and on the tail's
+    # through T g.
+    nb = N * K - 1
+    G = st.G_box.copy()
+    gpos = G[: 2 * nb].reshape(2, nb, nz)
+    gpos[:, : K - 1, : K - 1] = Gam0[1:, :2].transpose(1, 0, 2)
+    gpos[:, K - 1:, : K - 1] = tail.T_pos @ Gam0[K - 1]
+    pos = X0.reshape(N * K, 4)[1:, :2].T.reshape(-1)  # (2 nb,)
+    if slack_col is None:
+        bl = np.concatenate([-st.lim - pos, st.bl_tail])
+        bu = np.concatenate([st.lim - pos, st.bu_tail])
+    else:
+        np.negative(G[: 2 * nb, : K - 1], out=G[2 * nb: 4 * nb, : K - 1])
+        bl = st.bl_all
+        bu = np.concatenate([st.lim - pos, st.lim + pos, st.bu_tail])
+    miqp = _miqp(prob, H, f, r, lb, ub, G, bl, bu, p_cols)
+    return Condensed(miqp=miqp, n_u=n_u, p_cols=p_cols, slack_col=slack_col,
+                     _parts=(X1free, Gam0, tail.T, tail.C, Xt_free))
 
 
 @dataclass(frozen=True)
@@ -1018,7 +1182,7 @@ def _as_vector(name: str, value: npt.ArrayLike, n: int) -> np.ndarray:
         raise ValueError(f"{name}: not a numeric vector: {exc}") from exc
     if a.shape != (n,):
         raise ValueError(f"{name}: expected shape ({n},), got {np.shape(value)}")
-    if not np.all(np.isfinite(a)):
+    if not all(map(math.isfinite, a.tolist())):
         raise ValueError(f"{name}: contains NaN or inf")
     return a
 
@@ -1087,6 +1251,12 @@ class MPFC:
         self._Bd_template = np.empty((p.n_modes, 4))
         self._Bd_template[1:] = self.Bd_ss
         self._ref_maps = {side: self._reference_maps(side) for side in ("left", "right")}
+        self._knot_index2 = np.concatenate([self._knot_index, self._knot_index])
+        self._eye_a = np.stack([_EYE4.reshape(-1), self.alip.A.reshape(-1)])
+        self._a_col4 = self.alip.A[:, 3].copy()
+        self._dt_template = np.full(p.n_modes, self.dt_ss)
+        for a in (self._knot_index2, self._eye_a, self._a_col4, self._dt_template):
+            a.setflags(write=False)
         # Knot times of modes 2..N relative to the end of mode 1 (row 0 is overwritten).
         mode = np.arange(p.n_modes, dtype=float)[:, None]
         self._knot_times_tail = ((mode - 1.0) * (p.t_ss_s + p.t_ds_s) + p.t_ds_s
@@ -1157,12 +1327,27 @@ class MPFC:
         Same arguments as :meth:`solve`. Uses (does not change) the memory of
         the previous solve for pruning and the end-of-swing box.
         """
+        return self._build(x0, stance_foot, stance_side, footholds, v_des, t_remaining_s,
+                           yaw_rad)[0]
+
+    def _build(
+        self,
+        x0: npt.ArrayLike,
+        stance_foot: npt.ArrayLike,
+        stance_side: str,
+        footholds: Sequence[ConvexFoothold],
+        v_des: npt.ArrayLike,
+        t_remaining_s: float,
+        yaw_rad: float,
+    ) -> tuple[MPFCProblem, np.ndarray, np.ndarray]:
+        """:meth:`build_problem`, also returning the stance foot (3,) and the yaw rotation."""
         p = self.params
         x0v = _as_vector("x0", x0, 4)
         foot = _as_vector("stance_foot", stance_foot, 3)
         stance_sign(stance_side)
         v = _as_vector("v_des", v_des, 2)
-        if not math.isfinite(float(yaw_rad)):
+        yaw = float(yaw_rad)
+        if not math.isfinite(yaw):
             raise ValueError(f"yaw_rad must be finite, got {yaw_rad!r}")
         t_rem = float(t_remaining_s)
         if not (math.isfinite(t_rem) and -1e-9 <= t_rem <= p.t_ss_s + 1e-9):
@@ -1171,29 +1356,39 @@ class MPFC:
         stacked = self._stacked(footholds)
 
         N, K = p.n_modes, p.n_knots
-        sides, x_start0, x_ref_tail, p_ref = self._reference(v, stance_side)
+        # The reference is affine in v: one product with the precomputed maps gives the
+        # mode-1 start state and its image under A, the tail's states and the footsteps.
+        sides, ref_map = self._ref_maps[stance_side]
+        vx, vy = v.tolist()
+        ref = ref_map @ np.array((vx, vy, 1.0))
+        n_tail = (N - 1) * K * 4
         dt0 = t_rem / (K - 1)
-        # Mode 1 in closed form: expm(A t) = cosh(w t) I + sinh(w t) / w A (A A = w^2 I).
+        # Mode 1 in closed form: expm(A t) = cosh(w t) I + sinh(w t) / w A (A A = w^2 I), at
+        # the knot times (for Phi0) and at the reference's times t_ss - t_rem + t (x_ref[0]).
         w = self.alip.omega
-        A = self.alip.A
-        t0 = dt0 * self._knot_index
-        phi0 = np.multiply.outer(np.cosh(w * t0), _EYE4)
-        phi0 += np.multiply.outer(np.sinh(w * t0) / w, A)  # Ad0^k
+        tt = self._knot_index2 * dt0
+        tt[K:] += p.t_ss_s - t_rem
+        tt *= w
+        cs = np.empty((2 * K, 2))
+        np.cosh(tt, out=cs[:, 0])
+        np.sinh(tt, out=cs[:, 1])
+        cs[:, 1] /= w
+        phi0 = (cs[:K] @ self._eye_a).reshape(K, 4, 4)  # Ad0^k
+        x_ref = np.empty((N, K, 4))
+        x_ref[0] = cs[K:] @ ref[:8].reshape(2, 4)
+        x_ref[1:] = ref[8:8 + n_tail].reshape(N - 1, K, 4)
+        p_ref = ref[8 + n_tail:].reshape(N - 1, 3)
         Ad = self._Ad_template.copy()
         Ad[0] = phi0[1]
-        Bd = self._Bd_template.copy()
         # B_d = A^-1 (A_d - I) B with B = e_4: (cosh - 1) / w^2 A e_4 + sinh / w e_4.
-        Bd[0] = ((phi0[1, 0, 0] - 1.0) / (w * w)) * A[:, 3]
-        Bd[0, 3] += math.sinh(w * dt0) / w
-        dt = np.full(N, self.dt_ss)
+        c1, s1 = cs[1].tolist()
+        Bd = self._Bd_template.copy()
+        Bd[0] = self._a_col4 * ((c1 - 1.0) / (w * w))
+        Bd[0, 3] += s1
+        dt = self._dt_template.copy()
         dt[0] = dt0
-        x_ref = np.empty((N, K, 4))
-        tau = (p.t_ss_s - t_rem) + t0
-        x_ref[0] = np.multiply.outer(np.cosh(w * tau), x_start0)
-        x_ref[0] += np.multiply.outer(np.sinh(w * tau) / w, A @ x_start0)
-        x_ref[1:] = x_ref_tail
 
-        R = rot_z(float(yaw_rad))
+        R = rot_z(yaw)
         mem = self._same_stance_memory(stance_side, foot)
         eos = None
         if mem is not None:
@@ -1203,31 +1398,21 @@ class MPFC:
                 eos = prev_next[:2].copy()
         else:
             anchor = p_ref[0, :2] if N > 1 else np.zeros(2)
-        kept, _ = select_footholds(footholds, foot, R, anchor, p.reach_radius_m,
-                                   p.max_footholds, stacked)
-        return MPFCProblem(
+        kept = _select(footholds, foot, R, anchor, p.reach_radius_m, p.max_footholds,
+                       stacked, need_distances=False)[0]
+        prob = MPFCProblem(
             params=p, x0=x0v, sides=sides, dt=dt, Ad=Ad, Bd=Bd,
             A_r=self.reset_map.A_r, B_r=self._B_r_xy,
             x_ref=x_ref, p_ref=p_ref, Q=self.Q, Qf=self.Qf, fh=kept, eos_center=eos,
             sqrt_w=self._sqrt_w, phi0=phi0,
         )
+        return prob, foot, R
 
-    def _reference(
-        self, v: np.ndarray, stance_side: str
-    ) -> tuple[tuple[str, ...], np.ndarray, np.ndarray, np.ndarray]:
-        """Sides, mode-1 start state, reference of modes 2..N and footsteps.
+    def _reference_maps(self, stance_side: str) -> tuple[tuple[str, ...], np.ndarray]:
+        """The reference as one linear map of ``(v_x, v_y, 1)``.
 
-        All are affine in ``v``: one product with the maps precomputed by
-        :meth:`_reference_maps`.
-        """
-        sides, xs, tail, pref = self._ref_maps[stance_side]
-        w3 = np.array([v[0], v[1], 1.0])
-        return sides, xs @ w3, tail @ w3, pref @ w3
-
-    def _reference_maps(
-        self, stance_side: str
-    ) -> tuple[tuple[str, ...], np.ndarray, np.ndarray, np.ndarray]:
-        """The reference pieces of :meth:`_reference` as linear maps of ``(v_x, v_y, 1)``.
+        Rows: the mode-1 start state ``x_s`` (4), ``A x_s`` (4), the reference
+        states of modes 2..N ((N-1) K 4) and the reference footsteps ((N-1) 3).
 
         The orbit solves a linear system whose right-hand side is affine in
         ``v`` (the step vectors are), so evaluating at ``v = 0`` and the two
@@ -1245,13 +1430,13 @@ class MPFC:
             p_ref = np.cumsum([orb.step(sides[j]) for j in range(N - 1)], axis=0) if N > 1 \
                 else np.zeros((0, 3))
             parts.append((orb.start_state(sides[0]), tail, np.asarray(p_ref, dtype=float)))
-        maps = []
-        for i in range(3):
-            c, ex, ey = parts[0][i], parts[1][i], parts[2][i]
-            m = np.stack([ex - c, ey - c, c], axis=-1)
-            m.setflags(write=False)
-            maps.append(m)
-        return sides, maps[0], maps[1], maps[2]
+        # Rows: the mode-1 start state x_s, A x_s, the tail's reference states, the footsteps.
+        flat = [np.concatenate([part[0], self.alip.A @ part[0], part[1].reshape(-1),
+                                part[2].reshape(-1)]) for part in parts]
+        c, ex, ey = flat
+        m = np.stack([ex - c, ey - c, c], axis=-1)
+        m.setflags(write=False)
+        return sides, m
 
     def _stacked(self, footholds: Sequence[ConvexFoothold]) -> StackedFootholds | None:
         """Stacked footholds, reused while the caller passes the same foothold objects."""
@@ -1272,7 +1457,7 @@ class MPFC:
         m = self._memory
         if m is None or m.stance_side != stance_side:
             return None
-        if np.linalg.norm(m.stance_foot - foot) > 0.05:
+        if math.dist(m.stance_foot.tolist(), foot.tolist()) > 0.05:
             return None
         return m
 
@@ -1334,10 +1519,8 @@ class MPFC:
         """
         t_start = self._clock()
         p = self.params
-        prob = self.build_problem(x0, stance_foot, stance_side, footholds, v_des,
-                                  t_remaining_s, yaw_rad=yaw_rad)
-        foot = np.asarray(stance_foot, dtype=float).reshape(3)
-        R = rot_z(float(yaw_rad))
+        prob, foot, R = self._build(x0, stance_foot, stance_side, footholds, v_des,
+                                    t_remaining_s, yaw_rad)
         if self._tail is None and prob.N > 1:
             self._tail = tail_structure(prob)
         cond = condense(prob, self._tail)
@@ -1374,22 +1557,28 @@ class MPFC:
             )
         z = res.z
         assert res.assignment is not None
-        states = (cond.X0.reshape(-1) + cond.Gx.reshape(-1, cond.Gx.shape[-1]) @ z).reshape(
-            N, K, 4)
+        states = cond.states(z)
         torques = z[: cond.n_u].reshape(N, K - 1)
-        steps = np.zeros((S, 3))
+        # Footstep heights on the chosen planes, in plain floats (S is small).
+        zl = z.tolist()
+        nrm, off = prob.fh.normal.tolist(), prob.fh.offset.tolist()
+        pcl = cond.p_cols.tolist()
+        rows = []
         for j, a in enumerate(res.assignment):
-            xy = z[cond.p_cols[j]]
-            steps[j, :2] = xy
-            steps[j, 2] = prob.fh.height_at(a, xy)
-        world = foot + steps @ R.T
-        ids = tuple(int(prob.fh.foothold_id[a]) for a in res.assignment)
-        idx = tuple(int(prob.fh.source_index[a]) for a in res.assignment)
-        slack = float(z[cond.slack_col]) if cond.slack_col is not None else 0.0
+            x, y = zl[pcl[j][0]], zl[pcl[j][1]]
+            na = nrm[a]
+            rows.append((x, y, (off[a] - na[0] * x - na[1] * y) / na[2]))
+        steps = np.array(rows, dtype=float).reshape(S, 3)
+        world = steps @ R.T
+        world += foot
+        fid, src = prob.fh.foothold_id.tolist(), prob.fh.source_index.tolist()
+        ids = tuple(fid[a] for a in res.assignment)
+        idx = tuple(src[a] for a in res.assignment)
+        slack = zl[cond.slack_col] if cond.slack_col is not None else 0.0
         status = MPFCStatus.OPTIMAL if res.status == "optimal" else MPFCStatus.BUDGET
         if status is MPFCStatus.BUDGET:
             log.warning("MPFC budget hit after %d QPs: %s", res.qp_count, res.reason)
-        self._memory = _Memory(stance_side, foot.copy(), world.copy(), ids)
+        self._memory = _Memory(stance_side, foot, world.copy(), ids)
         return MPFCSolution(
             status=status, reason=res.reason, footsteps_stance=steps, footsteps_world=world,
             ankle_torques_nm=torques, states=states, knot_times_s=knot_times,

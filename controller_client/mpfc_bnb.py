@@ -56,6 +56,7 @@ valid). DAQP's own mixed-binary mode is not used: it returned wrong
 
 from __future__ import annotations
 
+import functools
 import heapq
 import logging
 import math
@@ -126,6 +127,19 @@ def corners_from_halfspaces(
     return V, ok
 
 
+@functools.lru_cache(maxsize=16)
+def _selector_cached(nz: int, cols: tuple[int, ...]) -> np.ndarray:
+    out = np.zeros((nz, 1 + len(cols)))
+    out[list(cols), 1 + np.arange(len(cols))] = 1.0
+    out.setflags(write=False)
+    return out
+
+
+def _selector(nz: int, p_cols: np.ndarray) -> np.ndarray:
+    """``[0, E]`` (nz, 1 + 2S) with ``E`` selecting the footstep columns (cached)."""
+    return _selector_cached(nz, tuple(p_cols.reshape(-1).tolist()))
+
+
 @dataclass
 class CondensedMIQP:
     """Condensed MPFC MIQP data (see the module docstring).
@@ -189,14 +203,14 @@ class CondensedMIQP:
     _rows: dict[str, np.ndarray] = field(default_factory=dict, init=False, repr=False)
 
     def __post_init__(self) -> None:
-        self._normals_list = self.normal.tolist()
-        self._offsets_list = self.offset.tolist()
-        self._pcol_list = self.p_cols.tolist()
-        nf = self.row_start.shape[0] - 1
-        if (self.Fs.shape != (int(self.row_start[-1]), 2) or self.cs.shape != (self.Fs.shape[0],)
+        rs = self.row_start.tolist()
+        nf = len(rs) - 1
+        if (self.Fs.shape != (rs[-1], 2) or self.cs.shape != (self.Fs.shape[0],)
                 or self.normal.shape != (nf, 3) or self.offset.shape != (nf,)
-                or np.any(np.diff(self.row_start) < 1)):
+                or any(b <= a for a, b in zip(rs[:-1], rs[1:], strict=True))):
             raise ValueError("CondensedMIQP: foothold arrays do not match")
+        self._row_start_list = rs
+        self._lists: tuple[list[list[float]], list[float], list[list[int]]] | None = None
 
     @property
     def F(self) -> list[np.ndarray]:
@@ -300,7 +314,8 @@ class CondensedMIQP:
         return [int(i) for i in np.flatnonzero(viol <= self.primal_tol)]
 
     def big_m_satisfied(self, assignment: Sequence[int], z: np.ndarray,
-                        ball: tuple[list[float], float] | None = None) -> bool:
+                        ball: tuple[list[float], float] | None = None,
+                        viol: np.ndarray | None = None) -> bool:
         """Whether ``z`` satisfies every relaxed (big-M) row of ``assignment``.
 
         The chosen foothold's own rows hold at ``z`` already, so checking all
@@ -308,33 +323,35 @@ class CondensedMIQP:
         ``ball`` (centre (3,) sequence, radius) must contain every foothold's corners:
         each relaxed row is at most the distance from the step to a corner of
         its foothold (unit rows and normals), so a step within ``M - radius``
-        of the centre satisfies them all without the full test.
+        of the centre satisfies them all without the full test. ``viol``: the
+        half-space residuals ``Fs @ P' - cs`` (sum m_i, S) when already known.
         """
         if self.n_footholds <= 1 or self.n_steps == 0:
             return True
         M, tol = self.big_m, self.primal_tol
+        if self._lists is None:
+            self._lists = (self.normal.tolist(), self.offset.tolist(), self.p_cols.tolist())
+        normals, offsets, pcols = self._lists
+        zl = z.tolist()
+        pts = []
+        for j, a in enumerate(assignment):
+            n = normals[a]
+            px, py = zl[pcols[j][0]], zl[pcols[j][1]]
+            pts.append((px, py, (offsets[a] - n[0] * px - n[1] * py) / n[2]))
         if ball is not None and ball[1] <= M:
             # Plain floats: this runs at every leaf.
             (cx, cy, cz), reach2 = ball[0], (M - ball[1]) ** 2
-            zl = z.tolist()
-            inside = True
-            for j, a in enumerate(assignment):
-                n = self._normals_list[a]
-                px, py = zl[self._pcol_list[j][0]], zl[self._pcol_list[j][1]]
-                pz = (self._offsets_list[a] - n[0] * px - n[1] * py) / n[2]
-                if (px - cx) ** 2 + (py - cy) ** 2 + (pz - cz) ** 2 > reach2:
-                    inside = False
-                    break
-            if inside:
+            if all((px - cx) ** 2 + (py - cy) ** 2 + (pz - cz) ** 2 <= reach2
+                   for px, py, pz in pts):
                 return True
-        P = z[self.p_cols]  # (S, 2)
-        chosen = np.asarray(assignment)
-        na = self.normal[chosen]
-        pz = (self.offset[chosen] - np.einsum("ij,ij->i", na[:, :2], P)) / na[:, 2]
-        if float(np.max(self.Fs @ P.T - self.cs[:, None])) > M + tol:
+        P3 = np.array(pts)  # (S, 3)
+        if viol is None:
+            viol = self.Fs @ P3[:, :2].T - self.cs[:, None]
+        if float(viol.max()) > M + tol:
             return False
-        plane = self.normal[:, :2] @ P.T + np.outer(self.normal[:, 2], pz) - self.offset[:, None]
-        return bool(np.max(np.abs(plane)) <= M + tol)
+        plane = self.normal @ P3.T
+        plane -= self.offset[:, None]
+        return float(np.abs(plane).max()) <= M + tol
 
     def corners(self) -> tuple[np.ndarray, np.ndarray]:
         """Polygon corners recomputed from the half-spaces (see :func:`corners_from_halfspaces`).
@@ -366,16 +383,21 @@ class CondensedMIQP:
     def _h_solves(self) -> np.ndarray:
         """``H^-1 [-f, E]`` with ``E`` selecting the footstep columns (cached), (nz, 1 + 2S)."""
         if "h_solves" not in self._rows:
-            cols = self.p_cols.reshape(-1)
-            rhs = np.zeros((self.nz, 1 + cols.shape[0]))
-            rhs[:, 0] = -self.f
-            rhs[cols, 1 + np.arange(cols.shape[0])] = 1.0
+            rhs = _selector(self.nz, self.p_cols).copy()
+            np.negative(self.f, out=rhs[:, 0])
             self._rows["h_solves"] = np.linalg.solve(self.H, rhs)
         return self._rows["h_solves"]
 
     def unconstrained_minimiser(self) -> np.ndarray:
         """``-H^-1 f``: the minimiser of the objective without any constraint."""
         return self._h_solves()[:, 0].copy()
+
+    def bounds_all(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(lower, upper)`` of ``[z; G z]`` stacked (nz + mg,) (cached)."""
+        if "lower_all" not in self._rows:
+            self._rows["lower_all"] = np.concatenate([self.lb, self.bl])
+            self._rows["upper_all"] = np.concatenate([self.ub, self.bu])
+        return self._rows["lower_all"], self._rows["upper_all"]
 
     def step_metric(self) -> np.ndarray:
         """``S_j = E_j H^-1 E_j'`` for each future step, shape (S, 2, 2)."""
@@ -385,10 +407,9 @@ class CondensedMIQP:
     def satisfies_general_rows(self, z: np.ndarray) -> bool:
         """Whether ``z`` meets the simple bounds and the general rows (within ``primal_tol``)."""
         tol = self.primal_tol
-        if np.any(z < self.lb - tol) or np.any(z > self.ub + tol):
-            return False
-        g = self.G @ z
-        return bool(np.all(g >= self.bl - tol) and np.all(g <= self.bu + tol))
+        lower, upper = self.bounds_all()
+        v = np.concatenate([z, self.G @ z])
+        return float((lower - v).max()) <= tol and float((v - upper).max()) <= tol
 
     def objective(self, z: np.ndarray) -> float:
         """The paper's cost at ``z``."""
@@ -430,30 +451,56 @@ class BnBResult:
 
 
 class _NodeSolver:
-    """One DAQP model holding every row; nodes toggle foothold rows by bounds."""
+    """One DAQP model holding every row; nodes toggle foothold rows by bounds.
+
+    A node QP may be given a *cutoff* (the incumbent's cost): DAQP is a dual
+    active-set method whose objective rises monotonically through
+    dual-feasible iterates, each a lower bound on the QP's optimum, and its
+    ``fval_bound`` setting stops it once that bound passes the cutoff. Such a
+    node cannot improve the incumbent and is reported like an infeasible one
+    (``(None, inf)``), usually after a fraction of the iterations.
+    """
 
     def __init__(self, prob: CondensedMIQP) -> None:
         self.prob = prob
-        rows, rhs = prob.foothold_row_blocks()
-        self.n_gen = prob.G.shape[0]
-        self.A = np.vstack([prob.G, rows])
-        nz = prob.nz
-        self.lower = np.concatenate([prob.lb, prob.bl, np.full(rows.shape[0], -INF)])
-        self.upper_base = np.concatenate([prob.ub, prob.bu, np.full(rows.shape[0], INF)])
-        self.off = nz + self.n_gen
-        self.m_total = prob.Fs.shape[0]
+        nz, n_gen, S = prob.nz, prob.G.shape[0], prob.n_steps
+        mt = prob.Fs.shape[0]
+        self.n_gen = n_gen
+        self.off = nz + n_gen
+        self.m_total = mt
+        # Every foothold row of every step, step-major (see foothold_row_blocks).
+        A = np.zeros((n_gen + S * mt, nz))
+        A[:n_gen] = prob.G
+        pc = prob.p_cols.tolist()
+        for j in range(S):
+            A[n_gen + j * mt:n_gen + (j + 1) * mt, pc[j][0]:pc[j][0] + 2] = prob.Fs
+        self.A = A
+        m = nz + A.shape[0]
+        self.lower = np.full(m, -INF)
+        self.lower[:nz] = prob.lb
+        self.lower[nz:self.off] = prob.bl
+        self.upper_base = np.full(m, INF)
+        self.upper_base[:nz] = prob.ub
+        self.upper_base[nz:self.off] = prob.bu
+        self.rhs_full = np.zeros(m)
+        for j in range(S):
+            self.rhs_full[self.off + j * mt:self.off + (j + 1) * mt] = prob.cs
+        self._upper = self.upper_base.copy()
+        self._applied: list[int] = [-1] * S
         self.model = daqp.Model()
-        sense = np.zeros(self.upper_base.shape[0], dtype=np.int32)
-        self.model.setup(prob.H, prob.f, self.A, self.upper_base.copy(), self.lower, sense)
+        self._sense0 = np.zeros(m, dtype=np.int32)
+        self.model.setup(prob.H, prob.f, A, self._upper.copy(), self.lower, self._sense0)
         self.model.settings = {"primal_tol": prob.primal_tol, "eps_prox": 0.0}
+        # DAQP compares its bound with its own objective, which exceeds the nominal
+        # 1/2 z'Hz + f'z by 1/2 f'H^-1 f (checked in the tests).
+        self._offset = float(-0.5 * prob.f @ prob.unconstrained_minimiser()) - prob.r
+        self._bound = INF
         self.qp_count = 0
         self._lam: np.ndarray | None = None
         rs = prob.row_start.tolist()
-        mt = self.m_total
         # Stacked-row range (in the DAQP row order) of step j on foothold a.
         self.ranges = [[(self.off + j * mt + rs[a], self.off + j * mt + rs[a + 1])
-                        for a in range(prob.n_footholds)] for j in range(prob.n_steps)]
-        self.rhs_full = np.concatenate([np.zeros(self.off), rhs])
+                        for a in range(prob.n_footholds)] for j in range(S)]
 
     @property
     def last_working_set(self) -> np.ndarray | None:
@@ -461,26 +508,40 @@ class _NodeSolver:
         lam = self._lam
         if lam is None:
             return None
-        return np.where(lam != 0.0, np.where(lam < 0.0, 3, 1), 0).astype(np.int32)
+        out = (lam != 0.0).astype(np.int32)
+        out[lam < 0.0] = 3
+        return out
 
-    def solve(self, assignment: Sequence[int],
-              warm: np.ndarray | None = None) -> tuple[np.ndarray | None, float]:
+    def _set_cutoff(self, cutoff: float) -> None:
+        bound = cutoff + self._offset if math.isfinite(cutoff) else INF
+        if bound != self._bound:
+            self._bound = bound
+            self.model.settings = {"fval_bound": bound}
+
+    def solve(self, assignment: Sequence[int], warm: np.ndarray | None = None,
+              cutoff: float = math.inf) -> tuple[np.ndarray | None, float]:
         """QP of a node; ``assignment[j] < 0`` marks an unassigned step.
 
         ``warm`` is a DAQP working set (``sense`` flags) to start from, usually
-        the parent's (:attr:`last_working_set`); without it DAQP starts from the
-        previous solve's. Returns ``(z, objective)``; ``(None, inf)`` when
-        infeasible.
+        the parent's (:attr:`last_working_set`); without it DAQP starts from
+        the zero working set. ``cutoff``: see the class docstring. Returns
+        ``(z, objective)``; ``(None, inf)`` when infeasible or cut off.
         """
-        upper = self.upper_base.copy()
+        upper = self._upper
+        applied = self._applied
         for j, a in enumerate(assignment):
+            b = applied[j]
+            if a == b:
+                continue
+            if b >= 0:
+                lo, hi = self.ranges[j][b]
+                upper[lo:hi] = INF
             if a >= 0:
                 lo, hi = self.ranges[j][a]
                 upper[lo:hi] = self.rhs_full[lo:hi]
-        if warm is None:
-            self.model.update(bupper=upper)
-        else:
-            self.model.update(bupper=upper, sense=warm)
+            applied[j] = a
+        self._set_cutoff(cutoff)
+        self.model.update(bupper=upper, sense=self._sense0 if warm is None else warm)
         self.qp_count += 1
         x, fval, flag, info = self.model.solve()
         if flag in _DAQP_OK:
@@ -492,13 +553,17 @@ class _NodeSolver:
 
     def solve_exact_leaf(self, assignment: Sequence[int], warm: np.ndarray | None = None,
                          ball: tuple[list[float], float] | None = None,
+                         cutoff: float = math.inf,
                          ) -> tuple[np.ndarray | None, float]:
         """Leaf QP, exact: re-solved with every big-M row when the first solve violates one."""
-        z, cost = self.solve(assignment, warm)
+        z, cost = self.solve(assignment, warm, cutoff)
         if z is None or self.prob.big_m_satisfied(assignment, z, ball):
             return z, cost
         log.debug("leaf %s violates a big-M row; solving again with all of them", assignment)
-        return solve_assignment(self.prob, assignment, count=self)
+        z, cost = solve_assignment(self.prob, assignment, count=self)
+        if cost >= cutoff:
+            return None, float("inf")
+        return z, cost
 
 
 def solve_assignment(
@@ -540,55 +605,45 @@ def solve_assignment(
     return None, float("inf")
 
 
-def _chol_of_inverse_2x2(S: np.ndarray) -> np.ndarray:
-    """Lower ``L`` with ``L L' = S^-1`` for a symmetric positive-definite 2x2 ``S``."""
-    a, b, d = float(S[0, 0]), float(S[0, 1]), float(S[1, 1])
-    det = a * d - b * b
-    # S^-1 = [[d, -b], [-b, a]] / det
-    p, q, r = d / det, -b / det, a / det
-    l11 = math.sqrt(p)
-    l21 = q / l11
-    return np.array([[l11, 0.0], [l21, math.sqrt(max(r - l21 * l21, 0.0))]])
-
-
 class _Geometry:
-    """Per-solve geometry for child bounds and cheap infeasibility tests.
+    """Per-solve data for child bounds and cheap infeasibility tests.
 
-    * Polygon corners are recomputed from the half-spaces (intersections of
-      consecutive rows) so the bounds never depend on a vertex list that
-      might disagree with the rows; a foothold whose rows do not form such a
-      cycle (``ok`` False) falls back to the half-space bound and is never
-      filtered.
-    * ``delta(j, p)``: ``1/2`` the squared ``S_j^-1``-distance from ``p`` to
-      each polygon, the exact minimum of the quadratic lower model over the
-      polygon (at least the one-half-space bound). The corners and edges in
-      the metric of each step are computed once here, so a call only shifts
-      them by the step's position.
+    * ``delta(j, p)``: for each foothold, ``max_r 1/2 max(0, a_r' p - c_r)^2 /
+      (a_r' S_j a_r)`` over its rows ``r``: the minimum of the quadratic lower
+      model ``1/2 (q - p)' S_j^-1 (q - p)`` over the half-space of row ``r``
+      alone, so a valid lower bound on its minimum over the polygon. (The
+      exact projection onto the polygon is tighter near corners; measured on
+      the benchmark instances it saved under 3 % of the QPs and cost more than
+      it saved.)
     * ``feasible(assign, j)``: which footholds can host step ``j`` given the
       other assigned steps, by the rows of ``G`` that involve footsteps only
       (no crossing) and the simple bounds on footsteps (end-of-swing box),
       each tested on the polygons' extreme values. Only provably infeasible
-      children are removed.
+      children are removed. Polygon corners are recomputed from the
+      half-spaces (intersections of consecutive rows) so the test never
+      depends on a vertex list that might disagree with the rows; a foothold
+      whose rows do not form such a cycle (``ok`` False) is never filtered.
+      Built on first use.
     """
 
     def __init__(self, prob: CondensedMIQP, S_metric: np.ndarray) -> None:
         self.prob = prob
-        nf, S = prob.n_footholds, prob.n_steps
-        V, self.ok = prob.corners()
-        self.all_ok = bool(np.all(self.ok))
-        self.V = V
-        self.nxt = prob.next_row()
         self.starts = prob.row_start[:-1]
         F = prob.Fs
-        # a' S_j a of every stacked row for every step: the one-half-space bound's curvature.
-        self.inv_curv = 0.5 / np.einsum("ri,sij,rj->sr", F, S_metric, F)
-        # S_j^-1 = L_j L_j'; the metric distance is |(q - p) L_j| (2x2 closed form).
-        self.L = np.stack([_chol_of_inverse_2x2(Sj) for Sj in S_metric])
-        # Corners and edges in each step's metric (S, rows, 2).
-        self.VL = np.einsum("rk,skl->srl", V, self.L)
-        self.ab = self.VL[:, self.nxt] - self.VL
-        den = np.einsum("srk,srk->sr", self.ab, self.ab)
-        self.inv_den = np.divide(1.0, den, out=np.zeros_like(den), where=den > 0)
+        # a' S_j a of every stacked row for every step (S_j symmetric 2x2).
+        quad = np.stack([F[:, 0] * F[:, 0], 2.0 * F[:, 0] * F[:, 1], F[:, 1] * F[:, 1]])
+        coef = S_metric.reshape(-1, 4)[:, [0, 1, 3]]
+        self.inv_curv = 0.5 / (coef @ quad)  # (S, rows)
+        self._feas_ready = False
+        self._ball: tuple[list[float], float] | None = None
+        self._ball_done = prob.n_footholds == 0
+
+    def _feasibility_data(self) -> None:
+        prob = self.prob
+        S = prob.n_steps
+        V, ok = prob.corners()
+        self.V, self.ok = V, ok
+        self.all_ok = bool(np.all(ok))
         # Footstep-only rows of G and their per-step coefficients.
         if prob.step_rows is not None:
             rows = prob.step_rows
@@ -600,27 +655,28 @@ class _Geometry:
                                   & np.any(prob.G[:, pc] != 0.0, axis=1))
         self.fs_bl, self.fs_bu = prob.bl[rows], prob.bu[rows]
         # mn/mx[r, j, i]: extremes of row r's step-j term over polygon i.
-        w = prob.G[np.ix_(rows, prob.p_cols.reshape(-1))].reshape(rows.shape[0], S, 2)
+        w = prob.G[rows][:, prob.p_cols.reshape(-1)].reshape(rows.shape[0], S, 2)
         self.uses = np.any(w != 0.0, axis=2)
-        vals = np.einsum("rsk,mk->rsm", w, V)
+        vals = w @ V.T  # (rows, S, corners)
         self.mn = np.minimum.reduceat(vals, self.starts, axis=2)
         self.mx = np.maximum.reduceat(vals, self.starts, axis=2)
         self.ext_min = np.minimum.reduceat(V, self.starts, axis=0)  # (nf, 2)
         self.ext_max = np.maximum.reduceat(V, self.starts, axis=0)
         if not self.all_ok:
-            bad = ~self.ok
+            bad = ~ok
             self.mn[:, :, bad] = -np.inf
             self.mx[:, :, bad] = np.inf
             self.ext_min[bad] = -np.inf
             self.ext_max[bad] = np.inf
-        self._ball: tuple[list[float], float] | None = None
-        self._ball_done = nf == 0
+        self._feas_ready = True
 
     @property
     def ball(self) -> tuple[list[float], float] | None:
         """``(centre, radius)`` of a ball holding every foothold corner in 3D (None if unusable)."""
         if not self._ball_done:
             self._ball_done = True
+            if not self._feas_ready:
+                self._feasibility_data()
             if self.all_ok:
                 prob = self.prob
                 owner = np.repeat(np.arange(prob.n_footholds), np.diff(prob.row_start))
@@ -635,19 +691,12 @@ class _Geometry:
     def delta(self, j: int, p: np.ndarray) -> np.ndarray:
         """Lower bounds (nf,) on the cost increase of putting step ``j`` (now at ``p``) in each."""
         prob = self.prob
-        viol = prob.Fs @ p - prob.cs
+        viol = prob.Fs @ p
+        viol -= prob.cs
         np.maximum(viol, 0.0, out=viol)
-        half = np.maximum.reduceat(viol * viol * self.inv_curv[j], self.starts)
-        w = self.VL[j] - p @ self.L[j]
-        ab = self.ab[j]
-        t = np.einsum("ij,ij->i", w, ab)
-        t *= -self.inv_den[j]
-        np.clip(t, 0.0, 1.0, out=t)
-        w += t[:, None] * ab
-        proj = 0.5 * np.minimum.reduceat(np.einsum("ij,ij->i", w, w), self.starts)
-        proj[half <= 0.0] = 0.0
-        out = np.maximum(proj, half) if self.all_ok else np.where(self.ok, np.maximum(proj, half),
-                                                                   half)
+        viol *= viol
+        viol *= self.inv_curv[j]
+        out = np.maximum.reduceat(viol, self.starts)
         # Guard the bound against the QP's own tolerance.
         out *= 1.0 - 1e-7
         out -= 1e-12
@@ -655,6 +704,8 @@ class _Geometry:
 
     def feasible(self, assign: Sequence[int], j: int) -> np.ndarray:
         """Footholds (nf,) bool that step ``j`` may use given the assigned steps."""
+        if not self._feas_ready:
+            self._feasibility_data()
         prob = self.prob
         tol = 1e-9
         cols = prob.p_cols[j]
@@ -738,26 +789,28 @@ def solve_bnb(
     def result(status: str, lower: float, reason: str) -> BnBResult:
         return BnBResult(status, best_z, best_a, best, lower, qp_count(), nodes, reason)
 
+    starts = prob.row_start[:-1]
+
     def completion(assign: tuple[int, ...], z: np.ndarray) -> tuple[int, ...] | None:
         """A full assignment that ``z`` satisfies, or None."""
+        viol = prob.Fs @ z[prob.p_cols].T  # (sum m_i, S)
+        viol -= prob.cs[:, None]
+        inside = (np.maximum.reduceat(viol, starts, axis=0) <= prob.primal_tol).T.tolist()
         choices = []
-        contained: np.ndarray | None = None
         for j, a in enumerate(assign):
             if a >= 0:
                 choices.append([a])
             else:
-                if contained is None:
-                    contained = prob.containing_all(z)
-                inside = np.flatnonzero(contained[:, j]).tolist()
-                if not inside:
+                opts = [i for i, ok in enumerate(inside[j]) if ok]
+                if not opts:
                     return None
-                choices.append(inside)
+                choices.append(opts)
         # Usually one choice each; try combinations in order, bounded by overlap count.
         stack: list[tuple[int, ...]] = [()]
         for opts in choices:
             stack = [s + (o,) for s in stack for o in opts][:64]
         for full in stack:
-            if prob.big_m_satisfied(full, z):
+            if prob.big_m_satisfied(full, z, viol=viol):
                 return full
         return None
 
@@ -797,7 +850,8 @@ def solve_bnb(
     z_root: np.ndarray | None
     if prob.satisfies_general_rows(z_unc):
         extra_qps += 1
-        z_root, root_cost = z_unc, prob.objective(z_unc)
+        # At -H^-1 f the objective is r + f' z / 2.
+        z_root, root_cost = z_unc, prob.r + 0.5 * float(prob.f @ z_unc)
     else:
         z_root, root_cost = node_solver().solve(unassigned)
     if z_root is None:
@@ -825,58 +879,76 @@ def solve_bnb(
         return geo_cache[0]
 
     counter = 0
-    # Heap entries: (key, counter, assignment, parent's DAQP working set, inherited bounds)
-    heap: list[tuple[float, int, tuple[int, ...], np.ndarray | None, np.ndarray | None]] = []
+    # Heap entries are sibling groups: (key of the group's next child, counter, parent
+    # assignment, branching step, children as (key, foothold) sorted by key, position of
+    # the next child, parent's DAQP working set, inherited bounds). A group is pushed
+    # back with its next child's key when one is popped, so children that the incumbent
+    # prunes are never materialised.
+    Group = tuple[float, int, tuple[int, ...], int, list[tuple[float, int]], int,
+                  "np.ndarray | None", "np.ndarray | None"]
+    heap: list[Group] = []
+    p_cols = prob.p_cols
 
     def branch(assign: tuple[int, ...], z: np.ndarray, cost: float,
                inherited: np.ndarray | None) -> None:
         # Children start DAQP from this node's working set (it stays valid: a child only
         # adds rows).
-        solver = node_solver()
-        warm = solver.last_working_set
-        limit = cutoff()
         nonlocal counter
+        warm = node_solver().last_working_set
+        limit = cutoff()
         free = [j for j in range(S) if assign[j] < 0]
         geo = geometry()
         # Lower bounds for "step j on foothold i" anywhere below this node: this node's
         # bound plus its delta, or an ancestor's when that is larger (all stay valid).
-        bounds = np.full((S, nf), -np.inf) if inherited is None else inherited.copy()
+        bounds = np.empty((S, nf)) if inherited is None else inherited.copy()
+        far = -math.inf
+        j = free[0]
         for jj in free:
-            np.maximum(bounds[jj], cost + geo.delta(jj, z[prob.p_cols[jj]]), out=bounds[jj])
-        # Branch on the step that is farthest (in cost) from every foothold.
-        j = max(free, key=lambda jj: (float(np.min(bounds[jj])), -jj))
-        can = geo.feasible(assign, j)
+            b = geo.delta(jj, z[p_cols[jj]])
+            b += cost
+            if inherited is None:
+                bounds[jj] = b
+            else:
+                np.maximum(bounds[jj], b, out=bounds[jj])
+            # Branch on the step that is farthest (in cost) from every foothold.
+            m = float(bounds[jj].min())
+            if m > far:
+                far, j = m, jj
         keys = bounds[j].tolist()
-        allowed = can.tolist()
-        for i in sorted(range(nf), key=keys.__getitem__):
-            key = keys[i]
-            if key >= limit or not allowed[i]:
-                continue
-            child = assign[:j] + (i,) + assign[j + 1:]
+        allowed = geo.feasible(assign, j).tolist()
+        children = sorted((k, i) for i, k in enumerate(keys) if allowed[i] and k < limit)
+        if children:
             counter += 1
-            heapq.heappush(heap, (key, counter, child, warm, bounds))
+            heapq.heappush(heap, (children[0][0], counter, assign, j, children, 0, warm,
+                                  bounds))
 
     branch(unassigned, z_root, root_cost, None)
     limit = cutoff()
     while heap:
-        key, _, assign, warm, inherited = heapq.heappop(heap)
+        entry = heapq.heappop(heap)
+        key, _, parent, j, children, pos, warm, inherited = entry
         if key >= limit:
             heap.clear()
             break
         if has_budget and budget_hit():
-            heapq.heappush(heap, (key, 0, assign, warm, inherited))
+            heapq.heappush(heap, entry)
             lower = min(heap[0][0], best)
             if best_z is None:
                 return result("budget", lower, "budget exhausted before a feasible assignment")
             return result("budget", lower, "budget exhausted; returning the best incumbent")
+        if pos + 1 < len(children):
+            counter += 1
+            heapq.heappush(heap, (children[pos + 1][0], counter, parent, j, children, pos + 1,
+                                  warm, inherited))
+        assign = parent[:j] + (children[pos][1],) + parent[j + 1:]
         nodes += 1
         is_leaf = -1 not in assign
         if is_leaf and assign in solved_leaves:
             continue
         if is_leaf:
-            z, cost = node_solver().solve_exact_leaf(assign, warm, geometry().ball)
+            z, cost = node_solver().solve_exact_leaf(assign, warm, geometry().ball, limit)
         else:
-            z, cost = node_solver().solve(assign, warm)
+            z, cost = node_solver().solve(assign, warm, limit)
         if z is None or cost >= limit:
             continue
         full = assign if is_leaf else completion(assign, z)

@@ -386,3 +386,44 @@ def test_lazy_corners_and_containment_match_direct_computation() -> None:
         for j in range(miqp.n_steps):
             assert np.flatnonzero(inside[:, j]).tolist() == miqp.containing(j, z)
         assert inside[0, 0] == bool(ok_ref[0])
+
+
+def test_fast_condensing_states_match_generic_map() -> None:
+    """The fast path's states (no Gx formed) equal X0 + Gx z of the generic recursion."""
+    mpfc = MPFC(PARAMS)
+    rng = np.random.default_rng(23)
+    for inst in random_instances(5, 6, seed=21):
+        prob = mpfc.build_problem(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
+                                  inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
+        generic, fast = condense(prob), condense(prob, tail_structure(prob))
+        z = rng.normal(0.0, 1.0, generic.miqp.nz)
+        X = (generic.X0.reshape(-1) + generic.Gx.reshape(-1, z.shape[0]) @ z).reshape(
+            prob.N, prob.K, 4)
+        np.testing.assert_allclose(fast.states(z), X, rtol=1e-11, atol=1e-9)
+        np.testing.assert_allclose(generic.states(z), X, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(fast.Gx, generic.Gx, atol=1e-12)
+        np.testing.assert_allclose(fast.X0, generic.X0, rtol=1e-11, atol=1e-9)
+
+
+def test_node_cutoff_prunes_exactly_above_the_optimum() -> None:
+    """DAQP's objective bound (with its offset) cuts a QP off only above its optimum."""
+    from controller_client.mpfc_bnb import _NodeSolver
+
+    mpfc = MPFC(PARAMS)
+    checked = 0
+    for inst in random_instances(5, 10, seed=31):
+        prob = mpfc.build_problem(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
+                                  inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
+        miqp = condense(prob).miqp
+        solver = _NodeSolver(miqp)
+        for assign in ((0, 1), (2, 3), (4, 0)):
+            z, cost = solver.solve(assign)
+            if z is None:
+                continue
+            eps = 1e-6 * max(1.0, abs(cost))
+            z_hi, cost_hi = solver.solve(assign, cutoff=cost + eps)
+            assert z_hi is not None and cost_hi == pytest.approx(cost, rel=1e-9, abs=1e-9)
+            z_lo, cost_lo = solver.solve(assign, cutoff=cost - eps)
+            assert z_lo is None and cost_lo == float("inf")
+            checked += 1
+    assert checked >= 10
