@@ -171,19 +171,31 @@ class RobotSample:
 
         For backends only (the simulator): external input goes through the
         validating constructor. The caller guarantees what that constructor
-        would check: ``buffer`` is a float64 array of ``13 + k n`` finite
-        values (``k = 3`` with applied torques, else 2) laid out as position
-        (3), unit quaternion (w, x, y, z) (4), linear velocity (3), angular
-        velocity (3), joint positions (n), joint velocities (n) [, applied
-        torques (n)]; ``joint_names`` has no duplicates; ``contacts`` maps
-        str -> bool and is not kept by the caller; ``joint_index`` maps each
-        name to its position (it may be shared by many samples, never
-        modified). The sample takes ``buffer`` over and makes it read-only.
+        would check.
+
+        Parameters
+        ----------
+        time_s : float
+            Robot time, s (finite).
+        buffer : (13 + k n,) float64 array
+            Finite values laid out as base position (3), unit quaternion
+            (w, x, y, z) (4), base linear velocity (3), base angular velocity
+            (3), joint positions (n), joint velocities (n) and, when
+            ``has_applied_torques`` (``k = 3``, else ``k = 2``), applied
+            torques (n). The sample takes it over and makes it read-only.
+        joint_names : tuple of str
+            ``n`` distinct names.
+        contacts : dict str -> bool
+            Not kept or modified by the caller afterwards.
+        joint_index : mapping str -> int
+            Position of each name in ``joint_names``; may be shared by many
+            samples and is never modified.
+        has_applied_torques : bool
 
         Raises
         ------
         RobotError
-            If the buffer's size does not match ``joint_names``.
+            If the buffer's shape does not match ``joint_names``.
         """
         n = len(joint_names)
         if buffer.shape != (_BASE_SIZE + (3 if has_applied_torques else 2) * n,):
