@@ -166,6 +166,10 @@ def run_trial(case_name: str, seed: int, max_time_s: float) -> TrialResult:
         trial_wall_s=wall_s, trial_cpu_s=cpu_s,
         osc_tick_ms=_tick_stats(res.log.osc_times_ms),
         mpfc_solve_ms=_tick_stats(res.log.mpfc_times_ms))
+    # NaN (e.g. a mean velocity of a walk too short to have one) is not JSON: null instead.
+    for k, v in record.items():
+        if isinstance(v, float) and not math.isfinite(v):
+            record[k] = None
     return TrialResult(record, list(res.log.osc_times_ms), list(res.log.mpfc_times_ms))
 
 
@@ -301,11 +305,12 @@ def _case_rows(report: BenchReport, name: str, rows: list[TrialResult]) -> None:
     fall_t = [r["fall_time_s"] for r in recs if r.get("fell") and r.get("fall_time_s")]
     if fall_t:
         report.add_stats(key, "footholds", "fall_time", "s", fall_t)
-    rtf = [r["real_time_factor"] for r in recs if "real_time_factor" in r]
+    rtf = [r["real_time_factor"] for r in recs if r.get("real_time_factor") is not None]
     if rtf:
         report.add_stats(key, "footholds", "real_time_factor", "x", rtf)
         report.add_stats(key, "footholds", "real_time_factor_cpu", "x",
-                         [r["real_time_factor_cpu"] for r in recs if "real_time_factor" in r])
+                         [r["real_time_factor_cpu"] for r in recs
+                          if r.get("real_time_factor_cpu") is not None])
         report.add_ratio(key, "footholds median real_time_factor / anchor 1.6x",
                          float(np.median(rtf)) / ANCHOR_RTF)
     osc = [t for r in rows for t in r.osc_ms]
