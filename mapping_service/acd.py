@@ -189,6 +189,21 @@ def _ray_hits(origin: np.ndarray, d: np.ndarray, a: np.ndarray, b: np.ndarray):
     return t, s
 
 
+def _ray_hits_many(origin: np.ndarray, dirs: np.ndarray, a: np.ndarray, b: np.ndarray):
+    """:func:`_ray_hits` for several directions dirs (r, 2) at once: (t, s), each (r, m)."""
+    e = b - a
+    dx = dirs[:, 0:1]
+    dy = dirs[:, 1:2]
+    den = dx * e[:, 1] - dy * e[:, 0]
+    w = a - origin
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = (w[:, 0] * e[:, 1] - w[:, 1] * e[:, 0]) / den
+        s = (w[:, 0] * dy - w[:, 1] * dx) / den
+    bad = (np.abs(den) < 1e-300) | (s < -1e-12) | (s > 1 + 1e-12)
+    t = np.where(bad, np.nan, t)
+    return t, s
+
+
 def _split_ring(v: np.ndarray, i: int, j: int) -> tuple[np.ndarray, np.ndarray]:
     """Split ring v at vertices i != j into the rings i..j and j..i (both inclusive)."""
     if i < j:
@@ -333,29 +348,32 @@ def _insert_points(ring: np.ndarray, hits: list[tuple[int, float, np.ndarray]]
     if len({h[0] for h in hits}) != len(hits):
         return None
     vertex_of: dict[int, int] = {}
-    inserted: dict[int, tuple[int, np.ndarray]] = {}
+    inserted: list[tuple[int, int, np.ndarray]] = []  # (edge, hit number, point)
     for k, (e, sk, q) in enumerate(hits):
         if sk <= 1e-9:
             vertex_of[k] = e
         elif sk >= 1 - 1e-9:
             vertex_of[k] = (e + 1) % n
         else:
-            inserted[e] = (k, q)
-    pts: list[np.ndarray] = []
-    new_index = np.empty(n, dtype=np.int64)
+            inserted.append((e, k, q))
+    inserted.sort(key=lambda t: t[0])
     idx = [0] * len(hits)
-    for e in range(n):
-        new_index[e] = len(pts)
-        pts.append(ring[e])
-        if e in inserted:
-            k, q = inserted[e]
-            idx[k] = len(pts)
-            pts.append(q)
+    if inserted:
+        edges = [t[0] for t in inserted]
+        # Point r (in edge order) goes after vertex e_r, behind the r points before it.
+        for r, (e, k, _) in enumerate(inserted):
+            idx[k] = e + 1 + r
+        new_ring = np.insert(ring, np.asarray(edges) + 1, np.asarray([t[2] for t in inserted]),
+                             axis=0)
+    else:
+        edges = []
+        new_ring = ring
     for k, v in vertex_of.items():
-        idx[k] = int(new_index[v])
+        # Vertex v moves back by the number of points inserted after vertices before it.
+        idx[k] = v + sum(1 for e in edges if e < v)
     if len(set(idx)) != len(idx):
         return None
-    return np.asarray(pts), idx
+    return new_ring, idx
 
 
 def _splice_hole_cut(poly: Polygon, hole_k: int, hit_pairs) -> list[Polygon] | None:
@@ -379,8 +397,11 @@ def _splice_hole_cut(poly: Polygon, hole_k: int, hit_pairs) -> list[Polygon] | N
     pa, pb = Polygon(ring_a), Polygon(ring_b)
     others = [holes[k] for k in range(len(holes)) if k != hole_k]
     ha, hb = [], []
-    for other in others:
-        (ha if shapely.contains_xy(pa, other[0, 0], other[0, 1]) else hb).append(other)
+    if others:
+        first = np.array([other[0] for other in others])
+        in_a = shapely.contains_xy(pa, first[:, 0], first[:, 1]).tolist()
+        for other, ia in zip(others, in_a, strict=True):
+            (ha if ia else hb).append(other)
     pa = Polygon(ring_a, ha)
     pb = Polygon(ring_b, hb)
     if not (pa.is_valid and pb.is_valid) or pa.area <= 0 or pb.area <= 0:
@@ -408,13 +429,20 @@ def _hole_cut(poly: Polygon) -> list[Polygon]:
     local = np.concatenate([np.arange(m) for m in sizes])
     scale = math.sqrt(max(poly.area, 1e-18))
     options = []
+    # Every direction and its opposite against every edge at once: rows 2k and 2k + 1.
+    dirs = []
+    for k in range(_N_HOLE_DIRECTIONS):
+        th = math.pi * k / _N_HOLE_DIRECTIONS
+        d = np.array([math.cos(th), math.sin(th)])
+        dirs.extend((d, -1.0 * d))
+    t_all, s_all = _ray_hits_many(c, np.asarray(dirs), a, b)
     for k in range(_N_HOLE_DIRECTIONS):
         th = math.pi * k / _N_HOLE_DIRECTIONS
         d = np.array([math.cos(th), math.sin(th)])
         chords = []
         hits = []
-        for sgn in (1.0, -1.0):
-            t, sp = _ray_hits(c, sgn * d, a, b)
+        for row, sgn in ((2 * k, 1.0), (2 * k + 1, -1.0)):
+            t, sp = t_all[row], s_all[row]
             ok = np.flatnonzero(np.isfinite(t) & (t > 0))
             if ok.size < 2:
                 break

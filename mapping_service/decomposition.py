@@ -45,7 +45,6 @@ from foothold_api.config import check_choice, check_nonnegative, check_positive
 from foothold_api.errors import ConfigError
 from foothold_api.messages import ConvexFoothold
 from mapping_service._ring import ring_next as _nxt
-from mapping_service._ring import ring_prev as _prv
 from mapping_service.acd import acd_rings
 from mapping_service.whittling import whittle, whittle_ring
 
@@ -153,33 +152,49 @@ def clean_convex(v: np.ndarray, max_vertices: int = ConvexFoothold.MAX_VERTICES)
     Returns an empty (0, 2) array for a degenerate polygon.
     """
     v = np.asarray(v, dtype=np.float64)
-    if v.shape[0] < 3:
+    if v.ndim != 2 or v.shape[0] < 3:
         return np.zeros((0, 2))
-    scale = float(np.ptp(v, axis=0).max())
-    if scale <= 0:
+    xs = v[:, 0].tolist()
+    ys = v[:, 1].tolist()
+    scale = max(max(xs) - min(xs), max(ys) - min(ys))
+    if not scale > 0:
         return np.zeros((0, 2))
     tol = 1e-9 * scale
-    # Repeated corners first (keep the first of a run), then straight ones.
-    step = np.linalg.norm(_nxt(v) - v, axis=1)
-    v = v[step > tol]
-    for _ in range(v.shape[0] + 1):
-        if v.shape[0] < 3:
+    # Repeated corners first (a corner within tol of its successor goes), then straight
+    # ones; lists of floats: the polygons have a handful of corners.
+    n = len(xs)
+    keep = [k for k in range(n)
+            if math.hypot(xs[k + 1 if k + 1 < n else 0] - xs[k],
+                          ys[k + 1 if k + 1 < n else 0] - ys[k]) > tol]
+    xs = [xs[k] for k in keep]
+    ys = [ys[k] for k in keep]
+    for _ in range(len(xs) + 1):
+        n = len(xs)
+        if n < 3:
             return np.zeros((0, 2))
-        e1 = v - _prv(v)
-        e2 = _nxt(v) - v
-        cross = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
-        norms = np.linalg.norm(e1, axis=1) + np.linalg.norm(e2, axis=1)
-        straight = np.abs(cross) <= tol * norms
-        if straight.any():
-            v = v[~straight]
-        elif v.shape[0] > max_vertices:
+        cross = [0.0] * n
+        straight = []
+        for k in range(n):
+            k1 = k + 1 if k + 1 < n else 0
+            e1x, e1y = xs[k] - xs[k - 1], ys[k] - ys[k - 1]
+            e2x, e2y = xs[k1] - xs[k], ys[k1] - ys[k]
+            cr = e1x * e2y - e1y * e2x
+            cross[k] = cr
+            if abs(cr) <= tol * (math.hypot(e1x, e1y) + math.hypot(e2x, e2y)):
+                straight.append(k)
+        if straight:
+            drop = set(straight)
+            xs = [xs[k] for k in range(n) if k not in drop]
+            ys = [ys[k] for k in range(n) if k not in drop]
+        elif n > max_vertices:
             # Triangle area lost by removing each corner.
-            v = np.delete(v, int(np.argmin(np.abs(cross))), axis=0)
+            k = min(range(n), key=lambda i: abs(cross[i]))
+            del xs[k], ys[k]
         else:
             break
-    if v.shape[0] < 3:
+    if len(xs) < 3:
         return np.zeros((0, 2))
-    return v
+    return np.column_stack([xs, ys])
 
 
 def _polygon_parts(geom: object) -> list[Polygon]:
@@ -489,15 +504,17 @@ def make_footholds(polys: Sequence[np.ndarray], planes: Sequence[tuple[np.ndarra
 
 def _strictly_convex(v: np.ndarray) -> bool:
     """True when the CCW ring v (k, 2) turns left at every corner (no straight or repeated)."""
-    e = np.empty_like(v)
-    e[:-1] = v[1:] - v[:-1]
-    e[-1] = v[0] - v[-1]
-    ep = np.empty_like(e)
-    ep[1:] = e[:-1]
-    ep[0] = e[-1]
-    cross = ep[:, 0] * e[:, 1] - ep[:, 1] * e[:, 0]
-    if not np.all(cross > 0):
-        return False
+    xs = v[:, 0].tolist()
+    ys = v[:, 1].tolist()
+    n = len(xs)
+    total = 0.0
+    for k in range(n):
+        k1 = k + 1 if k + 1 < n else 0
+        px, py = xs[k] - xs[k - 1], ys[k] - ys[k - 1]
+        ex, ey = xs[k1] - xs[k], ys[k1] - ys[k]
+        cross = px * ey - py * ex
+        if not cross > 0:
+            return False
+        total += math.atan2(cross, px * ex + py * ey)
     # All left turns and one full turn in total (a star polygon turns twice or more).
-    dot = ep[:, 0] * e[:, 0] + ep[:, 1] * e[:, 1]
-    return abs(float(np.arctan2(cross, dot).sum()) - 2.0 * math.pi) < 1e-6
+    return abs(total - 2.0 * math.pi) < 1e-6

@@ -50,6 +50,7 @@ __all__ = [
     "SteppabilityConfig",
     "RegionConfig",
     "Steppability",
+    "RegionCache",
     "PlanarRegion",
     "steppability",
     "Regions",
@@ -866,6 +867,81 @@ def _core_cells(
     return core, near
 
 
+class RegionCache:
+    """Outlines and margin polygons of the previous frame's traced cell sets, for reuse.
+
+    A region's polygons are a function of the exact cell set traced (its
+    crop, position and the grid geometry) and of the region configuration
+    alone, so a set that reappears unchanged gets the same polygons without
+    tracing, simplifying and buffering it again (identical output, tested).
+    Entries live one frame: those not seen in a frame are dropped at the
+    next. A change of grid geometry or configuration clears the cache.
+    :class:`~mapping_service.terrain_segmentation.TerrainSegmenter` keeps
+    one and also stores each polygon's decomposition here (``decomposed``).
+
+    Attributes
+    ----------
+    hits, misses : int
+        Traced sets found / not found since the last :meth:`clear`.
+    """
+
+    def __init__(self) -> None:
+        self.clear()
+
+    def clear(self) -> None:
+        """Forget every entry and the counters."""
+        self.hits = 0
+        self.misses = 0
+        self._key: tuple | None = None
+        self._prev: dict[tuple, tuple] = {}
+        self._cur: dict[tuple, tuple] = {}
+        self._dec_prev: dict[int, tuple] = {}
+        self._dec_cur: dict[int, tuple] = {}
+
+    def begin_frame(self, geometry: GridGeometry, config: object) -> None:
+        """Start a frame on ``geometry`` with ``config`` (any hashable configuration)."""
+        key = (geometry.shape, geometry.resolution_m, tuple(geometry.origin_xy),
+               tuple(geometry.row_axis), tuple(geometry.col_axis), config)
+        if key != self._key:
+            self._prev, self._cur, self._dec_prev, self._dec_cur = {}, {}, {}, {}
+            self._key = key
+        self._prev, self._cur = self._cur, {}
+        self._dec_prev, self._dec_cur = self._dec_cur, {}
+
+    @staticmethod
+    def key(trace: np.ndarray, i0: int, j0: int) -> tuple:
+        """Key of a traced cell set: its crop (bits), shape and grid position."""
+        return (i0, j0, trace.shape, np.packbits(trace).tobytes())
+
+    def get(self, key: tuple) -> tuple | None:
+        """The (outline, polygons) stored under ``key`` in this or the previous frame."""
+        hit = self._cur.get(key)
+        if hit is None:
+            hit = self._prev.get(key)
+        if hit is None:
+            self.misses += 1
+            return None
+        self.hits += 1
+        self._cur[key] = hit
+        return hit
+
+    def put(self, key: tuple, value: tuple) -> None:
+        """Store (outline, polygons) for this frame."""
+        self._cur[key] = value
+
+    def get_decomposed(self, poly: Polygon) -> object | None:
+        """The decomposition stored for this very polygon object, or None."""
+        hit = self._dec_cur.get(id(poly)) or self._dec_prev.get(id(poly))
+        if hit is None or hit[0] is not poly:
+            return None
+        self._dec_cur[id(poly)] = hit
+        return hit[1]
+
+    def put_decomposed(self, poly: Polygon, value: object) -> None:
+        """Store a polygon's decomposition (the polygon is kept alive with it)."""
+        self._dec_cur[id(poly)] = (poly, value)
+
+
 @dataclass(frozen=True, eq=False)
 class Regions:
     """Output of :func:`extract_regions`.
@@ -1001,6 +1077,7 @@ def extract_regions(
     geometry: GridGeometry,
     config: RegionConfig | None = None,
     normal_uv: np.ndarray | Callable[[], np.ndarray] | None = None,
+    cache: RegionCache | None = None,
 ) -> Regions:
     """Connected safe components -> planar polygons with holes, shrunk by the margin.
 
@@ -1016,6 +1093,10 @@ def extract_regions(
         Local normals (:attr:`Steppability.normal_uv`); without them a
         non-planar component is kept whole. A callable is evaluated once, when
         the first component needs a planar split.
+    cache : RegionCache, optional
+        Polygons of traced cell sets seen in the previous frame are reused from
+        it (the caller calls :meth:`RegionCache.begin_frame` first); new ones are
+        stored.
 
     Returns
     -------
@@ -1055,7 +1136,8 @@ def extract_regions(
     boxes = stats[:, :4].tolist()
     normals, offsets, rmss, bent = _label_planes(labels, keep, z, geometry,
                                                  cfg.max_plane_error_m)
-    pending: list[tuple[int, Polygon | MultiPolygon, np.ndarray, float, float, int]] = []
+    # (label, outline, normal, offset, rms, cells, cache key, cached polygons or None)
+    pending: list[tuple] = []
     for lab in np.flatnonzero(keep).tolist():
         x0, y0, w, h = boxes[lab]
         comp = labels[y0:y0 + h, x0:x0 + w] == lab
@@ -1092,27 +1174,42 @@ def extract_regions(
                 trace = _break_diagonal_contacts(trace)
                 if not trace.any():
                     continue
+                key = None
+                if cache is not None:
+                    key = RegionCache.key(trace, y0, x0)
+                    hit = cache.get(key)
+                    if hit is not None:
+                        pending.append((new_lab, hit[0], n, b, rms, n_cells, key, hit[1]))
+                        continue
                 outline = _component_outline(trace, y0, x0, geometry)
                 if outline is None:
                     continue
-                pending.append((new_lab, outline, n, b, rms, n_cells))
-    if pending:
-        # Simplification, margin and orientation of every outline in one GEOS call each
-        # (the same operations as one at a time, without the per-call overhead).
-        outlines = np.array([q[1] for q in pending], dtype=object)
+                pending.append((new_lab, outline, n, b, rms, n_cells, key, None))
+    todo = [q for q in pending if q[7] is None]
+    if todo:
+        # Simplification, margin and orientation of every new outline in one GEOS call
+        # each (the same operations as one at a time, without the per-call overhead).
+        outlines = np.array([q[1] for q in todo], dtype=object)
         simple = shapely.simplify(outlines, tol, preserve_topology=True) if tol > 0 else outlines
         shrunk = shapely.buffer(simple, -erode, join_style="mitre", mitre_limit=2.0) \
             if erode > 0 else simple
         min_area = max(cfg.min_area_m2, 1e-12)
-        flat = []
-        for (new_lab, outline, n, b, rms, n_cells), geom in zip(pending, shrunk.tolist(),
-                                                                strict=True):
-            for part in _polygons_of(geom):
-                if part.area >= min_area:
-                    flat.append((new_lab, outline, n, b, rms, n_cells, part))
-        oriented = shapely.orient_polygons(np.array([q[6] for q in flat], dtype=object))
-        for (new_lab, outline, n, b, rms, n_cells, _), poly in zip(flat, oriented.tolist(),
-                                                                  strict=True):
+        kept = [[part for part in _polygons_of(geom) if part.area >= min_area]
+                for geom in shrunk.tolist()]
+        oriented = shapely.orient_polygons(
+            np.array([part for ps in kept for part in ps], dtype=object)).tolist()
+        polys_of: dict[int, tuple] = {}
+        at = 0
+        for q, ps in zip(todo, kept, strict=True):
+            polys_of[id(q)] = tuple(oriented[at:at + len(ps)])
+            at += len(ps)
+            if cache is not None:
+                cache.put(q[6], (q[1], polys_of[id(q)]))
+    for q in pending:
+        new_lab, outline, n, b, rms, n_cells, _, polys = q
+        if polys is None:
+            polys = polys_of[id(q)]
+        for poly in polys:
             out.append(PlanarRegion(
                 label=new_lab,
                 polygon=poly,

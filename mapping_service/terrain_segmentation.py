@@ -36,6 +36,7 @@ from mapping_service.elevation_image import GridGeometry, HeightGrid
 from mapping_service.filters import FilterConfig, FilteredHeights, apply_filters
 from mapping_service.segmentation import (
     PlanarRegion,
+    RegionCache,
     RegionConfig,
     Steppability,
     SteppabilityConfig,
@@ -114,6 +115,7 @@ def segment_terrain(
     config: TerrainSegmentationConfig | None = None,
     previous_safe: np.ndarray | None = None,
     tracker: FootholdTracker | None = None,
+    cache: RegionCache | None = None,
 ) -> SegmentationResult:
     """Segment a height grid into convex footholds.
 
@@ -126,6 +128,9 @@ def segment_terrain(
         The previous safe mask on this grid, for hysteresis.
     tracker : FootholdTracker, optional
         Assigns persistent ids; without one ids are 1..n in output order.
+    cache : RegionCache, optional
+        Reuses the polygons and decompositions of cell sets unchanged since
+        the previous call with this cache (same output, less work).
 
     Returns
     -------
@@ -142,15 +147,21 @@ def segment_terrain(
     cls = steppability(filt.smoothed, step_h, filt.valid, grid.geometry.resolution_m,
                        cfg.steppability, previous_safe)
     # The stacked normals are only needed for a planar split: built on demand.
+    if cache is not None:
+        cache.begin_frame(grid.geometry, (cfg.regions, cfg.decomposition))
     regs = extract_regions(cls.safe, filt.denoised, grid.geometry, cfg.regions,
-                           lambda: cls.normal_uv)
+                           lambda: cls.normal_uv, cache)
     polys: list[np.ndarray] = []
     planes: list[tuple[np.ndarray, float]] = []
     pieces: list[list[np.ndarray | Polygon]] = []
     convex: list[list[np.ndarray]] = []
     raw_bad = 0
     for reg in regs.regions:
-        d = decompose_polygon_detailed(reg.polygon, cfg.decomposition)
+        d = cache.get_decomposed(reg.polygon) if cache is not None else None
+        if d is None:
+            d = decompose_polygon_detailed(reg.polygon, cfg.decomposition)
+            if cache is not None:
+                cache.put_decomposed(reg.polygon, d)
         pieces.append(d.piece_rings)
         convex.append(d.convex)
         raw_bad += d.raw_not_contained
@@ -169,18 +180,23 @@ class TerrainSegmenter:
     The previous mask is moved onto the new grid when both grids share
     resolution and axes and their origins differ by whole cells (a
     recentred robot-centric map); otherwise hysteresis is skipped for that
-    frame.
+    frame. Cell sets unchanged since the previous frame (same cells, same
+    grid) reuse their polygons and decompositions (:class:`RegionCache`,
+    ``cache``; the output is the same as without it).
     """
 
     def __init__(self, config: TerrainSegmentationConfig | None = None) -> None:
         self.config = config or TerrainSegmentationConfig()
         self.tracker = FootholdTracker(self.config.tracking)
+        self.cache: RegionCache | None = RegionCache()
         self._prev_safe: np.ndarray | None = None
         self._prev_geom: GridGeometry | None = None
 
     def reset(self) -> None:
         """Forget the previous frame."""
         self.tracker.reset()
+        if self.cache is not None:
+            self.cache.clear()
         self._prev_safe = None
         self._prev_geom = None
 
@@ -201,7 +217,7 @@ class TerrainSegmenter:
     def process(self, grid: HeightGrid) -> SegmentationResult:
         """Segment one frame (see :func:`segment_terrain`)."""
         prev = self._previous_on(grid.geometry)
-        res = segment_terrain(grid, self.config, prev, self.tracker)
+        res = segment_terrain(grid, self.config, prev, self.tracker, self.cache)
         self._prev_safe = res.safe.copy()
         self._prev_geom = grid.geometry
         return res

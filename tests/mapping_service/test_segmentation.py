@@ -505,3 +505,31 @@ def test_compressed_contours_give_the_full_trace_rings(seed: int) -> None:
         ref = seg._lattice_ring(cf, lat)
         np.testing.assert_array_equal(seg._lattice_ring_list(cs, lat), ref)
         np.testing.assert_array_equal(pq[rid == k], ref)
+
+
+def test_region_cache_gives_the_uncached_output() -> None:
+    """Frames through a TerrainSegmenter with its region cache give exactly the footholds,
+    ids and pieces of one without it, while unchanged treads are reused."""
+    rng = np.random.default_rng(8)
+    world = _blocks(rng, 160)
+    frames = []
+    for k in range(5):
+        h = world[20:140, 20:140].copy() + rng.normal(scale=0.001, size=(120, 120))
+        if k >= 2:
+            h[30:36, 40:46] += 0.3  # a new obstacle on one region from frame 2
+        frames.append(HeightGrid.from_array(h, RES))
+    # Frame 3 is frame 2 again (every set unchanged); frame 4 moves the map by 2 cells.
+    frames[3] = frames[2]
+    frames[4] = HeightGrid.from_array(world[18:138, 20:140], RES, center_xy=(2 * RES, 0.0))
+    cached, plain = TerrainSegmenter(), TerrainSegmenter()
+    plain.cache = None
+    for grid in frames:
+        a, b = cached.process(grid), plain.process(grid)
+        assert [f.foothold_id for f in a.footholds] == [f.foothold_id for f in b.footholds]
+        for fa, fb in zip(a.footholds, b.footholds, strict=True):
+            np.testing.assert_array_equal(fa.vertices, fb.vertices)
+            np.testing.assert_array_equal(fa.normal, fb.normal)
+        assert [r.polygon.wkb for r in a.regions] == [r.polygon.wkb for r in b.regions]
+        assert [len(p) for p in a.pieces] == [len(p) for p in b.pieces]
+    assert cached.cache is not None and cached.cache.hits >= len(a.regions)
+    assert cached.cache.misses > 0
