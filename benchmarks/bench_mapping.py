@@ -16,10 +16,16 @@ very grids the pipeline produced, so a miss of the target can be pinned on
 one step.
 
 ``--live`` adds the end-to-end figure of issue 7 (footholds at >= 30 Hz, p99
-<= 50 ms): a service process (``--source pipeline``), a sensor process
-streaming the curb recording at its recorded rate, and this process
-subscribing; latency is receive time minus the frame's stamp (set by the
-sensor when it sent the frame, same machine clock).
+<= 50 ms): a service process (``--source pipeline``, which warms its
+pipeline up on synthetic frames before it binds), a sensor process
+streaming the curb recording at its recorded rate once the service answers
+a status request, and this process subscribing. Per newly processed frame
+(distinct ``map_stamp_ns``), latency is the first receive time minus the
+frame's stamp (set by the sensor when it sent the frame, same machine
+clock); sets repeating a stamp (state-triggered and heartbeat
+republications) are counted apart, their age is not a latency. The first
+second after the first set is the documented warm-up (:data:`LIVE_WARMUP_S`),
+left out; nothing else is.
 
 Anchor: the issue's budget, 16 ms median and 33 ms p99 per frame (twice the
 paper's 30 Hz); ratios are budget / measured (> 1 meets it).
@@ -128,30 +134,112 @@ def _run_pipeline(frames: list[Any], device: str, timer: Any) -> tuple[dict[str,
     return lat, grids
 
 
+#: Sets received in the first second after the first newly processed frame are not scored
+#: in the live figure (documented warm-up: the map starts empty, and the sensor process is
+#: still paging its recording in).
+LIVE_WARMUP_S = 1.0
+
+
+def live_figures(received: list[tuple[int, int, float]], warmup_s: float = LIVE_WARMUP_S
+                 ) -> dict[str, Any]:
+    """Rate and end-to-end latency of newly processed frames from what a subscriber saw.
+
+    Parameters
+    ----------
+    received : list of (receive_ns, map_stamp_ns, source_age_s)
+        One entry per received ``FootholdSet`` in arrival order; stamps on
+        one machine clock (the sensor stamps a frame when it sends it).
+    warmup_s : float
+        Sets arriving within this long of the first set are left out.
+
+    Returns
+    -------
+    dict
+        ``new_frames`` (distinct map stamps scored), ``rate_hz`` (their rate
+        over the stamps' span), ``latency_ms`` (first receive of each stamp
+        minus the stamp, per frame), ``republished`` (sets repeating an
+        already seen stamp: state-triggered and heartbeat sets, whose age is
+        the time since that frame, not a processing latency), and
+        ``republished_age_ms``.
+
+    Examples
+    --------
+    >>> f = live_figures([(10, 0, 0.0), (2_000_000_010, 1_990_000_000, 0.0),
+    ...                   (2_040_000_000, 2_000_000_000, 0.0),
+    ...                   (2_100_000_000, 2_000_000_000, 0.1)], warmup_s=1.0)
+    >>> f["new_frames"], round(f["rate_hz"], 1), f["latency_ms"].round(2).tolist(), f["republished"]
+    (2, 100.0, [10.0, 40.0], 1)
+    """
+    if not received:
+        return {"new_frames": 0, "rate_hz": 0.0, "latency_ms": np.zeros(0), "republished": 0,
+                "republished_age_ms": np.zeros(0)}
+    t_first = received[0][0]
+    first: dict[int, int] = {}
+    again: list[float] = []
+    for t, stamp, age in received:
+        if t - t_first < warmup_s * 1e9:
+            first.setdefault(stamp, -1)  # seen during the warm-up: not a new frame later
+            continue
+        if stamp in first:
+            again.append(1e3 * age)
+        else:
+            first[stamp] = t
+    scored = sorted(s for s, t in first.items() if t >= 0)
+    lat = np.array([(first[s] - s) * 1e-6 for s in scored])
+    span = (scored[-1] - scored[0]) * 1e-9 if len(scored) > 1 else 0.0
+    return {"new_frames": len(scored), "rate_hz": (len(scored) - 1) / span if span > 0 else 0.0,
+            "latency_ms": lat, "republished": len(again),
+            "republished_age_ms": np.asarray(again)}
+
+
+def _wait_ready(req: Any, timeout_s: float) -> Any:
+    """The service's status once it answers (it binds after its imports and warm-up)."""
+    from foothold_api.errors import TransportError
+
+    end = time.monotonic() + timeout_s
+    while True:
+        try:
+            return req.request("status", timeout_s=1.0)
+        except TransportError:
+            if time.monotonic() > end:
+                raise
+
+
 def _live(report: BenchReport, seconds: float) -> None:
     from datasets.builtin import builtin_recording
-    from foothold_api.transport import ChannelEndpoints, FootholdSubscriber, free_base_port
+    from foothold_api.transport import (
+        ChannelEndpoints,
+        FootholdSubscriber,
+        RequestClient,
+        free_base_port,
+    )
 
     rec = builtin_recording("curb")
     base = f"tcp://127.0.0.1:{free_base_port()}"
     ep = ChannelEndpoints.from_base(base)
     svc = subprocess.Popen([sys.executable, "-m", "mapping_service", "--source", "pipeline",
-                            "--bind", base, "--duration-s", str(seconds + 30)],
+                            "--bind", base, "--duration-s", str(seconds + 120)],
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     sensor = None
-    got: list[tuple[int, Any]] = []
+    got: list[tuple[int, int, float]] = []
+    before = after = None
     try:
-        with FootholdSubscriber(ep.footholds) as sub:
-            time.sleep(3.0)  # service start-up (imports)
+        with FootholdSubscriber(ep.footholds) as sub, RequestClient(ep.request) as req:
+            _wait_ready(req, 90.0)  # imports and the pipeline's warm-up, then the sockets
             sensor = subprocess.Popen([sys.executable, "-m", "datasets.cli_stream", str(rec),
                                        "--connect", base, "--rate", "1", "--loop"],
                                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-            time.sleep(2.0)
-            end = time.monotonic() + seconds
-            while time.monotonic() < end:
+            end = None
+            while end is None or time.monotonic() < end:
                 fs = sub.receive(timeout_s=0.05)
-                if fs is not None:
-                    got.append((time.monotonic_ns(), fs))
+                if fs is None:
+                    continue
+                got.append((time.monotonic_ns(), fs.map_stamp_ns, fs.source_age_s))
+                if end is None:
+                    end = time.monotonic() + LIVE_WARMUP_S + seconds
+                elif before is None and time.monotonic() > end - seconds:
+                    before = req.request("status", timeout_s=5.0, retries=2)
+            after = req.request("status", timeout_s=5.0, retries=2)
     finally:
         for p in (sensor, svc):
             if p is not None:
@@ -161,18 +249,23 @@ def _live(report: BenchReport, seconds: float) -> None:
                 except subprocess.TimeoutExpired:
                     p.kill()
     case = {"recording": "curb", "mode": "live"}
-    seen: dict[int, int] = {}
-    for t, fs in got:
-        seen.setdefault(fs.map_stamp_ns, t)  # first set carrying each processed frame
-    if len(seen) < 2:
-        report.add_value(case, "footholds", "new_sets_rate", "Hz", 0.0)
-        return
-    stamps = sorted(seen)
-    rate = (len(stamps) - 1) / ((stamps[-1] - stamps[0]) * 1e-9)
-    report.add_value(case, "footholds", "new_sets_rate", "Hz", rate)
-    report.add_stats(case, "footholds", "end_to_end_latency", "ms",
-                     [(seen[s] - s) * 1e-6 for s in stamps])
-    report.add_ratio(case, "new_sets_rate / 30 Hz", rate / 30.0)
+    fig = live_figures(got)
+    report.add_value(case, "footholds", "new_sets_rate", "Hz", fig["rate_hz"])
+    report.add_value(case, "footholds", "new_frames_scored", "frames", fig["new_frames"])
+    if fig["new_frames"]:
+        report.add_stats(case, "footholds", "end_to_end_latency", "ms", fig["latency_ms"])
+    report.add_value(case, "footholds", "republished_sets", "sets", fig["republished"])
+    if before is not None and after is not None:
+        c0, c1 = before.counters, after.counters
+        for key in ("frames_received", "frames_processed", "frames_dropped"):
+            k = f"source_{key}"
+            report.add_value(case, "service", key, "frames", c1.get(k, 0) - c0.get(k, 0))
+        for stage, ms in sorted(after.stage_latency_ms.items()):
+            report.add_value(case, "service", f"{stage}_latency_median", "ms", ms)
+    report.add_ratio(case, "new_sets_rate / 30 Hz", fig["rate_hz"] / 30.0)
+    if fig["new_frames"]:
+        report.add_ratio(case, "50 ms budget / end-to-end p99",
+                         50.0 / float(np.percentile(fig["latency_ms"], 99)))
 
 
 def run(args: argparse.Namespace) -> BenchReport:

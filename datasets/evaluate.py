@@ -91,6 +91,10 @@ class FrameRecord:
     height_sq_sum: float = 0.0
     height_abs_sum: float = 0.0
     height_n: int = 0
+    height_edge_sq_sum: float = 0.0  # the edge band's share of height_sq_sum / height_n
+    height_edge_n: int = 0
+    height_strict_sq_sum: float = 0.0  # no edge margin (metrics.EDGE_MARGIN_M = 0)
+    height_strict_n: int = 0
     height_within_2sigma_n: int = 0
     height_rmse_m: float = math.nan
     observed_share: float = math.nan
@@ -304,6 +308,10 @@ def _score(rec: FrameRecord, out: Any, grid: GridFrame, terrain: Any, T: np.ndar
     rec.height_sq_sum = float(np.sum(em.errors_m**2))
     rec.height_abs_sum = float(np.sum(np.abs(em.errors_m)))
     rec.height_within_2sigma_n = int(np.sum(np.abs(em.errors_m) <= 2.0 * em.sigmas_m))
+    rec.height_strict_n = em.n_scored_strict
+    rec.height_strict_sq_sum = em.sq_sum_strict_m2
+    rec.height_edge_n = int(em.near_edge.sum())
+    rec.height_edge_sq_sum = float(np.sum(em.errors_m[em.near_edge] ** 2))
     rec.height_rmse_m = em.rmse_m
     rec.observed_share = em.observed_share
     polys = ([r.polygon for r in out.segmentation.regions] if out.segmentation is not None
@@ -337,6 +345,9 @@ def summarize(records: list[FrameRecord], *, warmup_frames: int = 10) -> dict[st
     """Pool per-frame records into one summary row (see the module docstring).
 
     Keys: ``frames``, ``frames_scored``, ``height_rmse_m``, ``height_mae_m``,
+    ``height_rmse_near_edge_m`` / ``_interior_m`` and ``height_near_edge_share`` /
+    ``_sq_share`` (the scored cells split at one cell from an edge),
+    ``height_rmse_strict_m`` and ``height_scored_share_of_strict`` (no edge margin),
     ``height_within_2sigma``, ``observed_share``, ``safe_precision``,
     ``worst_height_error_m`` (max over frames), ``max_normal_error_deg``,
     ``area_outside_polygons_share``, ``void_area_share``, ``coverage_recall`` and where the
@@ -348,6 +359,8 @@ def summarize(records: list[FrameRecord], *, warmup_frames: int = 10) -> dict[st
     rs = records[warmup_frames:] if len(records) > warmup_frames else records[-1:]
     sc = [r for r in rs if r.scored]
     n_h = sum(r.height_n for r in sc)
+    n_e = sum(r.height_edge_n for r in sc)
+    n_s = sum(r.height_strict_n for r in sc)
     area = sum(r.foothold_area_m2 for r in sc)
     tgt = sum(r.coverage_target for r in sc)
     jit = [j for r in rs for j in r.jitter_m]
@@ -357,6 +370,20 @@ def summarize(records: list[FrameRecord], *, warmup_frames: int = 10) -> dict[st
         "frames_scored": len(sc),
         "height_rmse_m": math.sqrt(sum(r.height_sq_sum for r in sc) / n_h) if n_h else math.nan,
         "height_mae_m": sum(r.height_abs_sum for r in sc) / n_h if n_h else math.nan,
+        # Without the 5 mm edge margin (the definition before 12:45 UTC, 2026-12-12).
+        "height_rmse_strict_m": (math.sqrt(sum(r.height_strict_sq_sum for r in sc) / n_s)
+                                 if n_s else math.nan),
+        "height_scored_share_of_strict": n_h / n_s if n_s else math.nan,
+        # The same cells split into the edge band (within one cell of an edge) and the rest.
+        "height_rmse_near_edge_m": (math.sqrt(sum(r.height_edge_sq_sum for r in sc) / n_e)
+                                    if n_e else math.nan),
+        "height_rmse_interior_m": (math.sqrt(sum(r.height_sq_sum - r.height_edge_sq_sum
+                                                 for r in sc) / (n_h - n_e))
+                                   if n_h > n_e else math.nan),
+        "height_near_edge_share": n_e / n_h if n_h else math.nan,
+        "height_near_edge_sq_share": (sum(r.height_edge_sq_sum for r in sc)
+                                      / max(sum(r.height_sq_sum for r in sc), 1e-300)
+                                      if n_h else math.nan),
         "height_within_2sigma": (sum(r.height_within_2sigma_n for r in sc) / n_h if n_h
                                  else math.nan),
         "observed_share": _nanstat([r.observed_share for r in sc], np.mean),

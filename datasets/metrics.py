@@ -15,7 +15,11 @@ T-RO 2025, ANCHOR_FACTS):
   error ``h_map(world) - h_true`` at the cell centre: RMSE, MAE, and
   *calibration*, the share of errors within 2 map sigma (0.954 for a
   calibrated Gaussian). *Observed share*: observed cells over the map's
-  cells that have true terrain.
+  cells that have true terrain. The scored cells are split further into
+  the *edge band* (the square grown by one cell on every side meets another
+  face: the cell's neighbour straddles an edge) and the *interior* (the
+  rest), reported apart, not instead: on the built-in stairs the band holds
+  6 % of the scored cells and over 90 % of the squared error.
 * **Safety** (:func:`safety_metrics`): the share of foothold area whose
   true surface is a steppable face lying within ``plane_tolerance_m``
   (2 cm) of the foothold plane. Computed exactly: on each piece ``F cap
@@ -66,6 +70,7 @@ if TYPE_CHECKING:
 __all__ = [
     "PLANE_TOLERANCE_M",
     "COVERAGE_MARGIN_M",
+    "EDGE_MARGIN_M",
     "world_from_odom",
     "ElevationMetrics",
     "elevation_metrics",
@@ -84,6 +89,14 @@ __all__ = [
 PLANE_TOLERANCE_M = 0.02
 #: Steppable area is shrunk by the paper's safety margin before coverage is measured.
 COVERAGE_MARGIN_M = 0.05
+#: A cell whose side lies this close to an edge is an edge cell in the height scores: the
+#: horizontal error of a measured point near an edge. The camera model's axial noise at the
+#: median 1.5 m range is 5.3 mm (sim.camera: 0.611 mm + 3.587e-3 (1.5 - 0.35)^2 m), along
+#: rays that meet a riser nearly level; the estimator's xy drift adds 2 mm/sqrt(s) between
+#: the frame that wrote a cell and the frame scored. Without it the score flips with the
+#: grid's sub-millimetre phase against an edge: the built-in stairs give 1.70 cm with their
+#: risers on cell sides and 0.72 cm with odom shifted half a cell (docs/evaluation.md).
+EDGE_MARGIN_M = 0.005
 #: Edges of a polygon are cut into this many pieces for the Hausdorff distance.
 _HAUSDORFF_DENSIFY = 0.05
 
@@ -168,6 +181,13 @@ class ElevationMetrics:
         Observed cells / cells with true terrain.
     n_scored, n_edge, n_void : int
         Scored cells, observed cells straddling an edge, observed cells over a void.
+    near_edge : (n,) bool array
+        Which scored cells lie in the edge band (their square grown by one
+        cell meets another face or a void); the others are the interior.
+    n_scored_strict, sq_sum_strict_m2 : int, float
+        Cells scored, and their sum of squared errors, with no edge margin
+        (``edge_margin_m = 0``: only cells whose square itself meets an
+        edge are apart).
     """
 
     errors_m: np.ndarray
@@ -179,6 +199,27 @@ class ElevationMetrics:
     n_scored: int
     n_edge: int
     n_void: int
+    near_edge: np.ndarray
+    n_scored_strict: int
+    sq_sum_strict_m2: float
+
+    @property
+    def rmse_strict_m(self) -> float:
+        """RMSE with no edge margin (NaN when no cell is scored so)."""
+        n = self.n_scored_strict
+        return math.sqrt(self.sq_sum_strict_m2 / n) if n else math.nan
+
+    @property
+    def rmse_near_edge_m(self) -> float:
+        """RMSE over the edge band (NaN when empty)."""
+        e = self.errors_m[self.near_edge]
+        return float(np.sqrt(np.mean(e**2))) if e.size else math.nan
+
+    @property
+    def rmse_interior_m(self) -> float:
+        """RMSE over the scored cells outside the edge band (NaN when empty)."""
+        e = self.errors_m[~self.near_edge]
+        return float(np.sqrt(np.mean(e**2))) if e.size else math.nan
 
 
 def elevation_metrics(
@@ -190,6 +231,7 @@ def elevation_metrics(
     T_world_odom: npt.ArrayLike,
     *,
     edge_tolerance_m: float = 1e-3,
+    edge_margin_m: float = EDGE_MARGIN_M,
 ) -> ElevationMetrics:
     """Score the observed cells of a height map against the terrain.
 
@@ -203,7 +245,16 @@ def elevation_metrics(
     T_world_odom : (4, 4) array
     edge_tolerance_m : float
         A cell is on one face when the true heights at its centre and four
-        corners differ by at most this.
+        corners agree with one plane within this: the centre with the
+        corners' mean, and the two diagonals' sums with each other (on a
+        flat face: the five heights agree; a sloped face is one face too).
+        The edge band applies the same test to the square grown by one cell.
+    edge_margin_m : float
+        The square tested is the cell grown by this on every side
+        (:data:`EDGE_MARGIN_M`, 5 mm): a cell whose side lies within it of an
+        edge is an edge cell. 0 tests the cell itself (corners pulled in by
+        1 um, so a cell that only touches an edge is on one face); the
+        figures of that test are returned as well (``*_strict``).
     """
     h = np.asarray(height_m, dtype=np.float64)
     var = np.asarray(variance_m2, dtype=np.float64)
@@ -215,20 +266,31 @@ def elevation_metrics(
     xw, yw = _to_world_xy(T, X, Y)
     tz = T[2, 3]
     true_c = _true_height(terrain, xw, yw)
+    if not (math.isfinite(edge_margin_m) and 0.0 <= edge_margin_m < grid.resolution_m):
+        raise DatasetError(f"elevation_metrics: edge_margin_m must be in [0, resolution), got "
+                           f"{edge_margin_m!r}")
     # Corners pulled in by a micrometre: a cell that only touches an edge is on one face.
-    half = 0.5 * grid.resolution_m - 1e-6
-    corners = [_true_height(terrain, *_to_world_xy(T, X + dx, Y + dy))
-               for dx in (-half, half) for dy in (-half, half)]
-    stack = np.stack([true_c, *corners])
-    void = np.isnan(stack).any(axis=0)
-    filled = np.where(np.isnan(stack), 0.0, stack)
-    spread = filled.max(axis=0) - filled.min(axis=0)
-    edge = ~void & (spread > edge_tolerance_m)
+    half0 = 0.5 * grid.resolution_m - 1e-6
+    void0, edge0 = _off_one_face(terrain, T, X, Y, true_c, half0, edge_tolerance_m)
+    if edge_margin_m > 0.0:
+        void, edge = _off_one_face(terrain, T, X, Y, true_c, half0 + edge_margin_m,
+                                   edge_tolerance_m)
+        # Within the margin of the terrain's outer boundary is not an edge between faces.
+        edge |= void & ~void0
+        void = void0
+    else:
+        void, edge = void0, edge0
     scored = ok & ~void & ~edge
+    scored0 = ok & ~void0 & ~edge0
+    void_b, edge_b = _off_one_face(terrain, T, X, Y, true_c, half0 + grid.resolution_m,
+                                   edge_tolerance_m)
+    band = (void_b | edge_b)[scored]
     # Heights: map (odom) -> world. Rotation terms of T on z are second order and ignored
     # only when T is a translation; include them for a general rigid T.
     h_world = T[2, 0] * X + T[2, 1] * Y + T[2, 2] * h + tz
-    err = (h_world - true_c)[scored]
+    err_all = h_world - true_c
+    err = err_all[scored]
+    err0 = err_all[scored0]
     sig = np.sqrt(np.maximum(var[scored], 0.0))
     n = int(err.size)
     has_truth = ~np.isnan(true_c)
@@ -242,7 +304,27 @@ def elevation_metrics(
         n_scored=n,
         n_edge=int((ok & edge).sum()),
         n_void=int((ok & void).sum()),
+        near_edge=band,
+        n_scored_strict=int(err0.size),
+        sq_sum_strict_m2=float(np.sum(err0**2)),
     )
+
+
+def _off_one_face(terrain: Terrain, T: np.ndarray, X: np.ndarray, Y: np.ndarray,
+                  true_c: np.ndarray, half: float, tol: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(void, not_planar)`` of the squares of half-side ``half`` around the cell centres.
+
+    Void: the centre or a corner has no terrain. Not planar: the five true
+    heights do not fit one plane within ``tol`` (centre against the corners'
+    mean, diagonal sums against each other).
+    """
+    c = [_true_height(terrain, *_to_world_xy(T, X + dx, Y + dy))
+         for dx, dy in ((-half, -half), (half, half), (-half, half), (half, -half))]
+    void = np.isnan(true_c) | np.isnan(c[0]) | np.isnan(c[1]) | np.isnan(c[2]) | np.isnan(c[3])
+    with np.errstate(invalid="ignore"):
+        off = np.abs(0.25 * (c[0] + c[1] + c[2] + c[3]) - true_c) > tol
+        off |= np.abs((c[0] + c[1]) - (c[2] + c[3])) > tol
+    return void, off & ~void
 
 
 # ----------------------------------------------------------------------------- safety

@@ -34,6 +34,9 @@ log = logging.getLogger(__name__)
 SUMMARY_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("frames", "frames", "{:d}"),
     ("height_rmse_m", "RMSE cm", "{:.2f}", ),
+    ("height_rmse_strict_m", "RMSE no-margin cm", "{:.2f}"),
+    ("height_rmse_near_edge_m", "edge-band cm", "{:.2f}"),
+    ("height_rmse_interior_m", "interior cm", "{:.2f}"),
     ("height_within_2sigma", "in 2sig", "{:.3f}"),
     ("safe_precision", "precision", "{:.4f}"),
     ("worst_height_error_m", "worst cm", "{:.1f}"),
@@ -48,7 +51,9 @@ SUMMARY_COLUMNS: tuple[tuple[str, str, str], ...] = (
     ("latency_map_update_median_ms", "map ms", "{:.1f}"),
 )
 
-_CM_KEYS = {"height_rmse_m", "worst_height_error_m", "jitter_median_m"}
+_CM_KEYS = {"height_rmse_m", "height_rmse_strict_m", "height_rmse_near_edge_m",
+            "height_rmse_interior_m",
+            "worst_height_error_m", "jitter_median_m"}
 
 
 def _fmt(key: str, fmt: str, value: Any) -> str:

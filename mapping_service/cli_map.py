@@ -56,6 +56,10 @@ def add_map_arguments(p: argparse.ArgumentParser) -> None:
                    help="torch CPU threads of the pipeline source (default %(default)s: on a "
                         "2-core machine a second OpenMP thread spinning between map updates "
                         "made the live pipeline 3x slower, measured)")
+    p.add_argument("--warm-up-frames", type=int, default=3,
+                   help="synthetic frames the pipeline source processes before the sockets "
+                        "are bound, so a sensor's first frames do not pay the one-time costs "
+                        "of a fresh process; 0 disables (default %(default)s)")
     p.add_argument("--record-out", metavar="FILE",
                    help="write every published FootholdSet to FILE (JSON Lines, one set a "
                         "line; see mapping_service/record_out.py)")
@@ -125,6 +129,12 @@ def run_map(args: argparse.Namespace) -> int:
 
         torch.set_num_threads(max(1, args.torch_threads))
         source = PipelineSource(cfgs["pipeline_source"], cfgs["pipeline"])
+        if args.warm_up_frames > 0:
+            # Before the sockets are bound: a sensor's first frames never pay the one-time
+            # costs of a fresh process (PipelineSource.warm_up).
+            worst = source.warm_up(args.warm_up_frames)
+            log.info("pipeline warmed up on %d synthetic frames (slowest %.0f ms)",
+                     args.warm_up_frames, 1e3 * worst)
         replay = args.source.split(":", 1)[1] if args.source.startswith("replay:") else None
         label = args.source
     else:

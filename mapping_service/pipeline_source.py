@@ -53,7 +53,8 @@ from foothold_api.transport import StateSender
 from mapping_service.pipeline import MappingPipeline, PipelineConfig
 from mapping_service.service import MappingService, SourceUpdate
 
-__all__ = ["PipelineSourceConfig", "PipelineSource", "restamped", "replay_into_service"]
+__all__ = ["PipelineSourceConfig", "PipelineSource", "restamped", "replay_into_service",
+           "warm_up_frame"]
 
 log = logging.getLogger(__name__)
 
@@ -170,6 +171,38 @@ class PipelineSource:
         """Stamp of the newest state or frame received (None before any)."""
         return self._newest_ns
 
+    def warm_up(self, n_frames: int = 3) -> float:
+        """Run the pipeline on synthetic frames of flat ground, then forget them.
+
+        The first frames through a fresh process pay one-time costs (torch
+        kernel set-up, lazily imported modules, first calls into shapely and
+        scipy): measured on the curb recording, the first frame took 162 ms
+        and the next ones 80-120 ms against 50-70 ms in steady state under
+        the same load. The service runs this before it binds its sockets, so
+        those costs never land on a sensor's frames. Counters are unchanged;
+        the map and the segmentation history are reset afterwards.
+
+        Parameters
+        ----------
+        n_frames : int
+            Synthetic frames (0.03 s apart) to process.
+
+        Returns
+        -------
+        float
+            Seconds of the slowest warm-up frame (the pipeline's own latency clock).
+        """
+        if isinstance(n_frames, bool) or not isinstance(n_frames, int) or n_frames < 0:
+            raise ConfigError(f"warm_up: n_frames must be an int >= 0, got {n_frames!r}")
+        worst = 0.0
+        grid = self.pipeline.config.elevation
+        for k in range(n_frames):
+            frame = warm_up_frame(stamp_ns=30_000_000 * k, depth_m=0.5 * grid.length_m)
+            out = self.pipeline.process(frame, None, frame.header.stamp_ns * 1e-9)
+            worst = max(worst, out.latency_s["total"])
+        self.pipeline.reset()
+        return worst
+
     def reset(self) -> None:
         """Forget the map, the drift estimate, queued frames and states (counters are kept)."""
         self.pipeline.reset()
@@ -265,6 +298,38 @@ class PipelineSource:
         lat = dict(out.latency_s)
         lat["input_age"] = max(0.0, (now_ns - frame.header.stamp_ns) * 1e-9)
         self._latency = lat
+
+
+def warm_up_frame(*, stamp_ns: int = 0, rows: int = 90, cols: int = 160,
+                  height_m: float = 1.0, pitch_rad: float = 0.7, depth_m: float = 2.0
+                  ) -> PointCloudFrame:
+    """A depth frame of flat ground seen by a pinhole camera (for :meth:`PipelineSource.warm_up`).
+
+    The camera (87 x 58 degree field of view, the D455's) sits ``height_m``
+    above the ground at the odom origin, pitched down by ``pitch_rad``; pixels
+    whose ray misses the ground within ``depth_m`` (sensor x) are NaN.
+
+    Returns
+    -------
+    PointCloudFrame
+        ``rows * cols`` points in row-major pixel order (``image_shape`` set).
+    """
+    u = np.tan(np.radians(87.0) / 2) * np.linspace(1.0, -1.0, cols)  # +y left at column 0
+    v = np.tan(np.radians(58.0) / 2) * np.linspace(1.0, -1.0, rows)  # +z up at row 0
+    V, U = np.meshgrid(v, u, indexing="ij")
+    d = np.stack([np.ones_like(U), U, V], axis=-1).reshape(-1, 3)  # sensor frame, x forward
+    c, s = math.cos(pitch_rad), math.sin(pitch_rad)
+    rot = np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])  # pitch down about +y
+    down = d @ rot[2]  # odom z of each ray direction
+    with np.errstate(divide="ignore", invalid="ignore"):
+        scale = np.where(down < -1e-6, height_m / -down, np.nan)
+    pts = d * scale[:, None]
+    pts[~(pts[:, 0] <= depth_m)] = np.nan
+    pose = np.eye(4)
+    pose[:3, :3] = rot
+    pose[2, 3] = height_m
+    return PointCloudFrame(Header(stamp_ns=int(stamp_ns), frame_id="warm_up"),
+                           pts.astype(np.float32), pose, image_shape=(rows, cols))
 
 
 def restamped(cloud: PointCloudFrame, state: RobotState | None, stamp_ns: int

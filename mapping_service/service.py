@@ -11,7 +11,8 @@ interface. Per iteration the loop
    to the source (invalid frames are rejected, logged and counted by the
    transport);
 2. answers every queued request (``status``, ``latest_footholds``, ``reset``);
-3. when new data arrived (at most ``max_publish_rate_hz``), or every
+3. when a point cloud arrived (at once: the processing bounds that rate),
+   when only states arrived (at most ``max_publish_rate_hz``), or every
    ``1 / heartbeat_rate_hz`` seconds while data is old, asks the source for
    an update and publishes it as a ``FootholdSet``.
 
@@ -67,10 +68,13 @@ class ServiceConfig:
     Parameters
     ----------
     max_publish_rate_hz : float
-        Upper bound on published sets per second: the top of the
-        controller's 50-200 Hz MPFC rate (ARCHITECTURE.md, data flow), so
-        every state of a 100 Hz stream produces its own set without
-        aliasing against the limit.
+        Upper bound on sets per second published for new states: the top
+        of the controller's 50-200 Hz MPFC rate (ARCHITECTURE.md, data
+        flow), so every state of a 100 Hz stream produces its own set
+        without aliasing against the limit. A new point cloud is processed
+        and published at once (a sensor sends the state and then the cloud
+        of a frame: waiting out the limit after the state's set added up to
+        ``1 / max_publish_rate_hz`` to every frame's latency).
     heartbeat_rate_hz : float
         Rate at which the last footholds are re-published while no new data
         arrives, so subscribers see ``source_age_s`` grow.
@@ -227,6 +231,7 @@ class MappingService:
         self._pub_seq = 0
         self._last_pub_ns: int | None = None
         self._new_data = False
+        self._new_cloud = False
         log.info("mapping service (%s source) on footholds=%s state=%s request=%s",
                  source.name, *self._endpoint_list())
 
@@ -245,7 +250,7 @@ class MappingService:
         """
         assert self.state_rx is not None and self.requests is not None
         wait = self.config.poll_timeout_s if timeout_s is None else timeout_s
-        if self._new_data and self._last_pub_ns is not None:
+        if self._new_data and not self._new_cloud and self._last_pub_ns is not None:
             # Wake up when a pending publication becomes due, not a poll period later.
             due_ns = self._last_pub_ns + int(1e9 / self.config.max_publish_rate_hz)
             wait = min(wait, max(0.0, (due_ns - self._clock_ns()) * 1e-9))
@@ -261,6 +266,7 @@ class MappingService:
                         self.source.on_robot_state(msg)
                     else:
                         self.counters["point_clouds"] += 1
+                        self._new_cloud = True
                         self.source.on_point_cloud(msg)
                 except Exception:  # a faulty source must not take the service down
                     self.counters["source_errors"] += 1
@@ -284,7 +290,7 @@ class MappingService:
     def _publish_due(self, now_ns: int) -> bool:
         if self.source.newest_data_ns() is None:
             return False
-        if self._last_pub_ns is None:
+        if self._last_pub_ns is None or self._new_cloud:
             return True
         since_s = (now_ns - self._last_pub_ns) * 1e-9
         if self._new_data:
@@ -303,6 +309,7 @@ class MappingService:
         now = self._clock_ns()
         self._last_pub_ns = now
         self._new_data = False
+        self._new_cloud = False
         if upd is None:
             return False
         latency = dict(upd.stage_latency_s)
@@ -357,6 +364,7 @@ class MappingService:
         self._latest = None
         self._last_pub_ns = None
         self._new_data = False
+        self._new_cloud = False
         self.counters["resets"] += 1
         log.info("service reset")
 

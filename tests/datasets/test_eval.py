@@ -50,6 +50,14 @@ def test_short_curb_recording_meets_thresholds_near_the_targets(  # type: ignore
     rs = [r for r in curb_eval.frames[10:] if r.scored]
     n = sum(r.height_n for r in rs)
     assert s["height_rmse_m"] == pytest.approx(math.sqrt(sum(r.height_sq_sum for r in rs) / n))
+    # The edge band and the interior split the same cells: their mean squares recombine.
+    share = s["height_near_edge_share"]
+    assert 0.0 < share < 0.5
+    assert s["height_rmse_m"] ** 2 == pytest.approx(
+        share * s["height_rmse_near_edge_m"] ** 2 + (1 - share) * s["height_rmse_interior_m"] ** 2)
+    # The 5 mm edge margin only moves cells out of the score.
+    assert s["height_scored_share_of_strict"] <= 1.0
+    assert s["height_rmse_strict_m"] <= 0.02
     assert s["safe_precision"] == pytest.approx(
         sum(r.safe_area_m2 for r in rs) / sum(r.foothold_area_m2 for r in rs))
     # Both levels of the curb are found once the camera has seen them.

@@ -156,7 +156,7 @@ def test_elevation_metrics_known_errors() -> None:
     var = np.full(grid.shape, 0.01**2)
     valid = np.ones(grid.shape, bool)
     valid[0, 0] = False
-    m = elevation_metrics(true + err, var, valid, grid, t, np.eye(4))
+    m = elevation_metrics(true + err, var, valid, grid, t, np.eye(4), edge_margin_m=0.0)
     # Cells whose square straddles x = 1 (edge) or leaves the terrain (y or x borders) are apart.
     # Cell edges at 1.0 exactly: no cell straddles, only border cells touch nothing outside.
     scored = valid.copy()
@@ -177,13 +177,82 @@ def test_elevation_metrics_edges_voids_and_drift() -> None:
     T = world_from_odom(np.eye(4), _translation(dz=0.05))  # odom 5 cm above world
     h_odom = np.where(X < 1.0, 0.0, 0.09) + 0.05
     m = elevation_metrics(h_odom, np.full(grid.shape, 1e-4), np.ones(grid.shape, bool),
-                          grid, t, T)
+                          grid, t, T, edge_margin_m=0.0)
     assert m.rmse_m == pytest.approx(0.0, abs=1e-12)
     assert m.n_edge == 40  # the column of cells across x = 1
     # Void: the first column straddles x = -1, the last two straddle or pass x = 2.
     assert m.n_void == 3 * 40
     with pytest.raises(DatasetError):
         elevation_metrics(np.zeros((2, 2)), np.zeros((2, 2)), np.ones((2, 2), bool), grid, t, T)
+
+
+def test_elevation_metrics_edge_band_and_interior() -> None:
+    t = _curb()
+    grid = _grid_for(-1.0, -1.0, (60, 40))  # cell sides at x = 1 exactly: no cell straddles
+    X, Y = grid.centres()
+    true = np.where(X < 1.0, 0.0, 0.09)
+    # The two columns beside x = 1 hold a mixed height; every other cell is off by 2 mm.
+    beside = np.isclose(X, 0.975) | np.isclose(X, 1.025)
+    err = np.where(beside, 0.04, 0.002)
+    m = elevation_metrics(true + err, np.full(grid.shape, 1e-4), np.ones(grid.shape, bool),
+                          grid, t, np.eye(4), edge_margin_m=0.0)
+    assert m.n_edge == 0 and m.n_scored == 60 * 40
+    # Band: the two columns beside the curb plus the border cells, whose square grown by one
+    # 5 cm cell leaves the terrain (x in [-1, 2], y in [-1, 1]).
+    X_s, Y_s = X.ravel(), Y.ravel()
+    border = (np.isclose(np.abs(X_s - 0.5), 1.475)) | np.isclose(np.abs(Y_s), 0.975)
+    expect_band = np.isclose(X_s, 0.975) | np.isclose(X_s, 1.025) | border
+    assert np.array_equal(m.near_edge, expect_band)
+    band_err = err.ravel()[expect_band]
+    assert m.rmse_near_edge_m == pytest.approx(float(np.sqrt(np.mean(band_err**2))))
+    assert m.rmse_interior_m == pytest.approx(0.002)
+    assert m.rmse_m == pytest.approx(float(np.sqrt(np.mean(err**2))))
+
+
+def test_elevation_metrics_edge_margin_moves_the_cells_beside_an_edge_apart() -> None:
+    t = _curb()
+    for x0, beside in ((-1.0, (0.975, 1.025)), (-1.003, (0.972,)), (-1.0125, ())):
+        # Cell sides at x = 1 exactly, 3 mm before it, and cells centred on it.
+        grid = _grid_for(x0, -1.0, (60, 40))
+        X, Y = grid.centres()
+        true = np.where(X < 1.0, 0.0, 0.09)
+        near = np.zeros(grid.shape, bool)
+        for xb in beside:
+            near |= np.isclose(X, xb)
+        err = np.where(near, 0.05, 0.001)
+        var = np.full(grid.shape, 1e-4)
+        ok = np.ones(grid.shape, bool)
+        m = elevation_metrics(true + err, var, ok, grid, t, np.eye(4))
+        m0 = elevation_metrics(true + err, var, ok, grid, t, np.eye(4), edge_margin_m=0.0)
+        e = 1e-9  # float round-off of the cell sides
+        straddle = (X - 0.025 < 1.0 - e) & (X + 0.025 > 1.0 + e)
+        inside = {h: (X - h >= -1.0 - e) & (X + h <= 2.0 + e) & (np.abs(Y) + h <= 1.0 + e)
+                  for h in (0.025, 0.030)}  # the square of half-side h lies on the terrain
+        # Without a margin the cells beside the curb are scored; 5 mm moves them apart (and
+        # the border cells within 5 mm of the terrain's boundary).
+        assert m0.n_scored == int((inside[0.025] & ~straddle).sum())
+        assert m0.n_scored_strict == m0.n_scored and m.n_scored_strict == m0.n_scored
+        assert m.n_scored == int((inside[0.030] & ~straddle & ~near).sum())
+        assert m.rmse_m == pytest.approx(0.001)
+        assert m.rmse_strict_m == pytest.approx(m0.rmse_m)
+        assert m.n_void == m0.n_void
+    with pytest.raises(DatasetError):
+        elevation_metrics(true, var, ok, grid, t, np.eye(4), edge_margin_m=0.05)
+
+
+def test_elevation_metrics_score_a_sloped_face() -> None:
+    t = make_terrain("slope", angle_deg=10.0)  # ramp from x = 1.5 to 4.5, rising along +x
+    grid = _grid_for(2.0, -0.5, (40, 40))  # on the ramp only
+    X, _ = grid.centres()
+    true = t.height(np.stack([X, grid.centres()[1]], axis=-1))
+    assert np.all(np.isfinite(true)) and np.ptp(true) > 0.15
+    m = elevation_metrics(true + 0.003, np.full(grid.shape, 1e-4), np.ones(grid.shape, bool),
+                          grid, t, np.eye(4))
+    # A ramp is one plane: every cell is scored, none is an edge, the band is empty.
+    assert m.n_edge == 0 and m.n_void == 0 and m.n_scored == 40 * 40
+    assert not m.near_edge.any()
+    assert m.rmse_m == pytest.approx(0.003, abs=1e-6)
+    assert math.isnan(m.rmse_near_edge_m)
 
 
 # ------------------------------------------------------------------------------ temporal

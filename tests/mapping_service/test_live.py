@@ -24,6 +24,7 @@ from mapping_service.pipeline_source import (
     PipelineSourceConfig,
     replay_into_service,
     restamped,
+    warm_up_frame,
 )
 from mapping_service.record_out import SetWriter, read_sets
 from mapping_service.service import MappingService, ServiceConfig
@@ -256,3 +257,43 @@ def test_faulty_recording_replayed_through_the_service(frames, tmp_path: pathlib
     stamps = [fs.map_stamp_ns for fs in published]
     assert len(set(stamps)) == 12 and stamps == sorted(stamps)
     assert published[-1].footholds
+
+
+def test_warm_up_frame_is_flat_ground_in_view() -> None:
+    f = warm_up_frame(rows=30, cols=40, height_m=1.0, pitch_rad=0.7, depth_m=2.0)
+    assert f.image_shape == (30, 40) and f.points.shape == (1200, 3)
+    ok = np.isfinite(f.points).all(axis=1)
+    # Rays above the horizon and ground beyond 2 m depth are NaN; the rest lies on z = 0.
+    assert 0 < ok.sum() < 1200
+    world = f.points[ok].astype(np.float64) @ f.sensor_pose[:3, :3].T + f.sensor_pose[:3, 3]
+    assert np.allclose(world[:, 2], 0.0, atol=1e-5)
+    assert f.points[ok, 0].max() <= 2.0 + 1e-6
+    # Row 0 is the top of the image: its rays, 40 - 29 = 11 deg below the horizon, meet the
+    # ground 5 m away (beyond 2 m depth); the bottom row, 69 deg down, sees it at 0.4 m.
+    top, bottom = ok.reshape(30, 40)[0], ok.reshape(30, 40)[-1]
+    assert not top.any() and bottom.all()
+
+
+def test_warm_up_leaves_no_trace(frames) -> None:  # type: ignore[no-untyped-def]
+    src = PipelineSource()
+    worst = src.warm_up(2)
+    assert worst > 0.0
+    assert src.pipeline.frames_processed == 0
+    assert src.counters["frames_processed"] == 0 and src.counters["frames_received"] == 0
+    assert int(src.pipeline.map.snapshot().valid.sum()) == 0
+    assert src.update(0) is None and src.newest_data_ns() is None
+    # The warmed-up source gives the same footholds as a fresh one on the same frames.
+    fresh = PipelineSource()
+    for s in (src, fresh):
+        for cloud, state in frames[:12]:
+            s.on_robot_state(state)
+            s.on_point_cloud(cloud)
+            s.update(cloud.header.stamp_ns)
+    a = src.update(frames[11][0].header.stamp_ns)
+    b = fresh.update(frames[11][0].header.stamp_ns)
+    assert a is not None and b is not None
+    assert len(a.footholds) == len(b.footholds) > 0
+    for fa, fb in zip(a.footholds, b.footholds, strict=True):
+        assert np.allclose(fa.vertices, fb.vertices)
+    with pytest.raises(ConfigError):
+        src.warm_up(-1)

@@ -15,6 +15,7 @@ import time
 
 import numpy as np
 import pytest
+from footholds_benchmarks.bench_mapping import live_figures
 
 from datasets.sim_recording import RecordingConfig, record_simulation
 from foothold_api.messages import FootholdSet, ServiceStatus
@@ -83,14 +84,16 @@ def test_service_sensor_subscriber_and_a_killed_sensor(recording: pathlib.Path) 
             got = _collect(sub, 6.0)
             fresh = [(t, fs) for t, fs in got if fs.footholds]
             assert len(fresh) > 20, f"only {len(fresh)} sets with footholds in 6 s"
-            # Distinct map stamps: sets that carry a newly processed frame.
-            stamps = sorted({fs.map_stamp_ns for _, fs in fresh})
-            span_s = (stamps[-1] - stamps[0]) * 1e-9
-            rate_hz = (len(stamps) - 1) / span_s
-            lat_ms = np.array([(t - fs.map_stamp_ns) * 1e-6 for t, fs in fresh])
+            # Per newly processed frame (distinct map stamp, first set carrying it), after the
+            # benchmark's documented one-second warm-up; republished sets counted apart.
+            fig = live_figures([(t, fs.map_stamp_ns, fs.source_age_s) for t, fs in got])
+            rate_hz = fig["rate_hz"]
+            lat_ms = fig["latency_ms"]
+            assert fig["new_frames"] > 20, fig["new_frames"]
             # Target (benchmark): >= 30 Hz and p99 <= 50 ms; here only that it works live.
             print(f"live: {rate_hz:.1f} Hz new sets, end-to-end latency median "
-                  f"{np.median(lat_ms):.1f} ms, p99 {np.percentile(lat_ms, 99):.1f} ms")
+                  f"{np.median(lat_ms):.1f} ms, p99 {np.percentile(lat_ms, 99):.1f} ms; "
+                  f"{fig['republished']} republished sets")
             assert rate_hz > 5.0, rate_hz
             assert float(np.percentile(lat_ms, 50)) < 1000.0, lat_ms
             st = _status(req)

@@ -14,7 +14,14 @@ import zmq
 
 from foothold_api import codec
 from foothold_api.errors import ConfigError
-from foothold_api.messages import ErrorReply, FootholdSet, Header, Request, RobotState
+from foothold_api.messages import (
+    ErrorReply,
+    FootholdSet,
+    Header,
+    PointCloudFrame,
+    Request,
+    RobotState,
+)
 from foothold_api.transport import (
     ChannelEndpoints,
     FootholdSubscriber,
@@ -203,6 +210,62 @@ class _BrokenSource:
 
     def reset(self) -> None:
         self.stamp = None
+
+
+class _CountingSource:
+    """Publishes one empty set per update and counts what it was given."""
+
+    name = "counting"
+
+    def __init__(self) -> None:
+        self.clouds = 0
+        self.updates = 0
+        self._newest: int | None = None
+
+    def on_robot_state(self, state: RobotState) -> None:
+        self._newest = state.header.stamp_ns
+
+    def on_point_cloud(self, frame: PointCloudFrame) -> None:
+        self.clouds += 1
+        self._newest = frame.header.stamp_ns
+
+    def update(self, now_ns: int) -> SourceUpdate | None:
+        self.updates += 1
+        return SourceUpdate(footholds=(), map_stamp_ns=self._newest or 0)
+
+    def newest_data_ns(self) -> int | None:
+        return self._newest
+
+    def reset(self) -> None:
+        self._newest = None
+
+
+def test_a_point_cloud_is_published_at_once_states_are_rate_limited() -> None:
+    src = _CountingSource()
+    r = Rig(src, ServiceConfig(max_publish_rate_hz=10.0))
+    try:
+        r.send_state(0.0, 0.0)
+        first = r.next_set()
+        # The clock stands still from here: a state within 0.1 s of the last set waits.
+        s2 = _state(0.0, 0.0, r.clock.ns, 1)
+        assert r.tx.send(s2)
+        assert r.until(lambda: r.svc.counters["robot_states"] == 2)
+        for _ in range(20):
+            r.svc.step(0.001)
+        assert r.svc.counters["sets_published"] == 1 and src.updates == 1
+        # A point cloud right after it is processed and published without waiting.
+        cloud = PointCloudFrame(Header(stamp_ns=r.clock.ns), np.zeros((4, 3), np.float32),
+                                np.eye(4))
+        for _ in range(200):
+            if r.tx.send(cloud):
+                break
+            r.svc.step(0.001)
+        fs = r.next_set()
+        assert src.clouds == 1 and src.updates == 2
+        assert fs.header.seq == first.header.seq + 1
+        assert fs.header.stamp_ns == first.header.stamp_ns  # same instant: no limit waited out
+    finally:
+        r.close()
 
 
 def test_a_failing_source_is_counted_and_does_not_stop_the_service() -> None:
