@@ -424,6 +424,7 @@ class ElevationMap:
         self._lane_cache = torch.zeros(0, dtype=torch.int32, device=self._device)
         self._side_t = torch.tensor(self._side, dtype=torch.int32, device=self._device)
         self._ws: dict[str, torch.Tensor] = {}
+        self._word_index = torch.zeros(0, dtype=torch.int64, device=self._device)
 
     @property
     def config(self) -> ElevationMapConfig:
@@ -483,6 +484,29 @@ class ElevationMap:
             buf = torch.empty(n, dtype=dtype, device=self._device)
             self._ws[name] = buf
         return buf[:n]
+
+    def _kept_span(self, keep: torch.Tensor) -> tuple[int, int]:
+        """``(lo, hi)`` such that every True of the ``(N,)`` bool ``keep`` lies in ``[lo, hi)``.
+
+        Tested eight flags at a time (the bools viewed as int64 words), so the
+        span may include up to seven False on each side; ``lo >= hi`` when
+        nothing is kept.
+        """
+        n = keep.shape[0]
+        n8 = n - n % 8
+        words = keep[:n8].view(torch.int64)
+        nw = words.shape[0]
+        if self._word_index.shape[0] < nw:
+            self._word_index = torch.arange(nw, dtype=torch.int64, device=self._device)
+        at = self._word_index[:nw]
+        nz = words != 0
+        ends = torch.stack([torch.where(nz, at, nw).min() if nw else at.new_tensor(0),
+                            torch.where(nz, at, -1).max() if nw else at.new_tensor(-1)])
+        first, last = ends.tolist()
+        lo, hi = 8 * first, 8 * (last + 1)
+        if n8 < n:  # the last few flags: keep them in the span
+            lo, hi = min(lo, n8), n
+        return lo, hi
 
     def _offset(self, ox: float, oy: float) -> torch.Tensor:
         """``(2, 1)`` tensor ``(ox, oy)`` of the map's dtype, to add to the grid-coordinate rows."""
@@ -596,7 +620,7 @@ class ElevationMap:
 
     def _drop_uncertain(self) -> int:
         bad = self._p > self._cfg.max_variance_m2
-        bad &= torch.isfinite(self._p)
+        bad &= self._p < math.inf  # P is never NaN
         n_bad = int(bad.sum())
         if n_bad:
             self._p.masked_fill_(bad, math.inf)
@@ -684,11 +708,25 @@ class ElevationMap:
             keep.fill_(True)
         # A comparison with NaN is false; a NaN coordinate makes the depth row NaN.
         keep &= torch.le(zr, cfg.max_height_above_sensor_m, out=scratch)
+        # Everything below runs on the span of points from the first kept one to the last
+        # (a view, no copy): the rows of a depth image beyond max_depth_m or in the near band
+        # are skipped whole. Points in the span that were dropped go to a border cell.
+        lo, hi = self._kept_span(keep)
+        if hi <= lo:
+            return UpdateStats(n_input, 0, 0, 0, 0, 0, 0, self._drop_uncertain())
+        stride = max(1, -(-n_pts // cfg.visibility_rays))  # rays over all points, as before
+        first_ray = (self._n_updates - 1) % stride
+        first_ray += -(-max(lo - first_ray, 0) // stride) * stride - lo
+        m = hi - lo
+        rows, keep, pts = rows[:, lo:hi], keep[lo:hi], pts[lo:hi]
+        gx, gy, zr, depth = rows.unbind(0)
+        if weights is not None:
+            weights = weights[lo:hi]
         # Padded grid coordinates: the grid's cells are 1..n (see __init__). NaN, inf and far
         # points convert to indices that clamp into the border ring. Indices are int32 (half
         # the memory traffic of int64; index_select, index_add_ and bincount take them).
         rows[:2] += self._offset(sgx + 1.0, sgy + 1.0)
-        ints = self._work("ints", 3 * n_pts, torch.int32).view(3, n_pts)
+        ints = self._work("ints", 3 * m, torch.int32).view(3, m)
         ij = ints[:2]
         ij.copy_(rows[:2])  # truncation toward zero, as .to(torch.int32)
         ij.clamp_(0, self._n + 1)
@@ -699,13 +737,13 @@ class ElevationMap:
 
         n_vis = 0
         if cfg.visibility_clearing:
-            n_vis = self._clear_visibility(gx, gy, zr, cell, sgx + 1.0, sgy + 1.0, tz)
+            n_vis = self._clear_visibility(rows, cell, first_ray, stride, sgx + 1.0, sgy + 1.0,
+                                           tz)
         # Cells whose variance grew (time, visibility) beyond the limit are dropped.
         n_dropped = self._drop_uncertain()
 
-        r = cfg.noise.height_variance_m2(depth, float(rot[2, 0]),
-                                         out=self._work("r", n_pts, dtype))
-        wc = self._work("wc", 2 * n_pts, dtype).view(n_pts, 2)
+        r = cfg.noise.height_variance_m2(depth, float(rot[2, 0]), out=self._work("r", m, dtype))
+        wc = self._work("wc", 2 * m, dtype).view(m, 2)
         torch.reciprocal(r, out=wc[:, 0])
         if weights is not None:
             wc[:, 0] *= weights
@@ -749,62 +787,65 @@ class ElevationMap:
         keep[drop] = False
         cell[drop] = 0
 
-    def _clear_visibility(self, gx: torch.Tensor, gy: torch.Tensor, zr: torch.Tensor,
-                          cell: torch.Tensor, sgx: float, sgy: float, tz: float) -> int:
+    def _clear_visibility(self, rows: torch.Tensor, cell: torch.Tensor, first: int, stride: int,
+                          sgx: float, sgy: float, tz: float) -> int:
         """March a strided subset of rays; inflate the variance of cells seen through.
 
-        A ray whose end point lies far below the stored surface of its own
-        cell is not used: it is more likely an outlier (multipath) than a
-        view through the map, and a changed cell is re-seeded by the fusion.
+        ``rows`` are the per-point rows (padded grid x, grid y, height relative
+        to the sensor, ...); the rays end at points ``first, first + stride,
+        ...``; ``(sgx, sgy)`` is the sensor in padded grid coordinates. A ray
+        whose end point lies far below the stored surface of its own cell is
+        not used (its length is set to zero): it is more likely an outlier
+        (multipath) than a view through the map, and a changed cell is
+        re-seeded by the fusion.
         """
         cfg = self._cfg
-        n_pts = cell.shape[0]
-        stride = max(1, -(-n_pts // cfg.visibility_rays))
-        offset = (self._n_updates - 1) % stride
-        cand = torch.arange(offset, n_pts, stride, device=self._device)
-        end = cell[cand]
-        floor = self._h[end] - (tz + cfg.visibility_margin_m)
-        floor -= cfg.mahalanobis_gate * torch.sqrt(self._p[end])
-        usable = self._inner[end] & (zr[cand] >= floor)
-        cand = cand[usable]
+        cand = torch.arange(first, cell.shape[0], stride, device=self._device)
         if cand.numel() == 0:
             return 0
-        dx = gx[cand] - sgx
-        dy = gy[cand] - sgy
-        dz = zr[cand]
-        length = torch.sqrt(dx * dx + dy * dy)  # cells
+        rays = torch.index_select(rows[:3], 1, cand)  # (3, rays): end x, end y, end height
+        end = cell.index_select(0, cand)
+        # Per cell: the height a ray must pass below to conflict (-inf where invalid).
+        # The tolerance is a fixed margin, not a multiple of sqrt(P): the variance of a cell
+        # grows with each conflict, and a tolerance that grew with it would stop the clearing.
+        valid_h = torch.where(self._p < math.inf, self._h, -math.inf)
+        limit_c = valid_h - (tz + cfg.visibility_margin_m)
+        floor = limit_c.index_select(0, end)
+        # sqrt as 1 / rsqrt: torch.sqrt goes through a threaded vector-math call even on a
+        # thousand elements.
+        floor -= cfg.mahalanobis_gate * torch.rsqrt(self._p.index_select(0, end)).reciprocal_()
+        usable = self._inner.index_select(0, end)
+        usable &= rays[2] >= floor
+        rays -= torch.tensor([[sgx], [sgy], [0.0]], dtype=self._dtype, device=self._device)
+        rays = torch.where(usable, rays, 0.0)
+        dxy, dz = rays[:2], rays[2]
+        length = torch.hypot(dxy[0], dxy[1])  # cells
         # No cell can conflict with the part of a ray above the highest stored surface (less
         # the margin), so a descending ray is marched only from where it drops below it.
-        top = float(torch.where(torch.isfinite(self._p), self._h, -math.inf).max())
+        top = float(valid_h.max())
         level = top - tz - cfg.visibility_margin_m
         t0 = torch.where(dz < 0.0, level / dz.clamp_max(-1e-9), 0.0).clamp_(0.0, 1.0)
         span = 1.0 - t0
         k = int(math.ceil(float((span * length).max()))) + 1
         u = (torch.arange(k, device=self._device, dtype=self._dtype) + 0.5) / k
         t = torch.addcmul(t0[:, None], span[:, None], u[None, :])  # (rays, k), step <= 1 cell
-        px = torch.addcmul(torch.full_like(t, sgx), dx[:, None], t)
-        py = torch.addcmul(torch.full_like(t, sgy), dy[:, None], t)
+        origin = torch.tensor([sgx, sgy], dtype=self._dtype, device=self._device)
+        pxy = torch.addcmul(origin[:, None, None], dxy[:, :, None], t[None])  # (2, rays, k)
         slope = dz.abs() / length.clamp_min(1e-6)  # metres per cell
         # Highest point of the ray inside the cell that the sample falls in: a cell spans at
         # most sqrt(2) cells of the ray's xy length.
         ztop = torch.addcmul((_SQRT2 * slope)[:, None], dz[:, None], t)
-        n = self._n
-        far_from_end = ((1.0 - t) * length[:, None]) >= 1.0
-        ci = px.to(torch.int64).clamp_(0, n + 1)
-        ci *= self._side
-        ci += py.to(torch.int64).clamp_(0, n + 1)
-        ci = torch.where(far_from_end, ci, 0)  # outside samples sit in the border ring
-        # The tolerance is a fixed margin, not a multiple of sqrt(P): the variance of a cell
-        # grows with each conflict, and a tolerance that grew with it would stop the clearing.
-        limit = self._h[ci] - (tz + cfg.visibility_margin_m)
-        limit.masked_fill_(~torch.isfinite(self._p[ci]), -math.inf)
-        conflict = ztop < limit
+        far_from_end = torch.rsub(t, 1.0).mul_(length[:, None]) >= 1.0
+        cij = pxy.to(torch.int32).clamp_(0, self._n + 1)
+        ci = torch.addcmul(cij[1], cij[0], self._side_t)
+        ci *= far_from_end  # outside samples (and unused rays) sit in the border ring
+        conflict = ztop < limit_c.index_select(0, ci.view(-1)).view_as(ztop)
         hit = torch.zeros(self._c1, dtype=torch.bool, device=self._device)
-        hit[ci[conflict]] = True
+        hit[ci.masked_select(conflict)] = True
         hit &= self._inner
         n_hit = int(hit.sum())
         if n_hit:
-            self._p.add_(hit.to(self._dtype), alpha=cfg.visibility_variance_m2)
+            self._p.add_(hit, alpha=cfg.visibility_variance_m2)
         return n_hit
 
     def _fuse(self, cell: torch.Tensor, zr: torch.Tensor, r: torch.Tensor, wc: torch.Tensor,
@@ -869,7 +910,7 @@ class ElevationMap:
 
         n_all, n_acc_k, w_acc_k, wne_k = at(n_all_c), at(n_acc_c), at(w_acc_c), at(wne_c)
         p_k, h_k = at(self._p), at(self._h)
-        valid = torch.isfinite(p_k)
+        valid = p_k < math.inf
         n_rej = n_all - n_acc_k
         # Frames in a row in which the rejected points outnumbered the accepted ones, and
         # the rejected points of those frames.

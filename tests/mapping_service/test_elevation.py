@@ -452,6 +452,70 @@ def test_update_is_deterministic():
         np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.parametrize("pad", [(0, 0), (3, 5), (17, 0), (0, 9), (8, 8)])
+def test_dropped_points_around_the_kept_ones_change_nothing(pad):
+    # The update works on the span from the first kept point to the last, tested eight
+    # flags at a time: NaN or too-far points before and after the frame (counts not
+    # multiples of 8) must give the same map as the bare frame.
+    rng = np.random.default_rng(21)
+    frames = [render(plane(0.05), SENSOR, rng) for _ in range(3)]
+    cfg = ElevationMapConfig(visibility_clearing=False, preprocess=BAND_OFF)
+    far = np.array([[5.0, 0.0, -1.0]])  # beyond max_depth_m
+
+    def go(before: int, after: int) -> tuple[list[np.ndarray], list]:
+        m = ElevationMap(cfg)
+        stats = []
+        for k, p in enumerate(frames):
+            q = np.concatenate([np.full((before, 3), np.nan), p, np.repeat(far, after, 0)])
+            stats.append(m.update(frame_of(q, SENSOR, image_shape=None), robot_at(), k * DT))
+        s = m.snapshot()
+        return [s.height_m, s.variance_m2, s.point_count], stats
+
+    ref, ref_stats = go(0, 0)
+    got, got_stats = go(*pad)
+    for a, b in zip(ref, got, strict=True):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(ref_stats, got_stats, strict=True):
+        assert (a.n_kept, a.n_accepted, a.n_fused_cells) == (b.n_kept, b.n_accepted,
+                                                             b.n_fused_cells)
+        assert b.n_input == a.n_input + sum(pad)
+
+
+def test_a_kept_point_in_the_last_few_of_a_frame_is_fused():
+    # Frame sizes that are not multiples of 8 leave a tail of flags outside the eight-at-a-
+    # time span test; a kept point there must count like the same point at the front.
+    rng = np.random.default_rng(23)
+    p = render(plane(0.05), SENSOR, rng)
+    ok = np.flatnonzero(np.isfinite(p).all(axis=1) & (p[:, 0] > 1.0) & (p[:, 0] < 1.8))
+    extra = p[ok[:3]] + (0.0, 0.0, 0.004)
+    cfg = ElevationMapConfig(dtype="float64", visibility_clearing=False, preprocess=BAND_OFF)
+    body = np.full((14, 3), np.nan)  # 14 + 3 points: the last lies beyond the last full word
+    snaps, stats = [], []
+    for q in (np.concatenate([body, extra]), np.concatenate([extra, body])):
+        m = ElevationMap(cfg)
+        m.update(frame_of(p, SENSOR), robot_at(), 0.0)
+        stats.append(m.update(frame_of(q, SENSOR, image_shape=None), robot_at(), DT))
+        snaps.append(m.snapshot())
+    assert stats[0].n_kept == stats[1].n_kept == 3
+    np.testing.assert_array_equal(snaps[0].point_count, snaps[1].point_count)
+    np.testing.assert_allclose(snaps[0].height_m, snaps[1].height_m, atol=1e-12)
+
+
+def test_a_frame_with_nothing_kept_changes_nothing():
+    rng = np.random.default_rng(22)
+    m = ElevationMap(ElevationMapConfig(preprocess=BAND_OFF))
+    run_frames(m, plane(0.0), 2, rng)
+    before = m.snapshot()
+    for n in (0, 5, 16, 21):
+        pts = np.full((n, 3), np.nan)
+        pts[: n // 2] = (5.0, 0.0, -1.0)  # beyond max_depth_m
+        st = m.update(frame_of(pts, SENSOR, image_shape=None), robot_at(), 2 * DT)
+        assert (st.n_input, st.n_kept, st.n_fused_cells, st.n_visibility_cells) == (n, 0, 0, 0)
+    after = m.snapshot()
+    np.testing.assert_array_equal(before.height_m, after.height_m)
+    np.testing.assert_array_equal(before.point_count, after.point_count)
+
+
 def test_layers_by_name_snapshot_and_cell_centre_convention():
     m = ElevationMap(ElevationMapConfig(length_m=1.0, resolution_m=0.1, visibility_clearing=False,
                                         preprocess=PreprocessConfig(min_depth_m=0.1,
