@@ -30,6 +30,9 @@ from typing import Any
 
 import numpy as np
 
+from controller_client.mpfc import MPFCParams
+from controller_client.osc import OscConfig
+from controller_client.swing import SwingConfig
 from controller_client.walker import TerrainFootholds, WalkerConfig, WalkLog, make_walker, run_walk
 
 __all__ = ["WalkSetup", "WalkResult", "simulate_walk", "summarize", "register",
@@ -80,6 +83,9 @@ class WalkSetup:
     ``seed`` draws the initial perturbation (joint angles +-``init_noise_rad``).
     ``goal_x_m`` ends the walk when the pelvis passes that x.
     ``source_factory(terrain)`` overrides the foothold source (tests).
+    ``swing``, ``osc`` replace the default swing and OSC settings;
+    ``mpfc_overrides`` are ``MPFCParams`` fields replacing the defaults
+    (experiments: the walker's own defaults are used otherwise).
     """
 
     terrain: str = "flat"
@@ -94,6 +100,9 @@ class WalkSetup:
     walker: WalkerConfig = field(default_factory=WalkerConfig)
     goal_x_m: float | None = None
     source_factory: Callable[[Any], Any] | None = None
+    swing: SwingConfig | None = None
+    osc: OscConfig | None = None
+    mpfc_overrides: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -162,9 +171,12 @@ def simulate_walk(setup: WalkSetup, clock: Callable[[], float] = time.perf_count
     else:
         source, closers = _service_source(
             terrain, lambda: round(robot.step_count * robot.time_step_s * 1e9))
+    params = MPFCParams(mass_kg=model.total_mass_kg, com_height_m=setup.walker.com_height_m,
+                        reset_hold=setup.walker.mpfc_reset_hold, **setup.mpfc_overrides)
     walker = make_walker(
         robot, generate_urdf(model), source, mass_kg=model.total_mass_kg,
-        speed_command=lambda t: (setup.speed_mps, 0.0), config=setup.walker, clock=clock)
+        speed_command=lambda t: (setup.speed_mps, 0.0), config=setup.walker, clock=clock,
+        osc_config=setup.osc, mpfc_params=params, swing_config=setup.swing)
     events = []
     if setup.push is not None:
         t_push, imp = setup.push

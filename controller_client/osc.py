@@ -661,6 +661,10 @@ class OscReference:
     swing_pitch_rad : float or None
         Swing-foot pitch target in the yaw frame (positive: toe down); None
         uses ``-atan(plane_kx)`` (the CoM plane's slope, the authors' rule).
+    com_height_target_m : float or None
+        The CoM-height task's target above the plane when it differs from
+        ``com_height_m`` (the ALIP's H, which the CoM acceleration task keeps):
+        the walker's blend after a stance switch. None: ``com_height_m``.
     """
 
     stance_side: str
@@ -680,6 +684,7 @@ class OscReference:
     ds_alpha: float = 0.0
     ds_next_foot: np.ndarray | None = None
     swing_pitch_rad: float | None = None
+    com_height_target_m: float | None = None
 
 
 class BipedOsc:
@@ -755,7 +760,8 @@ class BipedOsc:
         y = float(c_dir @ rel)
         yd = float(c_dir @ w.com_velocity)
         jc = c_dir @ w.com_jacobian
-        acc = cfg.com_z.accel(np.array([ref.com_height_m - y]), np.array([-yd]))
+        h_des = ref.com_height_m if ref.com_height_target_m is None else ref.com_height_target_m
+        acc = cfg.com_z.accel(np.array([h_des - y]), np.array([-yd]))
         tasks.append(TaskTerm("com_z", jc[None, :], np.array([c_dir @ w.com_jdot_v]), acc,
                               cfg.com_z.w))
         if ref.com_xy_target is None and cfg.alip_com_weight > 0 and (

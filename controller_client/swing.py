@@ -73,6 +73,23 @@ class SwingConfig:
         11 cm before a 15 cm riser hit the nosing in every stairs run; with
         0.2 the spline first moves the foot back ~3 cm while lifting it, and
         the step up landed on the tread).
+    step_up_mid_time_fraction : float
+        When the spline passes the raised waypoint of a step up without a
+        known edge, as a fraction of the swing (0.5: equal segments).
+    edge_clearance_m : float
+        Step up with a known edge (the nosing where the swing path enters the
+        target foothold, :meth:`SwingTrajectory.plan`): the mid waypoint puts
+        the sole this far above the nosing...
+    edge_toe_offset_m : float
+        ...with the foot frame this far before the nosing along the step
+        (the blade's toe half-length 0.09 m plus 3 cm), so the toe is past
+        the riser only once it is above the nosing.
+    edge_mid_time_bounds : (float, float)
+        Bounds on the waypoint's time, as fractions of the swing, when an edge
+        is known (see :meth:`SwingTrajectory._plan_over_edge`).
+    edge_max_raise_m : float
+        With a known edge, the vertical waypoint at most this far above the
+        higher of start and target.
     """
 
     apex_height_m: float = 0.14
@@ -83,6 +100,11 @@ class SwingConfig:
     target_offset_z_m: float = -0.01
     mid_fraction: float = 0.5
     step_up_mid_fraction: float = 0.2
+    step_up_mid_time_fraction: float = 0.5
+    edge_clearance_m: float = 0.05
+    edge_toe_offset_m: float = 0.12
+    edge_mid_time_bounds: tuple[float, float] = (0.25, 0.6)
+    edge_max_raise_m: float = 0.25
 
     def __post_init__(self) -> None:
         o = "SwingConfig"
@@ -94,9 +116,15 @@ class SwingConfig:
             raise ConfigError(f"{o}.end_velocity_z_mps must be <= 0 (downward)")
         if not math.isfinite(self.target_offset_z_m) or abs(self.target_offset_z_m) > 0.05:
             raise ConfigError(f"{o}.target_offset_z_m must be within +-0.05 m")
-        for name in ("mid_fraction", "step_up_mid_fraction"):
+        for name in ("mid_fraction", "step_up_mid_fraction", "step_up_mid_time_fraction"):
             if not 0.1 <= getattr(self, name) <= 0.9:
                 raise ConfigError(f"{o}.{name} must be in [0.1, 0.9]")
+        check_nonnegative(o, "edge_clearance_m", self.edge_clearance_m)
+        check_nonnegative(o, "edge_toe_offset_m", self.edge_toe_offset_m)
+        check_positive(o, "edge_max_raise_m", self.edge_max_raise_m)
+        lo, hi = self.edge_mid_time_bounds
+        if not 0.1 <= lo <= hi <= 0.9:
+            raise ConfigError(f"{o}.edge_mid_time_bounds must satisfy 0.1 <= lo <= hi <= 0.9")
 
 
 #: ``_PVA_FACTOR[d, k] t^_PVA_POWER[d, k]`` is the d-th derivative of ``t^k`` (d = 0, 1, 2).
@@ -124,9 +152,10 @@ def _snap_cost(t_seg: float) -> np.ndarray:
     return q
 
 
-@lru_cache(maxsize=64)
-def _kkt_inverse(t_seg: float) -> np.ndarray:
-    """Inverse of the KKT matrix of the two-segment min-snap problem (depends only on time)."""
+@lru_cache(maxsize=256)
+def _kkt_inverse(t_a: float, t_b: float) -> np.ndarray:
+    """Inverse of the KKT matrix of the two-segment min-snap problem (segment durations
+    ``t_a`` and ``t_b``; it depends only on them)."""
     n = 2 * _NC
     rows = []
     # segment 0 at its start: p, v, a
@@ -136,7 +165,7 @@ def _kkt_inverse(t_seg: float) -> np.ndarray:
         rows.append(r)
     # segment 0 end position, segment 1 start position (both = w1)
     r = np.zeros(n)
-    r[:_NC] = _basis(t_seg, 0)
+    r[:_NC] = _basis(t_a, 0)
     rows.append(r)
     r = np.zeros(n)
     r[_NC:] = _basis(0.0, 0)
@@ -144,18 +173,18 @@ def _kkt_inverse(t_seg: float) -> np.ndarray:
     # continuity of derivatives 1..6 at the junction
     for d in range(1, 7):
         r = np.zeros(n)
-        r[:_NC] = _basis(t_seg, d)
+        r[:_NC] = _basis(t_a, d)
         r[_NC:] = -_basis(0.0, d)
         rows.append(r)
     # segment 1 at its end: p, v, a
     for d in range(3):
         r = np.zeros(n)
-        r[_NC:] = _basis(t_seg, d)
+        r[_NC:] = _basis(t_b, d)
         rows.append(r)
     a = np.array(rows)
     q = np.zeros((n, n))
-    q[:_NC, :_NC] = _snap_cost(t_seg)
-    q[_NC:, _NC:] = _snap_cost(t_seg)
+    q[:_NC, :_NC] = _snap_cost(t_a)
+    q[_NC:, _NC:] = _snap_cost(t_b)
     m = a.shape[0]
     kkt = np.zeros((n + m, n + m))
     kkt[:n, :n] = 2 * q
@@ -165,17 +194,21 @@ def _kkt_inverse(t_seg: float) -> np.ndarray:
 
 
 def min_snap_two_segments(w0: np.ndarray, w1: np.ndarray, w2: np.ndarray, duration_s: float,
-                          v0: np.ndarray, v2: np.ndarray) -> np.ndarray:
+                          v0: np.ndarray, v2: np.ndarray, mid_time_fraction: float = 0.5
+                          ) -> np.ndarray:
     """Coefficients of the minimum-snap spline through ``w0, w1, w2``.
 
     Parameters
     ----------
     w0, w1, w2 : (d,) arrays
-        Waypoints at t = 0, T/2, T.
+        Waypoints at t = 0, ``mid_time_fraction`` T, T.
     duration_s : float
         T, s (> 0).
     v0, v2 : (d,) arrays
         Velocities at both ends; accelerations at both ends are zero.
+    mid_time_fraction : float
+        When the spline passes ``w1``, as a fraction of T, in (0, 1) (the
+        authors' code: 0.5, two segments of equal duration).
 
     Returns
     -------
@@ -184,8 +217,10 @@ def min_snap_two_segments(w0: np.ndarray, w1: np.ndarray, w2: np.ndarray, durati
     """
     if not duration_s > 0:
         raise ValueError(f"duration_s must be > 0, got {duration_s}")
-    t_seg = duration_s / 2
-    kinv = _kkt_inverse(round(t_seg, 9))
+    if not 0.0 < mid_time_fraction < 1.0:
+        raise ValueError(f"mid_time_fraction must be in (0, 1), got {mid_time_fraction}")
+    t_a = round(duration_s * mid_time_fraction, 9)
+    kinv = _kkt_inverse(t_a, round(duration_s - t_a, 9))
     dim = len(w0)
     n = 2 * _NC
     out = np.zeros((2, _NC, dim))
@@ -212,15 +247,23 @@ class SwingTrajectory:
     start: np.ndarray
     mid: np.ndarray
     target: np.ndarray
+    mid_time_s: float | None = None  # when the spline passes ``mid`` (None: duration / 2)
 
     @staticmethod
     def plan(start: np.ndarray, target: np.ndarray, duration_s: float,
-             config: SwingConfig) -> SwingTrajectory:
+             config: SwingConfig, edge: np.ndarray | None = None) -> SwingTrajectory:
         """Plan from ``start`` (3,) to ``target`` (3,) over ``duration_s``.
 
         The mid waypoint is the midpoint of the segment raised along the unit
         normal of the step in its vertical plane (pointing up), by
         ``apex_height_m`` plus the step-up / step-down extra.
+
+        ``edge`` (3,), optional: the nosing, where the straight swing path
+        enters the target's foothold (its height that of the target face).
+        For a step up (``h >= step_height_threshold_m``) it replaces the rule
+        above: the mid waypoint is ``edge_toe_offset_m`` before the nosing
+        along the step and ``edge_clearance_m`` above it, passed at the
+        waypoint's share of the path length (see ``edge_mid_time_bounds``).
         """
         start = np.asarray(start, dtype=np.float64)
         target = np.asarray(target, dtype=np.float64).copy()
@@ -228,10 +271,21 @@ class SwingTrajectory:
             raise ValueError("start and target must be (3,) arrays")
         if not (np.all(np.isfinite(start)) and np.all(np.isfinite(target))):
             raise ValueError("start and target must be finite")
+        if edge is not None:
+            edge = np.asarray(edge, dtype=np.float64)
+            if edge.shape != (3,) or not np.all(np.isfinite(edge)):
+                raise ValueError("edge must be a finite (3,) array")
         target[2] += config.target_offset_z_m
         step = target - start
         h = step[2]
         horiz = float(np.hypot(step[0], step[1]))
+        up = h >= config.step_height_threshold_m
+        v2 = np.array([0.0, 0.0, config.end_velocity_z_mps])
+        if up and edge is not None and horiz > 1e-9:
+            got = SwingTrajectory._plan_over_edge(start, target, edge, float(duration_s), config,
+                                                  v2)
+            if got is not None:
+                return got
         if horiz > 1e-9:
             e = step[:2] / horiz
             normal = np.array([-e[0] * h, -e[1] * h, horiz])
@@ -239,26 +293,62 @@ class SwingTrajectory:
         else:
             normal = np.array([0.0, 0.0, 1.0])
         raise_m = config.apex_height_m
-        if h >= config.step_height_threshold_m:
+        if up:
             raise_m += config.step_up_gain * h
         elif h <= -config.step_height_threshold_m:
             raise_m += config.step_down_gain * -h
-        frac = (config.step_up_mid_fraction if h >= config.step_height_threshold_m
-                else config.mid_fraction)
+        frac = config.step_up_mid_fraction if up else config.mid_fraction
+        tau = config.step_up_mid_time_fraction if up else 0.5
         mid = start + frac * (target - start) + raise_m * normal
-        v2 = np.array([0.0, 0.0, config.end_velocity_z_mps])
-        c = min_snap_two_segments(start, mid, target, duration_s, np.zeros(3), v2)
+        c = min_snap_two_segments(start, mid, target, duration_s, np.zeros(3), v2, tau)
         return SwingTrajectory(coefficients=c, duration_s=float(duration_s), start=start,
-                               mid=mid, target=target)
+                               mid=mid, target=target, mid_time_s=tau * float(duration_s))
+
+    @staticmethod
+    def _plan_over_edge(start: np.ndarray, target: np.ndarray, edge: np.ndarray,
+                        duration_s: float, config: SwingConfig, v2: np.ndarray
+                        ) -> SwingTrajectory | None:
+        """Step up over a known nosing (see :meth:`plan`); None when it is not ahead.
+
+        The waypoint is the corner the toe must clear: ``edge_toe_offset_m``
+        before the nosing along the step (not ahead of the start's own
+        distance to it, so a foot that starts close to the riser lifts before
+        it moves on) and ``edge_clearance_m`` above it. The two segments'
+        durations split the swing so that their accelerations, about
+        proportional to length / duration^2, are equal:
+        ``tau = sqrt(L1) / (sqrt(L1) + sqrt(L2))``, clipped to
+        ``edge_mid_time_bounds``.
+        """
+        step_xy = target[:2] - start[:2]
+        horiz = float(np.hypot(*step_xy))
+        e = step_xy / horiz
+        s_n = float((edge[:2] - start[:2]) @ e)
+        if not 0.0 < s_n < horiz:
+            return None
+        mid = np.empty(3)
+        mid[:2] = start[:2] + (s_n - config.edge_toe_offset_m) * e
+        mid[2] = min(max(float(edge[2]), float(start[2])) + config.edge_clearance_m,
+                     max(float(start[2]), float(target[2])) + config.edge_max_raise_m)
+        l1 = math.sqrt(float(np.linalg.norm(mid - start)))
+        l2 = math.sqrt(float(np.linalg.norm(target - mid)))
+        lo, hi = config.edge_mid_time_bounds
+        tau = min(hi, max(lo, l1 / max(l1 + l2, 1e-9)))
+        c = min_snap_two_segments(start, mid, target, duration_s, np.zeros(3), v2, tau)
+        return SwingTrajectory(coefficients=c, duration_s=duration_s, start=start, mid=mid,
+                               target=target, mid_time_s=tau * duration_s)
 
     def evaluate(self, t_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Position (m), velocity (m/s), acceleration (m/s^2) at ``t_s`` since swing start."""
-        t_seg = self.duration_s / 2
+        t_seg = self.duration_s / 2 if self.mid_time_s is None else self.mid_time_s
         t = min(max(t_s, 0.0), self.duration_s)
+        pva = self._pva(t, t_seg)
+        a = np.zeros(3) if t_s > self.duration_s else pva[2]
+        return pva[0], pva[1], a
+
+    def _pva(self, t: float, t_seg: float) -> np.ndarray:
+        """(3, 3) rows position, velocity, acceleration at ``t`` with the junction at ``t_seg``."""
         seg = 0 if t < t_seg else 1
         tl = t - seg * t_seg
         pw = np.cumprod(np.full(_NC, tl))  # t^1 .. t^8
         pw = np.concatenate(([1.0], pw[:-1]))  # t^0 .. t^7
-        pva = (_PVA_FACTOR * pw[_PVA_POWER]) @ self.coefficients[seg]  # rows p, v, a
-        a = np.zeros(3) if t_s > self.duration_s else pva[2]
-        return pva[0], pva[1], a
+        return (_PVA_FACTOR * pw[_PVA_POWER]) @ self.coefficients[seg]  # type: ignore[no-any-return]

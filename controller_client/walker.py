@@ -57,6 +57,8 @@ __all__ = [
     "least_inclined_plane",
     "make_walker",
     "inset_foothold",
+    "entry_edge",
+    "clip_to_disc",
 ]
 
 logger = logging.getLogger(__name__)
@@ -81,7 +83,16 @@ class WalkerConfig:
         MPFC rate (issue: default 100 Hz); ``control_rate_hz`` must be an
         integer multiple.
     com_height_m : float
-        H of the CoM reference plane (authors' simulation: 0.85 m).
+        H of the CoM reference plane and of the MPFC's ALIP. The authors'
+        simulation uses 0.85 m for Cassie; this biped's hip-pitch-to-sole
+        reach is 0.975 m with its hip pitch 0.88 m above the sole when the CoM
+        is at 0.85 m, so across a 15 cm riser the trailing foot could not stay
+        on the lower tread in double stance (it lifted off and the robot
+        bounced, measured). 0.78 m leaves 7 cm more reach: measured on the
+        15 cm x 0.5 m stairs at 0.5 m/s the ascent then completes (fell at
+        6.7 s on the descent instead of 4.8 s on the first riser); flat ground
+        at 0.75 m/s walks 4/4 seeds (mean 0.68 m/s), the curb 3/3
+        (docs/walking.md, third round).
     stand_time_s : float
         Double stance before the first step.
     foothold_margin_m : float
@@ -122,6 +133,28 @@ class WalkerConfig:
         blade lands on its whole length instead of the heel first; measured
         on the 15 cm x 0.5 m stairs, the first step up then landed on the
         tread instead of 2 cm above it on its heel).
+    swing_edge_waypoint : bool
+        On a step up, hand the swing planner the nosing where the swing path
+        enters the chosen foothold (its true polygon, before the margin), so
+        the raised waypoint clears that edge (``SwingConfig.edge_clearance_m``)
+        instead of following the authors' apex rule. Off by default: on the
+        stairs it did not help (docs/walking.md, third round).
+    max_step_m : float
+        When > 0, every foothold handed to the MPFC is cut to the disc of
+        this radius around the stance foot: a reach limit on the next step
+        (the MPFC has no step-length constraint). It also bounds the later
+        steps of the horizon around the same foot, so it makes the plan
+        slow down; 0 (off) by default (docs/walking.md, third round).
+    com_height_blend_s : float
+        At the start of single stance the CoM plane moves to the new stance
+        foot (15 cm up on a stair); the CoM-height reference starts at the
+        CoM's height above that plane and reaches H after this time (a
+        half-cosine). 0: H at once. Measured with H 0.78 m on the 0.5 m
+        stairs (seed 0): the first step up with the plain H had the CoM 6.5 cm
+        below its new target, the PD drove it up at 0.9 m/s while the swing
+        foot, hanging from the rising pelvis, fell 10-27 cm behind its
+        spline; with 0.2 s the robot reached the landing and fell at 8.1 s
+        instead of 6.7 s.
     ds_alip_task : bool
         In double stance, also ask the OSC for the ALIP CoM acceleration about
         the virtual CoP moving to the new foot (the MPFC's reset model). Off
@@ -161,6 +194,10 @@ class WalkerConfig:
     foothold_margin_m: float = 0.11
     ds_alip_task: bool = False
     swing_pitch: str = "foothold"
+    swing_edge_waypoint: bool = False
+    max_step_m: float = 0.0
+    com_height_blend_s: float = 0.0
+    step_crouch_gain: float = 0.0
     mpfc_reset_hold: str = "zoh"
     ds_load_transfer_s: float = 0.066
     speed_ramp_mps2: float = 0.5
@@ -182,6 +219,9 @@ class WalkerConfig:
         check_nonnegative(o, "touchdown_late_s", self.touchdown_late_s)
         check_range(o, "contact_edge_offset_m", self.contact_edge_offset_m, 0.0, 0.1)
         check_range(o, "foothold_margin_m", self.foothold_margin_m, 0.0, 0.5)
+        check_nonnegative(o, "max_step_m", self.max_step_m)
+        check_nonnegative(o, "com_height_blend_s", self.com_height_blend_s)
+        check_range(o, "step_crouch_gain", self.step_crouch_gain, 0.0, 1.0)
         check_choice(o, "alip_momentum", self.alip_momentum, ("com", "contact", "hybrid"))
         check_choice(o, "mpfc_reset_hold", self.mpfc_reset_hold, ("zoh", "foh"))
         check_choice(o, "swing_pitch", self.swing_pitch, ("plane", "foothold"))
@@ -318,6 +358,66 @@ def inset_foothold(f: ConvexFoothold, margin_m: float) -> ConvexFoothold | None:
                                        foothold_id=f.foothold_id)
 
 
+def entry_edge(f: ConvexFoothold, start: np.ndarray, target: np.ndarray) -> np.ndarray | None:
+    """Where the straight path from ``start`` to ``target`` (3,) enters ``f`` (seen from above).
+
+    Returns the point (3,) on ``f``'s boundary and plane (a stair nosing when ``f``
+    is the next tread), or None when ``start`` already lies inside ``f`` or the
+    path misses it.
+
+    >>> sq = ConvexFoothold.from_polygon([[1, -1], [2, -1], [2, 1], [1, 1]], (0, 0, 1), 0.15)
+    >>> entry_edge(sq, np.zeros(3), np.array([1.5, 0.0, 0.15])).round(3).tolist()
+    [1.0, 0.0, 0.15]
+    """
+    s = np.asarray(start, dtype=np.float64)[:2]
+    d = np.asarray(target, dtype=np.float64)[:2] - s
+    a, c = np.asarray(f.A, dtype=np.float64), np.asarray(f.c, dtype=np.float64)
+    ad = a @ d
+    slack = c - a @ s  # >= 0 inside
+    if np.all(slack >= 0):
+        return None
+    t_in, t_out = 0.0, 1.0
+    for k in range(len(c)):
+        if abs(ad[k]) < 1e-12:
+            if slack[k] < 0:
+                return None
+            continue
+        t = slack[k] / ad[k]
+        if ad[k] > 0:
+            t_out = min(t_out, t)
+        else:
+            t_in = max(t_in, t)
+    if t_in > t_out:
+        return None
+    xy = s + t_in * d
+    return np.array([xy[0], xy[1], float(np.asarray(f.height_at(xy)))])
+
+
+def clip_to_disc(fhs: Sequence[ConvexFoothold], center_xy: np.ndarray, radius_m: float,
+                 n_sides: int = 24) -> list[tuple[int, ConvexFoothold]]:
+    """Each foothold cut to the disc of ``radius_m`` around ``center_xy`` (2,), seen from above.
+
+    The disc is the inscribed regular ``n_sides``-gon (so every kept point is within
+    ``radius_m``). Returns ``(index in fhs, clipped foothold)`` for those with area left
+    (> 1 cm^2); plane and ``foothold_id`` are kept.
+    """
+    from shapely.geometry import Polygon
+
+    ang = np.linspace(0.0, 2 * math.pi, n_sides, endpoint=False)
+    cx, cy = (float(v) for v in center_xy)
+    disc = Polygon(np.column_stack([cx + radius_m * np.cos(ang), cy + radius_m * np.sin(ang)]))
+    out = []
+    for i, f in enumerate(fhs):
+        poly = Polygon(f.vertices[:, :2]).intersection(disc)
+        if poly.is_empty or poly.area < 1e-4 or poly.geom_type != "Polygon":
+            continue
+        xy = np.asarray(poly.exterior.coords)[:-1]
+        out.append((i, ConvexFoothold.from_polygon(xy, normal=tuple(f.normal),
+                                                   offset=float(f.offset),
+                                                   foothold_id=f.foothold_id)))
+    return out
+
+
 def least_inclined_plane(step_s: np.ndarray) -> tuple[float, float]:
     """Slopes ``(k_x, k_y)`` of the least-inclined plane through the origin and ``step_s`` (3,).
 
@@ -416,6 +516,9 @@ class Walker:
         self.kx = self.ky = 0.0
         self.swing_pitch: float | None = None
         self._pending_touchdown: tuple[str, np.ndarray] | None = None
+        self._com_gap0 = 0.0
+        self._crouch = 0.0
+        self._prev_stance_z = 0.0
         self.yaw = 0.0
         self.heading = 0.0
         self.v_cmd = np.zeros(2)
@@ -425,6 +528,11 @@ class Walker:
         self._state_seq = 0
         self._inset_src: Sequence[ConvexFoothold] | None = None
         self._inset_cache: list[ConvexFoothold] = []
+        self._inset_origin: list[ConvexFoothold] = []  # the true foothold of each one planned on
+        self._reach_key: tuple[int, float, float] | None = None
+        self._reach_cache: list[ConvexFoothold] = []
+        self._reach_origin: list[ConvexFoothold] = []
+        self._inset_full_origin: list[ConvexFoothold] = []
 
     # ------------------------------------------------------------------ helpers
     def _foot(self, side: str) -> np.ndarray:
@@ -507,12 +615,38 @@ class Walker:
         margin = self.config.foothold_margin_m
         if margin > 0:
             if fhs is not self._inset_src:  # a new set: shrink it once
-                self._inset_cache = [g for g in (inset_foothold(f, margin) for f in fhs)
-                                     if g is not None]
+                pairs = [(g, f) for g, f in ((inset_foothold(f, margin), f) for f in fhs)
+                         if g is not None]
+                self._inset_cache = [g for g, _ in pairs]
+                self._inset_full_origin = [f for _, f in pairs]
                 self._inset_src = fhs
             if self._inset_cache:
-                return self._inset_cache
-        return fhs
+                self._inset_origin = self._inset_full_origin
+                return self._clip_reach(self._inset_cache)
+        self._inset_origin = list(fhs)
+        return self._clip_reach(fhs)
+
+    def _clip_reach(self, fhs: Sequence[ConvexFoothold]) -> Sequence[ConvexFoothold]:
+        """``fhs`` cut to the disc of radius ``max_step_m`` around the stance foot (see
+        :class:`WalkerConfig`); ``_inset_origin`` follows. Unchanged when off or when
+        nothing would be left."""
+        r = self.config.max_step_m
+        if r <= 0:
+            return fhs
+        key = (id(fhs), round(float(self.stance_foot[0]), 4), round(float(self.stance_foot[1]), 4))
+        if key == self._reach_key:
+            self._inset_origin = self._reach_origin
+            return self._reach_cache
+        kept = clip_to_disc(fhs, self.stance_foot[:2], r)
+        out = [g for _, g in kept]
+        origin = [self._inset_origin[i] for i, _ in kept]
+        self._reach_key = key
+        if not out:
+            out, origin = list(fhs), list(self._inset_origin)
+        self._reach_cache = out
+        self._reach_origin = origin
+        self._inset_origin = origin
+        return out
 
     def _solve_mpfc(self, t_s: float) -> None:
         t_rem = min(max(self.t_ss - self.ticks_in_phase * self.dt, 0.0), self.t_ss)
@@ -547,8 +681,13 @@ class Walker:
             n_y = yaw_rotation(self.yaw).T @ n
             # the face's slope along the heading, dz/dx = -n_x / n_z; toe down on a descent
             self.swing_pitch = math.atan2(n_y[0], n_y[2])
+        edge = None
+        if (self.config.swing_edge_waypoint and sol.chosen_foothold_indices
+                and sol.chosen_foothold_indices[0] < len(self._inset_origin)):
+            edge = entry_edge(self._inset_origin[sol.chosen_foothold_indices[0]],
+                              self.swing_start, self.target)
         self.swing = SwingTrajectory.plan(self.swing_start, self.target,
-                                          self.t_ss - self.swing_t0, self.swing_config)
+                                          self.t_ss - self.swing_t0, self.swing_config, edge)
 
     def _start_single(self, stance: str, t_s: float, elapsed_s: float = 0.0) -> None:
         self.phase = "single"
@@ -566,6 +705,30 @@ class Walker:
             self.target = self.swing_start.copy()
             self.swing = SwingTrajectory.plan(self.swing_start, self.target,
                                               self.t_ss - self.swing_t0, self.swing_config)
+        # where the CoM is relative to the new stance's plane (the plane jumps at the switch)
+        h_step = abs(float(self.target[2] - self.stance_foot[2]))
+        h_prev = abs(float(self.stance_foot[2] - self._prev_stance_z))
+        self._prev_stance_z = float(self.stance_foot[2])
+        self._crouch = self.config.step_crouch_gain * max(h_step, h_prev)
+        thr = self.swing_config.step_height_threshold_m
+        self._com_gap0 = (self.config.com_height_m - self._crouch - self._com_plane_height()
+                          if max(h_step, h_prev) >= thr else 0.0)
+
+    def _com_plane_height(self) -> float:
+        """The CoM's height above the current CoM plane, ``z - k_x x_s - k_y y_s`` (m)."""
+        rel = yaw_rotation(self.yaw).T @ (self.osc.wbm.com - self.stance_foot)
+        return float(rel[2] - self.kx * rel[0] - self.ky * rel[1])
+
+    def _com_height_reference(self) -> float:
+        """H, less the gap found at the start of single stance fading over
+        ``com_height_blend_s`` (a half-cosine), so a jump of the CoM plane at a stance
+        switch (a step up or down) is not a step in the CoM-height task's error."""
+        h = self.config.com_height_m - self._crouch
+        tb = self.config.com_height_blend_s
+        if tb <= 0 or self.phase != "single":
+            return h
+        f = min(1.0, self.ticks_in_phase * self.dt / tb)
+        return h - self._com_gap0 * 0.5 * (1.0 + math.cos(math.pi * f))
 
     def _stand_com_target(self) -> np.ndarray:
         """CoM target while standing: shift from between the feet towards the first stance
@@ -589,6 +752,7 @@ class Walker:
         self._update_speed(t)
         if self.tick_count == 0:
             self.stance_foot = self._contact_point(self.stance)
+            self._prev_stance_z = float(self.stance_foot[2])
             self.yaw = self._pelvis_yaw()
             self.heading = self.yaw
         if self.phase == "stand" and self.ticks_in_phase * self.dt >= self.config.stand_time_s:
@@ -621,6 +785,7 @@ class Walker:
         ref = OscReference(
             stance_side=self.stance, double_stance=self.phase != "single",
             stance_foot=self.stance_foot, com_height_m=self.config.com_height_m,
+            com_height_target_m=self._com_height_reference(),
             plane_kx=self.kx, plane_ky=self.ky, yaw_rad=self.yaw, yaw_rate_radps=0.0,
             heading_rad=self.heading, swing_pitch_rad=self.swing_pitch,
             swing=self.swing, swing_time_s=self.ticks_in_phase * self.dt - self.swing_t0,

@@ -117,3 +117,55 @@ def test_mid_waypoint_fraction_when_stepping_up_only() -> None:
                                SwingConfig(target_offset_z_m=0.0, step_up_mid_fraction=0.5))
     p_up, p_sym = up.evaluate(0.08)[0], sym.evaluate(0.08)[0]
     assert p_up[2] > 0.05 and p_up[0] < p_sym[0] - 0.03
+
+
+def test_mid_time_fraction_places_the_waypoint_in_time() -> None:
+    """With the junction at 0.3 T the spline passes w1 at 0.3 T, meets both ends, and stays
+    smooth across the junction (the durations of the two segments differ)."""
+    rng = np.random.default_rng(3)
+    w = rng.normal(size=(3, 2))
+    v0, v2 = rng.normal(size=2), rng.normal(size=2)
+    c = min_snap_two_segments(w[0], w[1], w[2], 0.4, v0, v2, mid_time_fraction=0.3)
+    t_a, t_b = 0.12, 0.28
+    for k in range(2):
+        assert _deriv(c[0, :, k], 0.0, 0) == pytest.approx(w[0, k], abs=1e-9)
+        assert _deriv(c[0, :, k], 0.0, 1) == pytest.approx(v0[k], abs=1e-9)
+        assert _deriv(c[0, :, k], t_a, 0) == pytest.approx(w[1, k], abs=1e-9)
+        assert _deriv(c[1, :, k], t_b, 0) == pytest.approx(w[2, k], abs=1e-9)
+        assert _deriv(c[1, :, k], t_b, 1) == pytest.approx(v2[k], abs=1e-8)
+        for d in range(7):
+            assert _deriv(c[0, :, k], t_a, d) == pytest.approx(_deriv(c[1, :, k], 0.0, d),
+                                                               abs=1e-6 * 10**d)
+    with pytest.raises(ValueError):
+        min_snap_two_segments(w[0], w[1], w[2], 0.4, v0, v2, mid_time_fraction=1.0)
+
+
+@pytest.mark.parametrize("x0,x2", [(1.392, 1.737), (1.215, 1.97), (1.0, 1.7), (1.39, 1.95),
+                                   (1.25, 1.62), (1.0, 1.61)])
+def test_step_over_a_known_edge_clears_the_nosing(x0: float, x2: float) -> None:
+    """Stepping up 15 cm over a nosing at x = 1.5 (blade +-0.09 m, toe 2 cm to 40 cm from the
+    riser, heel landing 2 cm to 45 cm past the nosing): the waypoint is the toe corner, its
+    time the equal-acceleration split, and in dense samples the toe is never below the tread
+    once past the riser and the sole never within 1.5 cm of the nosing above it."""
+    cfg = SwingConfig(target_offset_z_m=0.0)
+    start, target = np.array([x0, 0.1, 0.0]), np.array([x2, 0.1, 0.15])
+    edge = np.array([1.5, 0.1, 0.15])
+    tr = SwingTrajectory.plan(start, target, 0.32, cfg, edge)
+    np.testing.assert_allclose(tr.mid, [1.5 - cfg.edge_toe_offset_m, 0.1,
+                                        0.15 + cfg.edge_clearance_m], atol=1e-12)
+    l1, l2 = np.linalg.norm(tr.mid - start) ** 0.5, np.linalg.norm(target - tr.mid) ** 0.5
+    lo, hi = cfg.edge_mid_time_bounds
+    assert tr.mid_time_s == pytest.approx(0.32 * min(hi, max(lo, l1 / (l1 + l2))))
+    np.testing.assert_allclose(tr.evaluate(tr.mid_time_s)[0], tr.mid, atol=1e-9)
+    p_end, v_end, _ = tr.evaluate(0.32)
+    np.testing.assert_allclose(p_end, target, atol=1e-9)
+    np.testing.assert_allclose(v_end, [0, 0, cfg.end_velocity_z_mps], atol=1e-8)
+    p = np.array([tr.evaluate(t)[0] for t in np.linspace(0.0, 0.32, 3201)])
+    toe_past = p[:, 0] + 0.09 >= 1.5
+    over = toe_past & (p[:, 0] - 0.09 <= 1.5)
+    assert p[toe_past, 2].min() >= 0.15 - 1e-9
+    assert p[over, 2].min() >= 0.15 + 0.015
+    # without an edge the authors' rule applies; an edge behind the start is ignored
+    assert SwingTrajectory.plan(start, target, 0.32, cfg).mid_time_s == pytest.approx(0.16)
+    behind = SwingTrajectory.plan(start, target, 0.32, cfg, np.array([x0 - 0.1, 0.1, 0.15]))
+    assert behind.mid_time_s == pytest.approx(0.16)

@@ -8,12 +8,69 @@ import pytest
 from controller_client.walker import (
     ServiceFootholds,
     WalkerConfig,
+    clip_to_disc,
+    entry_edge,
     flat_foothold_under,
     foothold_policy,
     least_inclined_plane,
 )
 from foothold_api.errors import ConfigError
-from foothold_api.messages import FootholdSet, Header
+from foothold_api.messages import ConvexFoothold, FootholdSet, Header
+
+
+def _random_foothold(rng: np.random.Generator) -> ConvexFoothold:
+    from scipy.spatial import ConvexHull
+
+    pts = rng.uniform(-0.5, 0.5, (8, 2)) + rng.uniform(-1.0, 1.0, 2)
+    hull = pts[ConvexHull(pts).vertices]
+    normal = np.array([rng.uniform(-0.2, 0.2), rng.uniform(-0.2, 0.2), 1.0])
+    normal /= np.linalg.norm(normal)
+    return ConvexFoothold.from_polygon(hull, normal=tuple(normal), offset=rng.uniform(-0.2, 0.3))
+
+
+def test_entry_edge_against_dense_sampling() -> None:
+    """The first point of the segment inside the foothold (fine sampling as reference), on
+    the foothold's plane; None when the start is inside or the segment misses it."""
+    rng = np.random.default_rng(5)
+    hits = 0
+    for _ in range(60):
+        f = _random_foothold(rng)
+        start = np.append(rng.uniform(-2.0, 2.0, 2), 0.0)
+        target = np.append(rng.uniform(-2.0, 2.0, 2), 0.1)
+        got = entry_edge(f, start, target)
+        ts = np.linspace(0.0, 1.0, 20001)
+        xy = start[:2] + ts[:, None] * (target - start)[:2]
+        inside = np.asarray(f.contains_xy(xy))
+        if bool(inside[0]) or not inside.any():
+            assert got is None
+            continue
+        hits += 1
+        assert got is not None
+        ref = xy[np.argmax(inside)]
+        assert np.linalg.norm(got[:2] - ref) < 2e-4 * np.linalg.norm(target - start) + 1e-9
+        assert got[2] == pytest.approx(float(f.height_at(got[:2])), abs=1e-12)
+    assert hits >= 5
+
+
+def test_clip_to_disc_keeps_the_part_within_reach() -> None:
+    rng = np.random.default_rng(6)
+    fhs = [_random_foothold(rng) for _ in range(12)]
+    center, radius = np.array([0.2, -0.1]), 0.8
+    kept = clip_to_disc(fhs, center, radius)
+    assert 0 < len(kept) < len(fhs) + 1
+    for i, g in kept:
+        assert np.all(np.linalg.norm(g.vertices[:, :2] - center, axis=1) <= radius + 1e-9)
+        assert np.all(fhs[i].contains_xy(g.vertices[:, :2], tol=1e-7))
+        np.testing.assert_allclose(g.normal, fhs[i].normal, atol=1e-12)
+        assert g.offset == pytest.approx(fhs[i].offset)
+    # a foothold is dropped exactly when no sampled point of it lies in the disc
+    kept_idx = {i for i, _ in kept}
+    for i, f in enumerate(fhs):
+        pts = rng.uniform(-3.0, 3.0, (20000, 2))
+        pts = pts[np.asarray(f.contains_xy(pts))]
+        near = np.linalg.norm(pts - center, axis=1) < radius * np.cos(np.pi / 24) - 0.02
+        if near.any():
+            assert i in kept_idx
 
 
 def test_least_inclined_plane_against_brute_force() -> None:
@@ -60,7 +117,9 @@ def test_flat_foothold_contains_point() -> None:
 
 
 @pytest.mark.parametrize("bad", [dict(mpfc_rate_hz=300.0), dict(stale_limit_s=0.1),
-                                 dict(touchdown_min_fraction=1.5), dict(com_height_m=-1.0)])
+                                 dict(touchdown_min_fraction=1.5), dict(com_height_m=-1.0),
+                                 dict(max_step_m=-0.1),
+                                 dict(com_height_blend_s=-0.1)])
 def test_config_validation(bad: dict[str, float]) -> None:
     with pytest.raises(ConfigError):
         WalkerConfig(**bad)
