@@ -758,11 +758,16 @@ def _component_outline(
         return None
     hier = hier[0]
     if len(contours) == 1:
-        # One ring (the usual tread): a loop over its few corners.
+        # One ring (the usual tread): a loop over its few corners, no ring bookkeeping.
         pq = _lattice_ring_list(contours[0], lat)
-        rid = np.zeros(pq.shape[0], dtype=np.int64)
-    else:
-        pq, rid = _lattice_rings(contours, lat)
+        if pq.shape[0] < 3:
+            return None
+        ij = np.empty_like(pq)
+        ij[:, 0] = i0 + (pq[:, 0] - 2.0) * 0.5
+        ij[:, 1] = j0 + (pq[:, 1] - 2.0) * 0.5
+        poly = shapely.polygons(geometry.index_to_xy(ij))
+        return poly if poly.is_valid else shapely.make_valid(poly)
+    pq, rid = _lattice_rings(contours, lat)
     # Lattice (row p, col q) -> continuous grid index i = i0 + (p - 2) / 2.
     ij = np.empty_like(pq)
     ij[:, 0] = i0 + (pq[:, 0] - 2.0) * 0.5
@@ -793,9 +798,6 @@ def _component_outline(
         n_poly += 1
     if not n_poly:
         return None
-    if n_rings == 1:
-        poly = shapely.polygons(xy)
-        return poly if poly.is_valid else shapely.make_valid(poly)
     keep = usable[rid]
     rings = shapely.linearrings(xy[keep], indices=rid[keep])
     # linearrings numbers its output by the distinct indices in increasing order.
@@ -1016,7 +1018,10 @@ def _label_planes(
     off_c = np.einsum("ij,ij->i", n, mean)
     offsets = off_c + n @ ref
     rms = np.sqrt(np.maximum(w[:, 0], 0.0))
-    resid = np.abs(np.einsum("ij,ji->i", n[lab], p) - off_c[lab])
+    # Point-to-plane distance of every cell: three 1-D gathers instead of an (N, 3) one.
+    nt = np.ascontiguousarray(n.T)
+    resid = np.abs(nt[0].take(lab) * p[0] + nt[1].take(lab) * p[1] + nt[2].take(lab) * p[2]
+                   - off_c.take(lab))
     bent = np.bincount(lab[resid > max_error_m], minlength=n_lab) > 0
     return n, offsets, rms, bent
 
