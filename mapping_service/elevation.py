@@ -425,6 +425,7 @@ class ElevationMap:
         self._side_t = torch.tensor(self._side, dtype=torch.int32, device=self._device)
         self._ws: dict[str, torch.Tensor] = {}
         self._word_index = torch.zeros(0, dtype=torch.int64, device=self._device)
+        self._eight = torch.arange(8, device=self._device)
 
     @property
     def config(self) -> ElevationMapConfig:
@@ -507,6 +508,22 @@ class ElevationMap:
         if n8 < n:  # the last few flags: keep them in the span
             lo, hi = min(lo, n8), n
         return lo, hi
+
+    def _flagged(self, flag: torch.Tensor, cell: torch.Tensor) -> torch.Tensor:
+        """Indices (int64, increasing) of the points whose cell is flagged in ``flag`` (c1,).
+
+        The per-point flags are scanned eight at a time (viewed as int64
+        words) and only the nonzero words are expanded, which is several times
+        cheaper than ``nonzero`` over all points when few are flagged.
+        """
+        n = cell.shape[0]
+        hit = torch.index_select(flag, 0, cell, out=self._work("hit", n, torch.bool))
+        n8 = n - n % 8
+        words = hit[:n8].view(torch.int64).nonzero().squeeze(1)
+        cand = (words[:, None] * 8 + self._eight).view(-1)
+        if n8 < n:
+            cand = torch.cat([cand, torch.arange(n8, n, device=self._device)])
+        return cand[hit.index_select(0, cand)]
 
     def _offset(self, ox: float, oy: float) -> torch.Tensor:
         """``(2, 1)`` tensor ``(ox, oy)`` of the map's dtype, to add to the grid-coordinate rows."""
@@ -763,23 +780,21 @@ class ElevationMap:
         :func:`mapping_service.preprocess.in_foot_boxes`.
         """
         pcfg = self._cfg.preprocess
-        corners = foot_box_corners_odom(robot_state, pcfg)
+        corners = foot_box_corners_odom(robot_state, pcfg)  # (2, 8, 3)
         res = self._cfg.resolution_m
         org = np.asarray(self.origin_xy_m)
+        lo = np.floor((corners[:, :, :2].min(axis=1) - org) / res).astype(np.int64) - 1
+        hi = np.floor((corners[:, :, :2].max(axis=1) - org) / res).astype(np.int64) + 1
+        lo = np.maximum(lo, 0)
+        hi = np.minimum(hi, self._n - 1)
+        on_grid = np.all(hi >= lo, axis=1)
+        if not on_grid.any():
+            return
         near = torch.zeros(self._c1, dtype=torch.bool, device=self._device)
         grid = self._grid(near)
-        any_box = False
-        for box in corners:
-            lo = np.floor((box[:, :2].min(axis=0) - org) / res).astype(np.int64) - 1
-            hi = np.floor((box[:, :2].max(axis=0) - org) / res).astype(np.int64) + 1
-            lo = np.maximum(lo, 0)
-            hi = np.minimum(hi, self._n - 1)
-            if np.all(hi >= lo):
-                grid[lo[0]:hi[0] + 1, lo[1]:hi[1] + 1] = True
-                any_box = True
-        if not any_box:
-            return
-        cand = near.index_select(0, cell).nonzero().squeeze(1)
+        for (x0, y0), (x1, y1) in zip(lo[on_grid].tolist(), hi[on_grid].tolist(), strict=True):
+            grid[x0:x1 + 1, y0:y1 + 1] = True
+        cand = self._flagged(near, cell)
         if cand.numel() == 0:
             return
         fm, fo = foot_box_transforms(pose, robot_state, pcfg)
@@ -803,7 +818,9 @@ class ElevationMap:
         cand = torch.arange(first, cell.shape[0], stride, device=self._device)
         if cand.numel() == 0:
             return 0
-        rays = torch.index_select(rows[:3], 1, cand)  # (3, rays): end x, end y, end height
+        rays = torch.empty((3, cand.shape[0]), dtype=self._dtype, device=self._device)
+        for k in range(3):  # end x, end y, end height; rows[:3] is a strided view of the span
+            torch.index_select(rows[k], 0, cand, out=rays[k])
         end = cell.index_select(0, cand)
         # Per cell: the height a ray must pass below to conflict (-inf where invalid).
         # The tolerance is a fixed margin, not a multiple of sqrt(P): the variance of a cell
@@ -942,7 +959,7 @@ class ElevationMap:
                 w: torch.Tensor, weights: torch.Tensor | None, t: float, tz: float) -> int:
         """Initialise cells from this frame only: median reference, gate, information sum."""
         cfg = self._cfg
-        idx = reseed.index_select(0, cell).nonzero().squeeze(1)
+        idx = self._flagged(reseed, cell)
         c2, z2 = cell[idx], zr[idx]
         o1 = torch.argsort(z2, stable=True)
         o2 = torch.argsort(c2[o1], stable=True)
