@@ -351,10 +351,11 @@ def rot_z(yaw_rad: float) -> np.ndarray:
 
 @dataclass(frozen=True)
 class StackedFootholds:
-    """``odom`` footholds stacked once (rows, per-edge data) for fast selection.
+    """``odom`` footholds stacked once (rows, vertices) for fast selection.
 
-    The polygon corners recomputed from the half-spaces are computed on first
-    use (:meth:`corner_data`) and kept with the stack.
+    The per-edge data (:meth:`edges`) and the polygon corners recomputed from
+    the half-spaces (:meth:`corner_data`) are computed on first use and kept
+    with the stack.
     """
 
     A: np.ndarray
@@ -362,15 +363,35 @@ class StackedFootholds:
     V: np.ndarray
     normals: np.ndarray
     offsets: np.ndarray
-    nrows: np.ndarray
-    nverts: np.ndarray
     rows: np.ndarray
     verts: np.ndarray
-    nxt: np.ndarray
-    inv_len2: np.ndarray
     ids: np.ndarray
-    source: np.ndarray | None = None
+    source: np.ndarray
     _cache: dict[str, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
+
+    @property
+    def nrows(self) -> np.ndarray:
+        """Half-space rows per foothold (n,)."""
+        return np.diff(self.rows)
+
+    @property
+    def nverts(self) -> np.ndarray:
+        """Vertices per foothold (n,)."""
+        return np.diff(self.verts)
+
+    def edges(self) -> tuple[np.ndarray, np.ndarray]:
+        """``(nxt, inv_len2)``: next vertex of each vertex (cyclic per polygon) and the
+        inverse squared xy length of the edge to it (0 for a degenerate edge) (cached)."""
+        if "nxt" not in self._cache:
+            verts = self.verts
+            nxt = np.arange(1, self.V.shape[0] + 1)
+            nxt[verts[1:] - 1] = verts[:-1]
+            edge = self.V[nxt, :2] - self.V[:, :2]
+            len2 = np.einsum("ij,ij->i", edge, edge)
+            self._cache["nxt"] = nxt
+            self._cache["inv_len2"] = np.divide(1.0, len2, out=np.zeros_like(len2),
+                                                where=len2 > 0)
+        return self._cache["nxt"], self._cache["inv_len2"]
 
     def corner_data(self) -> tuple[np.ndarray, np.ndarray]:
         """:func:`~controller_client.mpfc_bnb.corners_from_halfspaces` of the stack (cached)."""
@@ -395,22 +416,14 @@ def stack_footholds(footholds: Sequence[ConvexFoothold]) -> StackedFootholds:
     """Stack ``footholds`` (non-empty) for :func:`select_footholds`."""
     As = [f.A for f in footholds]
     Vl = [f.vertices for f in footholds]
-    nrows_l = [a.shape[0] for a in As]
-    nverts_l = [v.shape[0] for v in Vl]
     n = len(As)
-    rows = np.array([0, *itertools.accumulate(nrows_l)], dtype=np.intp)
-    verts = np.array([0, *itertools.accumulate(nverts_l)], dtype=np.intp)
-    Vs = np.concatenate(Vl)
-    nxt = np.arange(1, Vs.shape[0] + 1)
-    nxt[verts[1:] - 1] = verts[:-1]
-    edge = Vs[nxt, :2] - Vs[:, :2]
-    len2 = np.einsum("ij,ij->i", edge, edge)
-    inv = np.divide(1.0, len2, out=np.zeros_like(len2), where=len2 > 0)
+    rows = np.array([0, *itertools.accumulate(a.shape[0] for a in As)], dtype=np.intp)
+    verts = np.array([0, *itertools.accumulate(v.shape[0] for v in Vl)], dtype=np.intp)
     return StackedFootholds(A=np.concatenate(As), c=np.concatenate([f.c for f in footholds]),
-                            V=Vs, normals=np.array([f.normal for f in footholds]),
+                            V=np.concatenate(Vl),
+                            normals=np.concatenate([f.normal for f in footholds]).reshape(n, 3),
                             offsets=np.array([f.offset for f in footholds], dtype=float),
-                            nrows=np.array(nrows_l), nverts=np.array(nverts_l), rows=rows,
-                            verts=verts, nxt=nxt, inv_len2=inv,
+                            rows=rows, verts=verts,
                             ids=np.array([f.foothold_id for f in footholds], dtype=np.int64),
                             source=np.arange(n, dtype=np.intp))
 
@@ -490,8 +503,9 @@ def _select(
             np.max(np.sum((a - anchor_xy) ** 2, axis=1))) > radius_m * radius_m:
         # Distance from the anchor to each polygon: 0 inside, else to the nearest edge.
         inside = np.maximum.reduceat(F_s @ anchor_xy - c_s, rows[:-1]) <= 0.0
-        ab = a[W.nxt] - a
-        t = np.clip(np.einsum("ij,ij->i", anchor_xy - a, ab) * W.inv_len2, 0.0, 1.0)
+        nxt, inv_len2 = W.edges()
+        ab = a[nxt] - a
+        t = np.clip(np.einsum("ij,ij->i", anchor_xy - a, ab) * inv_len2, 0.0, 1.0)
         d = np.sqrt(np.sum((a + t[:, None] * ab - anchor_xy) ** 2, axis=1))
         dist = np.minimum.reduceat(d, verts[:-1])
         dist[inside] = 0.0
@@ -504,19 +518,20 @@ def _select(
     if n_within == n:
         kept = FootholdArrays(Fs=F_s, cs=c_s, row_start=rows, normal=n_s, offset=offsets,
                               vertices=V_s, vert_start=verts, foothold_id=W.ids,
-                              source_index=W.source if W.source is not None else np.arange(n),
+                              source_index=W.source,
                               corner_source=functools.partial(_stance_corners, W, stance_foot,
                                                               R, None, None))
         return kept, dist
     mask = np.zeros(n, dtype=bool)
     mask[within] = True
-    row_mask = np.repeat(mask, W.nrows)
-    vert_mask = np.repeat(mask, W.nverts)
+    nrows, nverts = W.nrows, W.nverts
+    row_mask = np.repeat(mask, nrows)
+    vert_mask = np.repeat(mask, nverts)
     kept = FootholdArrays(
         Fs=F_s[row_mask], cs=c_s[row_mask],
-        row_start=np.concatenate([[0], np.cumsum(W.nrows[within])]).astype(np.intp),
+        row_start=np.concatenate([[0], np.cumsum(nrows[within])]).astype(np.intp),
         normal=n_s[within], offset=offsets[within], vertices=V_s[vert_mask],
-        vert_start=np.concatenate([[0], np.cumsum(W.nverts[within])]).astype(np.intp),
+        vert_start=np.concatenate([[0], np.cumsum(nverts[within])]).astype(np.intp),
         foothold_id=W.ids[within], source_index=within.astype(np.intp),
         corner_source=functools.partial(_stance_corners, W, stance_foot, R, within, row_mask),
     )
@@ -759,6 +774,13 @@ class TailStructure:
     #: CoM position rows of the tail, (2, (N-1) K, 4) of ``T`` and (2, (N-1) K, nz) of ``C``.
     T_pos: np.ndarray | None = field(default=None, repr=False)
     C_pos: np.ndarray | None = field(default=None, repr=False)
+    #: Mode 1's knot weight when knots 1..K-1 share it and the last has none (else None),
+    #: and the doubled Gram blocks ``CC + CC'``, ``2 CT``, ``2 LC'``, ``2 LT'``.
+    Q1: np.ndarray | None = field(default=None, repr=False)
+    CC2: np.ndarray | None = field(default=None, repr=False)
+    CT2: np.ndarray | None = field(default=None, repr=False)
+    LC2T: np.ndarray | None = field(default=None, repr=False)
+    LT2T: np.ndarray | None = field(default=None, repr=False)
     #: ``Lw[1:]`` as one (rows, 4) block per tail knot, for the reference's cost rows.
     static: dict[tuple[str, ...], _StaticRows] = field(default_factory=dict, repr=False,
                                                        compare=False)
@@ -766,11 +788,17 @@ class TailStructure:
 
 def _layout(prob: MPFCProblem) -> tuple[int, int, np.ndarray, int | None]:
     """``(n_u, nz, p_cols, slack_col)`` of the condensed variable ``z``."""
-    N, K, S = prob.N, prob.K, prob.n_steps
+    return _layout_of(prob.N, prob.K, prob.has_slack)
+
+
+@functools.lru_cache(maxsize=16)
+def _layout_of(N: int, K: int, has_slack: bool) -> tuple[int, int, np.ndarray, int | None]:  # noqa: N803
+    S = N - 1
     n_u = N * (K - 1)
     n_p = 2 * S
-    n_s = 1 if prob.has_slack else 0
+    n_s = 1 if has_slack else 0
     p_cols = (n_u + np.arange(n_p)).reshape(S, 2) if S else np.zeros((0, 2), dtype=int)
+    p_cols.setflags(write=False)
     return n_u, n_u + n_p + n_s, p_cols, (n_u + n_p if n_s else None)
 
 
@@ -830,10 +858,20 @@ def tail_structure(prob: MPFCProblem) -> TailStructure:
     TT = LT.T @ LT
     T_pos = np.ascontiguousarray(T.reshape(-1, 4, 4)[:, :2].transpose(1, 0, 2))
     C_pos = np.ascontiguousarray(C.reshape(-1, 4, nz)[:, :2].transpose(1, 0, 2))
-    for a in (C, T, LT, LC, CC, CT, TT, T_pos, C_pos):
+    L0 = Lw[0]
+    uniform = bool(np.all(L0[: K - 1] == L0[0]) and not np.any(L0[K - 1]))
+    Q1 = L0[0].T @ L0[0] if uniform else None
+    CC2 = CC + CC.T
+    CT2 = 2.0 * CT
+    LC2T = np.ascontiguousarray(2.0 * LC.T)
+    LT2T = np.ascontiguousarray(2.0 * LT.T)
+    for a in (C, T, LT, LC, CC, CT, TT, T_pos, C_pos, CC2, CT2, LC2T, LT2T):
         a.setflags(write=False)
+    if Q1 is not None:
+        Q1.setflags(write=False)
     return TailStructure(Mfree=Mfree, C=C, A_r=prob.A_r, key=key, T=T, LT=LT, LC=LC, CC=CC,
-                         CT=CT, TT=TT, Lw=Lw, T_pos=T_pos, C_pos=C_pos)
+                         CT=CT, TT=TT, Lw=Lw, T_pos=T_pos, C_pos=C_pos, Q1=Q1, CC2=CC2,
+                         CT2=CT2, LC2T=LC2T, LT2T=LT2T)
 
 
 def _mode1_response(prob: MPFCProblem) -> tuple[np.ndarray, np.ndarray]:
@@ -841,12 +879,24 @@ def _mode1_response(prob: MPFCProblem) -> tuple[np.ndarray, np.ndarray]:
     K = prob.K
     if prob.phi0 is not None:
         Phi0 = prob.phi0
-        PB = Phi0[:-1] @ prob.Bd[0]  # (K-1, 4): Ad0^i Bd0
-        Gam0 = np.zeros((K, 4, K - 1))
-        k_idx, l_idx, d_idx = _tril(K - 1)
-        Gam0[k_idx + 1, :, l_idx] = PB[d_idx]
-        return Phi0, Gam0
+        # Gam0[k][:, l] = Ad0^(k-1-l) Bd0 for l < k, else 0: one gather from [0 ... 0, PB].
+        PB = Phi0[:-1].reshape(-1, 4) @ prob.Bd[0]  # Ad0^i Bd0 stacked, (4 (K-1),)
+        idx, zeros = _gamma_index(K)
+        return Phi0, np.concatenate([zeros, PB]).take(idx)
     return _propagators(prob.Ad[0], prob.Bd[0], K, cache=False)
+
+
+@functools.lru_cache(maxsize=8)
+def _gamma_index(K: int) -> tuple[np.ndarray, np.ndarray]:
+    """Index (K, 4, K-1) into ``[0 (4 (K-1)), PB (4 (K-1))]`` giving ``Gam0``, and the zeros."""
+    k = np.arange(K)[:, None, None]
+    i = np.arange(4)[None, :, None]
+    ll = np.arange(K - 1)[None, None, :]
+    idx = (k + K - 2 - ll) * 4 + i
+    zeros = np.zeros(4 * (K - 1))
+    idx.setflags(write=False)
+    zeros.setflags(write=False)
+    return idx, zeros
 
 
 def _states_fast(prob: MPFCProblem, tail: TailStructure,
@@ -880,9 +930,31 @@ def _cost_fast(prob: MPFCProblem, tail: TailStructure, X0: np.ndarray,
     K = prob.K
     Lw = tail.Lw if tail.Lw is not None else prob.sqrt_weights()
     g = Gam0[K - 1]  # (4, K-1): effect of mode 1's inputs on its last state
+    et = tail.LT @ X0[0, K - 1]
+    et -= (Lw[1:] @ prob.x_ref[1:, ..., None]).reshape(-1)
+    if tail.Q1 is not None and tail.CC2 is not None:
+        # Mode 1's knots 1..K-1 share the weight Q1 and its last knot has none (N > 1):
+        # Y0' Y0 = sum_k Gam0[k]' Q1 Gam0[k], Y0' e0 = sum_k Gam0[k]' Q1 d_k, e0' e0 = sum d' Q1 d.
+        Q1 = tail.Q1
+        G3 = Gam0[: K - 1].reshape(-1, K - 1)
+        YY = G3.T @ (Q1 @ Gam0[: K - 1]).reshape(-1, K - 1)
+        d = X0[0, : K - 1] - prob.x_ref[0, : K - 1]
+        Qd = (d @ Q1).reshape(-1)
+        Ye = G3.T @ Qd
+        e0e0 = float(d.reshape(-1) @ Qd)
+        H = tail.CC2.copy()
+        B1 = tail.CT2 @ g
+        H[:, : K - 1] += B1
+        H[: K - 1] += B1.T
+        D = g.T @ (tail.TT @ g)
+        D += YY
+        H[: K - 1, : K - 1] += D
+        H[: K - 1, : K - 1] += D.T
+        f = tail.LC2T @ et
+        f[: K - 1] += g.T @ (tail.LT2T @ et) + 2.0 * Ye
+        return H, f, e0e0 + float(et @ et)
     Y0 = (Lw[0] @ Gam0).reshape(4 * K, K - 1)
     e0 = (Lw[0] @ (X0[0] - prob.x_ref[0])[..., None]).reshape(-1)
-    et = tail.LT @ X0[0, K - 1] - (Lw[1:] @ prob.x_ref[1:, ..., None]).reshape(-1)
     half = tail.CC.copy()
     B1 = tail.CT @ g
     half[:, : K - 1] += B1
@@ -1044,7 +1116,9 @@ def _condense_fast(prob: MPFCProblem, tail: TailStructure) -> Condensed:
     par = prob.params
     N, K, S = prob.N, prob.K, prob.n_steps
     n_u, nz, p_cols, slack_col = _layout(prob)
-    st = _box_template(prob, tail, _static_rows(par, prob.sides, N, K))
+    st = tail.static.get(prob.sides)
+    if st is None:
+        st = _box_template(prob, tail, _static_rows(par, prob.sides, N, K))
     assert tail.T is not None and tail.T_pos is not None and st.G_box is not None
     Phi0, Gam0 = _mode1_response(prob)
     X1free = Phi0 @ prob.x0  # (K, 4)
