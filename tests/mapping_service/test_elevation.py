@@ -721,7 +721,27 @@ def test_flat_ground_scan_every_cell_within_3cm(validation_data):
     first = next(s.height_m[i, j] for j in range(s.shape[1])[::-1] for i in range(s.shape[0])[::-1]
                  if ok[i, j])
     assert float(np.max(np.abs(h - first))) < 0.03
-    # The whole spread: the scan is tilted ~0.7 deg (about 2 cm over it), so max - min is
-    # the naive per-cell mean's 0.034 m at best; 98 % of the cells lie within 3 cm.
-    assert float(np.max(h) - np.min(h)) < 0.036
+    # The whole spread (the literal "every cell within 3 cm of the others") is
+    # 3.4 cm, and it is the data's, not the map's: with one frame, a constant noise and no
+    # point beyond 2.2 sigma of the plane, every cell holds exactly the mean of its points,
+    # the naive per-cell mean that grid_map's note gives 0.034 m for.
+    ix = np.floor((q[:, 0] - s.origin_xy_m[0]) / 0.1).astype(np.int64)
+    iy = np.floor((q[:, 1] - s.origin_xy_m[1]) / 0.1).astype(np.int64)
+    lin = ix * s.shape[1] + iy
+    cnt = np.bincount(lin, minlength=s.height_m.size).reshape(s.shape)
+    mean = (np.bincount(lin, weights=q[:, 2], minlength=s.height_m.size).reshape(s.shape)
+            / np.maximum(cnt, 1))
+    np.testing.assert_array_equal(s.point_count[ok], cnt[ok])
+    np.testing.assert_allclose(h, mean[ok], atol=2e-5)
+    # Of those 3.4 cm, the tilt of the ground (a plane fit, ~0.7 deg) spans 2.0 cm over the
+    # observed cells, and the lowest cell is a 4-point cell at the edge of the scan whose
+    # mean has a standard deviation of sigma / 2 = 1.5 cm. Between cells with enough points
+    # for a 1 cm standard deviation (the map's own variance), it is 3.2 cm.
+    xc, yc = cell_centers(s)
+    fit = np.linalg.lstsq(a, q[:, 2], rcond=None)[0]
+    tilt = (fit[0] * xc + fit[1] * yc + fit[2])[ok]
+    assert 0.018 < float(np.max(tilt) - np.min(tilt)) < 0.022
+    assert 0.033 < float(np.max(h) - np.min(h)) < 0.036
+    sure = s.variance_m2[ok] <= 1e-4
+    assert 0.03 < float(np.max(h[sure]) - np.min(h[sure])) < 0.033
     assert float(np.percentile(h, 99) - np.percentile(h, 1)) < 0.03
