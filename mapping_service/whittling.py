@@ -712,24 +712,26 @@ def _s_chord(x0: float, y0: float, x1: float, y1: float,
     """:func:`_chord_lengths` of one segment against {x : n_k . x <= c_k}."""
     dx = x1 - x0
     dy = y1 - y0
-    enter = -math.inf
-    leave = math.inf
+    # The segment's parameter interval inside, [t0, t1] within [0, 1]; it only shrinks,
+    # so the length is 0 as soon as it is empty.
+    t0 = 0.0
+    t1 = 1.0
     for k in range(len(cs)):
         num = cs[k] - (x0 * nx[k] + y0 * ny[k])
         den = dx * nx[k] + dy * ny[k]
         if den < 0:
             t = num / den
-            if t > enter:
-                enter = t
+            if t > t0:
+                t0 = t
         elif den > 0:
             t = num / den
-            if t < leave:
-                leave = t
+            if t < t1:
+                t1 = t
         elif num < 0:
             return 0.0  # parallel to a half-plane's line and outside it
-    t0 = max(enter, 0.0)
-    t1 = min(leave, 1.0)
-    return max(t1 - t0, 0.0) * math.hypot(dx, dy)
+        if t0 >= t1:
+            return 0.0
+    return (t1 - t0) * math.hypot(dx, dy)
 
 
 def _s_inside(xs: list[float], ys: list[float], px: float, py: float) -> bool:
