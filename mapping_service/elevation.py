@@ -58,7 +58,7 @@ w)``), but with a gate the sequential result depends on the order of the
 points, which for a depth image is an accident of the pixel layout, and its
 chain of dependent updates cannot run in parallel. The batch form gates
 every point against the same prior, so it is order-free, deterministic and
-maps onto four scatter-adds (``scatter_add_``) over all points at once. The
+maps onto one ``bincount`` and one ``index_add_`` over all points at once. The
 price is that the points of one frame cannot refine each other's gate; the
 median re-seed covers the case where that matters (empty or changed cells).
 Unlike elevation_mapping_cupy, points are not averaged per cell before the
@@ -87,8 +87,8 @@ view through the map). So an obstacle that is taken away leaves no ghost:
 rays to the floor or wall behind it pass through its old volume.
 
 Determinism: on the CPU the result is a deterministic function of the
-inputs and the sequence of calls (scatter-adds run in a fixed order; sorts
-are stable). On CUDA the scatter-adds use atomics, so sums may differ in
+inputs and the sequence of calls (index_add_ runs in a fixed order; sorts
+are stable). On CUDA index_add_ uses atomics, so sums may differ in
 the last bits between runs.
 
 Examples
@@ -150,7 +150,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 _SQRT2 = math.sqrt(2.0)
-#: Interleaved accumulators per cell in the scatter-adds (see ElevationMap._fuse).
+#: Interleaved accumulators per cell in the per-cell sums (see ElevationMap._fuse).
 _LANES = 4
 #: Complex type whose real and imaginary parts carry two sums in one index_add_ pass.
 _COMPLEX = {torch.float32: torch.complex64, torch.float64: torch.complex128}
