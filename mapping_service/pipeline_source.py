@@ -275,12 +275,8 @@ class PipelineSource:
             return
         state = self._state_for(frame.header.stamp_ns)
         self._check_pose_jump(frame, state)
-        n_bad = int(np.count_nonzero(~np.isfinite(frame.points).all(axis=1)))
         if frame.points.shape[0] == 0:
             log.info("empty point cloud at %d ns: map kept", frame.header.stamp_ns)
-        elif n_bad == frame.points.shape[0]:
-            log.info("point cloud at %d ns holds no finite point: map kept",
-                     frame.header.stamp_ns)
         try:
             out = self.pipeline.process(frame, state, frame.header.stamp_ns * 1e-9)
         except FootholdsError as exc:
@@ -288,6 +284,14 @@ class PipelineSource:
             log.warning("pipeline rejected the point cloud at %d ns: %s", frame.header.stamp_ns,
                         exc)
             return
+        if out.n_points_kept == 0 and frame.points.shape[0] > 0:
+            # Only then the finiteness pass (0.4 ms per 14 400 points: not on every frame).
+            if not np.isfinite(frame.points).all(axis=1).any():
+                log.info("point cloud at %d ns holds no finite point: map kept",
+                         frame.header.stamp_ns)
+            else:
+                log.info("no point of the cloud at %d ns survived the crop: map kept",
+                         frame.header.stamp_ns)
         self._last_frame_ns = frame.header.stamp_ns
         self.counters["frames_processed"] += 1
         self._footholds = out.footholds
