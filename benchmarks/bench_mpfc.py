@@ -15,11 +15,23 @@ condensing, search); Gurobi's is ``Model.optimize`` alone (its model updates
 are excluded), which favours Gurobi. Wall time suffers from preemption on a
 shared machine, so CPU time of the process (``time.process_time``, all
 threads) is reported beside it for both.
+
+Each of the project's solves runs right after a Gurobi solve of the previous
+instance (and the instance's generation), so its code and data start cold in
+the caches. The same instances are then solved again back to back by a fresh
+``MPFC`` (``solve_time_back_to_back``: the same cold data per instance, warm
+code), which separates the cache effect from the solver's own work.
+Garbage-collector runs are recorded with ``gc.callbacks``: the number of our
+solves during which the collector ran, the longest collection, and the
+largest solve time among the solves it did not touch (``max_without_gc``),
+so a maximum can be attributed to the collector, to preemption (wall far
+above CPU) or to the solve itself.
 """
 
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import pathlib
 import time
@@ -109,26 +121,45 @@ def run(args: argparse.Namespace) -> BenchReport:
             "gurobi_settings": "1 thread, presolve off, MIPGap 1e-9, model reused",
             "versions": versions("daqp", "gurobipy", "cvxpy", "numpy", "scipy"),
             "timing": "footholds solve_time: whole MPFC.solve call (frame change, pruning, "
-                      "condensing, search); footholds search_time: the branch-and-bound part; "
+                      "condensing, search), each right after a Gurobi solve; "
+                      "solve_time_back_to_back: the same instances again without Gurobi in "
+                      "between; footholds search_time: the branch-and-bound part; "
                       "gurobi/scip: the solver call only (model updates excluded)",
         },
     )
     grb = GurobiMPFC(max(counts), params.n_modes, params.n_knots) if use_gurobi else None
     series: dict[str, dict[int, np.ndarray]] = {"footholds": {}, "gurobi": {}, "scip": {}}
+    gc_events: list[float] = []  # collector pause lengths (s) during the current solve
+    gc_start = [0.0]
+
+    def on_gc(phase: str, info: dict[str, int]) -> None:
+        if phase == "start":
+            gc_start[0] = time.perf_counter()
+        else:
+            gc_events.append(time.perf_counter() - gc_start[0])
+
+    gc.callbacks.append(on_gc)
     try:
         for nf in counts:
             rng = np.random.default_rng([args.seed, nf])
             mpfc = MPFC(params)
             times, search, qps, g_times, diffs, s_times, s_diffs = [], [], [], [], [], [], []
             cpu, g_cpu = [], []
+            gc_hit: list[bool] = []
+            gc_pauses: list[float] = []
+            instances = []
             n_infeasible = 0
             for it in range(args.instances):
                 inst = random_instance(rng, mpfc, nf)
+                instances.append(inst)
                 mpfc.reset()  # independent instances: no warm start between them
+                gc_events.clear()
                 c0 = time.process_time()
                 sol = mpfc.solve(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
                                  inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
                 cpu.append((time.process_time() - c0) * 1e3)
+                gc_hit.append(bool(gc_events))
+                gc_pauses.extend(gc_events)
                 times.append(sol.solve_time_s * 1e3)
                 search.append(sol.search_time_s * 1e3)
                 qps.append(sol.qp_count)
@@ -149,10 +180,25 @@ def run(args: argparse.Namespace) -> BenchReport:
                     s_times.append(sres.solve_time_s * 1e3)
                     if sres.feasible and sol:
                         s_diffs.append(abs(sol.cost - sres.cost) / max(1.0, abs(sres.cost)))
+            # The same instances again, back to back (no Gurobi solve in between).
+            again = MPFC(params)
+            b2b = []
+            for inst in instances:
+                again.reset()
+                sol = again.solve(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
+                                  inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
+                b2b.append(sol.solve_time_s * 1e3)
             case = {"footholds": nf}
             report.add_stats(case, "footholds", "solve_time", "ms", times)
             report.add_stats(case, "footholds", "search_time", "ms", search)
             report.add_stats(case, "footholds", "cpu_time", "ms", cpu)
+            report.add_stats(case, "footholds", "solve_time_back_to_back", "ms", b2b)
+            report.add_value(case, "footholds", "solves_with_gc", "1", int(sum(gc_hit)))
+            report.add_value(case, "footholds", "longest_gc_pause", "ms",
+                             max(gc_pauses, default=0.0) * 1e3)
+            clean = [t for t, hit in zip(times, gc_hit, strict=True) if not hit]
+            if clean:
+                report.add_value(case, "footholds", "max_without_gc", "ms", max(clean))
             report.add_stats(case, "footholds", "qps_per_solve", "1", qps)
             report.add_value(case, "footholds", "mean_qps_per_solve", "1", float(np.mean(qps)))
             report.add_value(case, "footholds", "infeasible_instances", "1", n_infeasible)
@@ -180,6 +226,7 @@ def run(args: argparse.Namespace) -> BenchReport:
                                  np.median(s_times) / np.median(times))
             log.info("footholds=%d done", nf)
     finally:
+        gc.callbacks.remove(on_gc)
         if grb is not None:
             grb.close()
     if args.png:

@@ -78,6 +78,8 @@ INF = 1e30
 _DAQP_OK = (1, 2)
 #: DAQP exit flag for a primal infeasible QP.
 _DAQP_INFEASIBLE = -1
+#: QPs after which the search filters children geometrically (see ``solve_bnb``).
+_FILTER_AFTER_QPS = 4
 
 
 def _next_in_group(starts: np.ndarray) -> np.ndarray:
@@ -636,6 +638,7 @@ class _Geometry:
         self.inv_curv = 0.5 / (coef @ quad)  # (S, rows)
         self._feas_ready = False
         self._ball: tuple[list[float], float] | None = None
+        # Leaves use the corner ball only once the corners exist.
         self._ball_done = prob.n_footholds == 0
 
     def _feasibility_data(self) -> None:
@@ -671,12 +674,21 @@ class _Geometry:
         self._feas_ready = True
 
     @property
+    def filter_ready(self) -> bool:
+        """Whether the corner data of :meth:`feasible` has been computed."""
+        return self._feas_ready
+
+    @property
     def ball(self) -> tuple[list[float], float] | None:
-        """``(centre, radius)`` of a ball holding every foothold corner in 3D (None if unusable)."""
+        """``(centre, radius)`` of a ball holding every foothold corner in 3D.
+
+        None when unusable or while the corners have not been computed (they
+        are not computed for it).
+        """
+        if not self._feas_ready:
+            return None
         if not self._ball_done:
             self._ball_done = True
-            if not self._feas_ready:
-                self._feasibility_data()
             if self.all_ok:
                 prob = self.prob
                 owner = np.repeat(np.arange(prob.n_footholds), np.diff(prob.row_start))
@@ -883,9 +895,10 @@ def solve_bnb(
     # assignment, branching step, children as (key, foothold) sorted by key, position of
     # the next child, parent's DAQP working set, inherited bounds). A group is pushed
     # back with its next child's key when one is popped, so children that the incumbent
-    # prunes are never materialised.
+    # prunes are never materialised. The last item holds the group's geometric filter
+    # (None until it is computed).
     Group = tuple[float, int, tuple[int, ...], int, list[tuple[float, int]], int,
-                  "np.ndarray | None", "np.ndarray | None"]
+                  "np.ndarray | None", "np.ndarray | None", list[list[bool] | None]]
     heap: list[Group] = []
     p_cols = prob.p_cols
 
@@ -915,18 +928,28 @@ def solve_bnb(
             if m > far:
                 far, j = m, jj
         keys = bounds[j].tolist()
-        allowed = geo.feasible(assign, j).tolist()
-        children = sorted((k, i) for i, k in enumerate(keys) if allowed[i] and k < limit)
+        state: list[list[bool] | None] = [None]
+        if filter_on():
+            allowed = geo.feasible(assign, j).tolist()
+            state[0] = allowed
+            children = sorted((k, i) for i, k in enumerate(keys) if allowed[i] and k < limit)
+        else:
+            children = sorted((k, i) for i, k in enumerate(keys) if k < limit)
         if children:
             counter += 1
             heapq.heappush(heap, (children[0][0], counter, assign, j, children, 0, warm,
-                                  bounds))
+                                  bounds, state))
+
+    def filter_on() -> bool:
+        # The geometric child filter needs the polygon corners; easy instances (closed
+        # within a few QPs) never pay for them, DAQP rejects an infeasible child instead.
+        return qp_count() >= _FILTER_AFTER_QPS or bool(geo_cache and geo_cache[0].filter_ready)
 
     branch(unassigned, z_root, root_cost, None)
     limit = cutoff()
     while heap:
         entry = heapq.heappop(heap)
-        key, _, parent, j, children, pos, warm, inherited = entry
+        key, _, parent, j, children, pos, warm, inherited, state = entry
         if key >= limit:
             heap.clear()
             break
@@ -939,7 +962,11 @@ def solve_bnb(
         if pos + 1 < len(children):
             counter += 1
             heapq.heappush(heap, (children[pos + 1][0], counter, parent, j, children, pos + 1,
-                                  warm, inherited))
+                                  warm, inherited, state))
+        if state[0] is None and filter_on():
+            state[0] = geometry().feasible(parent, j).tolist()
+        if state[0] is not None and not state[0][children[pos][1]]:
+            continue
         assign = parent[:j] + (children[pos][1],) + parent[j + 1:]
         nodes += 1
         is_leaf = -1 not in assign
