@@ -255,6 +255,12 @@ def _live(report: BenchReport, seconds: float) -> None:
     if fig["new_frames"]:
         report.add_stats(case, "footholds", "end_to_end_latency", "ms", fig["latency_ms"])
     report.add_value(case, "footholds", "republished_sets", "sets", fig["republished"])
+    if fig["republished"]:
+        # Their age is not a latency; counted with the new sets it made the tail (docs).
+        report.add_stats(case, "footholds", "republished_set_age", "ms",
+                         fig["republished_age_ms"])
+        all_ms = np.concatenate([fig["latency_ms"], fig["republished_age_ms"]])
+        report.add_stats(case, "footholds", "latency_counting_republished_sets", "ms", all_ms)
     if before is not None and after is not None:
         c0, c1 = before.counters, after.counters
         for key in ("frames_received", "frames_processed", "frames_dropped"):

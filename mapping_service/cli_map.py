@@ -6,7 +6,8 @@ it receives (the paper's ideal-terrain mode); ``--source pipeline`` runs the
 perception pipeline on the ``PointCloudFrame`` s and ``RobotState`` s a sensor
 process sends (``footholds stream``), ``--source replay:PATH`` plays a
 recording into it, and ``--record-out FILE`` writes every published set
-(JSON Lines, :mod:`mapping_service.record_out`). ``python -m mapping_service``
+(JSON Lines, or a rosbag2/MCAP folder with ``--record-format mcap``:
+:mod:`mapping_service.record_out`). ``python -m mapping_service``
 runs the same command. A non-loopback ``--bind`` needs ``--curve-secret``
 and ``--curve-allow`` (see ``foothold_api/PROTOCOL.md``, "Security").
 """
@@ -28,7 +29,7 @@ from mapping_service.pipeline_source import (
     PipelineSourceConfig,
     replay_into_service,
 )
-from mapping_service.record_out import SetWriter
+from mapping_service.record_out import open_set_writer
 from mapping_service.service import MappingService, ServiceConfig
 from mapping_service.truth_source import TruthSource, TruthSourceConfig, terrain_from_spec
 
@@ -62,7 +63,10 @@ def add_map_arguments(p: argparse.ArgumentParser) -> None:
                         "of a fresh process; 0 disables (default %(default)s)")
     p.add_argument("--record-out", metavar="FILE",
                    help="write every published FootholdSet to FILE (JSON Lines, one set a "
-                        "line; see mapping_service/record_out.py)")
+                        "line; or, with --record-format mcap, a new rosbag2/MCAP folder; see "
+                        "mapping_service/record_out.py)")
+    p.add_argument("--record-format", choices=("jsonl", "mcap"), default="jsonl",
+                   help="format of --record-out (default: %(default)s)")
     p.add_argument("--terrain-param", action="append", default=[], metavar="KEY=VALUE",
                    help="built-in terrain parameter, e.g. rise_m=0.1 (repeatable)")
     p.add_argument("--bind", default="tcp://127.0.0.1:5555",
@@ -141,7 +145,7 @@ def run_map(args: argparse.Namespace) -> int:
         terrain = terrain_from_spec(args.source, _parse_params(args.terrain_param))
         source = TruthSource(terrain, truth_cfg)
         label = f"{args.source} ({terrain.name})"
-    writer = SetWriter(args.record_out) if args.record_out else None
+    writer = open_set_writer(args.record_out, args.record_format) if args.record_out else None
     stop = {"flag": False}
 
     def _stop(signum: int, frame: object) -> None:

@@ -11,9 +11,20 @@ service leaves every complete line readable)::
 
 Vertices are counter-clockwise seen from above; the half-spaces are rebuilt
 from them on reading (:func:`read_sets`), so a read set equals the
-published one to float precision. JSON Lines is the only format: it needs no
-library to read, and a recording of the inputs (rosbag2/MCAP, ``datasets``)
-plus this file replays and checks a whole session.
+published one to float precision. JSON Lines needs no library to read, and
+a recording of the inputs (rosbag2/MCAP, ``datasets``) plus this file
+replays and checks a whole session.
+
+MCAP (``footholds map --record-out DIR --record-format mcap``,
+:class:`McapSetWriter`): a rosbag2 folder with MCAP storage (written with
+``rosbags``, as the ``datasets`` recordings are) holding one topic,
+:data:`SETS_TOPIC` (``/footholds/sets``), of ``std_msgs/msg/String``
+messages whose ``data`` is exactly the JSON object of a line above, logged
+at the set's publication stamp. Any MCAP tool lists and plays it (Foxglove,
+``ros2 bag``); each set closes its MCAP chunk and flushes, so a killed
+service leaves every set before the last one readable (:func:`read_sets`
+scans an unfinished file up to its last complete chunk, through
+``datasets.rosbag_io.BagSource``).
 
 Examples
 --------
@@ -38,11 +49,14 @@ from typing import IO, Any
 from foothold_api.errors import FootholdsError
 from foothold_api.messages import ConvexFoothold, FootholdSet, Header
 
-__all__ = ["SET_FORMAT", "SetWriter", "set_to_json", "set_from_json", "read_sets",
-           "RecordOutError"]
+__all__ = ["SET_FORMAT", "SETS_TOPIC", "SetWriter", "McapSetWriter", "open_set_writer",
+           "set_to_json", "set_from_json", "read_sets", "RecordOutError"]
 
 #: ``format`` field of every line.
 SET_FORMAT = "footholds.sets/1"
+#: Topic of the sets in an MCAP record-out folder.
+SETS_TOPIC = "/footholds/sets"
+_STRING_TYPE = "std_msgs/msg/String"
 
 
 class RecordOutError(FootholdsError, ValueError):
@@ -130,9 +144,104 @@ class SetWriter:
         self.close()
 
 
+class McapSetWriter:
+    """Append sets to a rosbag2/MCAP folder, one ``std_msgs/String`` message each (see above).
+
+    Parameters
+    ----------
+    path : path-like
+        The folder to create (it must not exist; the MCAP file inside is
+        ``<name>.mcap``, next to rosbags' ``metadata.yaml``, written on close).
+    """
+
+    def __init__(self, path: str | pathlib.Path) -> None:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+        from rosbags.typesys import Stores, get_typestore
+
+        self.path = pathlib.Path(path)
+        if self.path.exists():
+            raise RecordOutError(f"--record-out {self.path}: exists already (an MCAP record-out "
+                                 f"is a new folder)")
+        self._store = get_typestore(Stores.ROS2_JAZZY)
+        try:
+            self._writer: Any = Writer(self.path, version=Writer.VERSION_LATEST,
+                                       storage_plugin=StoragePlugin.MCAP)
+            self._writer.open()
+        except Exception as exc:  # rosbags raises its own WriterError, OSError...
+            raise RecordOutError(f"--record-out {self.path}: {exc}") from exc
+        self._conn = self._writer.add_connection(SETS_TOPIC, _STRING_TYPE,
+                                                 typestore=self._store)
+        self._last_ns = 0
+        self.n_written = 0
+
+    def write(self, fs: FootholdSet) -> None:
+        """Write one set (log time: its header stamp, kept non-decreasing) and flush it."""
+        if self._writer is None:
+            raise RecordOutError(f"{self.path}: writer is closed")
+        text = json.dumps(set_to_json(fs), separators=(",", ":"))
+        msg = self._store.types[_STRING_TYPE](data=text)
+        self._last_ns = max(self._last_ns, int(fs.header.stamp_ns))
+        self._writer.write(self._conn, self._last_ns,
+                           self._store.serialize_cdr(msg, _STRING_TYPE))
+        self._flush()
+        self.n_written += 1
+
+    __call__ = write
+
+    def _flush(self) -> None:
+        # rosbags buffers a chunk up to 1 MiB; close it so the set is on disk now (the same
+        # hook as datasets.recorder.Recorder.flush; a rosbags without it keeps buffering).
+        storage = getattr(self._writer, "storage", None)
+        close_chunk = getattr(storage, "close_chunk", None)
+        chunk = getattr(storage, "chunk", None)
+        if close_chunk is None or chunk is None:
+            return
+        if chunk.bio.tell():
+            close_chunk()
+        bio = getattr(storage, "bio", None)
+        if bio is not None:
+            bio.flush()
+
+    def close(self) -> None:
+        """Finish the MCAP file (summary, footer) and write ``metadata.yaml``; idempotent."""
+        if self._writer is not None:
+            writer, self._writer = self._writer, None
+            writer.close()
+
+    def __enter__(self) -> McapSetWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def open_set_writer(path: str | pathlib.Path, fmt: str = "jsonl") -> SetWriter | McapSetWriter:
+    """The writer of ``--record-out PATH --record-format FMT`` (``"jsonl"`` or ``"mcap"``)."""
+    if fmt == "jsonl":
+        return SetWriter(path)
+    if fmt == "mcap":
+        return McapSetWriter(path)
+    raise RecordOutError(f"--record-format {fmt!r}: expected 'jsonl' or 'mcap'")
+
+
+def _mcap_lines(path: pathlib.Path) -> list[str]:
+    from datasets.errors import DatasetError
+    from datasets.rosbag_io import BagSource
+
+    try:
+        src = BagSource(path)
+        return [src.deserialize(raw).data for raw in src.messages([SETS_TOPIC])]
+    except DatasetError as exc:
+        raise RecordOutError(f"{path}: {exc}") from exc
+
+
 def read_sets(src: str | pathlib.Path | Iterable[str]) -> list[FootholdSet]:
-    """Every set of a record-out file (a last line cut short by a kill is skipped)."""
+    """Every set of a record-out file or MCAP folder (a last line cut short by a kill is skipped).
+    """
     lines: Iterable[str]
+    if isinstance(src, str | pathlib.Path) and (pathlib.Path(src).is_dir()
+                                                or str(src).endswith(".mcap")):
+        return [set_from_json(json.loads(t)) for t in _mcap_lines(pathlib.Path(src))]
     if isinstance(src, str | pathlib.Path):
         lines = pathlib.Path(src).read_text(encoding="utf-8").splitlines()
     else:

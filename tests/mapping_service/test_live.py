@@ -9,6 +9,8 @@ from __future__ import annotations
 import dataclasses
 import logging
 import pathlib
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -16,7 +18,13 @@ import pytest
 from datasets.readers import RosbagReader
 from datasets.sim_recording import RecordingConfig, record_simulation
 from foothold_api.errors import ConfigError
-from foothold_api.messages import FootholdSet, Header, PointCloudFrame, RobotState
+from foothold_api.messages import (
+    ConvexFoothold,
+    FootholdSet,
+    Header,
+    PointCloudFrame,
+    RobotState,
+)
 from foothold_api.transport import ChannelEndpoints
 from mapping_service.pipeline import MappingPipeline, PipelineInputError
 from mapping_service.pipeline_source import (
@@ -26,7 +34,14 @@ from mapping_service.pipeline_source import (
     restamped,
     warm_up_frame,
 )
-from mapping_service.record_out import SetWriter, read_sets
+from mapping_service.record_out import (
+    SETS_TOPIC,
+    McapSetWriter,
+    RecordOutError,
+    SetWriter,
+    open_set_writer,
+    read_sets,
+)
 from mapping_service.service import MappingService, ServiceConfig
 
 
@@ -297,3 +312,78 @@ def test_warm_up_leaves_no_trace(frames) -> None:  # type: ignore[no-untyped-def
         assert np.allclose(fa.vertices, fb.vertices)
     with pytest.raises(ConfigError):
         src.warm_up(-1)
+
+
+def _sets_for_record_out(n: int) -> list[FootholdSet]:
+    rng = np.random.default_rng(4)
+    out = []
+    for k in range(n):
+        fl = tuple(
+            ConvexFoothold.from_polygon(
+                c + np.array([[0, 0], [0.3, 0], [0.3, 0.2], [0, 0.2]]), (0.0, 0.1, 1.0),
+                float(rng.uniform(-0.1, 0.3)), foothold_id=10 * k + i)
+            for i, c in enumerate(rng.uniform(-1, 1, size=(3, 2))))
+        out.append(FootholdSet(Header(seq=k, stamp_ns=1_000 + 33 * k), fl, map_stamp_ns=900 + k,
+                               drift_offset_m=0.01 * k, drift_sigma_m=0.002, source_age_s=0.004,
+                               stage_latency_s={"total": 0.015}))
+    return out
+
+
+def _same_sets(a: list[FootholdSet], b: list[FootholdSet]) -> None:
+    assert len(a) == len(b)
+    for x, y in zip(a, b, strict=True):
+        assert (x.header.seq, x.header.stamp_ns, x.map_stamp_ns) == \
+            (y.header.seq, y.header.stamp_ns, y.map_stamp_ns)
+        assert x.drift_offset_m == y.drift_offset_m and dict(x.stage_latency_s) == \
+            dict(y.stage_latency_s)
+        for fx, fy in zip(x.footholds, y.footholds, strict=True):
+            assert fx.foothold_id == fy.foothold_id
+            assert np.allclose(fx.vertices, fy.vertices, atol=1e-12)
+            assert np.allclose(fx.normal, fy.normal, atol=1e-12)
+
+
+def test_mcap_record_out_reads_back_the_sets_and_matches_json_lines(tmp_path: pathlib.Path
+                                                                    ) -> None:
+    sets = _sets_for_record_out(5)
+    folder = tmp_path / "sets"
+    with open_set_writer(folder, "mcap") as w:
+        for fs in sets:
+            w(fs)
+    assert w.n_written == 5
+    assert sorted(p.name for p in folder.iterdir()) == ["metadata.yaml", "sets.mcap"]
+    with open_set_writer(tmp_path / "sets.jsonl") as j:
+        for fs in sets:
+            j(fs)
+    _same_sets(read_sets(folder), sets)
+    _same_sets(read_sets(folder / "sets.mcap"), read_sets(tmp_path / "sets.jsonl"))
+    # An independent reader: rosbags lists the topic and its String messages.
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([folder]) as reader:
+        conns = [c for c in reader.connections if c.topic == SETS_TOPIC]
+        assert [c.msgtype for c in conns] == ["std_msgs/msg/String"]
+        stamps = [t for _, t, _ in reader.messages(connections=conns)]
+    assert stamps == [fs.header.stamp_ns for fs in sets]
+    with pytest.raises(RecordOutError):
+        McapSetWriter(folder)  # never overwritten
+    with pytest.raises(RecordOutError):
+        open_set_writer(tmp_path / "x", "csv")
+
+
+def test_mcap_record_out_of_a_killed_writer_keeps_its_sets(tmp_path: pathlib.Path) -> None:
+    folder = tmp_path / "killed"
+    code = (
+        "import os, sys\n"
+        "sys.path.insert(0, sys.argv[2])\n"
+        "from tests.mapping_service.test_live import _sets_for_record_out\n"
+        "from mapping_service.record_out import McapSetWriter\n"
+        "w = McapSetWriter(sys.argv[1])\n"
+        "for fs in _sets_for_record_out(4):\n"
+        "    w.write(fs)\n"
+        "os.kill(os.getpid(), 9)\n")
+    root = pathlib.Path(__file__).resolve().parents[2]
+    proc = subprocess.run([sys.executable, "-c", code, str(folder), str(root)], cwd=root,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == -9, proc.stderr
+    assert not (folder / "metadata.yaml").exists()  # never closed
+    _same_sets(read_sets(folder), _sets_for_record_out(4))
