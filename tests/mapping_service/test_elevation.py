@@ -722,9 +722,10 @@ def test_flat_ground_scan_every_cell_within_3cm(validation_data):
                  if ok[i, j])
     assert float(np.max(np.abs(h - first))) < 0.03
     # The whole spread (the literal "every cell within 3 cm of the others") is
-    # 3.4 cm, and it is the data's, not the map's: with one frame, a constant noise and no
-    # point beyond 2.2 sigma of the plane, every cell holds exactly the mean of its points,
-    # the naive per-cell mean that grid_map's note gives 0.034 m for.
+    # 3.4 cm, and it is the data's, not the map's: with one frame and a constant noise, no
+    # point is farther than the re-seed gate (2.5 sqrt(2) sigma = 10.5 cm) from its cell's
+    # median, so every cell holds exactly the mean of its points, the naive per-cell mean
+    # that grid_map's note gives 0.034 m for.
     ix = np.floor((q[:, 0] - s.origin_xy_m[0]) / 0.1).astype(np.int64)
     iy = np.floor((q[:, 1] - s.origin_xy_m[1]) / 0.1).astype(np.int64)
     lin = ix * s.shape[1] + iy
