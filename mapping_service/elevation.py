@@ -884,7 +884,7 @@ class ElevationMap:
         # Gate (h - z)^2 <= g^2 (P + r), evaluated as (h - z)^2 / g^2 - P <= r.
         lhs = torch.index_select(self._p.neg(), 0, cell, out=pair[1])
         lhs.addcmul_(ne, ne, value=1.0 / g2)
-        acc = torch.le(lhs, r, out=self._work("flags", 2 * n_pts, torch.bool)[n_pts:])
+        acc = torch.le(lhs, r, out=self._work("acc", n_pts, torch.bool))
         # One bin index per point carries its cell, a lane and the gate decision:
         # cell + c1 (2 lane + accepted). One bincount gives the counts, one complex
         # index_add_ the sums of w and w (h - z), of accepted and rejected points alike.
