@@ -136,3 +136,25 @@ def test_service_sensor_subscriber_and_a_killed_sensor(recording: pathlib.Path) 
         out = _stop(service)
     assert "Traceback" not in out, out
     assert "point clouds received" in out
+
+
+def test_replay_with_mcap_record_out(recording: pathlib.Path, tmp_path: pathlib.Path) -> None:
+    """``footholds map --source replay:PATH --rate 0 --record-out DIR --record-format mcap``."""
+    from datasets.readers import RosbagReader
+    from mapping_service.record_out import read_sets
+
+    out_dir = tmp_path / "sets"
+    proc = subprocess.run(
+        [sys.executable, "-m", "mapping_service", "--source", f"replay:{recording}", "--rate",
+         "0", "--bind", "tcp://127.0.0.1:0", "--record-out", str(out_dir), "--record-format",
+         "mcap"], cwd=REPO, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    n_frames = sum(1 for _ in RosbagReader(recording))
+    assert f"replayed {n_frames} frames" in proc.stdout
+    sets = read_sets(out_dir)
+    assert f"{len(sets)} sets written" in proc.stdout
+    # Rate 0: every frame is processed before the next is sent, so each has its set.
+    stamps = sorted({fs.map_stamp_ns for fs in sets})
+    assert len(stamps) == n_frames
+    assert [fs.header.seq for fs in sets] == list(range(len(sets)))
+    assert sum(1 for fs in sets if fs.footholds) > n_frames // 2
