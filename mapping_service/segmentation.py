@@ -997,7 +997,7 @@ def _label_planes(
     x, y = geometry.cell_centers()
     lab = labels.ravel()
     sel = keep[lab]
-    lab = lab[sel]
+    lab = lab[sel].astype(np.intp)  # once: np.bincount and take would cast int32 every call
     if lab.size == 0:
         return np.zeros((n_lab, 3)), np.zeros(n_lab), np.zeros(n_lab), np.zeros(n_lab, bool)
     ref = np.array([x.mean(), y.mean(), float(z.ravel()[sel].mean())])
