@@ -514,16 +514,19 @@ def approximate_convex_decomposition(
     return [Polygon(v) for v in acd_rings(poly, tau_m, min_area_m2)]
 
 
-def acd_rings(poly: Polygon, tau_m: float, min_area_m2: float = 0.0) -> list[np.ndarray]:
+def acd_rings(poly: Polygon, tau_m: float, min_area_m2: float = 0.0,
+              check_valid: bool = True) -> list[np.ndarray]:
     """:func:`approximate_convex_decomposition` returning the pieces' CCW rings (n, 2).
 
     The same pieces, as coordinate arrays (no shapely object per piece).
+    ``check_valid=False`` skips the GEOS validity test for polygons valid by
+    construction (the segmentation's margin buffers).
     """
     if not isinstance(poly, Polygon) or poly.is_empty:
         raise ValueError("approximate_convex_decomposition: expected a non-empty Polygon")
     if not tau_m >= 0:
         raise ValueError(f"approximate_convex_decomposition: tau_m must be >= 0, got {tau_m}")
-    if not poly.is_valid:
+    if check_valid and not poly.is_valid:
         raise ValueError("approximate_convex_decomposition: polygon is not valid")
     out: list[np.ndarray] = []
     # A hole-free input goes on the stack as its CCW ring (no shapely round trip).

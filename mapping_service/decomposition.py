@@ -201,13 +201,20 @@ def _polygon_parts(geom: object) -> list[Polygon]:
     return [g for g in shapely.get_parts(geom) if isinstance(g, Polygon) and not g.is_empty]
 
 
-def decompose_polygon_detailed(poly: Polygon, config: DecompositionConfig) -> DecomposedPolygon:
-    """ACD, filters and whittling of one polygon (map-frame metres); see the module docstring."""
+def decompose_polygon_detailed(poly: Polygon, config: DecompositionConfig,
+                               trusted: bool = False) -> DecomposedPolygon:
+    """ACD, filters and whittling of one polygon (map-frame metres); see the module docstring.
+
+    ``trusted=True`` skips the validity test of the input (for polygons valid by
+    construction, such as GEOS buffer output); an invalid polygon then gives
+    undefined pieces instead of a ValueError.
+    """
     cfg = config
     kept: list[np.ndarray | Polygon]
     if cfg.acd_method == "acd":
         # Rings straight from the ACD (CCW, so the shoelace area is the area).
-        rings = acd_rings(poly, cfg.concavity_tau_m, min_area_m2=cfg.min_piece_area_m2)
+        rings = acd_rings(poly, cfg.concavity_tau_m, min_area_m2=cfg.min_piece_area_m2,
+                          check_valid=not trusted)
         kept = [v for v in rings if v.shape[0] >= cfg.min_piece_vertices
                 and _area(v) >= cfg.min_piece_area_m2]
     else:
@@ -242,6 +249,12 @@ def decompose_polygon(poly: Polygon, config: DecompositionConfig | None = None) 
 
 
 def _area(v: np.ndarray) -> float:
+    if v.shape[0] <= 32:
+        # Shoelace on lists: a few corners, where NumPy's per-call cost dominates.
+        xs = v[:, 0].tolist()
+        ys = v[:, 1].tolist()
+        n = len(xs)
+        return 0.5 * sum(xs[k] * ys[k + 1 - n] - ys[k] * xs[k + 1 - n] for k in range(n))
     x, y = v[:, 0], v[:, 1]
     return 0.5 * float(np.dot(x, _nxt(y)) - np.dot(y, _nxt(x)))
 

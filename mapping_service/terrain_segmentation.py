@@ -159,7 +159,8 @@ def segment_terrain(
     for reg in regs.regions:
         d = cache.get_decomposed(reg.polygon) if cache is not None else None
         if d is None:
-            d = decompose_polygon_detailed(reg.polygon, cfg.decomposition)
+            # Region polygons are GEOS buffer output: valid by construction.
+            d = decompose_polygon_detailed(reg.polygon, cfg.decomposition, trusted=True)
             if cache is not None:
                 cache.put_decomposed(reg.polygon, d)
         pieces.append(d.piece_rings)
