@@ -258,12 +258,13 @@ class SwingTrajectory:
         normal of the step in its vertical plane (pointing up), by
         ``apex_height_m`` plus the step-up / step-down extra.
 
-        ``edge`` (3,), optional: the nosing, where the straight swing path
-        enters the target's foothold (its height that of the target face).
-        For a step up (``h >= step_height_threshold_m``) it replaces the rule
-        above: the mid waypoint is ``edge_toe_offset_m`` before the nosing
-        along the step and ``edge_clearance_m`` above it, passed at the
-        waypoint's share of the path length (see ``edge_mid_time_bounds``).
+        ``edge`` (3,), optional: the nosing the swing passes, for a step up
+        where the straight swing path enters the target's foothold, for a
+        step down where it leaves the start's (its height that face's). For a
+        step (``|h| >= step_height_threshold_m``) it replaces the rule above:
+        the mid waypoint is the toe's (up) or heel's (down) corner
+        ``edge_toe_offset_m`` from the nosing along the step and
+        ``edge_clearance_m`` above it (see :meth:`_plan_over_edge`).
         """
         start = np.asarray(start, dtype=np.float64)
         target = np.asarray(target, dtype=np.float64).copy()
@@ -281,9 +282,10 @@ class SwingTrajectory:
         horiz = float(np.hypot(step[0], step[1]))
         up = h >= config.step_height_threshold_m
         v2 = np.array([0.0, 0.0, config.end_velocity_z_mps])
-        if up and edge is not None and horiz > 1e-9:
+        down = h <= -config.step_height_threshold_m
+        if (up or down) and edge is not None and horiz > 1e-9:
             got = SwingTrajectory._plan_over_edge(start, target, edge, float(duration_s), config,
-                                                  v2)
+                                                  v2, up)
             if got is not None:
                 return got
         if horiz > 1e-9:
@@ -306,14 +308,17 @@ class SwingTrajectory:
 
     @staticmethod
     def _plan_over_edge(start: np.ndarray, target: np.ndarray, edge: np.ndarray,
-                        duration_s: float, config: SwingConfig, v2: np.ndarray
+                        duration_s: float, config: SwingConfig, v2: np.ndarray, up: bool
                         ) -> SwingTrajectory | None:
-        """Step up over a known nosing (see :meth:`plan`); None when it is not ahead.
+        """Step up or down over a known nosing (see :meth:`plan`); None when it is not
+        between start and target.
 
-        The waypoint is the corner the toe must clear: ``edge_toe_offset_m``
-        before the nosing along the step (not ahead of the start's own
-        distance to it, so a foot that starts close to the riser lifts before
-        it moves on) and ``edge_clearance_m`` above it. The two segments'
+        Up: the waypoint is the corner the toe must clear, ``edge_toe_offset_m``
+        before the nosing along the step (behind the start when the toe starts
+        closer than that, so it lifts before it moves on). Down: the corner the
+        heel must clear, ``edge_toe_offset_m`` past the nosing the foot leaves
+        (not past the target). Either way ``edge_clearance_m`` above the
+        higher of nosing and start. The two segments'
         durations split the swing so that their accelerations, about
         proportional to length / duration^2, are equal:
         ``tau = sqrt(L1) / (sqrt(L1) + sqrt(L2))``, clipped to
@@ -326,7 +331,9 @@ class SwingTrajectory:
         if not 0.0 < s_n < horiz:
             return None
         mid = np.empty(3)
-        mid[:2] = start[:2] + (s_n - config.edge_toe_offset_m) * e
+        s_w = (s_n - config.edge_toe_offset_m if up
+               else min(s_n + config.edge_toe_offset_m, horiz))
+        mid[:2] = start[:2] + s_w * e
         mid[2] = min(max(float(edge[2]), float(start[2])) + config.edge_clearance_m,
                      max(float(start[2]), float(target[2])) + config.edge_max_raise_m)
         l1 = math.sqrt(float(np.linalg.norm(mid - start)))

@@ -133,12 +133,17 @@ class WalkerConfig:
         blade lands on its whole length instead of the heel first; measured
         on the 15 cm x 0.5 m stairs, the first step up then landed on the
         tread instead of 2 cm above it on its heel).
-    swing_edge_waypoint : bool
-        On a step up, hand the swing planner the nosing where the swing path
-        enters the chosen foothold (its true polygon, before the margin), so
-        the raised waypoint clears that edge (``SwingConfig.edge_clearance_m``)
-        instead of following the authors' apex rule. Off by default: on the
-        stairs it did not help (docs/walking.md, third round).
+    swing_edge_waypoint : {"off", "down", "up_down"}
+        Hand the swing planner the nosing the foot passes, so that the raised
+        waypoint clears that edge (``SwingConfig.edge_clearance_m``) instead
+        of following the authors' apex rule: on a step down where the swing
+        path leaves the true foothold the swing foot stands on (``"down"``
+        and ``"up_down"``), on a step up where it enters the chosen foothold's
+        true polygon, before the margin (``"up_down"``). Default ``"down"``: with the crouch
+        and the blend the heel otherwise landed on the curb's edge stepping
+        down (0/3); ``"up_down"`` went further on the 0.5 m stairs (4.2-4.9 m
+        against 3.0-3.5 m) and less far on the 1 m stairs (2.6-3.0 against
+        3.7-4.5 m).
     max_step_m : float
         When > 0, every foothold handed to the MPFC is cut to the disc of
         this radius around the stance foot: a reach limit on the next step
@@ -146,15 +151,25 @@ class WalkerConfig:
         steps of the horizon around the same foot, so it makes the plan
         slow down; 0 (off) by default (docs/walking.md, third round).
     com_height_blend_s : float
-        At the start of single stance the CoM plane moves to the new stance
-        foot (15 cm up on a stair); the CoM-height reference starts at the
-        CoM's height above that plane and reaches H after this time (a
-        half-cosine). 0: H at once. Measured with H 0.78 m on the 0.5 m
-        stairs (seed 0): the first step up with the plain H had the CoM 6.5 cm
-        below its new target, the PD drove it up at 0.9 m/s while the swing
-        foot, hanging from the rising pelvis, fell 10-27 cm behind its
-        spline; with 0.2 s the robot reached the landing and fell at 8.1 s
-        instead of 6.7 s.
+        After a stance switch onto a step up (>= the swing's step threshold,
+        2.5 cm) the CoM-height target starts at the CoM's height above the
+        new plane and reaches its value over this time (a half-cosine); 0:
+        at once. The plane through the new, higher stance foot put the CoM
+        6.5 cm below its target at the start of single stance (15 cm stairs):
+        the PD drove it up at 0.9 m/s and the swing foot, hanging from the
+        rising pelvis, fell 10-27 cm behind its spline (docs/walking.md,
+        third round).
+    step_crouch_gain : float
+        While a step up is ahead or was just taken, the CoM-height target is
+        lowered by this fraction of the step height (the MPFC keeps H). The
+        hip pitch joint is 0.88 m above the sole with the CoM at 0.85 m and the
+        leg reaches 0.975 m: across a 15 cm riser the trailing foot left the
+        lower tread in double stance. H 0.78 m for the whole walk fixed that
+        but failed the 7 N s push test; this lowers the CoM only on steps.
+        With 0.5, the blend and the ``"down"`` edge waypoint (the defaults),
+        the walks on the 15 cm stairs ended at x 3.0-3.5 m (0.5 m treads) and
+        3.7-4.5 m (1 m treads) against 1.8-2.4 and 2.1-2.3 m before, the
+        first riser at 1.5 m; curb 3/3 (docs/walking.md, third round).
     ds_alip_task : bool
         In double stance, also ask the OSC for the ALIP CoM acceleration about
         the virtual CoP moving to the new foot (the MPFC's reset model). Off
@@ -194,10 +209,10 @@ class WalkerConfig:
     foothold_margin_m: float = 0.11
     ds_alip_task: bool = False
     swing_pitch: str = "foothold"
-    swing_edge_waypoint: bool = False
+    swing_edge_waypoint: str = "down"
     max_step_m: float = 0.0
-    com_height_blend_s: float = 0.0
-    step_crouch_gain: float = 0.0
+    com_height_blend_s: float = 0.2
+    step_crouch_gain: float = 0.5
     mpfc_reset_hold: str = "zoh"
     ds_load_transfer_s: float = 0.066
     speed_ramp_mps2: float = 0.5
@@ -225,6 +240,8 @@ class WalkerConfig:
         check_choice(o, "alip_momentum", self.alip_momentum, ("com", "contact", "hybrid"))
         check_choice(o, "mpfc_reset_hold", self.mpfc_reset_hold, ("zoh", "foh"))
         check_choice(o, "swing_pitch", self.swing_pitch, ("plane", "foothold"))
+        check_choice(o, "swing_edge_waypoint", self.swing_edge_waypoint,
+                     ("off", "down", "up_down"))
         check_positive(o, "ds_load_transfer_s", self.ds_load_transfer_s)
         check_range(o, "touchdown_min_fraction", self.touchdown_min_fraction, 0.0, 1.0)
         check_range(o, "weight_shift_fraction", self.weight_shift_fraction, 0.0, 1.0)
@@ -682,10 +699,21 @@ class Walker:
             # the face's slope along the heading, dz/dx = -n_x / n_z; toe down on a descent
             self.swing_pitch = math.atan2(n_y[0], n_y[2])
         edge = None
-        if (self.config.swing_edge_waypoint and sol.chosen_foothold_indices
+        h = float(self.target[2] - self.swing_start[2])
+        thr = self.swing_config.step_height_threshold_m
+        mode = self.config.swing_edge_waypoint
+        if (mode == "up_down" and h >= thr and sol.chosen_foothold_indices
                 and sol.chosen_foothold_indices[0] < len(self._inset_origin)):
             edge = entry_edge(self._inset_origin[sol.chosen_foothold_indices[0]],
                               self.swing_start, self.target)
+        elif mode != "off" and h <= -thr:
+            # the true foothold the swing foot stands on, and where the path leaves it
+            xy = self.swing_start[:2]
+            for f in self._inset_origin:
+                if (bool(f.contains_xy(xy, tol=0.03))
+                        and abs(float(f.height_at(xy)) - float(self.swing_start[2])) < 0.03):
+                    edge = entry_edge(f, self.target, self.swing_start)
+                    break
         self.swing = SwingTrajectory.plan(self.swing_start, self.target,
                                           self.t_ss - self.swing_t0, self.swing_config, edge)
 
@@ -706,10 +734,10 @@ class Walker:
             self.swing = SwingTrajectory.plan(self.swing_start, self.target,
                                               self.t_ss - self.swing_t0, self.swing_config)
         # where the CoM is relative to the new stance's plane (the plane jumps at the switch)
-        h_step = abs(float(self.target[2] - self.stance_foot[2]))
-        h_prev = abs(float(self.stance_foot[2] - self._prev_stance_z))
+        h_step = float(self.target[2] - self.stance_foot[2])  # > 0: the next step goes up
+        h_prev = float(self.stance_foot[2] - self._prev_stance_z)  # > 0: this step went up
         self._prev_stance_z = float(self.stance_foot[2])
-        self._crouch = self.config.step_crouch_gain * max(h_step, h_prev)
+        self._crouch = self.config.step_crouch_gain * max(h_step, h_prev, 0.0)
         thr = self.swing_config.step_height_threshold_m
         self._com_gap0 = (self.config.com_height_m - self._crouch - self._com_plane_height()
                           if max(h_step, h_prev) >= thr else 0.0)

@@ -169,3 +169,19 @@ def test_step_over_a_known_edge_clears_the_nosing(x0: float, x2: float) -> None:
     assert SwingTrajectory.plan(start, target, 0.32, cfg).mid_time_s == pytest.approx(0.16)
     behind = SwingTrajectory.plan(start, target, 0.32, cfg, np.array([x0 - 0.1, 0.1, 0.15]))
     assert behind.mid_time_s == pytest.approx(0.16)
+
+
+@pytest.mark.parametrize("x0,x2", [(1.39, 1.61), (1.2, 1.75), (1.0, 1.7), (1.3, 1.95)])
+def test_step_down_over_a_known_edge_clears_the_nosing(x0: float, x2: float) -> None:
+    """Stepping down 15 cm off a nosing at x = 1.5: the waypoint is the heel corner (0.12 m past
+    the nosing, not past the target), and in dense samples the heel (-0.09 m) is never below
+    the upper face while it is still over it."""
+    cfg = SwingConfig(target_offset_z_m=0.0)
+    start, target = np.array([x0, -0.1, 0.15]), np.array([x2, -0.1, 0.0])
+    tr = SwingTrajectory.plan(start, target, 0.32, cfg, np.array([1.5, -0.1, 0.15]))
+    np.testing.assert_allclose(tr.mid, [min(1.5 + cfg.edge_toe_offset_m, x2), -0.1,
+                                        0.15 + cfg.edge_clearance_m], atol=1e-12)
+    np.testing.assert_allclose(tr.evaluate(0.32)[0], target, atol=1e-9)
+    p = np.array([tr.evaluate(t)[0] for t in np.linspace(0.0, 0.32, 3201)])
+    heel_over = p[:, 0] - 0.09 <= 1.5
+    assert p[heel_over, 2].min() >= 0.15 - 1e-9

@@ -119,7 +119,8 @@ def test_flat_foothold_contains_point() -> None:
 @pytest.mark.parametrize("bad", [dict(mpfc_rate_hz=300.0), dict(stale_limit_s=0.1),
                                  dict(touchdown_min_fraction=1.5), dict(com_height_m=-1.0),
                                  dict(max_step_m=-0.1),
-                                 dict(com_height_blend_s=-0.1)])
+                                 dict(com_height_blend_s=-0.1), dict(swing_edge_waypoint="up"),
+                                 dict(step_crouch_gain=1.5)])
 def test_config_validation(bad: dict[str, float]) -> None:
     with pytest.raises(ConfigError):
         WalkerConfig(**bad)
