@@ -151,10 +151,10 @@ class WalkerConfig:
         steps of the horizon around the same foot, so it makes the plan
         slow down; 0 (off) by default (docs/walking.md, third round).
     com_height_blend_s : float
-        After a stance switch onto a step up (>= the swing's step threshold,
-        2.5 cm) the CoM-height target starts at the CoM's height above the
-        new plane and reaches its value over this time (a half-cosine); 0:
-        at once. The plane through the new, higher stance foot put the CoM
+        After a stance switch across a step (up or down by at least the
+        swing's step threshold, 2.5 cm) the CoM-height target starts at the
+        CoM's height above the new plane and reaches its value over this time
+        (a half-cosine); 0: at once. The plane through the new, higher stance foot put the CoM
         6.5 cm below its target at the start of single stance (15 cm stairs):
         the PD drove it up at 0.9 m/s and the swing foot, hanging from the
         rising pelvis, fell 10-27 cm behind its spline (docs/walking.md,
@@ -740,7 +740,7 @@ class Walker:
         self._crouch = self.config.step_crouch_gain * max(h_step, h_prev, 0.0)
         thr = self.swing_config.step_height_threshold_m
         self._com_gap0 = (self.config.com_height_m - self._crouch - self._com_plane_height()
-                          if max(h_step, h_prev) >= thr else 0.0)
+                          if max(abs(h_step), abs(h_prev)) >= thr else 0.0)
 
     def _com_plane_height(self) -> float:
         """The CoM's height above the current CoM plane, ``z - k_x x_s - k_y y_s`` (m)."""
