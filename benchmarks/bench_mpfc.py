@@ -20,7 +20,11 @@ Each of the project's solves runs right after a Gurobi solve of the previous
 instance (and the instance's generation), so its code and data start cold in
 the caches. The same instances are then solved again back to back by a fresh
 ``MPFC`` (``solve_time_back_to_back``: the same cold data per instance, warm
-code), which separates the cache effect from the solver's own work.
+code), which separates the cache effect from the solver's own work; each is
+repeated ``REPEATS`` times and the least of them (``solve_time_least_of_3``)
+is the instance's own cost, so the maximum of that over the instances is
+the slowest instance free of preemption and of time stolen from the
+virtual machine (which shows up even in the thread's CPU time).
 Garbage-collector runs are recorded with ``gc.callbacks``: the number of our
 solves during which the collector ran, the longest collection, and the
 largest solve time among the solves it did not touch (``max_without_gc``),
@@ -52,6 +56,8 @@ __all__ = ["NAME", "HELP", "add_arguments", "run"]
 log = logging.getLogger(__name__)
 
 FOOTHOLD_COUNTS = (1, 3, 5, 7, 10, 15)
+#: Back-to-back repeats per instance (see the module docstring).
+REPEATS = 3
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -180,19 +186,27 @@ def run(args: argparse.Namespace) -> BenchReport:
                     s_times.append(sres.solve_time_s * 1e3)
                     if sres.feasible and sol:
                         s_diffs.append(abs(sol.cost - sres.cost) / max(1.0, abs(sres.cost)))
-            # The same instances again, back to back (no Gurobi solve in between).
+            # The same instances again, back to back (no Gurobi solve in between), each
+            # REPEATS times in a row; the first solve of each is the back-to-back time, the
+            # least of them the instance's own cost without outside interference.
             again = MPFC(params)
-            b2b = []
+            b2b, least = [], []
             for inst in instances:
-                again.reset()
-                sol = again.solve(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
-                                  inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
-                b2b.append(sol.solve_time_s * 1e3)
+                runs = []
+                for _ in range(REPEATS):
+                    again.reset()
+                    sol = again.solve(inst.x0, inst.stance_foot, inst.stance_side,
+                                      inst.footholds, inst.v_des, inst.t_remaining_s,
+                                      yaw_rad=inst.yaw_rad)
+                    runs.append(sol.solve_time_s * 1e3)
+                b2b.append(runs[0])
+                least.append(min(runs))
             case = {"footholds": nf}
             report.add_stats(case, "footholds", "solve_time", "ms", times)
             report.add_stats(case, "footholds", "search_time", "ms", search)
             report.add_stats(case, "footholds", "cpu_time", "ms", cpu)
             report.add_stats(case, "footholds", "solve_time_back_to_back", "ms", b2b)
+            report.add_stats(case, "footholds", f"solve_time_least_of_{REPEATS}", "ms", least)
             report.add_value(case, "footholds", "solves_with_gc", "1", int(sum(gc_hit)))
             report.add_value(case, "footholds", "longest_gc_pause", "ms",
                              max(gc_pauses, default=0.0) * 1e3)
