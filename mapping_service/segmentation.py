@@ -1166,8 +1166,11 @@ def extract_regions(
             else:
                 sub = np.zeros(comp.shape, np.uint8)
                 sub[ii[sel], jj[sel]] = 1
-                k, sublab = cv2.connectedComponents(sub, connectivity=4)
-                parts = [sublab == q for q in range(1, k)]
+                k, sublab, sub_st, _ = cv2.connectedComponentsWithStats(sub, connectivity=4)
+                # Masks only of the parts that can pass the size test below (a split
+                # leaves many fragments; a full-crop mask each cost O(fragments x crop)).
+                big = np.flatnonzero(sub_st[1:, cv2.CC_STAT_AREA] >= min_cells) + 1
+                parts = [sublab == q for q in big.tolist()]
             for part_mask in parts:
                 n_cells = n_comp if single else int(np.count_nonzero(part_mask))
                 if n_cells < min_cells:
