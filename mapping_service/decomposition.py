@@ -239,6 +239,7 @@ def decompose_polygon_detailed(poly: Polygon, config: DecompositionConfig,
         raw_bad += not r.contained
         v = clean_convex(r.vertices)
         if v.shape[0] >= 3 and _area(v) >= max(cfg.min_foothold_area_m2, 1e-12):
+            v.setflags(write=False)  # may be shared across frames (RegionCache)
             convex.append(v)
     return DecomposedPolygon([] if fallback else kept, convex, raw_bad)
 
