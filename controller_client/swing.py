@@ -90,6 +90,9 @@ class SwingConfig:
     edge_max_raise_m : float
         With a known edge, the vertical waypoint at most this far above the
         higher of start and target.
+    step_end_velocity_z_mps : float or None
+        ``end_velocity_z_mps`` for a step up or down (``|h| >=
+        step_height_threshold_m``); None: the same as on flat ground.
     """
 
     apex_height_m: float = 0.14
@@ -105,6 +108,7 @@ class SwingConfig:
     edge_toe_offset_m: float = 0.12
     edge_mid_time_bounds: tuple[float, float] = (0.25, 0.6)
     edge_max_raise_m: float = 0.25
+    step_end_velocity_z_mps: float | None = None
 
     def __post_init__(self) -> None:
         o = "SwingConfig"
@@ -122,6 +126,9 @@ class SwingConfig:
         check_nonnegative(o, "edge_clearance_m", self.edge_clearance_m)
         check_nonnegative(o, "edge_toe_offset_m", self.edge_toe_offset_m)
         check_positive(o, "edge_max_raise_m", self.edge_max_raise_m)
+        v = self.step_end_velocity_z_mps
+        if v is not None and (not math.isfinite(v) or v > 0):
+            raise ConfigError(f"{o}.step_end_velocity_z_mps must be <= 0 (downward) or None")
         lo, hi = self.edge_mid_time_bounds
         if not 0.1 <= lo <= hi <= 0.9:
             raise ConfigError(f"{o}.edge_mid_time_bounds must satisfy 0.1 <= lo <= hi <= 0.9")
@@ -281,8 +288,11 @@ class SwingTrajectory:
         h = step[2]
         horiz = float(np.hypot(step[0], step[1]))
         up = h >= config.step_height_threshold_m
-        v2 = np.array([0.0, 0.0, config.end_velocity_z_mps])
         down = h <= -config.step_height_threshold_m
+        vz_end = (config.step_end_velocity_z_mps
+                  if (up or down) and config.step_end_velocity_z_mps is not None
+                  else config.end_velocity_z_mps)
+        v2 = np.array([0.0, 0.0, vz_end])
         if (up or down) and edge is not None and horiz > 1e-9:
             got = SwingTrajectory._plan_over_edge(start, target, edge, float(duration_s), config,
                                                   v2, up)

@@ -58,6 +58,8 @@ __all__ = [
     "make_walker",
     "inset_foothold",
     "entry_edge",
+    "inset_foothold_by_edge",
+    "edge_margins",
     "clip_to_disc",
 ]
 
@@ -99,6 +101,11 @@ class WalkerConfig:
         Footholds are shrunk by this much before the MPFC sees them: the
         blade's half length (0.09 m) plus 2 cm, so the whole foot lands on
         the face (paper, "Challenges": the margin for the blade foot).
+    foothold_margin_wall_m : float or None
+        Margin instead of ``foothold_margin_m`` for an edge with a higher
+        face right outside it (a riser up: the back of a tread coming down a
+        staircase, its front going up), where the swing foot passes over
+        that face's nosing; None: the same margin everywhere.
     alip_momentum : {"contact", "com", "hybrid"}
         The ALIP's ``L``: ``"contact"`` (default) is the whole-body angular
         momentum about the contact point (the paper's definition); ``"com"``
@@ -207,6 +214,7 @@ class WalkerConfig:
     contact_edge_offset_m: float = 0.0
     alip_momentum: str = "contact"
     foothold_margin_m: float = 0.11
+    foothold_margin_wall_m: float | None = None
     ds_alip_task: bool = False
     swing_pitch: str = "foothold"
     swing_edge_waypoint: str = "down"
@@ -235,6 +243,8 @@ class WalkerConfig:
         check_range(o, "contact_edge_offset_m", self.contact_edge_offset_m, 0.0, 0.1)
         check_range(o, "foothold_margin_m", self.foothold_margin_m, 0.0, 0.5)
         check_nonnegative(o, "max_step_m", self.max_step_m)
+        if self.foothold_margin_wall_m is not None:
+            check_range(o, "foothold_margin_wall_m", self.foothold_margin_wall_m, 0.0, 0.5)
         check_nonnegative(o, "com_height_blend_s", self.com_height_blend_s)
         check_range(o, "step_crouch_gain", self.step_crouch_gain, 0.0, 1.0)
         check_choice(o, "alip_momentum", self.alip_momentum, ("com", "contact", "hybrid"))
@@ -373,6 +383,66 @@ def inset_foothold(f: ConvexFoothold, margin_m: float) -> ConvexFoothold | None:
         return None
     return ConvexFoothold.from_polygon(xy, normal=tuple(f.normal), offset=float(f.offset),
                                        foothold_id=f.foothold_id)
+
+
+def inset_foothold_by_edge(f: ConvexFoothold, margins_m: Sequence[float]
+                           ) -> ConvexFoothold | None:
+    """``f`` with its edge ``k`` (from vertex ``k`` to ``k + 1``, counter-clockwise) moved
+    inwards by ``margins_m[k]``; None when less than 1 cm^2 is left.
+
+    >>> sq = ConvexFoothold.from_polygon([[0, 0], [1, 0], [1, 1], [0, 1]], (0, 0, 1), 0.0)
+    >>> round(inset_foothold_by_edge(sq, [0.1, 0.2, 0.1, 0.1]).area_m2, 6)
+    0.56
+    """
+    from shapely.geometry import Polygon
+
+    xy = np.asarray(f.vertices[:, :2], dtype=np.float64)
+    n = len(xy)
+    if len(margins_m) != n:
+        raise ValueError(f"one margin per edge: {n} edges, {len(margins_m)} margins")
+    poly = Polygon(xy)
+    big = 10.0 + 4.0 * float(np.abs(xy).max())
+    for k in range(n):
+        d = float(margins_m[k])
+        if d <= 0:
+            continue
+        a, b = xy[k], xy[(k + 1) % n]
+        t = (b - a) / max(float(np.linalg.norm(b - a)), 1e-12)
+        inward = np.array([-t[1], t[0]])  # left of a counter-clockwise edge
+        p0 = a + d * inward
+        keep = Polygon([p0 - big * t, p0 + big * t, p0 + big * t + big * inward,
+                        p0 - big * t + big * inward])
+        poly = poly.intersection(keep)
+        if poly.is_empty:
+            return None
+    if poly.is_empty or poly.area < 1e-4 or poly.geom_type != "Polygon":
+        return None
+    out = np.asarray(poly.exterior.coords)[:-1]
+    return ConvexFoothold.from_polygon(out, normal=tuple(f.normal), offset=float(f.offset),
+                                       foothold_id=f.foothold_id)
+
+
+def edge_margins(fhs: Sequence[ConvexFoothold], margin_m: float, wall_margin_m: float,
+                 probe_m: float = 0.03, min_rise_m: float = 0.025) -> list[list[float]]:
+    """Per-edge margins of each foothold: ``wall_margin_m`` for an edge whose outside (a
+    point ``probe_m`` beyond its midpoint) lies on another foothold at least ``min_rise_m``
+    higher (a riser up next to the edge), else ``margin_m``."""
+    out = []
+    for i, f in enumerate(fhs):
+        xy = np.asarray(f.vertices[:, :2], dtype=np.float64)
+        n = len(xy)
+        row = []
+        for k in range(n):
+            a, b = xy[k], xy[(k + 1) % n]
+            t = (b - a) / max(float(np.linalg.norm(b - a)), 1e-12)
+            mid = 0.5 * (a + b)
+            q = mid + probe_m * np.array([t[1], -t[0]])
+            z = float(f.height_at(mid))
+            wall = any(j != i and bool(g.contains_xy(q, tol=1e-3))
+                       and float(g.height_at(q)) >= z + min_rise_m for j, g in enumerate(fhs))
+            row.append(wall_margin_m if wall else margin_m)
+        out.append(row)
+    return out
 
 
 def entry_edge(f: ConvexFoothold, start: np.ndarray, target: np.ndarray) -> np.ndarray | None:
@@ -632,8 +702,13 @@ class Walker:
         margin = self.config.foothold_margin_m
         if margin > 0:
             if fhs is not self._inset_src:  # a new set: shrink it once
-                pairs = [(g, f) for g, f in ((inset_foothold(f, margin), f) for f in fhs)
-                         if g is not None]
+                wall = self.config.foothold_margin_wall_m
+                if wall is None or wall == margin:
+                    shrunk = [inset_foothold(f, margin) for f in fhs]
+                else:
+                    shrunk = [inset_foothold_by_edge(f, m)
+                              for f, m in zip(fhs, edge_margins(fhs, margin, wall), strict=True)]
+                pairs = [(g, f) for g, f in zip(shrunk, fhs, strict=True) if g is not None]
                 self._inset_cache = [g for g, _ in pairs]
                 self._inset_full_origin = [f for _, f in pairs]
                 self._inset_src = fhs

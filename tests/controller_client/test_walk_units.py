@@ -9,9 +9,12 @@ from controller_client.walker import (
     ServiceFootholds,
     WalkerConfig,
     clip_to_disc,
+    edge_margins,
     entry_edge,
     flat_foothold_under,
     foothold_policy,
+    inset_foothold,
+    inset_foothold_by_edge,
     least_inclined_plane,
 )
 from foothold_api.errors import ConfigError
@@ -114,6 +117,38 @@ def test_flat_foothold_contains_point() -> None:
     f = flat_foothold_under(np.array([1.0, -2.0, 0.3]), 0.5)
     assert bool(f.contains_xy(np.array([1.2, -2.1])))
     assert float(f.height_at(np.array([1.0, -2.0]))) == pytest.approx(0.3)
+
+
+def test_inset_by_edge_equal_margins_match_the_uniform_inset() -> None:
+    rng = np.random.default_rng(8)
+    for _ in range(10):
+        f = _random_foothold(rng)
+        a = inset_foothold(f, 0.05)
+        b = inset_foothold_by_edge(f, [0.05] * len(f.vertices))
+        assert (a is None) == (b is None)
+        if a is not None and b is not None:
+            assert b.area_m2 == pytest.approx(a.area_m2, rel=1e-9)
+    with pytest.raises(ValueError):
+        inset_foothold_by_edge(f, [0.05])
+
+
+def test_edge_margins_mark_the_side_next_to_a_higher_face() -> None:
+    """Two treads of a stair (0 up to 0.15 at x = 1): only the lower tread's front edge and
+    nothing of the upper tread gets the wall margin; the inset band is 0.16 + 0.11 wide."""
+    from foothold_api.messages import ConvexFoothold
+
+    low = ConvexFoothold.from_polygon([[0, -1], [1, -1], [1, 1], [0, 1]], (0, 0, 1), 0.0)
+    high = ConvexFoothold.from_polygon([[1, -1], [2, -1], [2, 1], [1, 1]], (0, 0, 1), 0.15)
+    m = edge_margins([low, high], 0.11, 0.16)
+    front = [k for k, v in enumerate(low.vertices[:, :2])
+             if v[0] == pytest.approx(1.0)
+             and low.vertices[(k + 1) % 4, 0] == pytest.approx(1.0)]
+    assert m[0] == [0.16 if k in front else 0.11 for k in range(4)]
+    assert m[1] == [0.11] * 4
+    g_low = inset_foothold_by_edge(low, m[0])
+    g_high = inset_foothold_by_edge(high, m[1])
+    assert g_low is not None and g_high is not None
+    assert g_high.vertices[:, 0].min() - g_low.vertices[:, 0].max() == pytest.approx(0.27)
 
 
 @pytest.mark.parametrize("bad", [dict(mpfc_rate_hz=300.0), dict(stale_limit_s=0.1),
