@@ -32,12 +32,15 @@ Algorithm
   ``bound + delta_i``, a valid lower bound on its QP. With ``z*`` optimal for
   the parent, ``f(z) - f(z*) >= 1/2 (z - z*)' H (z - z*)`` for every
   parent-feasible ``z`` (first-order optimality); minimised over ``z`` with
-  the step in polygon ``i`` this is half the squared ``S_j^-1``-distance from
-  the step's relaxed position to the polygon, ``S_j = E_j H^-1 E_j'`` (and at
-  least ``1/2 max(0, a' p_j* - c)^2 / (a' S_j a)`` for each of its rows).
-  Children that provably violate the footstep-only rows (no crossing) or
-  the footstep bounds (end-of-swing box) on every point of their polygon are
-  dropped. Far footholds are thus pruned without ever solving their QP.
+  the step in the half-space ``a' p <= c`` of a row of polygon ``i`` this is
+  ``1/2 max(0, a' p_j* - c)^2 / (a' S_j a)`` with ``S_j = E_j H^-1 E_j'``,
+  and ``delta_i`` is the largest over the polygon's rows. A node's children
+  are one sibling group in the queue (sorted by key, built lazily).
+  Once the search has used a few QPs, children that provably violate the
+  footstep-only rows (no crossing) or the footstep bounds (end-of-swing
+  box) on every point of their polygon are dropped (before that, DAQP
+  rejects such a child with one QP). Far footholds are thus pruned without
+  ever solving their QP.
 * Nodes are expanded best first; the search stops when the smallest key is
   no better than the incumbent (relative tolerance ``rel_tol``): the
   incumbent is then optimal.
@@ -50,8 +53,10 @@ QPs are solved with DAQP (a dual active-set solver) through one
 ``daqp.Model`` per solve that holds every foothold row; a node switches rows
 on and off through their bounds and starts from its parent's working set
 (warm start; a child only adds rows, so the parent's active set stays
-valid). DAQP's own mixed-binary mode is not used: it returned wrong
-"optimal" answers on this problem (ANCHOR_FACTS, "Measured here").
+valid), and stops as soon as its dual objective, a lower bound on the QP's
+optimum, passes the incumbent (``fval_bound``). DAQP's own mixed-binary
+mode is not used: it returned wrong "optimal" answers on this problem
+(ANCHOR_FACTS, "Measured here").
 """
 
 from __future__ import annotations
