@@ -243,19 +243,31 @@ class ConvexFoothold:
         the arrays are copied and made read-only, so the result matches the
         validating path's on the same input up to rounding (1e-12 relative).
         """
-        xy = np.array(vertices_xy, dtype=np.float64, order="C")
+        # Plain Python over the (at most MAX_VERTICES) corners and three array
+        # constructions at the end: half the cost of the ~20 small NumPy calls
+        # the vectorised form needs (measured 11 vs 24 us for a hexagon).
+        pts = np.asarray(vertices_xy, dtype=np.float64).tolist()
         n = np.array(normal, dtype=np.float64)
-        edge = np.empty_like(xy)
-        edge[:-1] = xy[1:] - xy[:-1]
-        edge[-1] = xy[0] - xy[-1]
-        length = np.sqrt(edge[:, 0] * edge[:, 0] + edge[:, 1] * edge[:, 1])
-        A = np.empty_like(xy)
-        A[:, 0] = edge[:, 1] / length
-        A[:, 1] = -edge[:, 0] / length
-        c = A[:, 0] * xy[:, 0] + A[:, 1] * xy[:, 1]
-        V = np.empty((xy.shape[0], 3))
-        V[:, :2] = xy
-        V[:, 2] = (offset - xy @ n[:2]) / n[2]
+        nx, ny, nz = n.tolist()
+        off = float(offset)
+        k = len(pts)
+        a_rows: list[tuple[float, float]] = []
+        c_vals: list[float] = []
+        v_rows: list[tuple[float, float, float]] = []
+        for i in range(k):
+            x0, y0 = pts[i]
+            x1, y1 = pts[i + 1] if i + 1 < k else pts[0]
+            dx = x1 - x0
+            dy = y1 - y0
+            length = math.sqrt(dx * dx + dy * dy)
+            ax = dy / length
+            ay = -dx / length
+            a_rows.append((ax, ay))
+            c_vals.append(ax * x0 + ay * y0)
+            v_rows.append((x0, y0, (off - (x0 * nx + y0 * ny)) / nz))
+        A = np.array(a_rows, dtype=np.float64)
+        c = np.array(c_vals, dtype=np.float64)
+        V = np.array(v_rows, dtype=np.float64)
         for arr in (n, A, c, V):
             arr.setflags(write=False)
         self = object.__new__(cls)

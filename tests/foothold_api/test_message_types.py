@@ -102,3 +102,26 @@ def test_robot_state_and_cloud_validation() -> None:
         Header(seq=-1)
     with pytest.raises(MessageError, match="Request.kind"):
         Request(Header(), kind="shutdown")  # type: ignore[arg-type]
+
+
+def test_trusted_constructor_matches_the_validating_one() -> None:
+    """from_trusted_polygon (no checks, plain-Python path) equals from_polygon."""
+    from scipy.spatial import ConvexHull
+
+    rng = np.random.default_rng(7)
+    for _ in range(200):
+        pts = rng.normal(size=(rng.integers(3, 30), 2)) * rng.uniform(0.05, 2.0)
+        hull = ConvexHull(pts)
+        xy = pts[hull.vertices][:8]  # scipy gives 2D hulls counter-clockwise
+        n = rng.normal(size=3)
+        n[2] = abs(n[2]) + 0.3
+        n /= np.linalg.norm(n)
+        offset = float(rng.normal())
+        ref = ConvexFoothold.from_polygon(xy, n, offset, foothold_id=5)
+        fast = ConvexFoothold.from_trusted_polygon(xy, n, offset, 5, ref.area_m2)
+        for name in ("normal", "A", "c", "vertices"):
+            a, b = getattr(fast, name), getattr(ref, name)
+            assert a.shape == b.shape
+            np.testing.assert_allclose(a, b, rtol=1e-12, atol=1e-12, err_msg=name)
+            assert not a.flags.writeable
+        assert fast.offset == ref.offset and fast.foothold_id == 5
