@@ -150,7 +150,7 @@ class WalkerConfig:
         and the blend the heel otherwise landed on the curb's edge stepping
         down (0/3); ``"up_down"`` went further on the 0.5 m stairs (4.2-4.9 m
         against 3.0-3.5 m) and less far on the 1 m stairs (2.6-3.0 against
-        3.7-4.5 m).
+        3.7-4.8 m).
     max_step_m : float
         When > 0, every foothold handed to the MPFC is cut to the disc of
         this radius around the stance foot: a reach limit on the next step
@@ -175,7 +175,7 @@ class WalkerConfig:
         but failed the 7 N s push test; this lowers the CoM only on steps.
         With 0.5, the blend and the ``"down"`` edge waypoint (the defaults),
         the walks on the 15 cm stairs ended at x 3.0-3.5 m (0.5 m treads) and
-        3.7-4.5 m (1 m treads) against 1.8-2.4 and 2.1-2.3 m before, the
+        3.7-4.8 m (1 m treads) against 1.8-2.4 and 2.1-2.3 m before, the
         first riser at 1.5 m; curb 3/3 (docs/walking.md, third round).
     ds_alip_task : bool
         In double stance, also ask the OSC for the ALIP CoM acceleration about
