@@ -959,6 +959,29 @@ class Regions:
     regions: list[PlanarRegion] = field(default_factory=list)
 
 
+@functools.lru_cache(maxsize=8)
+def _centred_cells_of(key: tuple) -> tuple[np.ndarray, np.ndarray, float, float]:
+    shape, res, origin, row_axis, col_axis = key
+    x, y = GridGeometry(shape, res, origin, row_axis, col_axis).cell_centers()
+    x_mean, y_mean = float(x.mean()), float(y.mean())
+    xc = x.ravel() - x_mean
+    yc = y.ravel() - y_mean
+    xc.setflags(write=False)
+    yc.setflags(write=False)
+    return xc, yc, x_mean, y_mean
+
+
+def _centred_cells(geometry: GridGeometry) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Flat (H*W,) cell-centre x and y minus their means, and the means (cached per grid).
+
+    The same numbers as ``cell_centers()`` minus ``mean()``, computed once per
+    distinct geometry (a robot-centric map keeps its shape and axes; the bench
+    maps share one geometry), read-only.
+    """
+    return _centred_cells_of((geometry.shape, geometry.resolution_m, tuple(geometry.origin_xy),
+                              tuple(geometry.row_axis), tuple(geometry.col_axis)))
+
+
 def _label_planes(
     labels: np.ndarray, keep: np.ndarray, z: np.ndarray, geometry: GridGeometry,
     max_error_m: float,
@@ -994,14 +1017,20 @@ def _label_planes(
         Whether some cell of the label is farther than ``max_error_m``.
     """
     n_lab = keep.shape[0]
-    x, y = geometry.cell_centers()
+    xc, yc, x_mean, y_mean = _centred_cells(geometry)
     lab = labels.ravel()
-    sel = keep[lab]
-    lab = lab[sel].astype(np.intp)  # once: np.bincount and take would cast int32 every call
+    # The kept cells as indices (one boolean pass), then gathers: a boolean index of
+    # each array would scan the whole map again (about 100 us each on 160 x 160).
+    idx = np.flatnonzero(keep.take(lab))
+    lab = lab.take(idx).astype(np.intp)  # once: bincount and take would cast every call
     if lab.size == 0:
         return np.zeros((n_lab, 3)), np.zeros(n_lab), np.zeros(n_lab), np.zeros(n_lab, bool)
-    ref = np.array([x.mean(), y.mean(), float(z.ravel()[sel].mean())])
-    p = np.stack([x.ravel()[sel] - ref[0], y.ravel()[sel] - ref[1], z.ravel()[sel] - ref[2]])
+    zs = z.ravel().take(idx)
+    ref = np.array([x_mean, y_mean, float(zs.mean())])
+    p = np.empty((3, idx.size))
+    xc.take(idx, out=p[0])
+    yc.take(idx, out=p[1])
+    np.subtract(zs, ref[2], out=p[2])
     cnt = np.maximum(np.bincount(lab, minlength=n_lab), 1).astype(np.float64)
     mean = np.stack([np.bincount(lab, weights=p[k], minlength=n_lab) for k in range(3)], 1)
     mean /= cnt[:, None]
