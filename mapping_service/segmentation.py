@@ -465,13 +465,13 @@ def recover_edge_cells(
         ``safe`` with the recovered cells set.
     """
     h, w = np.shape(safe)
-    # Padded by one cell (outside the map: never safe, never free, flagged by `inmap`) so
-    # the four neighbours of any cell are flat offsets, without bounds checks; flat
-    # arrays because np.take on 1-D arrays is much faster than 2-D fancy indexing.
-    w2 = w + 2
+    # Padded by one cell (outside the map: never safe, never free; step heights NaN
+    # there, so no jump is seen across the border) so the four neighbours of any cell
+    # are flat offsets or shifted views, without bounds checks.
+    h2, w2 = h + 2, w + 2
 
-    def pad(a: np.ndarray, dtype: type) -> np.ndarray:
-        out = np.zeros((h + 2, w2), dtype=dtype)
+    def pad(a: np.ndarray, dtype: type, fill: float = 0.0) -> np.ndarray:
+        out = np.full((h2, w2), fill, dtype=dtype)
         out[1:-1, 1:-1] = a
         return out
 
@@ -481,14 +481,40 @@ def recover_edge_cells(
     su = pad(slope_u, np.float64).ravel()
     sv = pad(slope_v, np.float64).ravel()
     z = pad(heights, np.float64).ravel()
-    d = pad(step_heights, np.float64).ravel() if max_step_m > 0 else z
-    inmap = pad(np.ones((h, w), bool), bool).ravel()
     free = pad(np.asarray(valid, dtype=bool) & ~np.asarray(safe, dtype=bool), bool)
     free_f = free.ravel()
+    # The four neighbours (di, dj) in np.argmin's order of the four-row formulation:
+    # ties between equal errors go to the first.
+    dirs = ((1, 0), (-1, 0), (0, 1), (0, -1))
+
+    def view(a: np.ndarray, di: int, dj: int) -> np.ndarray:
+        """(h, w) view of a padded (h2, w2) array at offset (di, dj) from the map cells."""
+        return a[1 + di:h2 - 1 + di, 1 + dj:w2 - 1 + dj]
+
+    # Static per call: the pairs across a jump, and whether the neighbour is higher.
+    jumps: list[tuple[np.ndarray, np.ndarray]] = []
+    if max_step_m > 0:
+        d = pad(step_heights, np.float64, np.nan)
+        # Each pair once per axis (|a - b| == |b - a| exactly); NaN outside: no jump.
+        jv = np.abs(d[1:] - d[:-1]) > max_step_m  # (h + 1, w2): rows k, k + 1
+        jh = np.abs(d[:, 1:] - d[:, :-1]) > max_step_m  # (h2, w + 1)
+        up_v = jv & (d[:-1] < d[1:])  # row k + 1 is the higher one
+        dn_v = jv & (d[:-1] > d[1:])
+        up_h = jh & (d[:, :-1] < d[:, 1:])
+        dn_h = jh & (d[:, :-1] > d[:, 1:])
+        jumps = [
+            (jv[1:, 1:-1], up_v[1:, 1:-1]),  # (1, 0): pair rows i + 1, i + 2 (padded)
+            (jv[:-1, 1:-1], dn_v[:-1, 1:-1]),  # (-1, 0): the neighbour above is higher
+            (jh[1:-1, 1:], up_h[1:-1, 1:]),
+            (jh[1:-1, :-1], dn_h[1:-1, :-1]),
+        ]
     cross = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)
-    di = np.array([1, -1, 0, 0])[:, None]
-    dj = np.array([0, 0, 1, -1])[:, None]
-    off = np.array([w2, -w2, 1, -1])[:, None]
+    ring4 = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], np.float32)
+    best = np.empty(of.size)
+    b_pred = np.empty(of.size)
+    b_su = np.empty(of.size)
+    b_sv = np.empty(of.size)
+    cand = np.zeros((h2, w2), dtype=bool)
     for _ in range(rings):
         # The ring: free cells with a safe 4-neighbour (sparse from here on).
         ring = cv2.dilate(outp.view(np.uint8), cross, borderType=cv2.BORDER_CONSTANT,
@@ -496,41 +522,53 @@ def recover_edge_cells(
         fi = np.flatnonzero(ring)
         if fi.size == 0:
             break
-        # (4, n): the four neighbours of every ring cell.
-        fn = fi + off
-        inside = inmap.take(fn)
-        n_su = su.take(fn)
-        n_sv = sv.take(fn)
-        pred = pz.take(fn) - n_su * di - n_sv * dj
-        n_safe = of.take(fn)  # False outside the map
-        err = np.where(n_safe, np.abs(z.take(fi) - pred), np.inf)
-        k = np.argmin(err, axis=0)
-        col = np.arange(fi.size)
-        cand = err[k, col] <= tolerance_m
-        if max_step_m > 0 and cand.any():
-            cflat = np.zeros(of.size, dtype=bool)
-            cflat[fi[cand]] = True
-            dc = d.take(fi)
-            dn = d.take(fn)
-            jump = inside & (np.abs(dn - dc) > max_step_m)
-            # Across a jump: never next to a safe cell; of two candidates the lower goes.
-            drop = (jump & (n_safe | (cflat.take(fn) & (dc < dn)))).any(axis=0)
-            cand &= ~drop
-        if cand.any():
-            # A recovered cell with a single safe 4-neighbour is a one-cell tooth: it adds
-            # outline vertices and, one cell wide, no foothold area after the margin.
-            cflat = np.zeros(of.size, dtype=bool)
-            cflat[fi[cand]] = True
-            n_held = (of.take(fn) | cflat.take(fn)).sum(axis=0)
-            cand &= n_held >= 2
-        if not cand.any():
+        best[fi] = np.inf
+        inner = view(ring, 0, 0)
+        # Per direction only the (ring cell, safe neighbour) pairs: the smallest error
+        # of a cell's neighbours' planes, the first of equal ones (strictly smaller
+        # replaces), with the plane it came from.
+        for di, dj in dirs:
+            ij = np.flatnonzero(inner & view(outp, di, dj))
+            if ij.size == 0:
+                continue
+            c = ij + (ij // w) * 2 + w2 + 1  # map cell -> padded flat index
+            nb = c + (di * w2 + dj)
+            n_su = su.take(nb)
+            n_sv = sv.take(nb)
+            pred = pz.take(nb) - n_su * di - n_sv * dj
+            err = np.abs(z.take(c) - pred)
+            upd = err < best.take(c)
+            cu = c[upd]
+            best[cu] = err[upd]
+            b_pred[cu] = pred[upd]
+            b_su[cu] = n_su[upd]
+            b_sv[cu] = n_sv[upd]
+        fc = fi[best.take(fi) <= tolerance_m]
+        if fc.size == 0:
             break
-        fc, kc, cc = fi[cand], k[cand], col[cand]
+        cf = cand.ravel()
+        cf[fc] = True
+        inner_c = view(cand, 0, 0)
+        if jumps:
+            # Across a jump: never next to a safe cell; of two candidates the lower goes.
+            drop = np.zeros((h, w), dtype=bool)
+            for (di, dj), (jmp, higher) in zip(dirs, jumps, strict=True):
+                drop |= (jmp & view(outp, di, dj)) | (higher & view(cand, di, dj))
+            inner_c &= ~drop
+        # A recovered cell with a single safe 4-neighbour is a one-cell tooth: it adds
+        # outline vertices and, one cell wide, no foothold area after the margin.
+        held = (outp | cand).view(np.uint8).astype(np.float32)
+        n_held = cv2.filter2D(held, -1, ring4, borderType=cv2.BORDER_CONSTANT)
+        inner_c &= view(n_held, 0, 0) >= 2
+        fc = fc[cf.take(fc)]
+        cf[:] = False
+        if fc.size == 0:
+            break
         of[fc] = True
         free_f[fc] = False
-        pz[fc] = pred[kc, cc]
-        su[fc] = n_su[kc, cc]
-        sv[fc] = n_sv[kc, cc]
+        pz[fc] = b_pred.take(fc)
+        su[fc] = b_su.take(fc)
+        sv[fc] = b_sv.take(fc)
     return outp[1:-1, 1:-1].copy()
 
 

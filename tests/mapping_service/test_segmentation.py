@@ -533,3 +533,68 @@ def test_region_cache_gives_the_uncached_output() -> None:
         assert [len(p) for p in a.pieces] == [len(p) for p in b.pieces]
     assert cached.cache is not None and cached.cache.hits >= len(a.regions)
     assert cached.cache.misses > 0
+
+
+def _recover_reference(safe, z, pz, su, sv, d, valid, rings, tol, max_step):
+    """Edge recovery cell by cell, as recover_edge_cells documents it (plain loops)."""
+    h, w = safe.shape
+    s = safe.copy()
+    pz, su, sv = pz.copy(), su.copy(), sv.copy()
+    free = valid & ~safe
+    nbs = ((1, 0), (-1, 0), (0, 1), (0, -1))
+
+    def inside(i, j):
+        return 0 <= i < h and 0 <= j < w
+
+    for _ in range(rings):
+        ring = [(i, j) for i in range(h) for j in range(w) if free[i, j]
+                and any(inside(i + a, j + b) and s[i + a, j + b] for a, b in nbs)]
+        best = {}
+        for i, j in ring:
+            errs = [abs(z[i, j] - (pz[i + a, j + b] - su[i + a, j + b] * a
+                                   - sv[i + a, j + b] * b))
+                    if inside(i + a, j + b) and s[i + a, j + b] else math.inf for a, b in nbs]
+            k = int(np.argmin(errs))
+            if errs[k] <= tol:
+                best[(i, j)] = k
+        cand = set(best)
+        if max_step > 0:
+            def dropped(i, j, cand=cand):
+                for a, b in nbs:
+                    p = (i + a, j + b)
+                    if inside(*p) and abs(d[p] - d[i, j]) > max_step and (
+                            s[p] or (p in cand and d[i, j] < d[p])):
+                        return True
+                return False
+            cand = {c for c in cand if not dropped(*c)}
+        cand = {(i, j) for i, j in cand if sum(
+            inside(i + a, j + b) and (s[i + a, j + b] or (i + a, j + b) in cand)
+            for a, b in nbs) >= 2}
+        if not cand:
+            break
+        for i, j in sorted(cand):
+            a, b = nbs[best[(i, j)]]
+            n = (i + a, j + b)
+            pz[i, j] = pz[n] - su[n] * a - sv[n] * b
+            su[i, j], sv[i, j] = su[n], sv[n]
+        for c in cand:
+            s[c] = True
+            free[c] = False
+    return s
+
+
+@pytest.mark.parametrize("seed", [3, 4, 5, 6])
+def test_edge_recovery_matches_a_cell_by_cell_reference(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    n = 18
+    # Blocks of random heights and slopes: ties, jumps, teeth and the map border.
+    z = np.kron(rng.uniform(0.0, 0.12, (3, 3)), np.ones((6, 6))) + rng.normal(0, 0.004, (n, n))
+    safe = rng.random((n, n)) < 0.45
+    valid = rng.random((n, n)) < 0.9
+    su = rng.normal(0, 0.004, (n, n))
+    sv = rng.normal(0, 0.004, (n, n))
+    for step in (0.04, 0.0):
+        out = recover_edge_cells(safe, z, z, su, sv, z, valid, 3, 0.008, step)
+        ref = _recover_reference(safe, z, z, su, sv, z, valid, 3, 0.008, step)
+        assert out.sum() > safe.sum()
+        np.testing.assert_array_equal(out, ref)
