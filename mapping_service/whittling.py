@@ -392,8 +392,8 @@ def whittle(
     if normalisation not in ("linear", "unit"):
         raise ValueError(f"whittle: normalisation {normalisation!r} is not one of "
                          "['linear', 'unit']")
-    ext = np.asarray(poly.exterior.coords)[:-1]
-    holes = [np.asarray(r.coords)[:-1] for r in poly.interiors]
+    ext = shapely.get_coordinates(poly.exterior)[:-1]
+    holes = [shapely.get_coordinates(r)[:-1] for r in poly.interiors]
     if (not holes and normalisation == "linear" and not measure
             and ext.shape[0] <= _SCALAR_MAX_VERTICES):
         return _whittle_scalar(ext, order, repair)
