@@ -338,15 +338,26 @@ def steppability(
     res = float(resolution_m)
     # Covariance of (u, v, z) over a full window: diag(s, s) in xy, u and v in metres.
     s = res * res * (k * k - 1) / 12.0
+    # In place where a temporary is not needed again (the same operations and order).
     a = mu * res
     b = mv * res
-    c = np.maximum(sq - mean * mean, 0.0)
+    c = np.subtract(sq, np.multiply(mean, mean), out=sq)
+    np.maximum(c, 0.0, out=c)
     half = 0.5 * (s + c)
-    lam = half - np.sqrt((0.5 * (c - s)) ** 2 + a * a + b * b)
-    lam = np.maximum(lam, 0.0)
+    aa = a * a
+    bb = b * b
+    t = np.subtract(c, s, out=mu)
+    t *= 0.5
+    np.square(t, out=t)
+    t += aa
+    t += bb
+    lam = np.subtract(half, np.sqrt(t, out=t), out=half)
+    np.maximum(lam, 0.0, out=lam)
     # Eigenvector (a, b, lam - s): see the module docstring.
     nz = s - lam
-    nrm = np.sqrt(a * a + b * b + nz * nz)
+    aa += bb  # a * a + b * b
+    nrm = np.add(aa, np.multiply(nz, nz, out=bb), out=aa)
+    np.sqrt(nrm, out=nrm)
     inv_n = np.divide(1.0, nrm, out=np.zeros_like(nrm), where=nrm > 0)
     # Upward unit eigenvector: -(a, b, lam - s) / |.|; its z is the inclination's cosine.
     nx = -a * inv_n
@@ -899,7 +910,7 @@ def _core_cells(
         n, lab, st, _ = cv2.connectedComponentsWithStats(core, connectivity=4)
         small = st[:, cv2.CC_STAT_AREA] < min_cells
         small[0] = True
-        core = np.where(small[lab], 0, 1).astype(np.uint8)
+        core = (~small).view(np.uint8).take(lab)
     k = int(math.ceil(reach_cells)) + 1
     off = np.maximum(np.abs(np.arange(-k, k + 1)) - 1, 0).astype(np.float64)
     kern = ((off[:, None] ** 2 + off[None, :] ** 2) < reach_cells ** 2).astype(np.uint8)
