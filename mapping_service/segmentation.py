@@ -1219,6 +1219,16 @@ def extract_regions(
     boxes = stats[:, :4].tolist()
     normals, offsets, rmss, bent = _label_planes(labels, keep, z, geometry,
                                                  cfg.max_plane_error_m)
+    # 2x2 windows where two traced cells touch only at a corner, over the whole map
+    # at once: a window inside a whole component's box that is clear here is clear
+    # in the component's own trace (of two 4-adjacent safe cells both are in the
+    # component, so a cell missing here is missing there), and most components
+    # skip _break_diagonal_contacts.
+    t_all = keep.view(np.uint8).take(labels).view(bool)
+    if near is not None:
+        t_all &= near.view(bool)
+    ta, tb, tc, td = t_all[:-1, :-1], t_all[:-1, 1:], t_all[1:, :-1], t_all[1:, 1:]
+    touch = (ta & td & ~(tb | tc)) | (tb & tc & ~(ta | td))
     # (label, outline, normal, offset, rms, cells, cache key, cached polygons or None)
     pending: list[tuple] = []
     for lab in np.flatnonzero(keep).tolist():
@@ -1257,7 +1267,8 @@ def extract_regions(
                 next_label += 1
                 out_labels[y0:y0 + h, x0:x0 + w][part_mask] = new_lab
                 trace = part_mask if near_crop is None else part_mask & (near_crop > 0)
-                trace = _break_diagonal_contacts(trace)
+                if not single or touch[y0:y0 + h - 1, x0:x0 + w - 1].any():
+                    trace = _break_diagonal_contacts(trace)
                 if not trace.any():
                     continue
                 key = None
