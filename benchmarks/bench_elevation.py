@@ -222,17 +222,17 @@ class NumpyElevationMap:
         n_rej = n_all - n_acc
         seen = n_all > 0
         dis = n_rej > n_acc
-        self.rej = np.where(seen, np.where(dis, self.rej + n_rej, 0.0), self.rej)
+        # An empty cell accumulates the points it receives until seed_min_points.
+        self.rej = np.where(seen, np.where(dis | ~valid, self.rej + np.where(valid, n_rej, n_all),
+                                           0.0), self.rej)
         self.rej_frames = np.where(seen, np.where(dis, self.rej_frames + 1, 0), self.rej_frames)
         changed = (self.rej_frames >= cfg.reseed_frames) & (self.rej >= cfg.reseed_min_points)
-        reseed = seen & (~valid | changed)
-        fuse = valid & (n_acc > 0) & ~reseed
-        with np.errstate(divide="ignore", invalid="ignore"):
-            info = 1.0 / self.p + w_acc
-            self.h = np.where(fuse, self.h + we_acc / info, self.h)
-            self.p = np.where(fuse, np.maximum(1.0 / info, cfg.min_variance_m2), self.p)
-        self.count = np.where(fuse, self.count + n_acc.astype(np.int64), self.count)
-        sel = reseed[ix, iy]
+        cand = seen & ((~valid & (self.rej >= cfg.seed_min_points)) | changed)
+        # Re-seed candidates: median of the frame's points per cell, gate around it. A valid
+        # cell adopts the re-seed only when the gated points are at least
+        # reseed_min_agreement of the frame's points in it; otherwise it fuses as usual.
+        adopt = np.zeros((n, n), bool)
+        sel = cand[ix, iy]
         if sel.any():
             rx, ry, rz, rr, rw = ix[sel], iy[sel], z[sel], r[sel], w[sel]
             lin = rx * n + ry
@@ -250,9 +250,21 @@ class NumpyElevationMap:
             np.add.at(wd, seg[a], rw[a] * dv[a])
             np.add.at(ns, seg[a], 1.0)
             ci, cj = cells // n, cells % n
-            self.h[ci, cj] = med + wd / ws
-            self.p[ci, cj] = np.maximum(1.0 / ws, cfg.min_variance_m2)
-            self.count[ci, cj] = ns.astype(np.int64)
+            ok = ~valid[ci, cj] | (ns >= cfg.reseed_min_agreement * cnt)
+            adopt[ci[ok], cj[ok]] = True
+            seed = (ci[ok], cj[ok], (med + wd / ws)[ok],
+                    np.maximum(1.0 / ws, cfg.min_variance_m2)[ok], ns[ok].astype(np.int64))
+        fuse = valid & (n_acc > 0) & ~adopt
+        with np.errstate(divide="ignore", invalid="ignore"):
+            info = 1.0 / self.p + w_acc
+            self.h = np.where(fuse, self.h + we_acc / info, self.h)
+            self.p = np.where(fuse, np.maximum(1.0 / info, cfg.min_variance_m2), self.p)
+        self.count = np.where(fuse, self.count + n_acc.astype(np.int64), self.count)
+        if adopt.any():
+            ci, cj, hs, ps, cs = seed
+            self.h[ci, cj] = hs
+            self.p[ci, cj] = ps
+            self.count[ci, cj] = cs
             self.rej[ci, cj] = 0.0
             self.rej_frames[ci, cj] = 0
 

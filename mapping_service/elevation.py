@@ -40,17 +40,36 @@ coefficients). For a cell with prior ``(h, P)``:
 2. **Fuse** the accepted points in information form, all at once:
    ``P+ = 1 / (1/P + sum w_i)``, ``h+ = h + P+ sum w_i (z_i - h)`` with
    ``w_i = 1 / r_i``.
-3. If the cell is empty, or its rejected points have outnumbered its
-   accepted ones in ``reseed_frames`` consecutive frames and add up to
-   ``reseed_min_points`` (the map persistently disagrees with the sensor:
-   the surface changed), the cell is **re-seeded** from this frame alone:
-   the reference is the per-cell median of the frame's heights, and the
-   points within ``g sqrt(2 r_i)`` of it are fused in information form from
-   no prior (``P = 1 / sum w``). Otherwise rejected points are discarded.
-   Requiring persistence keeps a noise tail or an outlier from replacing a
-   good cell (and from biasing cells toward their tails), while a cell
-   seeded by an outlier is corrected within a few frames even when it sees
-   one point per frame.
+3. **Seed** an empty cell once it has received ``seed_min_points`` points
+   (counted over frames while it is empty; the points of the frames before
+   are discarded), and **re-seed** a valid cell whose rejected points have
+   outnumbered its accepted ones in ``reseed_frames`` consecutive frames and
+   add up to ``reseed_min_points`` (the map persistently disagrees with the
+   sensor: the surface changed). Either is built from this frame alone: the
+   reference is the per-cell median of the frame's heights, and the points
+   within ``g sqrt(2 r_i)`` of it are fused in information form from no
+   prior (``P = 1 / sum w``). A valid cell **adopts** the re-seed only when
+   those points are at least ``reseed_min_agreement`` of the frame's points
+   in the cell, i.e. when one surface explains the frame; otherwise it keeps
+   its estimate, fuses its accepted points as usual and stays a candidate
+   (its disagreement count is kept, so a later frame that agrees re-seeds
+   it). Otherwise rejected points are discarded.
+
+   Why: the persistence alone was not enough beside vertical faces. Points
+   of a riser, seen steeply from close by, land in the tread cell below it
+   by the sensor's noise along the ray and outnumber the tread's own points
+   frame after frame; the old rule then replaced a cell held by hundreds of
+   points by the median of a handful of riser points (11 cm off, on
+   ``builtin:stairs``). Those points spread over the riser's height, so they
+   fail the agreement test, while a real change (an object put down: all its
+   points within the noise of one height) passes it after ``reseed_frames``
+   frames. An obstacle that is taken away is forgotten by visibility clearing
+   and variance growth, as before. ``seed_min_points`` covers the other
+   mechanism: the edge of a landing spills a few points (noise along a
+   grazing ray) into the cell beyond it, which the landing hides, so nothing
+   corrects the 15 cm error later; a cell is created only from the evidence
+   of several points (on the stairs it was 1-7 points in all, over many
+   frames, for such cells).
 
 Why the batch form and not sequential per-point updates (ANYbotics): without
 the gate the two are the same estimator (both give ``P = 1 / (1/P0 + sum
@@ -212,6 +231,16 @@ class ElevationMapConfig:
         and 5: with 5 % outliers a cell seeing one point per frame is
         replaced by an outlier with probability 3e-7, and a real change shows
         within 0.1-0.17 s at 30 Hz).
+    reseed_min_agreement : float
+        Share of a valid cell's points in the re-seeding frame that must lie
+        within the re-seed gate of their median for the re-seed to be
+        adopted (our choice, 0.75: a surface seen with 5 % outliers passes,
+        the points of a vertical face spread over its height do not).
+    seed_min_points : int
+        Points an empty cell must have received (over any frames while empty)
+        before it is created (our choice, 3: ``builtin:stairs`` strict height
+        RMSE 1.70 -> 1.45 cm, coverage 0.835 -> 0.827; 5 gives 1.28 cm and 6
+        1.21 cm, but sparse far cells are created later).
     noise : StructuredLightNoise
         Sensor noise model.
     preprocess : PreprocessConfig
@@ -232,6 +261,8 @@ class ElevationMapConfig:
     visibility_variance_m2: float = 0.0025
     reseed_frames: int = 3
     reseed_min_points: int = 5
+    reseed_min_agreement: float = 0.75
+    seed_min_points: int = 3
     noise: StructuredLightNoise = field(default_factory=StructuredLightNoise)
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
 
@@ -259,10 +290,11 @@ class ElevationMapConfig:
             raise ConfigError(f"{o}.visibility_rays must be an int in [1, 1000000]")
         check_nonnegative(o, "visibility_margin_m", self.visibility_margin_m)
         check_nonnegative(o, "visibility_variance_m2", self.visibility_variance_m2)
-        for name in ("reseed_frames", "reseed_min_points"):
+        for name in ("reseed_frames", "reseed_min_points", "seed_min_points"):
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ConfigError(f"{o}.{name} must be an int >= 1, got {v!r}")
+        check_range(o, "reseed_min_agreement", self.reseed_min_agreement, 0.0, 1.0)
         if not isinstance(self.noise, StructuredLightNoise):
             raise ConfigError(f"{o}.noise: expected StructuredLightNoise")
         if not isinstance(self.preprocess, PreprocessConfig):
@@ -932,12 +964,19 @@ class ElevationMap:
         # Frames in a row in which the rejected points outnumbered the accepted ones, and
         # the rejected points of those frames.
         disagree = n_rej > n_acc_k
-        rej = torch.where(disagree, at(self._rej) + n_rej, 0.0)
+        # An empty cell counts the points it has received instead (see seed_min_points).
+        rej = torch.where(disagree | ~valid, at(self._rej) + torch.where(valid, n_rej, n_all), 0.0)
         rej_frames = torch.where(disagree, at(self._rej_frames) + 1, 0)
         self._rej.index_copy_(0, seen, rej)
         self._rej_frames.index_copy_(0, seen, rej_frames)
         changed = (rej_frames >= cfg.reseed_frames) & (rej >= cfg.reseed_min_points)
-        reseed = ~valid | changed
+        # Candidates: empty cells and changed ones. A changed cell's re-seed is adopted only
+        # if one surface explains the frame's points (see _reseed); a refused one keeps its
+        # estimate and fuses its accepted points as usual.
+        reseed_flat = torch.zeros(c1, dtype=torch.bool, device=self._device)
+        reseed_flat.index_copy_(0, seen, (~valid & (rej >= cfg.seed_min_points)) | changed)
+        seed = self._reseed(reseed_flat, cell, zr, r, w, weights, tz)
+        reseed = reseed_flat.index_select(0, seen)  # adopted re-seeds only (refused cleared)
         fuse = valid & (n_acc_k > 0) & ~reseed
         info = torch.reciprocal(p_k) + w_acc_k
         self._h.index_copy_(0, seen, torch.where(fuse, h_k - wne_k / info, h_k))
@@ -946,20 +985,36 @@ class ElevationMap:
         n_acc_f = torch.where(fuse, n_acc_k, 0.0)
         self._count.index_add_(0, seen, n_acc_f.round().to(torch.int32))
         self._t_cell.index_copy_(0, seen, torch.where(fuse, t, at(self._t_cell)))
+        n_seed_acc = 0.0
+        if seed is not None:
+            cells, h_s, p_s, n_s = seed
+            self._h[cells] = h_s
+            self._p[cells] = p_s
+            self._count[cells] = n_s.round().to(torch.int32)
+            self._t_cell[cells] = t
+            self._rej[cells] = 0.0
+            self._rej_frames[cells] = 0
+            n_seed_acc = n_s.sum()
         tally = torch.stack([fuse.sum().to(self._dtype), n_acc_f.sum(),
-                             reseed.sum().to(self._dtype), n_all.sum()])
-        n_fused, n_accepted, n_reseed, n_kept = (int(round(v)) for v in tally.tolist())
-        if n_reseed:
-            reseed_flat = torch.zeros(c1, dtype=torch.bool, device=self._device)
-            reseed_flat.index_copy_(0, seen, reseed)
-            n_accepted += self._reseed(reseed_flat, cell, zr, r, w, weights, t, tz)
-        return n_accepted, n_fused, n_reseed, n_kept
+                             reseed.sum().to(self._dtype), n_all.sum(),
+                             torch.as_tensor(n_seed_acc, dtype=self._dtype)])
+        n_fused, n_accepted, n_reseed, n_kept, n_seeded = (int(round(v)) for v in tally.tolist())
+        return n_accepted + n_seeded, n_fused, n_reseed, n_kept
 
     def _reseed(self, reseed: torch.Tensor, cell: torch.Tensor, zr: torch.Tensor, r: torch.Tensor,
-                w: torch.Tensor, weights: torch.Tensor | None, t: float, tz: float) -> int:
-        """Initialise cells from this frame only: median reference, gate, information sum."""
+                w: torch.Tensor, weights: torch.Tensor | None, tz: float
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor] | None:
+        """Initialise cells from this frame only: median reference, gate, information sum.
+
+        ``reseed`` (c1,) flags the candidate cells; a valid candidate whose frame points
+        within the gate of their median are fewer than ``reseed_min_agreement`` of its
+        frame points is refused: its flag is cleared in place. Returns ``(cells, h, P,
+        n)`` of the adopted cells (not yet written), or None when there are none.
+        """
         cfg = self._cfg
         idx = self._flagged(reseed, cell)
+        if idx.numel() == 0:
+            return None
         c2, z2 = cell[idx], zr[idx]
         o1 = torch.argsort(z2, stable=True)
         o2 = torch.argsort(c2[o1], stable=True)
@@ -972,18 +1027,28 @@ class ElevationMap:
         d = zs - med[seg]
         acc = (d * d) <= rs * (2.0 * cfg.mahalanobis_gate**2)
         wa = ws * acc
-        na = acc.to(self._dtype) if weights is None else weights[perm] * acc
         zk = torch.zeros(cells.shape[0], dtype=self._dtype, device=self._device)
+        if weights is None:
+            na = acc.to(self._dtype)
+            n_tot = seg_n.to(self._dtype)
+        else:
+            wp = weights[perm]
+            na = wp * acc
+            n_tot = zk.index_add(0, seg, wp)
         w_sum = zk.index_add(0, seg, wa)
         wd_sum = zk.index_add(0, seg, wa * d)
         n_sum = zk.index_add(0, seg, na)
-        self._h[cells] = (med + tz) + wd_sum / w_sum
-        self._p[cells] = torch.reciprocal(w_sum).clamp_min_(cfg.min_variance_m2)
-        self._count[cells] = n_sum.round().to(torch.int32)
-        self._t_cell[cells] = t
-        self._rej[cells] = 0.0
-        self._rej_frames[cells] = 0
-        return int(n_sum.sum().round())
+        # A valid cell is replaced only by a surface that most of the frame's points lie on.
+        adopt = (self._p.index_select(0, cells) == math.inf) \
+            | (n_sum >= cfg.reseed_min_agreement * n_tot)
+        reseed[cells] = adopt
+        h_new = (med + tz) + wd_sum / w_sum
+        p_new = torch.reciprocal(w_sum).clamp_min_(cfg.min_variance_m2)
+        keep = adopt.nonzero().squeeze(1)
+        if keep.numel() == 0:
+            return None
+        return (cells.index_select(0, keep), h_new.index_select(0, keep),
+                p_new.index_select(0, keep), n_sum.index_select(0, keep))
 
     # ---------------------------------------------------------------- readout
 

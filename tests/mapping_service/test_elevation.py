@@ -223,7 +223,8 @@ def test_box_seen_then_removed_is_cleared_by_visibility():
     def scene(clearing: bool) -> tuple[np.ndarray, np.ndarray]:
         m = ElevationMap(ElevationMapConfig(visibility_clearing=clearing, preprocess=BAND_OFF))
         rng = np.random.default_rng(3)
-        t = run_frames(m, box, 5, rng, sensor=sensor)
+        # 8 frames: the box top's sparse cells need seed_min_points points to be created.
+        t = run_frames(m, box, 8, rng, sensor=sensor)
         s = m.snapshot()
         xc, yc = cell_centers(s)
         top = (np.abs(xc - 1.1) < 0.06) & (np.abs(yc) < 0.12)
@@ -253,10 +254,12 @@ def test_box_seen_then_removed_is_cleared_by_visibility():
 
 
 def scalar_reference_update(state: dict, pts_sensor: np.ndarray, sensor: np.ndarray,
-                            cfg: ElevationMapConfig, origin: tuple[float, float], dt: float):
+                            cfg: ElevationMapConfig, origin: tuple[float, float], dt: float,
+                            pending: dict):
     """One update of the chosen fusion, point by point in Python floats.
 
-    ``state`` maps (i, j) -> [h, P, count, rejected points, disagreeing frames]. Crop,
+    ``state`` maps (i, j) -> [h, P, count, rejected points, disagreeing frames] of the
+    valid cells, ``pending`` (i, j) -> points received by an empty cell so far. Crop,
     recentring and visibility are off in the tests that use this.
     """
     nm = cfg.noise
@@ -295,12 +298,25 @@ def scalar_reference_update(state: dict, pts_sensor: np.ndarray, sensor: np.ndar
                     state[key] = [h_new, max(1.0 / info, cfg.min_variance_m2), cnt + len(acc),
                                   run, frames]
                 continue
+        else:
+            pending[key] = pending.get(key, 0) + len(meas)
+            if pending[key] < cfg.seed_min_points:
+                continue
+            del pending[key]
         zs = sorted(z for z, _ in meas)
         med = zs[(len(zs) - 1) // 2]
-        acc = [(z, r) for z, r in meas if abs(z - med) <= g * math.sqrt(2.0 * r)]
-        w = sum(1.0 / r for _, r in acc)
-        state[key] = [sum(z / r for z, r in acc) / w, max(1.0 / w, cfg.min_variance_m2), len(acc),
-                      0, 0]
+        near = [(z, r) for z, r in meas if abs(z - med) <= g * math.sqrt(2.0 * r)]
+        if prior is not None and len(near) < cfg.reseed_min_agreement * len(meas):
+            # No single surface explains the frame: the cell keeps its estimate.
+            if acc:
+                info = 1.0 / big_p + sum(1.0 / r for _, r in acc)
+                h_new = (h / big_p + sum(z / r for z, r in acc)) / info
+                state[key] = [h_new, max(1.0 / info, cfg.min_variance_m2), cnt + len(acc),
+                              run, frames]
+            continue
+        w = sum(1.0 / r for _, r in near)
+        state[key] = [sum(z / r for z, r in near) / w, max(1.0 / w, cfg.min_variance_m2),
+                      len(near), 0, 0]
 
 
 def random_frame(rng, n_pts: int, sensor: np.ndarray) -> np.ndarray:
@@ -324,6 +340,7 @@ def test_batch_fusion_matches_a_scalar_reference(dtype):
     sensor = pose(rot_z(0.3) @ rot_y(1.0), [-0.6, 0.1, 1.2])
     m = ElevationMap(cfg)
     state: dict = {}
+    pending: dict = {}
     m.recenter((0.0, 0.0))
     origin = m.origin_xy_m
     t = 0.0
@@ -336,7 +353,7 @@ def test_batch_fusion_matches_a_scalar_reference(dtype):
         dt = 0.0 if step == 0 else 0.5
         t += dt
         stats = m.update(PointCloudFrame(Header(), pts, sensor), robot_at(), t)
-        scalar_reference_update(state, pts, sensor, cfg, origin, dt)
+        scalar_reference_update(state, pts, sensor, cfg, origin, dt, pending)
         if step == 4:  # the third frame that disagrees
             assert stats.n_reseeded_cells > 0 and stats.n_fused_cells > 0
     s = m.snapshot()
@@ -518,6 +535,7 @@ def test_a_frame_with_nothing_kept_changes_nothing():
 
 def test_layers_by_name_snapshot_and_cell_centre_convention():
     m = ElevationMap(ElevationMapConfig(length_m=1.0, resolution_m=0.1, visibility_clearing=False,
+                                        seed_min_points=1,  # a cell from the two points
                                         preprocess=PreprocessConfig(min_depth_m=0.1,
                                                                     near_band_angle_rad=1.5)))
     sensor = pose(rot_y(math.pi / 2), [0.0, 0.0, 1.0])  # looking straight down
@@ -592,7 +610,7 @@ def test_variance_grows_and_old_cells_are_dropped():
 
 def test_points_above_the_sensor_limit_are_ignored():
     m = ElevationMap(ElevationMapConfig(length_m=1.0, resolution_m=0.1,
-                                        max_height_above_sensor_m=0.2,
+                                        max_height_above_sensor_m=0.2, seed_min_points=1,
                                         preprocess=PreprocessConfig(min_depth_m=0.1,
                                                                     near_band_angle_rad=1.5)))
     sensor = pose(np.eye(3), [-0.45, 0.0, 0.5])
@@ -746,3 +764,103 @@ def test_flat_ground_scan_every_cell_within_3cm(validation_data):
     sure = s.variance_m2[ok] <= 1e-4
     assert 0.03 < float(np.max(h[sure]) - np.min(h[sure])) < 0.033
     assert float(np.percentile(h, 99) - np.percentile(h, 1)) < 0.03
+
+
+# --------------------------------------------------------------------------------------
+# Re-seed rule: persistence and agreement
+# --------------------------------------------------------------------------------------
+
+STEEP = pose(rot_y(1.2), [0.0, 0.0, 1.5])  # 69 degrees down: height sigma about 7 mm
+TARGET_XY = (0.35, 0.05)  # centre of the cell [0.3, 0.4) x [0, 0.1) of the map below
+
+
+def reseed_map(agreement: float) -> ElevationMap:
+    return ElevationMap(ElevationMapConfig(
+        length_m=1.0, resolution_m=0.1, visibility_clearing=False, reseed_min_agreement=agreement,
+        preprocess=PreprocessConfig(near_band_angle_rad=math.pi / 2, crop_feet=False)))
+
+
+def cell_points(heights: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Sensor-frame points of STEEP at the given odom heights, spread over the target cell."""
+    xy = np.asarray(TARGET_XY) + rng.uniform(-0.04, 0.04, size=(len(heights), 2))
+    q = np.column_stack([xy, heights])
+    return (q - STEEP[:3, 3]) @ STEEP[:3, :3]
+
+
+def supported_cell(agreement: float, rng: np.random.Generator) -> tuple[ElevationMap, float]:
+    """A map whose target cell holds 0.30 m from 300 points (10 frames of 30)."""
+    m = reseed_map(agreement)
+    t = 0.0
+    for _ in range(10):
+        pts = cell_points(0.30 + rng.normal(0.0, 0.002, 30), rng)
+        m.update(frame_of(pts, STEEP, None), robot_at(), t)
+        t += DT
+    return m, t
+
+
+def target(m: ElevationMap) -> tuple[float, int]:
+    s = m.snapshot()
+    i, j = m.xy_to_index(TARGET_XY)
+    assert s.valid[i, j]
+    return float(s.height_m[i, j]), int(s.point_count[i, j])
+
+
+@pytest.mark.parametrize("agreement", [0.75, 0.0])
+def test_riser_points_do_not_replace_a_supported_cell(agreement):
+    # Riser-like points: 8 per frame spread over 0.33-0.45 m (a vertical face seen steeply),
+    # with 2 tread points, for 6 frames: the rejected points outnumber the accepted ones in
+    # every frame, so the persistence rule alone re-seeds (agreement 0 is the rule without
+    # the agreement test, the case that must fail).
+    rng = np.random.default_rng(40)
+    m, t = supported_cell(agreement, rng)
+    h0, n0 = target(m)
+    assert abs(h0 - 0.30) < 0.002 and n0 == 300
+    riser = np.linspace(0.33, 0.45, 8)
+    reseeds = 0
+    for _ in range(6):
+        z = np.concatenate([riser + rng.normal(0.0, 0.002, 8), 0.30 + rng.normal(0.0, 0.002, 2)])
+        reseeds += m.update(frame_of(cell_points(z, rng), STEEP, None), robot_at(), t) \
+            .n_reseeded_cells
+        t += DT
+    h, n = target(m)
+    if agreement > 0.0:
+        assert reseeds == 0
+        assert abs(h - 0.30) < 0.003
+        assert n == 300 + 12  # the tread points were fused
+    else:
+        assert reseeds > 0 and h > 0.33
+
+
+def test_a_persistent_change_is_adopted_after_reseed_frames():
+    rng = np.random.default_rng(41)
+    m, t = supported_cell(0.75, rng)
+    cfg = m.config
+    for k in range(cfg.reseed_frames):  # an object 10 cm high is put on the cell
+        pts = cell_points(0.40 + rng.normal(0.0, 0.002, 10), rng)
+        st = m.update(frame_of(pts, STEEP, None), robot_at(), t)
+        t += DT
+        h, n = target(m)
+        if k < cfg.reseed_frames - 1:
+            assert st.n_reseeded_cells == 0 and abs(h - 0.30) < 0.003 and n == 300
+    assert st.n_reseeded_cells == 1
+    assert abs(h - 0.40) < 0.003 and n == 10
+
+
+def test_an_empty_cell_is_created_only_after_seed_min_points():
+    # One point per frame into an empty cell (the spill of an edge's points into a cell the
+    # edge hides): nothing until the cell has received seed_min_points, then a cell from
+    # that frame's points alone.
+    rng = np.random.default_rng(42)
+    m = reseed_map(0.75)
+    k = m.config.seed_min_points
+    assert k > 1
+    i, j = m.xy_to_index(TARGET_XY)
+    t = 0.0
+    for frame in range(1, k + 1):
+        z = 0.30 + 0.01 * frame
+        st = m.update(frame_of(cell_points(np.array([z]), rng), STEEP, None), robot_at(), t)
+        t += DT
+        s = m.snapshot()
+        assert s.valid.sum() == (1 if frame == k else 0)
+    assert st.n_reseeded_cells == 1 and st.n_accepted == 1
+    assert abs(s.height_m[i, j] - (0.30 + 0.01 * k)) < 1e-5 and s.point_count[i, j] == 1
