@@ -997,7 +997,7 @@ class ElevationMap:
             n_seed_acc = n_s.sum()
         tally = torch.stack([fuse.sum().to(self._dtype), n_acc_f.sum(),
                              reseed.sum().to(self._dtype), n_all.sum(),
-                             torch.as_tensor(n_seed_acc, dtype=self._dtype)])
+                             torch.as_tensor(n_seed_acc, dtype=self._dtype, device=self._device)])
         n_fused, n_accepted, n_reseed, n_kept, n_seeded = (int(round(v)) for v in tally.tolist())
         return n_accepted + n_seeded, n_fused, n_reseed, n_kept
 
