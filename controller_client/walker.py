@@ -812,8 +812,9 @@ class Walker:
         h_step = float(self.target[2] - self.stance_foot[2])  # > 0: the next step goes up
         h_prev = float(self.stance_foot[2] - self._prev_stance_z)  # > 0: this step went up
         self._prev_stance_z = float(self.stance_foot[2])
-        self._crouch = self.config.step_crouch_gain * max(h_step, h_prev, 0.0)
         thr = self.swing_config.step_height_threshold_m
+        rise = max(h_step, h_prev)
+        self._crouch = self.config.step_crouch_gain * rise if rise >= thr else 0.0
         self._com_gap0 = (self.config.com_height_m - self._crouch - self._com_plane_height()
                           if max(abs(h_step), abs(h_prev)) >= thr else 0.0)
 
