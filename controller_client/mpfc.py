@@ -59,7 +59,10 @@ Formulation (after the paper, with the authors' code where the paper is silent)
   ``com_box_slack_weight`` as in the authors' code (0 makes it hard);
   ``|u| <= ankle_torque_limit_nm`` (paper: 5 N m); no foot crossing: the
   swing foot lands at least ``no_crossing_margin_m`` to its own side of the
-  stance foot's x-z plane (authors: 5 cm).
+  stance foot's x-z plane (authors: 5 cm). Optionally (not in the paper)
+  ``|x(p_{j+1} - p_j)| <= max_step_length_m`` on every step, the current
+  stance foot included, as general rows (the branch-and-bound's every QP
+  holds them).
 * End of swing: when ``t_remaining_s <= end_of_swing_time_s`` (0.25 s) and
   the previous solve was in this same stance, the next footstep's xy is
   boxed to ``+- end_of_swing_box_m`` (0.10 m) around that solve's next
@@ -172,6 +175,11 @@ class MPFCParams:
         QP budget per solve (0: none).
     time_budget_s : float
         Wall-time budget per solve, read from the injected clock (0: none).
+    max_step_length_m : float or None
+        Bound on the sagittal (yaw-frame x) length of every step,
+        ``|x(p_{j+1} - p_j)| <= max_step_length_m`` with ``p_1`` the stance
+        foot (two general rows per step). None (default): no such rows. Not
+        in the paper; the walker's swing reach (docs/walking.md).
     """
 
     mass_kg: float = 33.0
@@ -200,6 +208,7 @@ class MPFCParams:
     qp_primal_tol_m: float = 1e-9
     max_qps: int = 0
     time_budget_s: float = 0.0
+    max_step_length_m: float | None = None
 
     def __post_init__(self) -> None:
         o = "MPFCParams"
@@ -222,6 +231,11 @@ class MPFCParams:
         check_choice(o, "reset_hold", self.reset_hold, ("foh", "zoh"))
         if len(self.q_diag) != 4 or any(not (math.isfinite(q) and q > 0) for q in self.q_diag):
             raise ConfigError(f"{o}.q_diag must be 4 positive numbers, got {self.q_diag!r}")
+        if self.max_step_length_m is not None:
+            v = self.max_step_length_m
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                raise ConfigError(f"{o}.max_step_length_m must be a number or None, got {v!r}")
+            check_positive(o, "max_step_length_m", float(v))
 
     @property
     def alip(self) -> AlipModel:
@@ -1015,6 +1029,17 @@ def _static_rows(par: MPFCParams, sides: tuple[str, ...], N: int, K: int) -> _St
             bl_tail[j], bu_tail[j] = -INF, -margin
         else:
             bl_tail[j], bu_tail[j] = margin, INF
+    if par.max_step_length_m is not None:
+        # Step length: |x(p_{j+1} - p_j)| <= L, one two-sided row per step.
+        L = float(par.max_step_length_m)
+        G_len = np.zeros((S, nz))
+        for j in range(S):
+            G_len[j, p_cols[j][0]] = 1.0
+            if j > 0:
+                G_len[j, p_cols[j - 1][0]] = -1.0
+        G_tail = np.concatenate([G_tail, G_len])
+        bl_tail = np.concatenate([bl_tail, np.full(S, -L)])
+        bu_tail = np.concatenate([bu_tail, np.full(S, L)])
     bl_all = np.concatenate([np.full(2 * lim.shape[0], -INF), bl_tail])
     out = _StaticRows(P_diag, lb, ub, lim, G_tail, bl_tail, bu_tail, bl_all)
     for a in (P_diag, lb, ub, lim, G_tail, bl_tail, bu_tail, bl_all):
@@ -1072,6 +1097,11 @@ def condense(prob: MPFCProblem, tail: TailStructure | None = None) -> Condensed:
     return Condensed(miqp=miqp, n_u=n_u, p_cols=p_cols, slack_col=slack_col, _X0=X0, _Gx=Gx)
 
 
+def n_step_rows(par: MPFCParams, n_steps: int) -> int:
+    """Number of footstep-only general rows (no crossing, step length) at the end of ``G``."""
+    return n_steps * (1 if par.max_step_length_m is None else 2)
+
+
 def _miqp(prob: MPFCProblem, H: np.ndarray, f: np.ndarray, r: float, lb: np.ndarray,
           ub: np.ndarray, G: np.ndarray, bl: np.ndarray, bu: np.ndarray,
           p_cols: np.ndarray) -> CondensedMIQP:
@@ -1084,7 +1114,7 @@ def _miqp(prob: MPFCProblem, H: np.ndarray, f: np.ndarray, r: float, lb: np.ndar
         big_m=par.big_m, primal_tol=par.qp_primal_tol_m,
         corners_xy=prob.fh.corners, corners_ok=prob.fh.corners_ok,
         corner_source=prob.fh.corner_source,
-        step_rows=np.arange(G.shape[0] - S, G.shape[0]),
+        step_rows=np.arange(G.shape[0] - n_step_rows(par, S), G.shape[0]),
     )
 
 

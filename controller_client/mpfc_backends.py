@@ -241,6 +241,10 @@ class GurobiMPFC:
                 cons.append(m.addConstr(dy <= -par.no_crossing_margin_m))
             else:
                 cons.append(m.addConstr(dy >= par.no_crossing_margin_m))
+            if par.max_step_length_m is not None:
+                dx = p[j, 0] - (p[j - 1, 0] if j > 0 else 0.0)
+                cons.append(m.addConstr(dx <= par.max_step_length_m))
+                cons.append(m.addConstr(dx >= -par.max_step_length_m))
         W = _weights(prob)
         obj = gp.QuadExpr()
         for n in range(prob.N):
@@ -309,6 +313,9 @@ def solve_cvxpy(prob: MPFCProblem, solver: str = "SCIP", **solver_opts: object) 
             cons.append(dy <= -par.no_crossing_margin_m)
         else:
             cons.append(dy >= par.no_crossing_margin_m)
+        if par.max_step_length_m is not None:
+            dx = p[j, 0] - (p[j - 1, 0] if j > 0 else 0.0)
+            cons.append(cp.abs(dx) <= par.max_step_length_m)
     if S and prob.eos_center is not None:
         cons.append(cp.abs(p[0, :2] - prob.eos_center) <= par.end_of_swing_box_m)
     W = _weights(prob)

@@ -427,3 +427,70 @@ def test_node_cutoff_prunes_exactly_above_the_optimum() -> None:
             assert z_lo is None and cost_lo == float("inf")
             checked += 1
     assert checked >= 10
+
+
+STEP_LIMIT_M = 0.22
+
+
+def step_lengths_x(sol: MPFCSolution) -> np.ndarray:
+    """Sagittal (stance/yaw-frame x) component of every planned step, stance foot first."""
+    P = sol.footsteps_stance
+    return np.diff(np.concatenate([[0.0], P[:, 0]]))
+
+
+@pytest.mark.parametrize("n_footholds", [3, 6])
+def test_step_length_limit_against_brute_force(n_footholds: int) -> None:
+    """50 seeded terrains with the step-length rows: brute-force optimum, every step within."""
+    params = dataclasses.replace(PARAMS, max_step_length_m=STEP_LIMIT_M)
+    mpfc, free = MPFC(params), MPFC(PARAMS)
+    n_feasible = n_binding = 0
+    for inst in random_instances(n_footholds, 50, seed=41):
+        mpfc.reset()
+        free.reset()
+        sol = solve(mpfc, inst)
+        assert sol.problem is not None
+        ref = solve_brute_force(sol.problem)
+        assert bool(sol) == ref.feasible, sol.reason
+        if not ref.feasible:
+            continue
+        n_feasible += 1
+        assert sol.status is MPFCStatus.OPTIMAL
+        assert abs(sol.cost - ref.cost) <= 1e-7 * max(1.0, abs(ref.cost))
+        assert paper_cost(sol) == pytest.approx(sol.cost, rel=1e-8, abs=1e-8)
+        check_plan(sol, inst)
+        assert np.all(np.abs(step_lengths_x(sol)) <= STEP_LIMIT_M + 1e-7)
+        unc = solve(free, inst)
+        if unc and np.max(np.abs(step_lengths_x(unc))) > STEP_LIMIT_M + 1e-6:
+            n_binding += 1
+            assert sol.cost >= unc.cost - 1e-7 * max(1.0, abs(unc.cost))
+    assert n_feasible >= 30
+    assert n_binding >= 5
+
+
+def test_step_length_limit_binds_on_a_long_stride() -> None:
+    """Flat ground at 0.75 m/s: the reference stride exceeds 0.25 m; the limit cuts it."""
+    foot = np.array([0.0, 0.0, 0.0])
+    ground = square(0.0, 0.0, 3.0, fid=4)
+    v = np.array([0.75, 0.0])
+    free = MPFC(PARAMS)
+    x0 = free.reference_state("left", v, 0.2)
+    unc = free.solve(x0, foot, "left", [ground], v, 0.2)
+    assert unc
+    assert np.max(np.abs(step_lengths_x(unc))) > 0.3
+    lim = MPFC(dataclasses.replace(PARAMS, max_step_length_m=0.25))
+    sol = lim.solve(x0, foot, "left", [ground], v, 0.2)
+    assert sol.status is MPFCStatus.OPTIMAL
+    dx = step_lengths_x(sol)
+    assert np.all(np.abs(dx) <= 0.25 + 1e-7)
+    assert np.max(np.abs(dx)) == pytest.approx(0.25, abs=1e-6)  # active
+    assert sol.cost > unc.cost
+    assert sol.problem is not None
+    ref = solve_brute_force(sol.problem)
+    assert abs(sol.cost - ref.cost) <= 1e-7 * max(1.0, abs(ref.cost))
+
+
+def test_step_length_limit_validates() -> None:
+    for bad in (0.0, -0.3, float("nan"), True, "0.4"):
+        with pytest.raises(ConfigError):
+            MPFCParams(max_step_length_m=bad)  # type: ignore[arg-type]
+    assert MPFCParams(max_step_length_m=0.45).max_step_length_m == 0.45

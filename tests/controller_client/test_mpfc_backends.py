@@ -115,3 +115,34 @@ def test_cvxpy_backend_matches_brute_force() -> None:
         assert res.feasible == ref.feasible, res.status
         if ref.feasible:
             assert abs(res.cost - ref.cost) <= 1e-5 * max(1.0, ref.cost)
+
+
+@needs_gurobi
+@pytest.mark.parametrize("n_footholds", [3, 8])
+def test_step_length_limit_matches_gurobi(n_footholds: int) -> None:
+    """With ``max_step_length_m``: Gurobi's own step rows give the same optimum."""
+    import dataclasses
+
+    params = dataclasses.replace(PARAMS, max_step_length_m=0.22)
+    mpfc = MPFC(params)
+    grb = GurobiMPFC(15, params.n_modes, params.n_knots)
+    rng = np.random.default_rng([43, n_footholds])
+    n_feasible = 0
+    try:
+        for _ in range(25):
+            inst = random_instance(rng, mpfc, n_footholds)
+            mpfc.reset()
+            sol = mpfc.solve(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
+                             inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
+            assert sol.problem is not None
+            g = grb.solve(sol.problem)
+            assert g.feasible == bool(sol), (g.status, sol.reason)
+            if g.feasible:
+                n_feasible += 1
+                assert abs(sol.cost - g.cost) <= 1e-5 * max(1.0, abs(g.cost))
+                assert g.footsteps is not None
+                dx = np.diff(np.concatenate([[0.0], g.footsteps[:, 0]]))
+                assert np.all(np.abs(dx) <= 0.22 + 1e-6)
+    finally:
+        grb.close()
+    assert n_feasible >= 10
