@@ -171,8 +171,12 @@ def simulate_walk(setup: WalkSetup, clock: Callable[[], float] = time.perf_count
     else:
         source, closers = _service_source(
             terrain, lambda: round(robot.step_count * robot.time_step_s * 1e9))
-    params = MPFCParams(mass_kg=model.total_mass_kg, com_height_m=setup.walker.com_height_m,
-                        reset_hold=setup.walker.mpfc_reset_hold, **setup.mpfc_overrides)
+    mpfc_fields: dict[str, Any] = {
+        "mass_kg": model.total_mass_kg, "com_height_m": setup.walker.com_height_m,
+        "reset_hold": setup.walker.mpfc_reset_hold,
+        "max_step_length_m": setup.walker.mpfc_max_step_length_m}
+    mpfc_fields.update(setup.mpfc_overrides)
+    params = MPFCParams(**mpfc_fields)
     walker = make_walker(
         robot, generate_urdf(model), source, mass_kg=model.total_mass_kg,
         speed_command=lambda t: (setup.speed_mps, 0.0), config=setup.walker, clock=clock,

@@ -125,6 +125,10 @@ class WalkerConfig:
         (``ds_load_transfer_s``) matched what the robot does: measured on
         flat ground at 0.75 m/s, "foh" fell after 3-5 s on every seed, "zoh"
         walked 10 s on 5/5 seeds (docs/walking.md).
+    mpfc_max_step_length_m : float or None
+        ``MPFCParams.max_step_length_m`` set by :func:`make_walker` and
+        ``cli_walk.simulate_walk``: a bound on the sagittal length of every
+        planned step (docs/walking.md, step-length limit). None: off.
     ds_load_transfer_s : float
         Time over which the OSC moves the vertical load onto the new stance
         foot at the start of double stance (the share grows linearly, then
@@ -154,7 +158,7 @@ class WalkerConfig:
     max_step_m : float
         When > 0, every foothold handed to the MPFC is cut to the disc of
         this radius around the stance foot: a reach limit on the next step
-        (the MPFC has no step-length constraint). It also bounds the later
+        (``mpfc_max_step_length_m`` is the MPFC's own step-length row). It also bounds the later
         steps of the horizon around the same foot, so it makes the plan
         slow down; 0 (off) by default (docs/walking.md, third round).
     com_height_blend_s : float
@@ -222,6 +226,7 @@ class WalkerConfig:
     com_height_blend_s: float = 0.2
     step_crouch_gain: float = 0.5
     mpfc_reset_hold: str = "zoh"
+    mpfc_max_step_length_m: float | None = None
     ds_load_transfer_s: float = 0.066
     speed_ramp_mps2: float = 0.5
     touchdown_min_fraction: float = 0.5
@@ -249,6 +254,8 @@ class WalkerConfig:
         check_range(o, "step_crouch_gain", self.step_crouch_gain, 0.0, 1.0)
         check_choice(o, "alip_momentum", self.alip_momentum, ("com", "contact", "hybrid"))
         check_choice(o, "mpfc_reset_hold", self.mpfc_reset_hold, ("zoh", "foh"))
+        if self.mpfc_max_step_length_m is not None:
+            check_positive(o, "mpfc_max_step_length_m", self.mpfc_max_step_length_m)
         check_choice(o, "swing_pitch", self.swing_pitch, ("plane", "foothold"))
         check_choice(o, "swing_edge_waypoint", self.swing_edge_waypoint,
                      ("off", "down", "up_down"))
@@ -973,7 +980,8 @@ def make_walker(robot: SimulatedRobot, urdf_xml: str, footholds: FootholdSource,
     """
     cfg = config or WalkerConfig()
     params = mpfc_params or MPFCParams(mass_kg=mass_kg, com_height_m=cfg.com_height_m,
-                                       reset_hold=cfg.mpfc_reset_hold)
+                                       reset_hold=cfg.mpfc_reset_hold,
+                                       max_step_length_m=cfg.mpfc_max_step_length_m)
     osc = BipedOsc(urdf_xml, robot.joint_names, robot.torque_limits(), osc_config,
                    sole_half_length_m=sole_half_size_m[0],
                    sole_half_width_m=sole_half_size_m[1])
