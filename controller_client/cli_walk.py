@@ -176,11 +176,11 @@ def simulate_walk(setup: WalkSetup, clock: Callable[[], float] = time.perf_count
         "reset_hold": setup.walker.mpfc_reset_hold,
         "max_step_length_m": setup.walker.mpfc_max_step_length_m}
     mpfc_fields.update(setup.mpfc_overrides)
-    params = MPFCParams(**mpfc_fields)
+    mpfc_params = MPFCParams(**mpfc_fields)
     walker = make_walker(
         robot, generate_urdf(model), source, mass_kg=model.total_mass_kg,
         speed_command=lambda t: (setup.speed_mps, 0.0), config=setup.walker, clock=clock,
-        osc_config=setup.osc, mpfc_params=params, swing_config=setup.swing)
+        osc_config=setup.osc, mpfc_params=mpfc_params, swing_config=setup.swing)
     events = []
     if setup.push is not None:
         t_push, imp = setup.push
