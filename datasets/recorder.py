@@ -275,13 +275,23 @@ class Recorder:
         another rosbags version that lacks it the data stays buffered until
         rosbags' own 1 MiB threshold.
         """
-        storage = getattr(self._writer, "storage", None)
-        close_chunk = getattr(storage, "close_chunk", None)
-        chunk = getattr(storage, "chunk", None)
-        if close_chunk is None or chunk is None:
-            return
-        if chunk.bio.tell():
-            close_chunk()
-        bio = getattr(storage, "bio", None)
-        if bio is not None:
-            bio.flush()
+        flush_mcap_writer(self._writer)
+
+
+def flush_mcap_writer(writer: Any) -> None:
+    """Close a rosbags rosbag2 writer's pending MCAP chunk and flush it to the file.
+
+    Uses the MCAP storage writer's chunking (``close_chunk``); with a rosbags
+    version that lacks it the data stays buffered until rosbags' own 1 MiB
+    threshold. ``writer`` may be None (nothing to flush).
+    """
+    storage = getattr(writer, "storage", None)
+    close_chunk = getattr(storage, "close_chunk", None)
+    chunk = getattr(storage, "chunk", None)
+    if close_chunk is None or chunk is None:
+        return
+    if chunk.bio.tell():
+        close_chunk()
+    bio = getattr(storage, "bio", None)
+    if bio is not None:
+        bio.flush()

@@ -109,12 +109,14 @@ def hull_indices(v: np.ndarray) -> np.ndarray | None:
     return idx
 
 
-def _monotone_chain(v: np.ndarray) -> np.ndarray | None:
-    """Convex hull corner indices of a few points v (n, 2), counter-clockwise; None if flat."""
-    pts = v.tolist()
-    n = len(pts)
-    xs = [p[0] for p in pts]
-    ys = [p[1] for p in pts]
+def monotone_hull(xs: list[float], ys: list[float]) -> list[int] | None:
+    """Convex hull corner indices of a few points, counter-clockwise from the lowest (x, y).
+
+    Andrew's monotone chain in plain Python (cheaper than NumPy for the handful
+    of corners of a region ring); collinear points are dropped. None when the
+    points are flat (fewer than three hull corners).
+    """
+    n = len(xs)
     ext = max(max(xs) - min(xs), max(ys) - min(ys))
     if not ext > 0:
         return None
@@ -137,7 +139,14 @@ def _monotone_chain(v: np.ndarray) -> np.ndarray | None:
     lower = chain(order)
     upper = chain(order[::-1])
     hull = lower[:-1] + upper[:-1]
-    if len(hull) < 3:
+    return hull if len(hull) >= 3 else None
+
+
+def _monotone_chain(v: np.ndarray) -> np.ndarray | None:
+    """Convex hull corner indices of a few points v (n, 2), counter-clockwise; None if flat."""
+    pts = v.tolist()
+    hull = monotone_hull([p[0] for p in pts], [p[1] for p in pts])
+    if hull is None:
         return None
     return np.asarray(hull, dtype=np.int64)
 

@@ -189,18 +189,10 @@ class McapSetWriter:
     __call__ = write
 
     def _flush(self) -> None:
-        # rosbags buffers a chunk up to 1 MiB; close it so the set is on disk now (the same
-        # hook as datasets.recorder.Recorder.flush; a rosbags without it keeps buffering).
-        storage = getattr(self._writer, "storage", None)
-        close_chunk = getattr(storage, "close_chunk", None)
-        chunk = getattr(storage, "chunk", None)
-        if close_chunk is None or chunk is None:
-            return
-        if chunk.bio.tell():
-            close_chunk()
-        bio = getattr(storage, "bio", None)
-        if bio is not None:
-            bio.flush()
+        # rosbags buffers a chunk up to 1 MiB; close it so the set is on disk now.
+        from datasets.recorder import flush_mcap_writer
+
+        flush_mcap_writer(self._writer)
 
     def close(self) -> None:
         """Finish the MCAP file (summary, footer) and write ``metadata.yaml``; idempotent."""

@@ -58,7 +58,7 @@ from shapely.geometry import Polygon
 
 from mapping_service._ring import ring_next as _nxt
 from mapping_service._ring import ring_prev as _prv
-from mapping_service.acd import hull_indices
+from mapping_service.acd import hull_indices, monotone_hull
 
 __all__ = [
     "WhittleResult",
@@ -749,34 +749,6 @@ def _s_inside(xs: list[float], ys: list[float], px: float, py: float) -> bool:
     return inside
 
 
-def _monotone_hull(xs: list[float], ys: list[float]) -> list[int] | None:
-    """Hull corner indices, CCW from the lowest (x, y); as :func:`acd.hull_indices`."""
-    n = len(xs)
-    ext = max(max(xs) - min(xs), max(ys) - min(ys))
-    if not ext > 0:
-        return None
-    tol = 1e-12 * ext * ext
-    order = sorted(range(n), key=lambda i: (xs[i], ys[i]))
-
-    def chain(seq: list[int]) -> list[int]:
-        out: list[int] = []
-        for i in seq:
-            xi, yi = xs[i], ys[i]
-            while len(out) >= 2:
-                a, b = out[-2], out[-1]
-                cr = (xs[b] - xs[a]) * (yi - ys[a]) - (ys[b] - ys[a]) * (xi - xs[a])
-                if cr > tol:
-                    break
-                out.pop()
-            out.append(i)
-        return out
-
-    lower = chain(order)
-    upper = chain(order[::-1])
-    hull = lower[:-1] + upper[:-1]
-    return hull if len(hull) >= 3 else None
-
-
 def _whittle_scalar(ext: np.ndarray, order: str, repair: bool) -> WhittleResult:
     """:func:`whittle` of a hole-free ring ext (n, 2) with the linear normalisation, on lists."""
     xs0 = ext[:, 0].tolist()
@@ -818,7 +790,7 @@ def _whittle_scalar(ext: np.ndarray, order: str, repair: bool) -> WhittleResult:
         if convex and len(hx) >= 3:
             hull = np.column_stack([hx, hy])
             return WhittleResult(hull, hull.copy(), True, 0.0, 0.0, 0, 0)
-    hidx = _monotone_hull(xs0, ys0)
+    hidx = monotone_hull(xs0, ys0)
     if hidx is None:
         raise ValueError("whittle: degenerate polygon")
     px = [xs0[i] for i in hidx]
