@@ -8,6 +8,7 @@ heights and the latency from a state to the set built from it.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import logging
 import sys
@@ -75,6 +76,7 @@ def run_client(args: argparse.Namespace) -> int:
             print(f"footholds client: no answer from {args.connect} within {args.wait_s} s",
                   file=sys.stderr)
             return 1
+        gc.freeze()  # start-up objects out of the collector's reach (see mapping_service.cli_map)
         cl.run(args.duration_s)
         summary = cl.summary()
         status: dict[str, Any] = {}

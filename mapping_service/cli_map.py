@@ -15,6 +15,7 @@ and ``--curve-allow`` (see ``foothold_api/PROTOCOL.md``, "Security").
 from __future__ import annotations
 
 import argparse
+import gc
 import logging
 import pathlib
 import signal
@@ -146,6 +147,10 @@ def run_map(args: argparse.Namespace) -> int:
         source = TruthSource(terrain, truth_cfg)
         label = f"{args.source} ({terrain.name})"
     writer = open_set_writer(args.record_out, args.record_format) if args.record_out else None
+    # Everything allocated so far (modules, torch, the warmed-up pipeline) lives as long as the
+    # process: move it out of the collector's reach. A full collection over it took 0.3 s on
+    # this 2-core machine (215 k tracked objects with torch imported), 0 ms after the freeze.
+    gc.freeze()
     stop = {"flag": False}
 
     def _stop(signum: int, frame: object) -> None:
