@@ -6,11 +6,14 @@ N = 3, K = 10 with up to 15 footholds fits.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 import pytest
 
-from controller_client.mpfc import MPFC, MPFCParams
+from controller_client.mpfc import MPFC, MPFCParams, MPFCSolution
 from controller_client.mpfc_backends import (
+    BackendResult,
     GurobiMPFC,
     cvxpy_solver_available,
     gurobi_available,
@@ -24,16 +27,19 @@ PARAMS = MPFCParams()
 needs_gurobi = pytest.mark.skipif(not gurobi_available(), reason="gurobipy or licence absent")
 
 
-@needs_gurobi
-@pytest.mark.parametrize("n_footholds", [1, 3, 5, 10, 15])
-def test_matches_gurobi(n_footholds: int) -> None:
-    """Gurobi (tolerances 1e-9) on the same formulation: costs agree to 1e-5 relative."""
-    mpfc = MPFC(PARAMS)
-    grb = GurobiMPFC(15, PARAMS.n_modes, PARAMS.n_knots)
-    rng = np.random.default_rng([31, n_footholds])
-    agree = 0
+def _solved_with_gurobi(params: MPFCParams, seed: list[int], n_footholds: int,
+                        count: int) -> Iterator[tuple[MPFCSolution, BackendResult]]:
+    """Solve ``count`` seeded random instances with the project's MPFC and with Gurobi.
+
+    Asserts both agree on feasibility and, when feasible, on the cost (1e-5
+    relative, Gurobi's own tolerance); yields ``(solution, gurobi_result)`` for
+    the feasible ones.
+    """
+    mpfc = MPFC(params)
+    grb = GurobiMPFC(15, params.n_modes, params.n_knots)
+    rng = np.random.default_rng(seed)
     try:
-        for _ in range(12):
+        for _ in range(count):
             inst = random_instance(rng, mpfc, n_footholds)
             mpfc.reset()
             sol = mpfc.solve(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
@@ -43,16 +49,25 @@ def test_matches_gurobi(n_footholds: int) -> None:
             assert g.feasible == bool(sol), (g.status, sol.reason)
             if g.feasible:
                 assert abs(sol.cost - g.cost) <= 1e-5 * max(1.0, abs(g.cost))
-                # Gurobi's 3D footsteps lie on its chosen planes; heights agree when it
-                # chose the same footholds.
-                if g.assignment == tuple(
-                        int(np.flatnonzero(sol.problem.fh.source_index == i)[0])
-                        for i in sol.chosen_foothold_indices):
-                    assert g.footsteps is not None
-                    np.testing.assert_allclose(g.footsteps, sol.footsteps_stance, atol=2e-3)
-                    agree += 1
+                yield sol, g
     finally:
         grb.close()
+
+
+@needs_gurobi
+@pytest.mark.parametrize("n_footholds", [1, 3, 5, 10, 15])
+def test_matches_gurobi(n_footholds: int) -> None:
+    """Gurobi (tolerances 1e-9) on the same formulation: costs agree to 1e-5 relative."""
+    agree = 0
+    for sol, g in _solved_with_gurobi(PARAMS, [31, n_footholds], n_footholds, 12):
+        # Gurobi's 3D footsteps lie on its chosen planes; heights agree when it
+        # chose the same footholds.
+        assert sol.problem is not None
+        if g.assignment == tuple(int(np.flatnonzero(sol.problem.fh.source_index == i)[0])
+                                 for i in sol.chosen_foothold_indices):
+            assert g.footsteps is not None
+            np.testing.assert_allclose(g.footsteps, sol.footsteps_stance, atol=2e-3)
+            agree += 1
     assert agree >= 4
 
 
@@ -124,25 +139,10 @@ def test_step_length_limit_matches_gurobi(n_footholds: int) -> None:
     import dataclasses
 
     params = dataclasses.replace(PARAMS, max_step_length_m=0.22)
-    mpfc = MPFC(params)
-    grb = GurobiMPFC(15, params.n_modes, params.n_knots)
-    rng = np.random.default_rng([43, n_footholds])
     n_feasible = 0
-    try:
-        for _ in range(25):
-            inst = random_instance(rng, mpfc, n_footholds)
-            mpfc.reset()
-            sol = mpfc.solve(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
-                             inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
-            assert sol.problem is not None
-            g = grb.solve(sol.problem)
-            assert g.feasible == bool(sol), (g.status, sol.reason)
-            if g.feasible:
-                n_feasible += 1
-                assert abs(sol.cost - g.cost) <= 1e-5 * max(1.0, abs(g.cost))
-                assert g.footsteps is not None
-                dx = np.diff(np.concatenate([[0.0], g.footsteps[:, 0]]))
-                assert np.all(np.abs(dx) <= 0.22 + 1e-6)
-    finally:
-        grb.close()
+    for _, g in _solved_with_gurobi(params, [43, n_footholds], n_footholds, 25):
+        n_feasible += 1
+        assert g.footsteps is not None
+        dx = np.diff(np.concatenate([[0.0], g.footsteps[:, 0]]))
+        assert np.all(np.abs(dx) <= 0.22 + 1e-6)
     assert n_feasible >= 10
