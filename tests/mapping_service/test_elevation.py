@@ -283,6 +283,16 @@ def scalar_reference_update(state: dict, pts_sensor: np.ndarray, sensor: np.ndar
         sl = nm.lateral_factor * d
         r = sn * sn * rzx * rzx + sl * sl * (1.0 - rzx * rzx)
         per_cell.setdefault((i, j), []).append((q[2], r))
+
+    def fuse_accepted(key: tuple[int, int], prior: list, acc: list[tuple[float, float]]) -> None:
+        # Information-form fusion of the gated-in points into the prior cell.
+        if not acc:
+            return
+        h, big_p, cnt, run, frames = prior
+        info = 1.0 / big_p + sum(1.0 / r for _, r in acc)
+        h_new = (h / big_p + sum(z / r for z, r in acc)) / info
+        state[key] = [h_new, max(1.0 / info, cfg.min_variance_m2), cnt + len(acc), run, frames]
+
     for key, meas in per_cell.items():
         prior = state.get(key)
         if prior is not None:
@@ -292,11 +302,7 @@ def scalar_reference_update(state: dict, pts_sensor: np.ndarray, sensor: np.ndar
             run, frames = (run + n_rej, frames + 1) if n_rej > len(acc) else (0, 0)
             prior[3:] = [run, frames]
             if run < cfg.reseed_min_points or frames < cfg.reseed_frames:
-                if acc:
-                    info = 1.0 / big_p + sum(1.0 / r for _, r in acc)
-                    h_new = (h / big_p + sum(z / r for z, r in acc)) / info
-                    state[key] = [h_new, max(1.0 / info, cfg.min_variance_m2), cnt + len(acc),
-                                  run, frames]
+                fuse_accepted(key, prior, acc)
                 continue
         else:
             pending[key] = pending.get(key, 0) + len(meas)
@@ -308,11 +314,7 @@ def scalar_reference_update(state: dict, pts_sensor: np.ndarray, sensor: np.ndar
         near = [(z, r) for z, r in meas if abs(z - med) <= g * math.sqrt(2.0 * r)]
         if prior is not None and len(near) < cfg.reseed_min_agreement * len(meas):
             # No single surface explains the frame: the cell keeps its estimate.
-            if acc:
-                info = 1.0 / big_p + sum(1.0 / r for _, r in acc)
-                h_new = (h / big_p + sum(z / r for z, r in acc)) / info
-                state[key] = [h_new, max(1.0 / info, cfg.min_variance_m2), cnt + len(acc),
-                              run, frames]
+            fuse_accepted(key, prior, acc)
             continue
         w = sum(1.0 / r for _, r in near)
         state[key] = [sum(z / r for z, r in near) / w, max(1.0 / w, cfg.min_variance_m2),
