@@ -518,6 +518,8 @@ class WholeBodyModel:
         self.v = np.zeros(self.nv)
         self._zero = np.zeros(self.nv)
         self._tril = np.tril_indices(self.nv, -1)
+        self._order_names: tuple[str, ...] | None = None  # joint order of the last sample
+        self._order = np.zeros(0, dtype=np.intp)
 
     def frame_id(self, name: str) -> int:
         """pinocchio frame id of ``name``."""
@@ -533,7 +535,8 @@ class WholeBodyModel:
         pin.computeAllTerms(m, d, self.q, self.v)
         pin.forwardKinematics(m, d, self.q, self.v, self._zero)
         pin.updateFramePlacements(m, d)
-        pin.centerOfMass(m, d, self.q, self.v, self._zero)
+        # From the kinematics just computed (the (q, v, a) overload would run them again).
+        pin.centerOfMass(m, d, pin.KinematicLevel.ACCELERATION)
 
     def set_from_sample(self, s: RobotSample) -> None:
         """Set the state from a robot reading (world-frame base velocities)."""
@@ -546,11 +549,15 @@ class WholeBodyModel:
             q[3:7] = (x, y, z, w)
             v[0:3] = r.T @ s.base_linear_velocity
             v[3:6] = r.T @ s.base_angular_velocity
-        idx = {n: i for i, n in enumerate(s.joint_names)}
-        try:
-            order = [idx[n] for n in self.joint_names]
-        except KeyError as exc:
-            raise RobotError(f"robot sample lacks joint {exc}") from None
+        names = s.joint_names
+        if names != self._order_names:  # a backend sends the same names every tick
+            idx = {n: i for i, n in enumerate(names)}
+            try:
+                self._order = np.array([idx[n] for n in self.joint_names], dtype=np.intp)
+            except KeyError as exc:
+                raise RobotError(f"robot sample lacks joint {exc}") from None
+            self._order_names = tuple(names)
+        order = self._order
         q[self.q_index] = s.joint_positions[order]
         v[self.v_index] = s.joint_velocities[order]
         self.set_state(q, v)

@@ -291,7 +291,12 @@ def flat_foothold_under(point: np.ndarray, half_size_m: float = 2.0) -> ConvexFo
 
 
 class FootholdSource(Protocol):
-    """Where the walker gets footholds from."""
+    """Where the walker gets footholds from.
+
+    A source may set ``wants_state = False`` when :meth:`send_state` ignores its
+    input (the walker then skips building the ``RobotState`` message, ~0.4 ms per
+    MPFC solve); a source without the attribute gets every state.
+    """
 
     def latest(self, now_s: float, robot_xy: np.ndarray
                ) -> tuple[Sequence[ConvexFoothold], float] | None:
@@ -306,6 +311,8 @@ class TerrainFootholds:
 
     ``terrain`` needs ``footholds_in_window(center_xy, half_size_m)`` (``sim.terrain.Terrain``).
     """
+
+    wants_state = False  # send_state ignores its input
 
     def __init__(self, terrain: object, half_size_m: float = 2.5) -> None:
         self.terrain = terrain
@@ -688,7 +695,8 @@ class Walker:
                           right_contact=self.phase != "single" or self.stance == "right")
 
     def _footholds(self, t_s: float) -> Sequence[ConvexFoothold]:
-        self.source.send_state(self.robot_state_message(t_s))
+        if getattr(self.source, "wants_state", True):
+            self.source.send_state(self.robot_state_message(t_s))
         got = self.source.latest(t_s, self.stance_foot[:2])
         fhs: Sequence[ConvexFoothold] = ()
         if got is None:
