@@ -620,6 +620,11 @@ def fit_plane(points: np.ndarray) -> tuple[np.ndarray, float, float]:
     p = np.asarray(points, dtype=np.float64)
     if p.ndim != 2 or p.shape[1] != 3 or p.shape[0] < 3 or not np.isfinite(p).all():
         raise ValueError("fit_plane: need (N>=3, 3) finite points")
+    return _fit_plane(p)
+
+
+def _fit_plane(p: np.ndarray) -> tuple[np.ndarray, float, float]:
+    """:func:`fit_plane` of (N >= 3, 3) finite float64 points, without the checks."""
     c = p.mean(axis=0)
     q = p - c
     w, v = np.linalg.eigh(q.T @ q / p.shape[0])
@@ -1116,41 +1121,56 @@ def _split_planes(
     Returns
     -------
     list of (inlier indices, normal, offset, rms)
+
+    Notes
+    -----
+    A cell's histogram bin (its normal and plane offset, binned) does not
+    depend on which cells remain, so the bins are found once and each round
+    only recounts the remaining cells per bin; the most common bin is the
+    first of equal counts in increasing key order, as ``np.unique`` of the
+    remaining keys would give.
     """
     remaining = np.ones(pts.shape[0], dtype=bool)
     cos_lim = math.cos(math.radians(10.0))
-    out = []
+    out: list[tuple[np.ndarray, np.ndarray, float, float]] = []
+    b_all = np.einsum("ij,ij->i", nrm, pts)
+    key = (np.round(nrm[:, 0] / 0.05).astype(np.int64) * 64
+           + np.round(nrm[:, 1] / 0.05).astype(np.int64)) * 1_000_003 \
+        + np.round(b_all / 0.02).astype(np.int64)
+    _, inv = np.unique(key, return_inverse=True)
+    inv = inv.ravel()
+    n_bins = int(inv.max()) + 1 if inv.size else 0
+    counts = np.bincount(inv, minlength=n_bins)
+    n_left = pts.shape[0]
     for _ in range(4 * cfg.max_planes_per_region):
-        if len(out) >= cfg.max_planes_per_region:
+        if len(out) >= cfg.max_planes_per_region or n_left < min_cells:
             break
-        idx = np.flatnonzero(remaining)
-        if idx.size < min_cells:
-            break
-        n_loc = nrm[idx]
-        b_loc = np.einsum("ij,ij->i", n_loc, pts[idx])
-        key = (np.round(n_loc[:, 0] / 0.05).astype(np.int64) * 64
-               + np.round(n_loc[:, 1] / 0.05).astype(np.int64)) * 1_000_003 \
-            + np.round(b_loc / 0.02).astype(np.int64)
-        _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
-        seed = idx[inv == int(np.argmax(counts))]
+        seed = np.flatnonzero((inv == int(np.argmax(counts))) & remaining)
         if seed.size < 3:
             remaining[seed] = False
+            counts -= np.bincount(inv.take(seed), minlength=n_bins)
+            n_left -= seed.size
             continue
-        n, b, _ = fit_plane(pts[seed])
-        inl = idx
+        n, b, _ = _fit_plane(pts[seed])
+        inl = seed
         for _refit in range(2):
-            ok = (np.abs(pts[idx] @ n - b) < cfg.max_plane_error_m) & (nrm[idx] @ n > cos_lim)
-            inl = idx[ok]
+            # Over all cells, then restricted to the remaining ones (the same values per
+            # cell as on the gathered rows, without gathering them).
+            ok = (np.abs(pts @ n - b) < cfg.max_plane_error_m) & (nrm @ n > cos_lim)
+            ok &= remaining
+            inl = np.flatnonzero(ok)
             if inl.size < 3:
                 break
-            n, b, _ = fit_plane(pts[inl])
-        if inl.size < min_cells:
-            remaining[seed] = False
-            continue
-        rms = float(np.sqrt(np.mean((pts[inl] @ n - b) ** 2)))
-        out.append((inl, n, b, rms))
-        remaining[inl] = False
-        remaining[seed] = False
+            n, b, _ = _fit_plane(pts[inl])
+        gone = np.zeros(remaining.shape, dtype=bool)
+        gone[seed] = True
+        if inl.size >= min_cells:
+            rms = float(np.sqrt(np.mean((pts[inl] @ n - b) ** 2)))
+            out.append((inl, n, b, rms))
+            gone[inl] = True
+        remaining &= ~gone
+        counts -= np.bincount(inv[gone], minlength=n_bins)
+        n_left = int(np.count_nonzero(remaining))
     return out
 
 

@@ -598,3 +598,74 @@ def test_edge_recovery_matches_a_cell_by_cell_reference(seed: int) -> None:
         ref = _recover_reference(safe, z, z, su, sv, z, valid, 3, 0.008, step)
         assert out.sum() > safe.sum()
         np.testing.assert_array_equal(out, ref)
+
+
+def _split_planes_reference(pts, nrm, cfg, min_cells):
+    """The plain version of segmentation._split_planes: every round bins the remaining cells."""
+    from mapping_service.segmentation import fit_plane
+
+    remaining = np.ones(pts.shape[0], dtype=bool)
+    cos_lim = math.cos(math.radians(10.0))
+    out = []
+    for _ in range(4 * cfg.max_planes_per_region):
+        if len(out) >= cfg.max_planes_per_region:
+            break
+        idx = np.flatnonzero(remaining)
+        if idx.size < min_cells:
+            break
+        n_loc = nrm[idx]
+        b_loc = np.einsum("ij,ij->i", n_loc, pts[idx])
+        key = (np.round(n_loc[:, 0] / 0.05).astype(np.int64) * 64
+               + np.round(n_loc[:, 1] / 0.05).astype(np.int64)) * 1_000_003 \
+            + np.round(b_loc / 0.02).astype(np.int64)
+        _, inv, counts = np.unique(key, return_inverse=True, return_counts=True)
+        seed = idx[inv.ravel() == int(np.argmax(counts))]
+        if seed.size < 3:
+            remaining[seed] = False
+            continue
+        n, b, _ = fit_plane(pts[seed])
+        inl = idx
+        for _refit in range(2):
+            ok = (np.abs(pts[idx] @ n - b) < cfg.max_plane_error_m) & (nrm[idx] @ n > cos_lim)
+            inl = idx[ok]
+            if inl.size < 3:
+                break
+            n, b, _ = fit_plane(pts[inl])
+        if inl.size < min_cells:
+            remaining[seed] = False
+            continue
+        rms = float(np.sqrt(np.mean((pts[inl] @ n - b) ** 2)))
+        out.append((inl, n, b, rms))
+        remaining[inl] = False
+        remaining[seed] = False
+    return out
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_split_planes_match_the_round_by_round_reference(seed: int) -> None:
+    """Bins found once and recounted per round: the same planes, inliers and RMS."""
+    import mapping_service.segmentation as seg
+
+    rng = np.random.default_rng(seed)
+    n_pts = 3000
+    xy = rng.uniform(0.0, 3.0, (n_pts, 2))
+    # Three planes (a floor, a ramp, a raised block) plus scattered clutter.
+    which = rng.integers(0, 4, n_pts)
+    z = np.select([which == 0, which == 1, which == 2],
+                  [0.02 * xy[:, 0], 0.3 * xy[:, 0] - 0.2, np.full(n_pts, 0.4)],
+                  rng.uniform(-0.5, 0.5, n_pts))
+    z += rng.normal(scale=0.003, size=n_pts)
+    grad = np.select([which == 0, which == 1, which == 2], [0.02, 0.3, 0.0],
+                     rng.uniform(-1.0, 1.0, n_pts))
+    nrm = np.column_stack([-grad, rng.normal(scale=0.01, size=n_pts), np.ones(n_pts)])
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    pts = np.column_stack([xy, z])
+    cfg = seg.RegionConfig()
+    got = seg._split_planes(pts, nrm, cfg, 60)
+    ref = _split_planes_reference(pts, nrm, cfg, 60)
+    assert len(ref) >= 3
+    assert len(got) == len(ref)
+    for (i1, n1, b1, r1), (i2, n2, b2, r2) in zip(got, ref, strict=True):
+        np.testing.assert_array_equal(i1, i2)
+        np.testing.assert_allclose(n1, n2, rtol=0, atol=1e-12)
+        assert b1 == pytest.approx(b2, abs=1e-12) and r1 == pytest.approx(r2, abs=1e-12)
