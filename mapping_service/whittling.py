@@ -529,9 +529,11 @@ def _whittle_arrays(poly: Polygon, ext: np.ndarray, holes: list[np.ndarray],
 # of floats, written out vertex by vertex: same formulas, same order of the
 # cuts, same tolerances; `whittle` uses them for hole-free inputs of up to
 # `_SCALAR_MAX_VERTICES` vertices (tests compare both paths on random
-# polygons).
+# polygons). Measured on the bench frames' hole-free rings of 33-158 vertices
+# (ACD pieces and whole regions), the scalar path still took 0.3-0.65 of the
+# array path's time, hence the limit of 160 (it was 32).
 
-_SCALAR_MAX_VERTICES = 32
+_SCALAR_MAX_VERTICES = 160
 
 
 def _s_area(xs: list[float], ys: list[float]) -> float:

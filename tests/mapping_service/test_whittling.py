@@ -199,8 +199,10 @@ def test_scalar_path_matches_the_array_path() -> None:
 
     rng = np.random.default_rng(23)
     n = 0
-    for _ in range(150):
-        poly = star_polygon(rng, int(rng.integers(4, 30)))
+    for k in range(190):
+        # Mostly small rings (ACD pieces), some up to the scalar path's limit.
+        size = int(rng.integers(4, 30)) if k < 150 else int(rng.integers(30, 160))
+        poly = star_polygon(rng, size)
         if not poly.is_valid:
             continue
         ext = np.asarray(poly.exterior.coords)[:-1]
@@ -216,7 +218,7 @@ def test_scalar_path_matches_the_array_path() -> None:
                 assert a.polygon.symmetric_difference(b.polygon).area <= 1e-9 * poly.area
                 assert Polygon(a.raw_vertices).symmetric_difference(
                     Polygon(b.raw_vertices)).area <= 1e-9 * poly.area
-    assert n > 100
+    assert n > 120
 
 
 def test_whittle_ring_equals_whittle_of_the_polygon() -> None:
