@@ -70,6 +70,7 @@ from dataclasses import dataclass, field
 
 import daqp
 import numpy as np
+from scipy.linalg.lapack import dposv as _dposv
 
 __all__ = ["CondensedMIQP", "BnBResult", "solve_bnb", "solve_assignment", "INF",
            "corners_from_halfspaces"]
@@ -83,8 +84,10 @@ INF = 1e30
 _DAQP_OK = (1, 2)
 #: DAQP exit flag for a primal infeasible QP.
 _DAQP_INFEASIBLE = -1
+#: DAQP ``sense`` flag of a constraint whose working-set state is fixed.
+_DAQP_IMMUTABLE = 4
 #: QPs after which the search filters children geometrically (see ``solve_bnb``).
-_FILTER_AFTER_QPS = 4
+_FILTER_AFTER_QPS = 1000
 
 
 def _next_in_group(starts: np.ndarray) -> np.ndarray:
@@ -395,6 +398,15 @@ class CondensedMIQP:
             self._rows["h_solves"] = np.linalg.solve(self.H, rhs)
         return self._rows["h_solves"]
 
+    def h_inverse(self) -> np.ndarray:
+        """``H^-1`` (nz, nz), symmetric (cached)."""
+        if "h_inv" not in self._rows:
+            Hi = np.linalg.inv(self.H)
+            Hi += Hi.T
+            Hi *= 0.5
+            self._rows["h_inv"] = Hi
+        return self._rows["h_inv"]
+
     def unconstrained_minimiser(self) -> np.ndarray:
         """``-H^-1 f``: the minimiser of the objective without any constraint."""
         return self._h_solves()[:, 0].copy()
@@ -458,7 +470,7 @@ class BnBResult:
 
 
 class _NodeSolver:
-    """One DAQP model holding every row; nodes toggle foothold rows by bounds.
+    """One DAQP model holding every row; nodes toggle foothold rows by ``sense`` flags.
 
     A node QP may be given a *cutoff* (the incumbent's cost): DAQP is a dual
     active-set method whose objective rises monotonically through
@@ -486,17 +498,19 @@ class _NodeSolver:
         self.lower = np.full(m, -INF)
         self.lower[:nz] = prob.lb
         self.lower[nz:self.off] = prob.bl
-        self.upper_base = np.full(m, INF)
-        self.upper_base[:nz] = prob.ub
-        self.upper_base[nz:self.off] = prob.bu
-        self.rhs_full = np.zeros(m)
-        for j in range(S):
-            self.rhs_full[self.off + j * mt:self.off + (j + 1) * mt] = prob.cs
-        self._upper = self.upper_base.copy()
+        upper = np.empty(m)
+        upper[:nz] = prob.ub
+        upper[nz:self.off] = prob.bu
+        upper[self.off:] = np.tile(prob.cs, S)
+        # Foothold rows are switched off by DAQP's IMMUTABLE flag: an inactive immutable
+        # row is never added to the working set, so the node QP ignores it (cheaper than
+        # changing bounds, which makes DAQP transform every bound again).
+        self._off_flags = np.zeros(m, dtype=np.int32)
+        self._off_flags[self.off:] = _DAQP_IMMUTABLE
+        self._disabled = self._off_flags != 0
         self._applied: list[int] = [-1] * S
         self.model = daqp.Model()
-        self._sense0 = np.zeros(m, dtype=np.int32)
-        self.model.setup(prob.H, prob.f, A, self._upper.copy(), self.lower, self._sense0)
+        self.model.setup(prob.H, prob.f, A, upper, self.lower, self._off_flags.copy())
         self.model.settings = {"primal_tol": prob.primal_tol, "eps_prox": 0.0}
         # DAQP compares its bound with its own objective, which exceeds the nominal
         # 1/2 z'Hz + f'z by 1/2 f'H^-1 f (checked in the tests).
@@ -504,10 +518,23 @@ class _NodeSolver:
         self._bound = INF
         self.qp_count = 0
         self._lam: np.ndarray | None = None
+        self._rows_full: np.ndarray | None = None
         rs = prob.row_start.tolist()
         # Stacked-row range (in the DAQP row order) of step j on foothold a.
         self.ranges = [[(self.off + j * mt + rs[a], self.off + j * mt + rs[a + 1])
                         for a in range(prob.n_footholds)] for j in range(S)]
+
+    @property
+    def rows_full(self) -> np.ndarray:
+        """Every constraint row in DAQP's order, ``[I; A]`` (nz + rows, nz) (built once)."""
+        if self._rows_full is None:
+            self._rows_full = np.vstack([np.eye(self.prob.nz), self.A])
+        return self._rows_full
+
+    @property
+    def last_lam(self) -> np.ndarray | None:
+        """DAQP multipliers of the last successful solve (signed: < 0 at a lower bound)."""
+        return self._lam
 
     @property
     def last_working_set(self) -> np.ndarray | None:
@@ -534,21 +561,25 @@ class _NodeSolver:
         the zero working set. ``cutoff``: see the class docstring. Returns
         ``(z, objective)``; ``(None, inf)`` when infeasible or cut off.
         """
-        upper = self._upper
         applied = self._applied
+        flags, disabled = self._off_flags, self._disabled
         for j, a in enumerate(assignment):
             b = applied[j]
             if a == b:
                 continue
             if b >= 0:
                 lo, hi = self.ranges[j][b]
-                upper[lo:hi] = INF
+                flags[lo:hi] = _DAQP_IMMUTABLE
+                disabled[lo:hi] = True
             if a >= 0:
                 lo, hi = self.ranges[j][a]
-                upper[lo:hi] = self.rhs_full[lo:hi]
+                flags[lo:hi] = 0
+                disabled[lo:hi] = False
             applied[j] = a
         self._set_cutoff(cutoff)
-        self.model.update(bupper=upper, sense=self._sense0 if warm is None else warm)
+        # The warm working set never holds a row this node switches off (a child keeps its
+        # parent's rows); np.where guards against a caller's stale set all the same.
+        self.model.update(sense=flags if warm is None else np.where(disabled, flags, warm))
         self.qp_count += 1
         x, fval, flag, info = self.model.solve()
         if flag in _DAQP_OK:
@@ -640,7 +671,12 @@ class _Geometry:
         # a' S_j a of every stacked row for every step (S_j symmetric 2x2).
         quad = np.stack([F[:, 0] * F[:, 0], 2.0 * F[:, 0] * F[:, 1], F[:, 1] * F[:, 1]])
         coef = S_metric.reshape(-1, 4)[:, [0, 1, 3]]
-        self.inv_curv = 0.5 / (coef @ quad)  # (S, rows)
+        self.quad = quad
+        q_free = coef @ quad  # (S, rows): a' S_j a
+        self.inv_curv = 0.5 / q_free
+        # Floor of the dual bounds' curvature (a rounding guard; a larger q only weakens).
+        self.q_floor = 1e-6 * q_free
+        self.S_list = coef.tolist()
         self._feas_ready = False
         self._ball: tuple[list[float], float] | None = None
         # Leaves use the corner ball only once the corners exist.
@@ -705,19 +741,87 @@ class _Geometry:
                               float(np.sqrt(np.max(np.sum((P3 - centre) ** 2, axis=1)))))
         return self._ball
 
-    def delta(self, j: int, p: np.ndarray) -> np.ndarray:
-        """Lower bounds (nf,) on the cost increase of putting step ``j`` (now at ``p``) in each."""
+    def deltas(self, free: list[int], z: np.ndarray, lam: np.ndarray | None = None,
+               rows: np.ndarray | None = None) -> np.ndarray:
+        """Lower bounds (len(free), nf) on the cost increase of each free step in each foothold.
+
+        ``z`` is the parent's QP solution. Without ``lam`` these are the
+        half-space bounds of the class docstring; with the parent's DAQP
+        multipliers ``lam`` (signed, in the order of ``rows``, the parent's
+        constraint rows ``[I; A]``) each row's bound is also the dual bound
+        of :meth:`_dual_rows`, and the larger is kept.
+        """
         prob = self.prob
-        viol = prob.Fs @ p
-        viol -= prob.cs
-        np.maximum(viol, 0.0, out=viol)
-        viol *= viol
-        viol *= self.inv_curv[j]
-        out = np.maximum.reduceat(viol, self.starts)
+        v = z[prob.p_cols[free]] @ prob.Fs.T  # (nfree, R): a' p_j - c per row
+        v -= prob.cs
+        np.maximum(v, 0.0, out=v)
+        out = v * v
+        out *= self.inv_curv[free]
+        if lam is not None and rows is not None:
+            act = np.flatnonzero(lam)
+            if act.size:
+                dual = self._dual_rows(free, v, lam[act], rows[act])
+                if dual is not None:
+                    np.maximum(out, dual, out=out)
+        out = np.maximum.reduceat(out, self.starts, axis=1)
         # Guard the bound against the QP's own tolerance.
         out *= 1.0 - 1e-7
         out -= 1e-12
-        return np.maximum(out, 0.0, out=out)
+        return out
+
+    def _dual_rows(self, free: list[int], v: np.ndarray, lam: np.ndarray,
+                   Aw: np.ndarray) -> np.ndarray | None:
+        """Per-row dual bounds (nfree, R) from the parent's active rows, or None.
+
+        The parent QP ``min 1/2 z'Hz + f'z`` over its rows has the active rows
+        ``Aw z <= bw`` (signs folded so every multiplier ``y0 = |lam| > 0``).
+        Dropping the inactive rows and adding a foothold row ``a' p_j <= c``
+        relaxes the child, so any dual-feasible ``(y, t) >= 0`` of that small
+        problem bounds it. Along ``y = y0 + t Y a``, with ``Y`` the
+        least-norm multiplier change ``-(Aw H^-1 Aw')^-1 Aw H^-1 E_j'`` (the
+        active rows held as equalities), the dual value is exactly
+        ``parent + t v - t^2 q / 2`` with ``v = a' p_j* - c`` and ``q = || Aw'
+        Y a + E_j' a ||^2_{H^-1}``; ``y >= 0`` holds for ``t <= 1/g``, ``g =
+        max_k (-(Y a)_k / y0_k)``. The best such ``t`` gives ``t v - t^2 q /
+        2`` at ``t = v / max(q, v g)``. With ``Y = 0`` this is the half-space
+        bound; the active CoM-box rows (the slack) make ``q`` much smaller
+        than ``a' S_j a``, so the bound is much tighter where the parent
+        leans on the box.
+        """
+        prob = self.prob
+        neg = lam < 0.0
+        Aw[neg] *= -1.0
+        y0 = np.abs(lam)
+        HA = Aw @ prob.h_inverse()  # (k, nz)
+        Mw = HA @ Aw.T
+        B = HA[:, prob.p_cols[free].reshape(-1)]  # (k, 2 nfree)
+        _, Y, info = _dposv(Mw, B)
+        if info != 0:
+            return None
+        np.negative(Y, out=Y)
+        # q's 2x2 forms, exact for the Y computed: S_j + B'Y + Y'(Mw Y + B).
+        P = Mw @ Y
+        P += B
+        Cl = (B.T @ Y + Y.T @ P).tolist()
+        coef = []
+        for f, j in enumerate(free):
+            a, b = 2 * f, 2 * f + 1
+            Sj = self.S_list[j]
+            coef.append([Sj[0] + Cl[a][a], Sj[1] + 0.5 * (Cl[a][b] + Cl[b][a]),
+                         Sj[2] + Cl[b][b]])
+        q = np.array(coef) @ self.quad  # (nfree, R)
+        np.maximum(q, self.q_floor[free], out=q)
+        Y /= y0[:, None]
+        g = np.matmul(prob.Fs, Y.T.reshape(len(free), 2, -1)).min(axis=2)  # -g, (nfree, R)
+        g *= v
+        np.negative(g, out=g)
+        t = np.maximum(q, g, out=g)
+        np.divide(v, t, out=t)
+        q *= t
+        q *= -0.5
+        q += v
+        q *= t
+        return q
 
     def feasible(self, assign: Sequence[int], j: int) -> np.ndarray:
         """Footholds (nf,) bool that step ``j`` may use given the assigned steps."""
@@ -762,7 +866,8 @@ def solve_bnb(
     prob : CondensedMIQP
     first_guess : sequence of int, optional
         An assignment (usually the previous solve's) tried as the first
-        incumbent when the root relaxation is not already feasible.
+        incumbent when the root relaxation is not already feasible and the
+        first node of the search does not give one.
     rel_tol : float
         Nodes whose bound is within ``rel_tol * max(1, |incumbent|)`` of the
         incumbent are pruned.
@@ -869,8 +974,10 @@ def solve_bnb(
         extra_qps += 1
         # At -H^-1 f the objective is r + f' z / 2.
         z_root, root_cost = z_unc, prob.r + 0.5 * float(prob.f @ z_unc)
+        root_lam = None
     else:
         z_root, root_cost = node_solver().solve(unassigned)
+        root_lam = node_solver().last_lam
     if z_root is None:
         return result("infeasible", float("inf"),
                       "relaxation infeasible: the CoM box, ankle-torque, no-crossing and "
@@ -880,13 +987,14 @@ def solve_bnb(
         best_z, best_a, best = z_root, full, root_cost
         return result("optimal", root_cost, "root relaxation feasible")
 
+    # The guess is solved once the search has processed one node without an incumbent:
+    # the root's best child usually closes the search by itself (then the guess would be
+    # one QP more), otherwise the guess is the first incumbent and prunes the rest.
+    guess: tuple[int, ...] | None = None
     if first_guess is not None and len(first_guess) == S and all(
         0 <= a < nf for a in first_guess
     ):
-        z, cost = node_solver().solve_exact_leaf(tuple(first_guess))
-        solved_leaves.add(tuple(int(a) for a in first_guess))
-        if z is not None:
-            best_z, best_a, best = z, tuple(int(a) for a in first_guess), cost
+        guess = tuple(int(a) for a in first_guess)
 
     geo_cache: list[_Geometry] = []
 
@@ -905,10 +1013,9 @@ def solve_bnb(
     Group = tuple[float, int, tuple[int, ...], int, list[tuple[float, int]], int,
                   "np.ndarray | None", "np.ndarray | None", list[list[bool] | None]]
     heap: list[Group] = []
-    p_cols = prob.p_cols
 
     def branch(assign: tuple[int, ...], z: np.ndarray, cost: float,
-               inherited: np.ndarray | None) -> None:
+               inherited: np.ndarray | None, lam: np.ndarray | None) -> None:
         # Children start DAQP from this node's working set (it stays valid: a child only
         # adds rows).
         nonlocal counter
@@ -921,9 +1028,10 @@ def solve_bnb(
         bounds = np.empty((S, nf)) if inherited is None else inherited.copy()
         far = -math.inf
         j = free[0]
-        for jj in free:
-            b = geo.delta(jj, z[p_cols[jj]])
-            b += cost
+        dl = geo.deltas(free, z, lam, None if lam is None else node_solver().rows_full)
+        dl += cost
+        for fi, jj in enumerate(free):
+            b = dl[fi]
             if inherited is None:
                 bounds[jj] = b
             else:
@@ -950,7 +1058,7 @@ def solve_bnb(
         # within a few QPs) never pay for them, DAQP rejects an infeasible child instead.
         return qp_count() >= _FILTER_AFTER_QPS or bool(geo_cache and geo_cache[0].filter_ready)
 
-    branch(unassigned, z_root, root_cost, None)
+    branch(unassigned, z_root, root_cost, None, root_lam)
     limit = cutoff()
     while heap:
         entry = heapq.heappop(heap)
@@ -958,6 +1066,17 @@ def solve_bnb(
         if key >= limit:
             heap.clear()
             break
+        if guess is not None and nodes >= 1 and best_z is None and not (
+                has_budget and budget_hit()):
+            z, cost = node_solver().solve_exact_leaf(guess)
+            solved_leaves.add(guess)
+            if z is not None:
+                best_z, best_a, best = z, guess, cost
+                limit = cutoff()
+            guess = None
+            if key >= limit:
+                heap.clear()
+                break
         if has_budget and budget_hit():
             heapq.heappush(heap, entry)
             lower = min(heap[0][0], best)
@@ -981,6 +1100,7 @@ def solve_bnb(
             z, cost = node_solver().solve_exact_leaf(assign, warm, geometry().ball, limit)
         else:
             z, cost = node_solver().solve(assign, warm, limit)
+        lam = node_solver().last_lam
         if z is None or cost >= limit:
             continue
         full = assign if is_leaf else completion(assign, z)
@@ -988,7 +1108,7 @@ def solve_bnb(
             best_z, best_a, best = z, tuple(full), cost
             limit = cutoff()
             continue
-        branch(assign, z, max(cost, key), inherited)
+        branch(assign, z, max(cost, key), inherited, lam)
 
     if best_z is None:
         return result("infeasible", float("inf"),
