@@ -21,7 +21,7 @@ Examples
 >>> from foothold_api.messages import Header, Request
 >>> data = encode(Request(Header(seq=7, stamp_ns=10), kind="status"))
 >>> data[:4]
-b'FH\\x01\\x00'
+b'FH\\x02\\x00'
 >>> decode(data)
 Request(header=Header(seq=7, stamp_ns=10, frame_id='odom'), kind='status')
 >>> decode(data[:-1])  # doctest: +ELLIPSIS
@@ -32,12 +32,15 @@ foothold_api.errors.DecodeError: malformed msgpack: ...
 
 from __future__ import annotations
 
+import functools
 import logging
 import math
 import struct
-from collections.abc import Callable, Collection
-from itertools import accumulate, chain
-from operator import itemgetter
+import sys
+import typing
+from collections.abc import Callable, Collection, Iterable
+from itertools import accumulate, chain, pairwise
+from operator import attrgetter, itemgetter
 from typing import Any
 
 import msgpack
@@ -53,6 +56,7 @@ from foothold_api.messages import (
     Message,
     PointCloudFrame,
     Request,
+    RequestKind,
     RobotState,
     ServiceStatus,
 )
@@ -72,7 +76,7 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 #: Version of the wire format; bumped on every change of the bytes (PROTOCOL.md, "Versioning").
-PROTOCOL_VERSION = 1
+PROTOCOL_VERSION = 2
 #: First two bytes of every frame.
 MAGIC = b"FH"
 _PREAMBLE = struct.Struct("<2sH")
@@ -96,10 +100,10 @@ MAX_MESSAGE_BYTES = max(MAX_BYTES_BY_TYPE.values())
 #: Longest string anywhere in a frame (ErrorReply.reason); others have tighter caps.
 MAX_STRING_CHARS = 4096
 #: Deepest nesting of msgpack containers in any valid frame (frame array > FootholdSet
-#: body > footholds list > foothold map > array map > shape list). The decoder checks the
+#: body > foothold table > array map > shape list). The decoder checks the
 #: type of every container position against the schema, so anything deeper fails there;
 #: the msgpack parser itself stops at its fixed stack limit (1024) before allocating more.
-MAX_NESTING = 6
+MAX_NESTING = 5
 _MAX_CONTAINER_LEN = max(FootholdSet.MAX_FOOTHOLDS, 64)
 _MAX_TYPE_CHARS = 32
 _MAX_KEY_CHARS = 64
@@ -119,32 +123,85 @@ def _arr(a: np.ndarray, dtype: str) -> dict[str, Any]:
     return {"dtype": dtype, "shape": list(a.shape), "data": a.tobytes()}
 
 
-def _f8(a: np.ndarray) -> dict[str, Any]:
-    """``_arr(a, "<f8")``; a message's arrays are float64 already, so usually one copy."""
-    if a.dtype != _LE_F8:
-        return _arr(a, "<f8")
-    return {"dtype": "<f8", "shape": list(a.shape), "data": a.tobytes()}  # C order
-
-
 def _enc_header(h: Header) -> tuple[int, int, str]:
     return h.seq, h.stamp_ns, h.frame_id
 
 
-def _enc_foothold(f: ConvexFoothold) -> dict[str, Any]:
+#: The packed foothold table of a FootholdSet (PROTOCOL.md, section 3): key, dtype, columns
+#: (None for a 1-D array) and which count its rows follow: F footholds, M = sum of
+#: ``n_halfspaces``, K = sum of ``n_vertices``. The order is the order of the checks.
+_TABLE_FIELDS: tuple[tuple[str, str, int | None, str], ...] = (
+    ("id", "<u8", None, "F"),
+    ("n_halfspaces", "<u1", None, "F"),
+    ("n_vertices", "<u1", None, "F"),
+    ("normal", "<f8", 3, "F"),
+    ("offset", "<f8", None, "F"),
+    ("area_m2", "<f8", None, "F"),
+    ("A", "<f8", 2, "M"),
+    ("c", "<f8", None, "M"),
+    ("vertices", "<f8", 3, "K"),
+)
+_TABLE_KEYS = frozenset(k for k, *_ in _TABLE_FIELDS)
+_FOOTHOLD_ATTRS = attrgetter("normal", "A", "c", "vertices", "foothold_id", "offset", "area_m2")
+_FLOAT64 = np.dtype(np.float64)
+_NATIVE_LE = sys.byteorder == "little"
+
+
+def _table_arr(dtype: str, shape: list[int], data: bytes) -> dict[str, Any]:
+    return {"dtype": dtype, "shape": shape, "data": data}
+
+
+def _enc_table(fl: tuple[ConvexFoothold, ...]) -> dict[str, Any]:
+    """The packed foothold table of a set: one array per field for all its footholds."""
+    F = len(fl)
+    if F:
+        ns, As, cs, Vs, ids, offsets, areas = zip(*map(_FOOTHOLD_ATTRS, fl), strict=True)
+    else:
+        ns = As = cs = Vs = ids = offsets = areas = ()
+    m_rows, k_rows = list(map(len, cs)), list(map(len, Vs))
+    M, K = sum(m_rows), sum(k_rows)
+    n_b, a_b, c_b, v_b = _joined_f8((ns, As, cs, Vs), (24 * F, 16 * M, 8 * M, 24 * K))
     return {
-        "id": f.foothold_id,
-        "normal": _f8(f.normal),
-        "offset": float(f.offset),
-        "A": _f8(f.A),
-        "c": _f8(f.c),
-        "vertices": _f8(f.vertices),
-        "area_m2": float(f.area_m2),
+        "id": _table_arr("<u8", [F], struct.pack(f"<{F}Q", *ids)),
+        "n_halfspaces": _table_arr("<u1", [F], bytes(m_rows)),
+        "n_vertices": _table_arr("<u1", [F], bytes(k_rows)),
+        "normal": _table_arr("<f8", [F, 3], n_b),
+        "offset": _table_arr("<f8", [F], struct.pack(f"<{F}d", *offsets)),
+        "area_m2": _table_arr("<f8", [F], struct.pack(f"<{F}d", *areas)),
+        "A": _table_arr("<f8", [M, 2], a_b),
+        "c": _table_arr("<f8", [M], c_b),
+        "vertices": _table_arr("<f8", [K, 3], v_b),
     }
+
+
+def _joined_f8(groups: tuple[tuple[np.ndarray, ...], ...], nbytes: tuple[int, ...]
+               ) -> list[bytes]:
+    """Each group of arrays as one ``<f8`` C-order byte string (rows concatenated).
+
+    A message's arrays are C-contiguous native float64 (its constructors make
+    them so), so on a little-endian machine their buffers are the wire's bytes
+    already and one ``bytes.join`` per group copies them once. Anything else
+    (another dtype, a non-contiguous view, a big-endian machine) takes the
+    converting path, which writes the same bytes; ``nbytes`` (the expected
+    lengths) guards the fast path.
+    """
+    if _NATIVE_LE and set(map(attrgetter("dtype"), chain.from_iterable(groups))) <= {_FLOAT64}:
+        try:
+            out = [b"".join(g) for g in groups]  # type: ignore[arg-type]  # ndarray: a buffer
+        except (BufferError, TypeError, ValueError):  # a non-contiguous array
+            out = []
+        if list(map(len, out)) == list(nbytes):
+            return out
+    return [b"".join(map(_le_f8, g)) for g in groups]
+
+
+def _le_f8(a: np.ndarray) -> bytes:
+    return np.ascontiguousarray(a, dtype=_LE_F8).tobytes()
 
 
 def _enc_foothold_set(m: FootholdSet) -> dict[str, Any]:
     return {
-        "footholds": [_enc_foothold(f) for f in m.footholds],
+        "footholds": _enc_table(m.footholds),
         "map_stamp_ns": m.map_stamp_ns,
         "drift_offset_m": float(m.drift_offset_m),
         "drift_sigma_m": float(m.drift_sigma_m),
@@ -337,127 +394,139 @@ def _str_num_map(where: str, v: Any, kind: type) -> dict[str, Any]:
     return out
 
 
-_FOOTHOLD_KEYS = frozenset({"id", "normal", "offset", "A", "c", "vertices", "area_m2"})
 _MAXV = ConvexFoothold.MAX_VERTICES
+_MAXF = FootholdSet.MAX_FOOTHOLDS
 #: Tolerance on unit norms, as in foothold_api.messages.
 _UNIT_TOL = 1e-6
-_NEXT_INDEX = {k: np.r_[1:k, 0] for k in range(3, _MAXV + 1)}
-#: ids, offsets, areas; the normal, A, c and vertices data of all footholds, in that order;
-#: half-space and vertex rows per foothold.
-_Columns = tuple[list[int], list[float], list[float], bytes, list[int], list[int]]
+#: A row whose norm is off 1 by more than the tolerance has a squared norm off 1 by more
+#: than this (|r^2 - 1| = |r - 1| (r + 1) > tol (2 - tol)); such rows get the exact check.
+_SQ_NORM_BAND = _UNIT_TOL * (2.0 - _UNIT_TOL) - 1e-12
+_TABLE = "FootholdSet.footholds"
+#: Per column of the table: key, reason prefix, dtype, columns, item size, most rows.
+_TABLE_CHECKS = tuple(
+    (key, f"{_TABLE}.{key}", dtype, ncols, np.dtype(dtype).itemsize,
+     _MAXF if rows == "F" else _MAXF * _MAXV)
+    for key, dtype, ncols, rows in _TABLE_FIELDS
+)
+_TABLE_VALUES = itemgetter(*(key for key, *_ in _TABLE_FIELDS))
+_TABLE_DTYPES = tuple(dtype for _, dtype, _, _ in _TABLE_FIELDS)
+_GET_DTYPE, _GET_SHAPE, _GET_DATA = itemgetter("dtype"), itemgetter("shape"), itemgetter("data")
+_DICT, _LIST, _INT, _BYTES = (frozenset({t}) for t in (dict, list, int, bytes))
+#: The columns of a well-formed table (data of each, in _TABLE_FIELDS order), F, M, K.
+_Columns = tuple[list[bytes], int, int, int]
 
 
-def _raw_rows(where: str, v: Any, dtype: str, ncols: int | None, lo: int, hi: int
-              ) -> tuple[bytes, int]:
-    """Check an array map of shape ``(rows,)`` or ``(rows, ncols)``; return (data, rows).
+def _columns_fast(t: Any) -> _Columns | None:
+    """The table's columns when it is well formed, else None.
 
-    ``lo <= rows <= hi``. Makes no ndarray (the caller batches the data); on
-    any problem :func:`_array` produces the detailed reason.
-    """
-    ndim = 1 if ncols is None else 2
-    if type(v) is dict and len(v) == 3 and v.keys() == _ARRAY_KEYS and v["dtype"] == dtype:
-        sh, data = v["shape"], v["data"]
-        if (type(sh) is list and len(sh) == ndim and type(sh[0]) is int and lo <= sh[0] <= hi
-                and (ncols is None or (type(sh[1]) is int and sh[1] == ncols))
-                and type(data) is bytes and len(data) == sh[0] * (ncols or 1) * 8):
-            return data, sh[0]
-    arr = _array(where, v, dtype, (None,) if ncols is None else (None, ncols), hi)
-    raise _fail(where, f"need {lo}..{hi} rows, got {arr.shape[0]}")
-
-
-_FOOTHOLD_FIELDS = itemgetter("id", "normal", "offset", "A", "c", "vertices", "area_m2")
-_ARRAY_FIELDS = itemgetter("dtype", "shape", "data")
-_F8 = frozenset({"<f8"})
-_INT = frozenset({int})
-_FLOAT = frozenset({float})
-_DICT = frozenset({dict})
-_LIST = frozenset({list})
-_BYTES = frozenset({bytes})
-
-
-def _same(values: Any, kind: frozenset[Any]) -> bool:
-    """Whether every item of ``values`` has exactly the type in ``kind`` (no subclasses)."""
-    return set(map(type, values)) == kind
-
-
-def _columns_fast(fl: list[Any]) -> _Columns | None:
-    """The footholds' fields as columns when every foothold is well formed, else None.
-
-    Accepts exactly what :func:`_columns_checked` accepts (``test_codec`` checks it
-    on corrupted footholds), in C-level ``map`` / ``set`` passes over all footholds
-    instead of a Python loop over them; None hands the set to
+    Accepts exactly what :func:`_columns_checked` accepts (``test_codec``
+    checks it on corrupted tables) in a few C-level passes over all columns
+    instead of one column at a time; None hands the table to
     :func:`_columns_checked` for the reason, so errors are the same either way.
     """
-    F = len(fl)
-    if not _same(fl, _DICT) or set(map(len, fl)) != {len(_FOOTHOLD_KEYS)}:
+    if type(t) is not dict or len(t) != len(_TABLE_KEYS) or t.keys() != _TABLE_KEYS:
         return None
-    ids, nm, offsets, As, cs, Vs, areas = zip(*map(_FOOTHOLD_FIELDS, fl), strict=True)
-    if not _same(ids, _INT) or min(ids) < 0 or max(ids) > 2**63 - 1:
+    vals = _TABLE_VALUES(t)
+    if set(map(type, vals)) != _DICT or set(map(len, vals)) != {3}:
         return None
-    if not (_same(offsets, _FLOAT) and _same(areas, _FLOAT)
-            and all(map(math.isfinite, offsets)) and all(map(math.isfinite, areas))):
+    try:  # three keys each, and these three present: exactly the array keys
+        dtypes, shapes, datas = (list(map(g, vals)) for g in (_GET_DTYPE, _GET_SHAPE, _GET_DATA))
+    except KeyError:
         return None
-    # Every array map of every foothold: {"dtype": "<f8", "shape": [int, ...], "data": bin}.
-    arrays = nm + As + cs + Vs
-    if not _same(arrays, _DICT) or set(map(len, arrays)) != {3}:
+    if (tuple(dtypes) != _TABLE_DTYPES or set(map(type, shapes)) != _LIST
+            or set(map(type, datas)) != _BYTES
+            or set(map(type, chain.from_iterable(shapes))) != _INT):
         return None
-    dtypes, shapes, datas = zip(*map(_ARRAY_FIELDS, arrays), strict=True)
-    if (set(dtypes) != _F8 or not _same(shapes, _LIST) or not _same(datas, _BYTES)
-            or not _same(chain.from_iterable(shapes), _INT)):
+    nh, nv = datas[1], datas[2]
+    F = len(nh)
+    if F > _MAXF or (F and (min(nh) < 3 or max(nh) > _MAXV or min(nv) < 3 or max(nv) > _MAXV)):
         return None
-    # Shapes: normal [3], A [m, 2], c [m], vertices [k, 3], with 3 <= m, k <= MAX_VERTICES.
-    s_n, s_a, s_c, s_v = shapes[:F], shapes[F:2 * F], shapes[2 * F:3 * F], shapes[3 * F:]
-    if set(map(tuple, s_n)) != {(3,)} or set(map(len, s_a)) != {2} \
-            or set(map(len, s_c)) != {1} or set(map(len, s_v)) != {2}:
+    M, K = sum(nh), sum(nv)
+    if shapes != [[F], [F], [F], [F, 3], [F], [F], [M, 2], [M], [K, 3]]:
         return None
-    m_rows, a_cols = zip(*s_a, strict=True)
-    (c_rows,) = zip(*s_c, strict=True)
-    k_rows, v_cols = zip(*s_v, strict=True)
-    if (set(a_cols) != {2} or set(v_cols) != {3} or c_rows != m_rows
-            or min(m_rows) < 3 or max(m_rows) > _MAXV or min(k_rows) < 3 or max(k_rows) > _MAXV):
+    if list(map(len, datas)) != [8 * F, F, F, 24 * F, 8 * F, 8 * F, 16 * M, 8 * M, 24 * K]:
         return None
-    want = [24] * F + [16 * m for m in m_rows] + [8 * m for m in m_rows] + [24 * k for k in k_rows]
-    if list(map(len, datas)) != want:
-        return None
-    return list(ids), list(offsets), list(areas), b"".join(datas), list(m_rows), list(k_rows)
+    return datas, F, M, K
 
 
-def _columns_checked(fl: list[Any]) -> _Columns:
-    """As :func:`_columns_fast`, one foothold at a time, raising the first problem found."""
-    ids: list[int] = []
-    offsets: list[float] = []
-    areas: list[float] = []
-    nb: list[bytes] = []
-    ab: list[bytes] = []
-    cb: list[bytes] = []
-    vb: list[bytes] = []
-    m_rows: list[int] = []
-    k_rows: list[int] = []
-    for i, v in enumerate(fl):
-        w = f"FootholdSet.footholds[{i}]"
-        if type(v) is not dict or v.keys() != _FOOTHOLD_KEYS:
-            _expect_map(w, v, _FOOTHOLD_KEYS)
-        d, _ = _raw_rows(f"{w}.normal", v["normal"], "<f8", None, 3, 3)
-        nb.append(d)
-        d, m = _raw_rows(f"{w}.A", v["A"], "<f8", 2, 3, _MAXV)
-        ab.append(d)
-        d, mc = _raw_rows(f"{w}.c", v["c"], "<f8", None, 0, _MAXV)
-        if mc != m:
-            raise _fail(f"{w}.c", f"has {mc} rows, A has {m}")
-        cb.append(d)
-        d, k = _raw_rows(f"{w}.vertices", v["vertices"], "<f8", 3, 3, _MAXV)
-        vb.append(d)
-        m_rows.append(m)
-        k_rows.append(k)
-        offsets.append(_float(f"{w}.offset", v["offset"]))
-        areas.append(_float(f"{w}.area_m2", v["area_m2"]))
-        ids.append(_int(f"{w}.id", v["id"], 0, 2**63 - 1))
-    return ids, offsets, areas, b"".join(nb + ab + cb + vb), m_rows, k_rows
+def _columns_checked(t: Any) -> _Columns:
+    """As :func:`_columns_fast`, one column at a time, raising the first problem found."""
+    if type(t) is not dict or t.keys() != _TABLE_KEYS:
+        _expect_map(_TABLE, t, _TABLE_KEYS)
+    datas: list[bytes] = []
+    rows: dict[str, int] = {}
+    for key, where, dtype, ncols, itemsize, hi in _TABLE_CHECKS:
+        data, rows[key] = _column(where, t[key], dtype, ncols, itemsize, hi)
+        datas.append(data)
+    F = rows["id"]
+    for key in ("n_halfspaces", "n_vertices", "normal", "offset", "area_m2"):
+        if rows[key] != F:
+            raise _fail(f"{_TABLE}.{key}", f"has {rows[key]} rows, id has {F}")
+    nh, nv = datas[1], datas[2]
+    for counts, field, what in ((nh, "A", "half-spaces"), (nv, "vertices", "vertices")):
+        for j, k in enumerate(counts):
+            if not 3 <= k <= _MAXV:
+                raise _bad(field, j, f"need 3..{_MAXV} {what}, got {k}")
+    M, K = sum(nh), sum(nv)
+    for key, want, count in (("A", M, "n_halfspaces"), ("c", M, "n_halfspaces"),
+                             ("vertices", K, "n_vertices")):
+        if rows[key] != want:
+            raise _fail(f"{_TABLE}.{key}", f"has {rows[key]} rows, {count} sum to {want}")
+    return datas, F, M, K
 
 
-def _row_norms(a: np.ndarray) -> np.ndarray:
-    """``np.linalg.norm(a, axis=1)`` of a real 2-D array, by its own formula, minus overhead."""
-    return np.sqrt(np.add.reduce(a * a, axis=1))
+def _column(where: str, v: Any, dtype: str, ncols: int | None, itemsize: int, hi: int
+            ) -> tuple[bytes, int]:
+    """Check an array map of shape ``(rows,)`` or ``(rows, ncols)``, ``rows <= hi``.
+
+    Returns (data, rows) and makes no ndarray (the caller joins the columns);
+    on any problem :func:`_array` produces the detailed reason.
+    """
+    if type(v) is dict and len(v) == 3 and v.keys() == _ARRAY_KEYS and v["dtype"] == dtype:
+        sh, data = v["shape"], v["data"]
+        if (type(sh) is list and len(sh) == (1 if ncols is None else 2)
+                and type(sh[0]) is int and 0 <= sh[0] <= hi
+                and (ncols is None or (type(sh[1]) is int and sh[1] == ncols))
+                and type(data) is bytes and len(data) == sh[0] * (ncols or 1) * itemsize):
+            return data, sh[0]
+    arr = _array(where, v, dtype, (None,) if ncols is None else (None, ncols), hi)
+    return v["data"], arr.shape[0]  # _array accepted it: the same conditions held
+
+
+def _bad(field: str, j: int, what: str) -> DecodeError:
+    return _fail(f"{_TABLE}[{j}].{field}", what)
+
+
+class _Layout:
+    """Index arrays of one table layout (its ``n_halfspaces`` and ``n_vertices`` bytes).
+
+    Sets of one map update after another mostly repeat a layout, so these are
+    cached (:func:`_layout`); every array is read-only.
+    """
+
+    def __init__(self, nh: bytes, nv: bytes) -> None:
+        F = len(nh)
+        self.a_idx = [0, *accumulate(nh)]
+        self.v_idx = [0, *accumulate(nv)]
+        M, K = self.a_idx[-1], self.v_idx[-1]
+        # Starts of the rows of normals (3 wide) then half-spaces (2 wide) in one buffer.
+        self.norm_starts = np.concatenate([np.arange(0, 3 * F, 3), np.arange(3 * F, 3 * F + 2 * M,
+                                                                              2)])
+        v_start = np.array(self.v_idx, dtype=np.intp)
+        self.v_starts = v_start[:-1]
+        # Index of each vertex's successor on its polygon (the last one's is the first).
+        nxt = np.arange(1, K + 1)
+        nxt[v_start[1:] - 1] = v_start[:-1]
+        self.nxt = nxt
+        for a in (self.norm_starts, self.v_starts, self.nxt):
+            a.setflags(write=False)
+        # One (m, k) for all footholds: their arrays are the views of one reshape each.
+        self.uniform = (nh.count(nh[0]) == F and nv.count(nv[0]) == F) if F else False
+
+
+@functools.lru_cache(maxsize=64)
+def _layout(nh: bytes, nv: bytes) -> _Layout:
+    return _Layout(nh, nv)
 
 
 def _first_bad_foothold(bad_rows: np.ndarray, starts: list[int]) -> int:
@@ -466,92 +535,122 @@ def _first_bad_foothold(bad_rows: np.ndarray, starts: list[int]) -> int:
     return int(np.searchsorted(starts, row, side="right") - 1)
 
 
-def _dec_footholds(fl: list[Any]) -> tuple[ConvexFoothold, ...]:
-    """Decode the footholds of a set, checking every invariant of ``ConvexFoothold``.
+_ALL = np.logical_and.reduce
+_ANY = np.logical_or.reduce
+
+
+def _dec_table(t: Any) -> tuple[ConvexFoothold, ...]:
+    """Decode the packed foothold table of a set, checking every invariant of ``ConvexFoothold``.
 
     The checks are those of ``ConvexFoothold.__post_init__`` with the same
     tolerances, evaluated for all footholds of the set at once on zero-copy,
-    read-only arrays; the objects are then assembled without re-running the
-    constructor, whose per-object validation costs several times more (a
-    set carries up to 256 footholds). Where a batched sum could round
-    differently from the constructor's (a polygon area near zero), the
-    constructor's own formula decides. ``tests/foothold_api/test_codec.py``
-    checks on random and corrupted footholds that this path accepts exactly
-    what the constructor accepts and yields equal objects.
+    read-only views of one buffer; the objects are then assembled without
+    re-running the constructor, whose per-object validation costs several
+    times more (a set carries up to 256 footholds). Where a batched formula
+    could round differently from the constructor's (a norm at the tolerance,
+    a polygon area near zero), the constructor's own formula decides.
+    ``tests/foothold_api/test_codec.py`` checks on random and corrupted
+    footholds that this path accepts exactly what the constructor accepts and
+    yields equal objects. A reason names the foothold
+    (``FootholdSet.footholds[j].vertices``) or, for a column that does not fit
+    the counts, the column (``FootholdSet.footholds.c``).
     """
-    F = len(fl)
+    cols = _columns_fast(t) or _columns_checked(t)
+    datas, F, M, K = cols
     if F == 0:
         return ()
-    try:
-        cols = _columns_fast(fl)
-    except (KeyError, TypeError):  # a missing key, an unhashable dtype: let the slow path say
-        cols = None
-    if cols is None:
-        cols = _columns_checked(fl)
-    ids, offsets, areas, data, m_rows, k_rows = cols
-    # One buffer, four zero-copy read-only views: one finiteness pass for all fields.
-    M, K = sum(m_rows), sum(k_rows)
-    flat = np.frombuffer(data, dtype="<f8")
+    ids = struct.unpack(f"<{F}Q", datas[0])
+    offsets = struct.unpack(f"<{F}d", datas[4])
+    areas = struct.unpack(f"<{F}d", datas[5])
+    if max(ids) > 2**63 - 1:
+        j = next(j for j, i in enumerate(ids) if i > 2**63 - 1)
+        raise _bad("id", j, f"integer {ids[j]} outside [0, {2**63 - 1}]")
+    lay = _layout(datas[1], datas[2])
+    # One buffer, four zero-copy read-only views: one finiteness pass for all arrays.
+    flat = np.frombuffer(b"".join((datas[3], datas[6], datas[7], datas[8])), dtype="<f8")
     normals = flat[:3 * F].reshape(F, 3)
     A_all = flat[3 * F:3 * F + 2 * M].reshape(M, 2)
     c_all = flat[3 * F + 2 * M:3 * F + 3 * M]
     V_all = flat[3 * F + 3 * M:].reshape(K, 3)
-    a_idx = [0, *accumulate(m_rows)]
-    v_idx = [0, *accumulate(k_rows)]
-    v_start = np.array(v_idx, dtype=np.intp)
-
-    def bad(field: str, j: int, what: str) -> DecodeError:
-        return _fail(f"FootholdSet.footholds[{j}].{field}", what)
-
-    # The checks and their order (which error a frame with several gets) are the
-    # constructor's: normal finite, normal unit with n_z > 0, A / c / vertices finite,
-    # A rows unit, counter-clockwise with positive area.
-    finite = bool(np.isfinite(flat).all())
+    # The checks and their order are the constructor's: normal finite, normal unit with
+    # n_z > 0, A / c / vertices finite, A rows unit, counter-clockwise with positive area,
+    # offset and area finite.
+    finite = bool(_ALL(np.isfinite(flat)))
     if not finite:
-        fin = np.isfinite(normals).all(axis=1)
-        if not fin.all():
-            raise bad("normal", int(np.flatnonzero(~fin)[0]), "contains NaN or inf")
-    nn = _row_norms(normals)
-    badn = (np.abs(nn - 1.0) > _UNIT_TOL) | (normals[:, 2] <= 0.0)
-    if badn.any():
-        raise bad("normal", int(np.flatnonzero(badn)[0]), "must be a unit vector with positive z")
+        fin = _ALL(np.isfinite(normals), axis=1)
+        if not _ALL(fin):
+            raise _bad("normal", int(np.flatnonzero(~fin)[0]), "contains NaN or inf")
+    # Squared norms of the normals and the half-space rows, in one pass; rows in the band
+    # where the norm might be off by more than the tolerance get the constructor's formula.
+    head = flat[:3 * F + 2 * M]
+    sq = np.add.reduceat(head * head, lay.norm_starts)
+    suspect = np.abs(sq - 1.0) > _SQ_NORM_BAND
+    if _ANY(suspect[:F]) or _ANY(normals[:, 2] <= 0.0):
+        for j in range(F):
+            n = normals[j]
+            if abs(np.linalg.norm(n) - 1.0) > _UNIT_TOL or n[2] <= 0.0:
+                raise _bad("normal", j, "must be a unit vector with positive z")
     if not finite:
-        for arr, field, starts in ((A_all, "A", a_idx), (c_all, "c", a_idx),
-                                   (V_all, "vertices", v_idx)):
+        for arr, field, starts in ((A_all, "A", lay.a_idx), (c_all, "c", lay.a_idx),
+                                   (V_all, "vertices", lay.v_idx)):
             fin = np.isfinite(arr)
             if fin.ndim == 2:
-                fin = fin.all(axis=1)
-            if not fin.all():
-                raise bad(field, _first_bad_foothold(~fin, starts), "contains NaN or inf")
-    badr = np.abs(_row_norms(A_all) - 1.0) > _UNIT_TOL
-    if badr.any():
-        raise bad("A", _first_bad_foothold(badr, a_idx), "rows must have unit norm")
+                fin = _ALL(fin, axis=1)
+            if not _ALL(fin):
+                raise _bad(field, _first_bad_foothold(~fin, starts), "contains NaN or inf")
+    if _ANY(suspect[F:]):
+        rows = np.flatnonzero(suspect[F:])
+        owners = np.searchsorted(lay.a_idx, rows, side="right") - 1
+        for j in dict.fromkeys(owners.tolist()):
+            blk = A_all[lay.a_idx[j]:lay.a_idx[j + 1]]
+            if np.any(np.abs(np.linalg.norm(blk, axis=1) - 1.0) > _UNIT_TOL):
+                raise _bad("A", j, "rows must have unit norm")
     # Twice the signed xy area per polygon: sum x_i y_{i+1} - sum x_{i+1} y_i, where the
     # next of a polygon's last vertex is its first.
-    nxt = np.arange(1, len(V_all) + 1)
-    nxt[v_start[1:] - 1] = v_start[:-1]
     x, y = V_all[:, 0], V_all[:, 1]
-    s1 = np.add.reduceat(x * y[nxt], v_start[:-1])
-    s2 = np.add.reduceat(x[nxt] * y, v_start[:-1])
+    nxt = lay.nxt
+    s1 = np.add.reduceat(x * y[nxt], lay.v_starts)
+    s2 = np.add.reduceat(x[nxt] * y, lay.v_starts)
     # Surely positive where it exceeds the rounding guard; elsewhere (near zero, negative,
     # non-finite) the constructor's formula decides.
     sure = (s1 - s2) > 1e-9 * (np.abs(s1) + np.abs(s2))
-    for j in np.flatnonzero(~sure):
-        xs, ys = x[v_start[j]:v_start[j + 1]], y[v_start[j]:v_start[j + 1]]
-        nx = _NEXT_INDEX[k_rows[j]]
-        exact = float(np.dot(xs, ys[nx]) - np.dot(xs[nx], ys))  # the constructor's formula
-        if not exact > 0.0:
-            raise bad("vertices", int(j), "must be counter-clockwise with positive area")
+    if not _ALL(sure):
+        v_idx = lay.v_idx
+        for j in np.flatnonzero(~sure).tolist():
+            xs, ys = x[v_idx[j]:v_idx[j + 1]], y[v_idx[j]:v_idx[j + 1]]
+            nx = _NEXT_INDEX[v_idx[j + 1] - v_idx[j]]
+            exact = float(np.dot(xs, ys[nx]) - np.dot(xs[nx], ys))  # the constructor's formula
+            if not exact > 0.0:
+                raise _bad("vertices", j, "must be counter-clockwise with positive area")
+    if not finite or not (all(map(math.isfinite, offsets)) and all(map(math.isfinite, areas))):
+        for vals, field in ((offsets, "offset"), (areas, "area_m2")):
+            for j, v in enumerate(vals):
+                if not math.isfinite(v):
+                    raise _bad(field, j, f"must be finite, got {v!r}")
+    # Each foothold's arrays are views of the buffer: of one reshape each when all polygons
+    # have the same numbers of rows (iterating it yields the views), else of slices.
+    As: Iterable[np.ndarray]
+    cs: Iterable[np.ndarray]
+    Vs: Iterable[np.ndarray]
+    if lay.uniform:
+        m0, k0 = M // F, K // F
+        As, cs, Vs = A_all.reshape(F, m0, 2), c_all.reshape(F, m0), V_all.reshape(F, k0, 3)
+    else:
+        a_idx, v_idx = lay.a_idx, lay.v_idx
+        As = [A_all[a0:a1] for a0, a1 in pairwise(a_idx)]
+        cs = [c_all[a0:a1] for a0, a1 in pairwise(a_idx)]
+        Vs = [V_all[v0:v1] for v0, v1 in pairwise(v_idx)]
+    new, setattr_ = object.__new__, object.__setattr__
     out = []
-    new = object.__new__
-    for i in range(F):
+    for vals in zip(normals, offsets, As, cs, Vs, ids, areas, strict=True):
         f = new(ConvexFoothold)
-        a0, a1, v0, v1 = a_idx[i], a_idx[i + 1], v_idx[i], v_idx[i + 1]
-        f.__dict__.update(normal=normals[i], offset=offsets[i], A=A_all[a0:a1],
-                          c=c_all[a0:a1], vertices=V_all[v0:v1], foothold_id=ids[i],
-                          area_m2=areas[i])
+        setattr_(f, "__dict__", dict(zip(_FOOTHOLD_FIELDS, vals, strict=True)))
         out.append(f)
     return tuple(out)
+
+
+_FOOTHOLD_FIELDS = ("normal", "offset", "A", "c", "vertices", "foothold_id", "area_m2")
+_NEXT_INDEX = {k: np.r_[1:k, 0] for k in range(3, _MAXV + 1)}
 
 
 _FS_KEYS = frozenset({"footholds", "map_stamp_ns", "drift_offset_m", "drift_sigma_m",
@@ -560,15 +659,9 @@ _FS_KEYS = frozenset({"footholds", "map_stamp_ns", "drift_offset_m", "drift_sigm
 
 def _dec_foothold_set(h: Header, body: Any) -> FootholdSet:
     m = _expect_map("FootholdSet", body, _FS_KEYS)
-    fl = m["footholds"]
-    if not isinstance(fl, list):
-        raise _fail("FootholdSet.footholds", f"expected a list, got {type(fl).__name__}")
-    if len(fl) > FootholdSet.MAX_FOOTHOLDS:
-        raise _fail("FootholdSet.footholds",
-                    f"{len(fl)} footholds exceed the cap of {FootholdSet.MAX_FOOTHOLDS}")
     return FootholdSet(
         header=h,
-        footholds=_dec_footholds(fl),
+        footholds=_dec_table(m["footholds"]),
         map_stamp_ns=_int("FootholdSet.map_stamp_ns", m["map_stamp_ns"], 0, 2**63 - 1),
         drift_offset_m=_float("FootholdSet.drift_offset_m", m["drift_offset_m"]),
         drift_sigma_m=_float("FootholdSet.drift_sigma_m", m["drift_sigma_m"]),
@@ -650,9 +743,18 @@ def _dec_error(h: Header, body: Any) -> ErrorReply:
     )
 
 
+_REQUEST_KINDS: tuple[str, ...] = typing.get_args(RequestKind)
+
+
 def _dec_request(h: Header, body: Any) -> Request:
     m = _expect_map("Request", body, frozenset({"kind"}))
-    return Request(header=h, kind=_str("Request.kind", m["kind"], 32))  # type: ignore[arg-type]
+    kind = _str("Request.kind", m["kind"], 32)
+    if kind not in _REQUEST_KINDS:
+        raise _fail("Request.kind", f"{kind!r} is not one of {list(_REQUEST_KINDS)}")
+    # Request.__post_init__ checks just these two (a Header, a known kind): assembled directly.
+    req = object.__new__(Request)
+    object.__setattr__(req, "__dict__", {"header": h, "kind": kind})
+    return req
 
 
 _DECODERS: dict[str, Callable[[Header, Any], Any]] = {
@@ -687,8 +789,8 @@ def _check_preamble(data: Any, max_bytes: int) -> None:
 
 
 def _check_type_cap(data: bytes | bytearray | memoryview, expect: Collection[str] | None
-                    ) -> None:
-    """Find the type before parsing and apply its byte cap (and ``expect``).
+                    ) -> str:
+    """Find the type before parsing and apply its byte cap (and ``expect``); return the type.
 
     The frame array header is the one-byte fixarray ``0x95`` and the type name
     a fixstr (``0xa0 | length``), as msgpack writes them (PROTOCOL.md, section 2),
@@ -713,6 +815,7 @@ def _check_type_cap(data: bytes | bytearray | memoryview, expect: Collection[str
     if len(data) > MAX_BYTES_BY_TYPE[name]:
         raise DecodeError(f"frame: {len(data)} bytes exceed the {name} cap of "
                           f"{MAX_BYTES_BY_TYPE[name]} bytes")
+    return name
 
 
 def decode(
@@ -749,7 +852,7 @@ def decode(
     """
     cap = MAX_MESSAGE_BYTES if max_bytes is None else min(int(max_bytes), MAX_MESSAGE_BYTES)
     _check_preamble(data, cap)
-    _check_type_cap(data, expect)
+    name = _check_type_cap(data, expect)
     try:
         frame = msgpack.unpackb(
             memoryview(data)[PREAMBLE_BYTES:],
@@ -768,10 +871,12 @@ def decode(
     except Exception as exc:  # msgpack raises several unrelated types on bad bytes
         raise DecodeError(f"malformed msgpack: {type(exc).__name__}: {exc}") from None
     try:
-        # Hostile magnitudes (1e300 in a pose) overflow in the invariant checks; the
-        # result (inf / NaN) is rejected by them, so the warning itself is noise.
-        with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
-            return _decode_frame(frame, len(data), expect)
+        if name in _NUMERIC_TYPES:
+            # Hostile magnitudes (1e300 in a pose) overflow in the invariant checks; the
+            # result (inf / NaN) is rejected by them, so the warning itself is noise.
+            with np.errstate(over="ignore", invalid="ignore", divide="ignore", under="ignore"):
+                return _decode_frame(frame, name)
+        return _decode_frame(frame, name)
     except DecodeError:
         raise
     except MessageError as exc:
@@ -781,22 +886,22 @@ def decode(
         raise DecodeError(f"internal decoder error: {type(exc).__name__}: {exc}") from None
 
 
-def _decode_frame(frame: Any, n_bytes: int, expect: Collection[str] | None) -> Message:
-    if not isinstance(frame, list) or len(frame) != 5:
+#: Types whose validation runs NumPy arithmetic on received values.
+_NUMERIC_TYPES = frozenset({"FootholdSet", "RobotState", "PointCloudFrame"})
+_HEADER_FIELDS = ("seq", "stamp_ns", "frame_id")
+
+
+def _decode_frame(frame: Any, name: str) -> Message:
+    """The message of a parsed frame whose type ``name`` :func:`_check_type_cap` read."""
+    if type(frame) is not list or len(frame) != 5:
         raise DecodeError("frame: expected a msgpack array [type, seq, stamp_ns, frame_id, body]")
-    name = _str("frame.type", frame[0], _MAX_TYPE_CHARS)
-    dec = _DECODERS.get(name)
-    if dec is None:
-        raise DecodeError(f"frame: unknown message type {name!r}; valid: {sorted(_DECODERS)}")
-    if expect is not None and name not in expect:
-        raise DecodeError(f"frame: unexpected message type {name!r} here; accepted: "
-                          f"{sorted(expect)}")
-    if n_bytes > MAX_BYTES_BY_TYPE[name]:
-        raise DecodeError(f"frame: {n_bytes} bytes exceed the {name} cap of "
-                          f"{MAX_BYTES_BY_TYPE[name]} bytes")
-    header = Header(
-        seq=_int("header.seq", frame[1], 0, 2**63 - 1),
-        stamp_ns=_int("header.stamp_ns", frame[2], 0, 2**63 - 1),
-        frame_id=_str("header.frame_id", frame[3], 128),
-    )
-    return dec(header, frame[4])  # type: ignore[no-any-return]
+    if frame[0] != name:  # the parsed value of the bytes the type was read from
+        raise DecodeError(f"frame: type {frame[0]!r} does not match {name!r}")
+    # The checks of Header.__post_init__ (ints in [0, 2**63), a str of <= 128 chars), so the
+    # header is assembled without running them twice.
+    header = object.__new__(Header)
+    object.__setattr__(header, "__dict__", dict(zip(_HEADER_FIELDS, (
+        _int("header.seq", frame[1], 0, 2**63 - 1),
+        _int("header.stamp_ns", frame[2], 0, 2**63 - 1),
+        _str("header.frame_id", frame[3], 128)), strict=True)))
+    return _DECODERS[name](header, frame[4])  # type: ignore[no-any-return]

@@ -377,13 +377,26 @@ class _Endpoint:
                 type(self).__name__, self.endpoint, nbytes, n, reason)
 
     def _recv_frames(self, timeout_s: float | None) -> list[bytes] | None:
+        """All frames of the next message, or None when none arrives within ``timeout_s``.
+
+        ``timeout_s`` 0 (or less) only looks; None waits indefinitely. A wait
+        goes through ``zmq.zmq_poll`` directly (``Socket.poll`` builds a
+        ``Poller`` per call, a measurable share of a loopback round trip).
+        """
         sock = self.socket
-        if timeout_s is not None and not sock.poll(int(max(timeout_s, 0.0) * 1000), zmq.POLLIN):
-            return None
+        flags = 0
+        if timeout_s is not None:
+            flags = zmq.NOBLOCK
+            ms = int(timeout_s * 1000) if timeout_s > 0 else 0
+            if ms > 0 and not zmq.zmq_poll([(sock, zmq.POLLIN)], ms):
+                return None
         try:
-            return sock.recv_multipart(0 if timeout_s is None else zmq.NOBLOCK, copy=True)
+            frames = [sock.recv(flags, copy=True)]
         except zmq.Again:
             return None
+        while sock.getsockopt(zmq.RCVMORE):  # the rest of a multi-frame message is there
+            frames.append(sock.recv(flags, copy=True))
+        return frames
 
     def _decode_frames(self, frames: list[bytes], expect: Collection[str]) -> Message | None:
         if len(frames) != 1:

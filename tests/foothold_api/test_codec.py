@@ -29,6 +29,9 @@ from foothold_api.messages import (
     ServiceStatus,
 )
 
+#: Magic and version of PROTOCOL.md (version 2), written out: the spec, not the code's constant.
+PREAMBLE = b"FH\x02\x00"
+
 SETTINGS = settings(max_examples=60, deadline=None,
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 
@@ -134,7 +137,7 @@ def test_round_trip_is_exact_and_canonical(name: str) -> None:
     @given(ALL[name])
     def check(msg: object) -> None:
         data = codec.encode(msg)  # type: ignore[arg-type]
-        assert data[:4] == b"FH\x01\x00"
+        assert data[:4] == PREAMBLE
         back = codec.decode(data)
         assert type(back) is type(msg)
         assert back == msg
@@ -153,7 +156,7 @@ def _arr(a: np.ndarray, dtype: str) -> dict[str, object]:
 
 
 def _frame(name: str, body: object, seq: int = 3, stamp: int = 44, frame_id: str = "odom",
-           version: int = 1) -> bytes:
+           version: int = 2) -> bytes:
     """A frame written from PROTOCOL.md section 2, independently of the codec."""
     return (b"FH" + struct.pack("<H", version)
             + msgpack.packb([name, seq, stamp, frame_id, body], use_bin_type=True))
@@ -179,20 +182,52 @@ def _robot_body(**over: object) -> dict[str, object]:
     return body
 
 
-def _square_body(**over: object) -> dict[str, object]:
-    V = np.array([[0, 0, 0.3], [1, 0, 0.3], [1, 1, 0.3], [0, 1, 0.3]], float)
-    A = np.array([[0, -1], [1, 0], [0, 1], [-1, 0]], float)
-    body: dict[str, object] = {
-        "id": 9, "normal": _arr(np.array([0, 0, 1.0]), "<f8"), "offset": 0.3,
-        "A": _arr(A, "<f8"), "c": _arr(np.array([0, 1, 1, 0.0]), "<f8"),
-        "vertices": _arr(V, "<f8"), "area_m2": 1.0,
+def _square(**over: object) -> dict[str, object]:
+    """One foothold's fields (PROTOCOL.md section 3 names), a unit square at z = 0.3."""
+    f: dict[str, object] = {
+        "id": 9, "normal": np.array([0, 0, 1.0]), "offset": 0.3,
+        "A": np.array([[0, -1], [1, 0], [0, 1], [-1, 0]], float), "c": np.array([0, 1, 1, 0.0]),
+        "vertices": np.array([[0, 0, 0.3], [1, 0, 0.3], [1, 1, 0.3], [0, 1, 0.3]], float),
+        "area_m2": 1.0,
     }
-    body.update(over)
-    return body
+    f.update(over)
+    return f
 
 
-def _set_body(fhs: list[object], **over: object) -> dict[str, object]:
-    body: dict[str, object] = {"footholds": fhs, "map_stamp_ns": 12, "drift_offset_m": 0.0,
+def _table(fhs: list[dict[str, object]], **over: object) -> dict[str, object]:
+    """The packed foothold table of PROTOCOL.md section 3, written from the spec.
+
+    One array per field for the whole set: per-foothold fields stacked, rows of
+    A, c and vertices concatenated in foothold order, counts in
+    ``n_halfspaces`` / ``n_vertices``. ``over`` replaces whole columns.
+    """
+    def col(key: str) -> list[np.ndarray]:
+        return [np.asarray(f[key], dtype=float) for f in fhs]
+
+    def stack(parts: list[np.ndarray], width: int | None) -> np.ndarray:
+        if parts:
+            return np.concatenate(parts)
+        return np.zeros((0,) if width is None else (0, width))
+
+    t: dict[str, object] = {
+        "id": _arr(np.array([f["id"] for f in fhs], dtype=np.uint64).reshape(len(fhs)), "<u8"),
+        "n_halfspaces": _arr(np.array([len(a) for a in col("A")], dtype=np.uint8), "<u1"),
+        "n_vertices": _arr(np.array([len(v) for v in col("vertices")], dtype=np.uint8), "<u1"),
+        "normal": _arr(np.array(col("normal")).reshape(len(fhs), 3), "<f8"),
+        "offset": _arr(np.array([f["offset"] for f in fhs], dtype=float), "<f8"),
+        "area_m2": _arr(np.array([f["area_m2"] for f in fhs], dtype=float), "<f8"),
+        "A": _arr(stack(col("A"), 2), "<f8"),
+        "c": _arr(stack(col("c"), None), "<f8"),
+        "vertices": _arr(stack(col("vertices"), 3), "<f8"),
+    }
+    t.update(over)
+    return t
+
+
+def _set_body(fhs: list[dict[str, object]], table: dict[str, object] | None = None,
+              **over: object) -> dict[str, object]:
+    body: dict[str, object] = {"footholds": _table(fhs) if table is None else table,
+                               "map_stamp_ns": 12, "drift_offset_m": 0.0,
                                "drift_sigma_m": 0.0, "source_age_s": 0.01,
                                "stage_latency_s": {"crop": 0.001}}
     body.update(over)
@@ -211,13 +246,64 @@ def test_hand_written_robot_state_frame_decodes_to_the_expected_object() -> None
 
 
 def test_hand_written_foothold_set_frame_decodes_to_the_expected_geometry() -> None:
-    msg = codec.decode(_frame("FootholdSet", _set_body([_square_body()])))
+    msg = codec.decode(_frame("FootholdSet", _set_body([_square()])))
     assert isinstance(msg, FootholdSet)
     (f,) = msg.footholds
     ref = ConvexFoothold.from_polygon([[0, 0], [1, 0], [1, 1], [0, 1]], (0, 0, 1), 0.3, 9)
     assert f == ref
     assert msg.stage_latency_s == {"crop": 0.001} and msg.map_stamp_ns == 12
-    assert codec.encode(msg) == _frame("FootholdSet", _set_body([_square_body()]))
+    assert codec.encode(msg) == _frame("FootholdSet", _set_body([_square()]))
+
+
+def test_hand_written_table_of_mixed_polygons_splits_rows_by_the_counts() -> None:
+    tri = ConvexFoothold.from_polygon([[2, 0], [3, 0], [2, 1]], (0.1, 0, 1), 0.2, 4)
+    hexa = ConvexFoothold.from_polygon(
+        [[np.cos(a), np.sin(a)] for a in np.arange(6) * np.pi / 3], (0, 0.2, 1), -0.1, 2**63 - 1)
+    fhs = [{"id": f.foothold_id, "normal": f.normal, "offset": f.offset, "A": f.A, "c": f.c,
+            "vertices": f.vertices, "area_m2": f.area_m2} for f in (tri, hexa, tri)]
+    data = _frame("FootholdSet", _set_body(fhs))
+    msg = codec.decode(data)
+    assert isinstance(msg, FootholdSet) and list(msg.footholds) == [tri, hexa, tri]
+    assert [len(f.vertices) for f in msg.footholds] == [3, 6, 3]
+    assert codec.encode(msg) == data
+    # The empty set: every column has zero rows.
+    empty = codec.decode(_frame("FootholdSet", _set_body([])))
+    assert isinstance(empty, FootholdSet) and empty.footholds == ()
+    assert codec.encode(empty) == _frame("FootholdSet", _set_body([]))
+
+
+def test_foothold_set_bytes_follow_the_spec_layout() -> None:
+    """The packed table's bytes, read back with msgpack alone (PROTOCOL.md section 3)."""
+    fs = FootholdSet(Header(seq=1), (
+        ConvexFoothold.from_polygon([[0, 0], [1, 0], [1, 1], [0, 1]], (0, 0, 1), 0.3, 9),
+        ConvexFoothold.from_polygon([[2, 0], [3, 0], [2, 1]], (0, 0, 1), 0.0, 5)))
+    data = codec.encode(fs)
+    assert data[:4] == PREAMBLE
+    name, seq, stamp, frame_id, body = msgpack.unpackb(data[4:], raw=False)
+    assert (name, seq, stamp, frame_id) == ("FootholdSet", 1, 0, "odom")
+    t = body["footholds"]
+    assert set(t) == {"id", "n_halfspaces", "n_vertices", "normal", "offset", "area_m2", "A",
+                      "c", "vertices"}
+    assert t["id"] == {"dtype": "<u8", "shape": [2], "data": struct.pack("<2Q", 9, 5)}
+    assert t["n_halfspaces"] == {"dtype": "<u1", "shape": [2], "data": bytes([4, 3])}
+    assert t["n_vertices"] == {"dtype": "<u1", "shape": [2], "data": bytes([4, 3])}
+    assert t["offset"]["data"] == struct.pack("<2d", 0.3, 0.0)
+    assert t["area_m2"]["data"] == struct.pack("<2d", 1.0, 0.5)
+    assert t["A"]["shape"] == [7, 2] and t["c"]["shape"] == [7] and t["vertices"]["shape"] == [7, 3]
+    rows = np.frombuffer(t["vertices"]["data"], "<f8").reshape(7, 3)
+    np.testing.assert_array_equal(rows[4:], fs.footholds[1].vertices)
+
+
+def test_encoding_does_not_depend_on_array_layout_or_dtype() -> None:
+    """The copy-free encoder path and the converting one write the same bytes."""
+    f = ConvexFoothold.from_polygon([[0, 0], [1, 0], [1, 1], [0, 1]], (0, 0.1, 1), 0.2, 3)
+    ref = codec.encode(FootholdSet(Header(), (f, f)))
+    odd = object.__new__(ConvexFoothold)
+    odd.__dict__.update(f.__dict__)
+    odd.__dict__["A"] = np.asfortranarray(f.A)  # not C-contiguous
+    odd.__dict__["vertices"] = f.vertices.astype(">f8")  # big-endian
+    odd.__dict__["c"] = np.repeat(f.c, 2)[::2]  # a strided view
+    assert codec.encode(FootholdSet(Header(), (f, odd))) == ref
 
 
 # ----------------------------------------------------------------------------- rejections
@@ -232,8 +318,8 @@ def check_rejected(data: object, *words: str) -> str:
     return reason
 
 
-@pytest.mark.parametrize("data", [b"", b"F", b"FH\x01\x00", b"FH\x01\x00\xc1", b"\x00" * 50,
-                                  b"FH\x01\x00\x95\xa7Request", "not bytes", None, 12])
+@pytest.mark.parametrize("data", [b"", b"F", PREAMBLE, PREAMBLE + b"\xc1", b"\x00" * 50,
+                                  PREAMBLE + b"\x95\xa7Request", "not bytes", None, 12])
 def test_malformed_frames_are_rejected(data: object) -> None:
     check_rejected(data)
 
@@ -254,24 +340,41 @@ def test_every_truncation_of_every_type_is_rejected() -> None:
 
 
 def test_wrong_version_and_magic_are_rejected() -> None:
+    assert codec.PROTOCOL_VERSION == 2
     good = codec.encode(Request(Header()))
-    check_rejected(b"FH\x02\x00" + good[4:], "unsupported protocol version 2")
-    check_rejected(b"FH\x00\x01" + good[4:], "unsupported protocol version 256")
+    check_rejected(b"FH\x03\x00" + good[4:], "unsupported protocol version 3")
+    check_rejected(b"FH\x00\x02" + good[4:], "unsupported protocol version 512")
     check_rejected(b"HF" + good[2:], "bad magic")
     # The hand-built frame with a future version too.
-    check_rejected(_frame("RobotState", _robot_body(), version=2), "version")
+    check_rejected(_frame("RobotState", _robot_body(), version=3), "version")
+
+
+def test_version_1_frames_are_rejected_not_misread() -> None:
+    """PROTOCOL.md section 6: a receiver accepts only its own version; v1 is not decoded."""
+    v1_set = {"footholds": [{"id": 9, "normal": _arr(np.array([0, 0, 1.0]), "<f8"),
+                             "offset": 0.3, "A": _arr(np.asarray(_square()["A"]), "<f8"),
+                             "c": _arr(np.asarray(_square()["c"]), "<f8"),
+                             "vertices": _arr(np.asarray(_square()["vertices"]), "<f8"),
+                             "area_m2": 1.0}],
+              "map_stamp_ns": 12, "drift_offset_m": 0.0, "drift_sigma_m": 0.0,
+              "source_age_s": 0.01, "stage_latency_s": {}}
+    for data in (_frame("FootholdSet", v1_set, version=1),
+                 _frame("Request", {"kind": "status"}, version=1)):
+        check_rejected(data, "unsupported protocol version 1, this side speaks 2")
+    # A v1 foothold list under the v2 version number is a malformed v2 body, not a set.
+    check_rejected(_frame("FootholdSet", v1_set), "FootholdSet.footholds", "expected a map")
 
 
 def test_oversized_frames_are_rejected_before_parsing_and_per_type() -> None:
-    check_rejected(b"FH\x01\x00" + b"\x00" * codec.MAX_MESSAGE_BYTES, "exceed the cap")
+    check_rejected(PREAMBLE + b"\x00" * codec.MAX_MESSAGE_BYTES, "exceed the cap")
     # A Request frame is tiny; 3 kB of it is over the Request cap even if well formed.
     check_rejected(_frame("Request", {"kind": "s" * 3000}), "Request cap")
     # The type's cap applies before the body is parsed.
-    check_rejected(b"FH\x01\x00\x95\xabFootholdSet" + b"\xc0" * (3 * 1024 * 1024),
+    check_rejected(PREAMBLE + b"\x95\xabFootholdSet" + b"\xc0" * (3 * 1024 * 1024),
                    "FootholdSet cap")
     # Only the canonical one-byte array header and fixstr type let a decoder find the type.
-    check_rejected(b"FH\x01\x00\xdc\x00\x05\xa7Request", "fixarray")
-    check_rejected(b"FH\x01\x00\x95\xd9\x07Request", "fixstr")
+    check_rejected(PREAMBLE + b"\xdc\x00\x05\xa7Request", "fixarray")
+    check_rejected(PREAMBLE + b"\x95\xd9\x07Request", "fixstr")
     # A tighter cap from the caller.
     data = codec.encode(Request(Header()))
     with pytest.raises(DecodeError, match="exceed the cap"):
@@ -279,11 +382,22 @@ def test_oversized_frames_are_rejected_before_parsing_and_per_type() -> None:
 
 
 def test_caps_on_counts_and_strings() -> None:
-    sq = _square_body()
-    check_rejected(_frame("FootholdSet", _set_body([sq] * 257)), "max_array_len")
-    big = np.zeros((65, 3))
-    check_rejected(_frame("FootholdSet", _set_body([_square_body(vertices=_arr(big, "<f8"))])),
-             "vertices.shape[0]")
+    sq = _square()
+    check_rejected(_frame("FootholdSet", _set_body([sq] * 257)), "footholds.id.shape[0]", "256")
+    full = codec.decode(_frame("FootholdSet", _set_body([sq] * 256)))  # 256 is allowed
+    assert isinstance(full, FootholdSet) and len(full.footholds) == 256
+    big = np.zeros((16385, 3))
+    check_rejected(_frame("FootholdSet", _set_body([sq], _table([sq], vertices=_arr(big, "<f8")))),
+                   "footholds.vertices.shape[0]")
+    ring = np.column_stack([np.cos(np.arange(65) / 65 * 2 * np.pi),
+                            np.sin(np.arange(65) / 65 * 2 * np.pi)])
+    big_polygon = ConvexFoothold.from_polygon(ring[:64], (0, 0, 1), 0.0)
+    fh = {"id": 1, "normal": big_polygon.normal, "offset": 0.0, "A": big_polygon.A,
+          "c": big_polygon.c, "vertices": big_polygon.vertices, "area_m2": big_polygon.area_m2}
+    assert isinstance(codec.decode(_frame("FootholdSet", _set_body([fh]))), FootholdSet)
+    fh65 = dict(fh, vertices=np.column_stack([ring, np.zeros(65)]))
+    check_rejected(_frame("FootholdSet", _set_body([fh65])), "footholds[0].vertices",
+                   "need 3..64 vertices, got 65")
     huge = {"dtype": "<f4", "shape": [4_000_001, 3], "data": b""}
     check_rejected(_frame("PointCloudFrame", {"points": huge, "sensor_pose": _arr(np.eye(4), "<f8"),
                                         "image_shape": None}), "points.shape[0]")
@@ -296,9 +410,9 @@ def test_caps_on_counts_and_strings() -> None:
 
 
 def test_deep_nesting_is_rejected() -> None:
-    check_rejected(b"FH\x01\x00" + b"\x91" * 100_000 + b"\xc0", "fixarray")
+    check_rejected(PREAMBLE + b"\x91" * 100_000 + b"\xc0", "fixarray")
     # Behind a valid start (a type whose cap allows 100 kB), the parser's depth limit acts.
-    head = b"FH\x01\x00\x95\xafPointCloudFrame\x00\x00\xa4odom"
+    head = PREAMBLE + b"\x95\xafPointCloudFrame\x00\x00\xa4odom"
     check_rejected(head + b"\x91" * 100_000 + b"\xc0", "malformed msgpack")
     check_rejected(_frame("Request", {"kind": [[[[[["status"]]]]]]}), "Request.kind")
 
@@ -313,13 +427,17 @@ def test_nan_and_inf_are_rejected(bad: dict[str, object], words: list[str]) -> N
 
 
 def test_nan_in_float_fields_and_footholds_is_rejected_but_allowed_in_point_pixels() -> None:
-    sq = _square_body()
+    sq = _square()
     check_rejected(_frame("FootholdSet", _set_body([sq], drift_offset_m=float("nan"))), "finite")
     check_rejected(_frame("FootholdSet", _set_body([sq], stage_latency_s={"a": float("inf")})),
              "finite")
     V = np.array([[0, 0, np.nan], [1, 0, 0.3], [1, 1, 0.3], [0, 1, 0.3]])
-    check_rejected(_frame("FootholdSet", _set_body([_square_body(vertices=_arr(V, "<f8"))])), "NaN")
-    check_rejected(_frame("FootholdSet", _set_body([_square_body(offset=float("nan"))])), "finite")
+    check_rejected(_frame("FootholdSet", _set_body([sq, _square(vertices=V)])),
+                   "footholds[1].vertices", "NaN")
+    check_rejected(_frame("FootholdSet", _set_body([sq, _square(offset=float("nan"))])),
+                   "footholds[1].offset", "finite")
+    check_rejected(_frame("FootholdSet", _set_body([_square(area_m2=float("inf")), sq])),
+                   "footholds[0].area_m2", "finite")
     pts = np.array([[np.nan, 0, 0], [1, 2, 3]], np.float32)
     body = {"points": _arr(pts, "<f4"), "sensor_pose": _arr(np.eye(4), "<f8"),
             "image_shape": [1, 2]}
@@ -357,8 +475,18 @@ def test_missing_keys_types_and_header_fields_are_rejected() -> None:
     check_rejected(_frame("RobotState", _robot_body(), seq=True), "header.seq")  # type: ignore[arg-type]
     check_rejected(_frame("RobotState", _robot_body(), stamp=2**63), "header.stamp_ns")
     check_rejected(_frame("Request", {"kind": "shutdown"}), "Request.kind")
-    check_rejected(_frame("FootholdSet", _set_body([_square_body(offset=1)])), "float64")
-    data = b"FH\x01\x00" + msgpack.packb(["Request", 0, 0, "odom", {"kind": msgpack.ExtType(
+    sq = _square()
+    for key, dtype in (("offset", "<f4"), ("id", "<i8"), ("n_vertices", "<u2")):
+        bad = _table([sq])
+        bad[key] = dict(bad[key], dtype=dtype)  # type: ignore[arg-type]
+        check_rejected(_frame("FootholdSet", _set_body([sq], bad)), f"footholds.{key}",
+                       "dtype must be")
+    bad = _table([sq])
+    del bad["c"]
+    check_rejected(_frame("FootholdSet", _set_body([sq], bad)), "missing ['c']")
+    check_rejected(_frame("FootholdSet", _set_body([sq], dict(_table([sq]), extra=1))),
+                   "unexpected")
+    data = PREAMBLE + msgpack.packb(["Request", 0, 0, "odom", {"kind": msgpack.ExtType(
         1, b"x")}], use_bin_type=True)
     check_rejected(data, "ext")
     with pytest.raises(DecodeError, match="unexpected message type"):
@@ -368,14 +496,24 @@ def test_missing_keys_types_and_header_fields_are_rejected() -> None:
 def test_invalid_geometry_is_rejected() -> None:
     cw = np.array([[0, 0, 0.3], [0, 1, 0.3], [1, 1, 0.3], [1, 0, 0.3]], float)
     for over, word in [
-        ({"vertices": _arr(cw, "<f8")}, "counter-clockwise"),
-        ({"normal": _arr(np.array([0, 0, 2.0]), "<f8")}, "unit"),
-        ({"normal": _arr(np.array([0, 0, -1.0]), "<f8")}, "positive z"),
-        ({"A": _arr(np.array([[0, -2], [1, 0], [0, 1], [-1, 0]], float), "<f8")}, "unit norm"),
-        ({"c": _arr(np.zeros(3), "<f8")}, "rows"),
-        ({"id": -1}, "id"),
+        ({"vertices": cw}, "footholds[1].vertices: must be counter-clockwise"),
+        ({"normal": np.array([0, 0, 2.0])}, "footholds[1].normal: must be a unit"),
+        ({"normal": np.array([0, 0, -1.0])}, "positive z"),
+        ({"A": np.array([[0, -2], [1, 0], [0, 1], [-1, 0]], float)}, "footholds[1].A: rows"),
+        ({"A": np.array([[0, -1], [1, 0]], float), "c": np.zeros(2)},
+         "footholds[1].A: need 3..64 half-spaces, got 2"),
+        ({"vertices": cw[:2]}, "footholds[1].vertices: need 3..64 vertices, got 2"),
+        ({"id": 2**63}, "footholds[1].id"),
     ]:
-        check_rejected(_frame("FootholdSet", _set_body([_square_body(**over)])), word)
+        check_rejected(_frame("FootholdSet", _set_body([_square(), _square(**over)])), word)
+    # Columns that do not add up to the counts name the column.
+    sq = _square()
+    t = _table([sq, sq], c=_arr(np.zeros(7), "<f8"))
+    check_rejected(_frame("FootholdSet", _set_body([sq, sq], t)),
+                   "footholds.c: has 7 rows, n_halfspaces sum to 8")
+    t = _table([sq, sq], normal=_arr(np.tile([0, 0, 1.0], (3, 1)), "<f8"))
+    check_rejected(_frame("FootholdSet", _set_body([sq, sq], t)),
+                   "footholds.normal: has 3 rows, id has 2")
 
 
 def test_encode_refuses_non_messages() -> None:
@@ -387,7 +525,13 @@ def test_encode_refuses_non_messages() -> None:
 
 
 _MUTATIONS = ["none", "scale_normal", "flip_normal", "reverse", "nan", "inf", "row_scale",
-              "drop_row", "drop_c", "collinear", "tiny_normal_error", "few_vertices", "big_id"]
+              "drop_row", "drop_c", "collinear", "tiny_normal_error", "few_vertices", "big_id",
+              "offset_nan", "area_inf"]
+
+
+def _fields(f: ConvexFoothold) -> dict[str, object]:
+    return {"id": f.foothold_id, "normal": f.normal, "offset": f.offset, "A": f.A, "c": f.c,
+            "vertices": f.vertices, "area_m2": f.area_m2}
 
 
 @SETTINGS
@@ -395,10 +539,10 @@ _MUTATIONS = ["none", "scale_normal", "flip_normal", "reverse", "nan", "inf", "r
 def test_foothold_decoding_accepts_exactly_what_the_constructor_accepts(
     f: ConvexFoothold, mutation: str, seed: int
 ) -> None:
-    """codec's per-foothold validation mirrors ConvexFoothold.__post_init__ (see codec)."""
+    """codec's batched validation mirrors ConvexFoothold.__post_init__ (see codec)."""
     rng = np.random.default_rng(seed)
     n, A, c, V = f.normal.copy(), f.A.copy(), f.c.copy(), f.vertices.copy()
-    offset, fid = f.offset, f.foothold_id
+    offset, fid, area = f.offset, f.foothold_id, f.area_m2
     i = int(rng.integers(len(V)))
     if mutation == "scale_normal":
         n = n * (1 + rng.choice([1e-7, 5e-7, 2e-6, 1e-3]) * rng.choice([-1, 1]))
@@ -424,15 +568,19 @@ def test_foothold_decoding_accepts_exactly_what_the_constructor_accepts(
         V = V[:2]
     elif mutation == "big_id":
         fid = 2**63 - 1
-    body = {"id": fid, "normal": _arr(n, "<f8"), "offset": offset, "A": _arr(A, "<f8"),
-            "c": _arr(c, "<f8"), "vertices": _arr(V, "<f8"), "area_m2": f.area_m2}
+    elif mutation == "offset_nan":
+        offset = math.nan
+    elif mutation == "area_inf":
+        area = -math.inf
+    body = {"id": fid, "normal": n, "offset": offset, "A": A, "c": c, "vertices": V,
+            "area_m2": area}
     try:
         ref = ConvexFoothold(normal=n, offset=offset, A=A, c=c, vertices=V, foothold_id=fid,
-                             area_m2=f.area_m2)
+                             area_m2=area)
     except MessageError:
         ref = None
     # The mutated foothold sits among valid ones (the codec validates a set in one batch).
-    others = [_square_body(id=j) for j in range(int(rng.integers(0, 4)))]
+    others = [_square(id=j) for j in range(int(rng.integers(0, 4)))]
     pos = int(rng.integers(0, len(others) + 1))
     bodies = others[:pos] + [body] + others[pos:]
     try:
@@ -440,7 +588,10 @@ def test_foothold_decoding_accepts_exactly_what_the_constructor_accepts(
     except DecodeError as exc:
         assert ref is None, f"codec rejected what the constructor accepts: {exc}"
         assert "internal" not in str(exc)
-        assert f"footholds[{pos}]" in str(exc), exc
+        if mutation == "drop_c":  # one count for A and c: the c column no longer adds up
+            assert "footholds.c: has" in str(exc), exc
+        else:
+            assert f"footholds[{pos}]" in str(exc), exc
     else:
         assert ref is not None, f"codec accepted what the constructor rejects ({mutation})"
         assert isinstance(got, FootholdSet) and got.footholds[pos] == ref
@@ -448,62 +599,105 @@ def test_foothold_decoding_accepts_exactly_what_the_constructor_accepts(
         assert not got.footholds[pos].vertices.flags.writeable
 
 
+@pytest.mark.parametrize("which", ["normal", "A"])
+def test_unit_norm_tolerance_edge_is_decided_as_the_constructor_decides(which: str) -> None:
+    """Norms a few ulp either side of 1 +- 1e-6: the batched check defers to the exact one."""
+    sq = ConvexFoothold.from_polygon([[0, 0], [1, 0], [1, 1], [0, 1]], (0, 0.6, 0.8), 0.3, 1)
+    base = sq.normal if which == "normal" else sq.A[0]
+    outcomes = set()
+    for sign in (-1.0, 1.0):
+        target = 1.0 + sign * 1e-6
+        scale = target / np.linalg.norm(base)
+        for ulps in range(-40, 41, 4):
+            s = scale
+            for _ in range(abs(ulps)):
+                s = np.nextafter(s, np.inf if ulps > 0 else -np.inf)
+            vec = base * s
+            fields = _fields(sq)
+            if which == "normal":
+                fields["normal"] = vec
+            else:
+                A = sq.A.copy()
+                A[0] = vec
+                fields["A"] = A
+            try:
+                ConvexFoothold(normal=fields["normal"], offset=sq.offset, A=fields["A"], c=sq.c,
+                               vertices=sq.vertices, foothold_id=1, area_m2=sq.area_m2)
+                ok = True
+            except MessageError:
+                ok = False
+            outcomes.add(ok)
+            data = _frame("FootholdSet", _set_body([_square(), fields]))
+            if ok:
+                assert isinstance(codec.decode(data), FootholdSet)
+            else:
+                check_rejected(data, f"footholds[1].{which}")
+    assert outcomes == {True, False}  # the sweep straddles the tolerance
+
+
 _STRUCT_MUTATIONS = ["none", "dtype_f4", "dtype_list", "shape_bool", "shape_float",
-                     "shape_tuple_len", "short_data", "data_str", "missing_key", "extra_key",
-                     "array_extra_key", "id_float", "id_bool", "id_negative", "offset_int",
-                     "area_nan", "c_rows", "too_many_rows", "not_a_map", "cols"]
+                     "shape_extra_dim", "short_data", "data_str", "missing_key", "extra_key",
+                     "array_extra_key", "array_missing_key", "rows", "too_many_rows", "not_a_map",
+                     "column_not_a_map", "cols", "count_low", "count_high", "count_sum",
+                     "shape_list_of_lists", "table_not_dict"]
 
 
-def _mutate_structure(body: dict[str, object], mutation: str, rng: np.random.Generator
-                      ) -> object:
-    """One structural corruption of a foothold map (or of one of its array maps)."""
-    b: dict[str, object] = {k: (dict(v) if isinstance(v, dict) else v) for k, v in body.items()}
-    field = str(rng.choice(["normal", "A", "c", "vertices"]))
-    arr = b[field]
+def _mutate_table(t: dict[str, object], mutation: str, rng: np.random.Generator) -> object:
+    """One structural corruption of a packed foothold table (or of one of its columns)."""
+    b: dict[str, object] = {k: dict(v) for k, v in t.items()}  # type: ignore[call-overload]
+    key = str(rng.choice(sorted(b)))
+    arr = b[key]
     assert isinstance(arr, dict)
-    shape = list(arr["shape"])  # type: ignore[call-overload]
+    shape = list(arr["shape"])
     if mutation == "dtype_f4":
         arr["dtype"] = "<f4"
     elif mutation == "dtype_list":
         arr["dtype"] = ["<f8"]  # unhashable
     elif mutation == "shape_bool":
-        arr["shape"] = [True, *shape[1:]] if field == "normal" else [shape[0], True][:len(shape)]
+        arr["shape"] = [True, *shape[1:]] if len(shape) == 1 else [shape[0], True]
     elif mutation == "shape_float":
         arr["shape"] = [float(shape[0]), *shape[1:]]
-    elif mutation == "shape_tuple_len":
+    elif mutation == "shape_extra_dim":
         arr["shape"] = [*shape, 1]
     elif mutation == "short_data":
-        arr["data"] = arr["data"][:-8]  # type: ignore[index]
+        arr["data"] = arr["data"][:-1]  # type: ignore[index]
     elif mutation == "data_str":
         arr["data"] = "x" * len(arr["data"])  # type: ignore[arg-type]
     elif mutation == "missing_key":
-        del b[str(rng.choice(sorted(b)))]
+        del b[key]
     elif mutation == "extra_key":
-        b["extra"] = 1
+        b["extra"] = {"dtype": "<f8", "shape": [0], "data": b""}
     elif mutation == "array_extra_key":
         arr["order"] = "C"
-    elif mutation == "id_float":
-        b["id"] = 1.0
-    elif mutation == "id_bool":
-        b["id"] = True
-    elif mutation == "id_negative":
-        b["id"] = -1
-    elif mutation == "offset_int":
-        b["offset"] = 0
-    elif mutation == "area_nan":
-        b["area_m2"] = math.nan
-    elif mutation == "c_rows":
-        c = b["c"]
-        assert isinstance(c, dict)
-        b["c"] = {**c, "shape": [c["shape"][0] - 1], "data": c["data"][8:]}  # type: ignore[index]
+    elif mutation == "array_missing_key":
+        del arr[str(rng.choice(["dtype", "shape", "data"]))]
+    elif mutation == "rows":  # one row fewer, data to match
+        item = len(arr["data"]) // max(math.prod(shape), 1) if shape[0] else 1  # type: ignore
+        per_row = item * math.prod(shape[1:])
+        if shape[0]:
+            arr["shape"] = [shape[0] - 1, *shape[1:]]
+            arr["data"] = arr["data"][per_row:]  # type: ignore[index]
     elif mutation == "too_many_rows":
-        k = ConvexFoothold.MAX_VERTICES + 1
-        arr["shape"], arr["data"] = [k, *shape[1:]], bytes(8 * k * (shape[1:] or [1])[0])
+        n = 257 if key in ("id", "n_halfspaces", "n_vertices", "normal", "offset",
+                           "area_m2") else 16385
+        item = 1 if key.startswith("n_") else 8
+        arr["shape"], arr["data"] = [n, *shape[1:]], bytes(item * n * math.prod(shape[1:]))
     elif mutation == "not_a_map":
         return [1, 2, 3]
-    elif mutation == "cols":
-        if len(shape) == 2:
-            arr["shape"] = [shape[0] * shape[1] // 1, 1]
+    elif mutation == "table_not_dict":
+        return list(b.values())
+    elif mutation == "column_not_a_map":
+        b[key] = [arr["dtype"], arr["shape"], arr["data"]]
+    elif mutation == "cols" and len(shape) == 2:
+        arr["shape"] = [shape[0] * shape[1], 1]
+    elif mutation in ("count_low", "count_high", "count_sum"):
+        ck = str(rng.choice(["n_halfspaces", "n_vertices"]))
+        counts = bytearray(b[ck]["data"])  # type: ignore[index]
+        j = int(rng.integers(len(counts)))
+        counts[j] = {"count_low": 2, "count_high": 65}.get(mutation, counts[j] + 1)
+        b[ck]["data"] = bytes(counts)  # type: ignore[index]
+    elif mutation == "shape_list_of_lists":
+        arr["shape"] = [[s] for s in shape]
     return b
 
 
@@ -513,28 +707,38 @@ def _mutate_structure(body: dict[str, object], mutation: str, rng: np.random.Gen
 def test_fast_structure_check_accepts_exactly_what_the_checked_path_accepts(
     fs: list[ConvexFoothold], mutation: str, seed: int
 ) -> None:
-    """codec._columns_fast (column passes) vs codec._columns_checked (one foothold at a time)."""
+    """codec._columns_fast (C-level passes) vs codec._columns_checked (one column at a time)."""
     rng = np.random.default_rng(seed)
-    bodies: list[object] = [
-        {"id": f.foothold_id, "normal": _arr(f.normal, "<f8"), "offset": f.offset,
-         "A": _arr(f.A, "<f8"), "c": _arr(f.c, "<f8"), "vertices": _arr(f.vertices, "<f8"),
-         "area_m2": f.area_m2} for f in fs]
-    pos = int(rng.integers(len(bodies)))
-    bodies[pos] = _mutate_structure(bodies[pos], mutation, rng)  # type: ignore[arg-type]
+    t = _mutate_table(_table([_fields(f) for f in fs]), mutation, rng)
     try:
-        checked = codec._columns_checked(bodies)
+        checked = codec._columns_checked(t)
     except DecodeError as exc:
         checked = None
-        assert f"footholds[{pos}]" in str(exc), exc
-    try:
-        fast = codec._columns_fast(bodies)
-    except (KeyError, TypeError):  # decode() hands these to the checked path
-        fast = None
+        assert "FootholdSet.footholds" in str(exc), exc
+    fast = codec._columns_fast(t)
     assert fast == checked
-    if mutation == "none":
-        assert checked is not None
-        back = codec.decode(_frame("FootholdSet", _set_body(bodies)))
+    data = _frame("FootholdSet", _set_body([], t))  # type: ignore[arg-type]
+    if checked is None:
+        check_rejected(data, "FootholdSet.footholds")
+    elif mutation == "none":
+        back = codec.decode(data)
         assert isinstance(back, FootholdSet) and list(back.footholds) == fs
+
+
+def test_layouts_are_cached_per_counts_and_give_the_right_rows() -> None:
+    rng = np.random.default_rng(3)
+    polys = [ConvexFoothold.from_polygon(
+        rng.uniform(-0.01, 0.01, (k, 2)) + np.column_stack(
+            [np.cos(np.arange(k) * 2 * np.pi / k), np.sin(np.arange(k) * 2 * np.pi / k)]),
+        (0, 0, 1), 0.1 * k, k) for k in range(3, 10)]
+    for _ in range(30):  # alternating layouts, uniform and mixed, reuse cached index arrays
+        pick = [polys[int(j)] for j in rng.integers(0, len(polys), int(rng.integers(1, 6)))]
+        if rng.random() < 0.3:
+            pick = [pick[0]] * len(pick)
+        fs = FootholdSet(Header(), tuple(pick))
+        back = codec.decode(codec.encode(fs))
+        assert back == fs
+        assert all(f.A.base is not None and not f.A.flags.writeable for f in back.footholds)
 
 
 # ----------------------------------------------------------------------------- fuzz
@@ -543,8 +747,8 @@ def test_fast_structure_check_accepts_exactly_what_the_checked_path_accepts(
 @settings(max_examples=1500, deadline=None)
 @given(st.binary(max_size=512), st.sampled_from(sorted(MESSAGE_TYPES)))
 def test_random_bytes_raise_only_decode_error(data: bytes, name: str) -> None:
-    typed = b"FH\x01\x00\x95" + bytes([0xa0 | len(name)]) + name.encode()
-    for d in (data, b"FH\x01\x00" + data, typed + data):
+    typed = PREAMBLE + b"\x95" + bytes([0xa0 | len(name)]) + name.encode()
+    for d in (data, PREAMBLE + data, typed + data):
         try:
             codec.decode(d)
         except DecodeError as exc:

@@ -204,7 +204,7 @@ def test_state_channel_carries_states_and_clouds_and_rejects_garbage(ctx: zmq.Co
             break
         time.sleep(0.01)
     assert rx.receive(2.0) == _state(0)
-    tx.send_bytes(b"FH\x01\x00junk")
+    tx.send_bytes(b"FH\x02\x00junk")  # a version-2 preamble, then garbage
     tx.send(cloud)
     tx.send_bytes(codec.encode(Request(Header())))
     tx.send(_state(5))

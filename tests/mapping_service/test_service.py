@@ -155,7 +155,7 @@ def test_status_latest_and_reset(rig: Rig) -> None:
     assert isinstance(none, ErrorReply) and none.code == "no_footholds_yet"
     rig.send_state(1.0, 0.0)
     assert rig.next_set().map_stamp_ns == rig.clock.ns
-    bad = rig.ask_raw(b"FH\x01\x00\x93")
+    bad = rig.ask_raw(codec.MAGIC + codec.PROTOCOL_VERSION.to_bytes(2, "little") + b"\x93")
     assert isinstance(bad, ErrorReply) and bad.code == "decode_error"
 
 

@@ -179,10 +179,11 @@ def _bad_frames() -> dict[str, tuple[bytes, str]]:
     twist_at = nan_frame.find(np.zeros(6).tobytes())
     nan_frame[twist_at:twist_at + 8] = struct.pack("<d", float("nan"))
     return {
-        "malformed": (b"FH\x01\x00\x95\xa7Request\xc1", "malformed msgpack"),
+        "malformed": (good[:4] + b"\x95\xa7Request\xc1", "malformed msgpack"),
         "truncated": (good[:-3], "malformed msgpack"),
         "oversized": (good[:4] + b"\x95\xa7Request" + b"\xc0" * 5000, "Request cap"),
-        "wrong_version": (good[:2] + b"\x02\x00" + good[4:], "unsupported protocol version 2"),
+        # A version-1 peer (PROTOCOL.md section 6: only the receiver's own version decodes).
+        "wrong_version": (good[:2] + b"\x01\x00" + good[4:], "unsupported protocol version 1"),
         "nan": (bytes(nan_frame), "NaN"),
         "wrong_type": (codec.encode(nan_state), "unexpected message type"),
     }
@@ -212,7 +213,7 @@ def test_each_class_of_bad_message_is_rejected_logged_and_answered(service: Serv
     assert st.counters["state_rejected"] == 4 and st.counters["robot_states"] == 0
     assert st.counters["request_rejected"] == len(bad)
     log = service.log_path.read_text()
-    for word in ("unsupported protocol version 2", "contains NaN", "Request cap",
+    for word in ("unsupported protocol version 1", "contains NaN", "Request cap",
                  "malformed msgpack"):
         assert word in log, word
 
@@ -221,7 +222,7 @@ def _mutations(rng: np.random.Generator, seeds: list[bytes], n: int) -> Iterator
     for i in range(n):
         if i % 3 == 0:  # purely random bytes, sometimes behind a valid preamble
             d = rng.bytes(int(rng.integers(0, 300)))
-            yield (b"FH\x01\x00" + d) if i % 2 else d
+            yield (codec.MAGIC + struct.pack("<H", codec.PROTOCOL_VERSION) + d) if i % 2 else d
             continue
         d = bytearray(seeds[int(rng.integers(len(seeds)))])
         op = int(rng.integers(3))
