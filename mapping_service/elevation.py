@@ -169,6 +169,8 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 _SQRT2 = math.sqrt(2.0)
+#: Stands in for -inf as the surface of an invalid cell in visibility clearing (metres).
+_FAR = 1e30
 #: Interleaved accumulators per cell in the per-cell sums (see ElevationMap._fuse).
 _LANES = 4
 #: Complex type whose real and imaginary parts carry two sums in one index_add_ pass.
@@ -245,6 +247,15 @@ class ElevationMapConfig:
         Sensor noise model.
     preprocess : PreprocessConfig
         Crop applied to every frame.
+    cpu_parallel_min_points : int
+        On the CPU, a frame with fewer points than this is fused on one torch
+        intra-op thread (``torch.set_num_threads(1)`` for the call, the
+        caller's count restored after; 0: always the caller's count). Our
+        choice, 250,000: below it one pass over the points takes tens of
+        microseconds, about what handing half of it to a second thread costs,
+        and on cores shared with other processes every parallel op waits for
+        the second thread to be scheduled (100 k points, 2 threads: wall time
+        1.5-2x the CPU time under load; one thread also spends less CPU time).
     """
 
     length_m: float = 4.0
@@ -265,6 +276,7 @@ class ElevationMapConfig:
     seed_min_points: int = 3
     noise: StructuredLightNoise = field(default_factory=StructuredLightNoise)
     preprocess: PreprocessConfig = field(default_factory=PreprocessConfig)
+    cpu_parallel_min_points: int = 250_000
 
     def __post_init__(self) -> None:
         o = type(self).__name__
@@ -299,6 +311,9 @@ class ElevationMapConfig:
             raise ConfigError(f"{o}.noise: expected StructuredLightNoise")
         if not isinstance(self.preprocess, PreprocessConfig):
             raise ConfigError(f"{o}.preprocess: expected PreprocessConfig")
+        v = self.cpu_parallel_min_points
+        if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+            raise ConfigError(f"{o}.cpu_parallel_min_points must be an int >= 0, got {v!r}")
 
     @property
     def cells_per_side(self) -> int:
@@ -434,6 +449,7 @@ class ElevationMap:
         inner = torch.zeros((self._side, self._side), dtype=torch.bool, device=self._device)
         inner[1:-1, 1:-1] = True
         self._inner = inner.reshape(-1)
+        self._inner_cache: dict[torch.dtype, torch.Tensor] = {}
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -501,6 +517,15 @@ class ElevationMap:
             self._lane_cache = (torch.arange(n, dtype=torch.int32, device=self._device)
                                 % _LANES) * (2 * self._c1)
         return self._lane_cache[:n]
+
+    def _inner_as(self, dtype: torch.dtype) -> torch.Tensor:
+        """The inner-cell mask (c1,) as 1 / 0 of ``dtype``, cached (same-dtype products are
+        several times cheaper than products with a bool)."""
+        m = self._inner_cache.get(dtype)
+        if m is None:
+            m = self._inner.to(dtype)
+            self._inner_cache[dtype] = m
+        return m
 
     def _work(self, name: str, n: int, dtype: torch.dtype) -> torch.Tensor:
         """A reusable flat buffer of ``n`` elements (contents undefined).
@@ -668,10 +693,15 @@ class ElevationMap:
     # ----------------------------------------------------------------- update
 
     def _drop_uncertain(self) -> int:
-        bad = self._p > self._cfg.max_variance_m2
-        bad &= self._p < math.inf  # P is never NaN
-        n_bad = int(bad.sum())
-        if n_bad:
+        # max_variance_m2 < P < inf as 1.0 / 0.0 in float ops only (several times cheaper on
+        # the CPU than bool comparisons): P - P + P is P, or NaN where P is inf (never NaN).
+        v = torch.sub(self._p, self._p, out=self._work("drop", self._c1, self._dtype))
+        v += self._p
+        bad = torch.gt(v, self._cfg.max_variance_m2, out=v)
+        n_bad = 0
+        if float(bad.max()) > 0.0:  # rare: count and clear only then
+            bad = bad.bool()
+            n_bad = int(bad.sum())
             self._p.masked_fill_(bad, math.inf)
             self._h.masked_fill_(bad, 0.0)
             self._count.masked_fill_(bad, 0)
@@ -711,6 +741,18 @@ class ElevationMap:
             raise MapInputError(f"t_s must be finite, got {t_s!r}")
         if self._t_last is not None and t < self._t_last:
             raise MapInputError(f"t_s went backwards: {t} < {self._t_last}")
+        n_threads = torch.get_num_threads()
+        if (n_threads > 1 and self._device.type == "cpu"
+                and np.shape(frame.points)[0] < self._cfg.cpu_parallel_min_points):
+            torch.set_num_threads(1)
+            try:
+                return self._update(frame, robot_state, t)
+            finally:
+                torch.set_num_threads(n_threads)
+        return self._update(frame, robot_state, t)
+
+    def _update(self, frame: PointCloudFrame, robot_state: RobotState, t: float) -> UpdateStats:
+        """:meth:`update` after its argument checks."""
         cfg = self._cfg
         dt = 0.0 if self._t_last is None else t - self._t_last
         if dt > 0.0 and cfg.process_noise_m2_per_s > 0.0:
@@ -749,14 +791,18 @@ class ElevationMap:
         rows = self._work("rows", 4 * n_pts, dtype).view(4, n_pts)
         torch.mm(self._frame_matrix(rot), pts.T, out=rows)
         gx, gy, zr, depth = rows.unbind(0)
-        flags = self._work("flags", 2 * n_pts, torch.bool).view(2, n_pts)
-        keep, scratch = flags.unbind(0)
+        # The crop tests write 1.0 / 0.0 floats (a comparison that writes floats is ~4x
+        # cheaper on the CPU than one that writes bools), multiplied together, then converted
+        # to bools once for the span. The buffers are _fuse's "pair" rows, dead until then.
+        keep_f, scratch_f = self._work("pair", 2 * n_pts, dtype).view(2, n_pts).unbind(0)
         if weights is None:
-            depth_band_mask(pts, image_shape, pcfg, depth, out=keep, scratch=scratch)
+            depth_band_mask(pts, image_shape, pcfg, depth, out=keep_f, scratch=scratch_f)
         else:  # preprocess() has applied the band and the depth range
-            keep.fill_(True)
+            keep_f.fill_(1.0)
         # A comparison with NaN is false; a NaN coordinate makes the depth row NaN.
-        keep &= torch.le(zr, cfg.max_height_above_sensor_m, out=scratch)
+        keep_f *= torch.le(zr, cfg.max_height_above_sensor_m, out=scratch_f)
+        keep = self._work("flags", n_pts, torch.bool)
+        keep.copy_(keep_f)
         # Everything below runs on the span of points from the first kept one to the last
         # (a view, no copy): the rows of a depth image beyond max_depth_m or in the near band
         # are skipped whole. Points in the span that were dropped go to a border cell.
@@ -775,12 +821,14 @@ class ElevationMap:
         # points convert to indices that clamp into the border ring. Indices are int32 (half
         # the memory traffic of int64; index_select, index_add_ and bincount take them).
         rows[:2] += self._offset(sgx + 1.0, sgy + 1.0)
+        # Dropped points get grid x 0 (NaN stays NaN), i.e. row 0 of the padded grid: the
+        # border ring. (Ray ends at dropped points are unusable either way.)
+        rows[0] *= keep_f[lo:hi]
         ints = self._work("ints", 3 * m, torch.int32).view(3, m)
         ij = ints[:2]
         ij.copy_(rows[:2])  # truncation toward zero, as .to(torch.int32)
         ij.clamp_(0, self._n + 1)
         cell = torch.addcmul(ij[1], ij[0], self._side_t, out=ints[2])
-        cell *= keep  # dropped points go to cell 0, a border cell
         if crop_feet:
             self._crop_feet(pts, cell, keep, pose, robot_state)
 
@@ -857,8 +905,15 @@ class ElevationMap:
         # Per cell: the height a ray must pass below to conflict (-inf where invalid).
         # The tolerance is a fixed margin, not a multiple of sqrt(P): the variance of a cell
         # grows with each conflict, and a tolerance that grew with it would stop the clearing.
-        valid_h = torch.where(self._p < math.inf, self._h, -math.inf)
-        limit_c = valid_h - (tz + cfg.visibility_margin_m)
+        # Invalid cells get -_FAR instead of -inf (no ray comes near it) via a float mask:
+        # on the CPU a comparison that writes floats and an add are several times cheaper
+        # than a bool comparison and a where over all cells. Valid cells hold h exactly.
+        valid_h = torch.ge(self._p, math.inf, out=self._work("vis_cells", self._c1, self._dtype))
+        torch.add(self._h, valid_h, alpha=-_FAR, out=valid_h)
+        # No cell can conflict with the part of a ray above the highest stored surface (less
+        # the margin), so a descending ray is marched only from where it drops below it.
+        top = float(valid_h.max())
+        limit_c = valid_h.sub_(tz + cfg.visibility_margin_m)
         floor = limit_c.index_select(0, end)
         # sqrt as 1 / rsqrt: torch.sqrt goes through a threaded vector-math call even on a
         # thousand elements.
@@ -869,9 +924,6 @@ class ElevationMap:
         rays = torch.where(usable, rays, 0.0)
         dxy, dz = rays[:2], rays[2]
         length = torch.hypot(dxy[0], dxy[1])  # cells
-        # No cell can conflict with the part of a ray above the highest stored surface (less
-        # the margin), so a descending ray is marched only from where it drops below it.
-        top = float(valid_h.max())
         level = top - tz - cfg.visibility_margin_m
         t0 = torch.where(dz < 0.0, level / dz.clamp_max(-1e-9), 0.0).clamp_(0.0, 1.0)
         span = 1.0 - t0
@@ -884,17 +936,20 @@ class ElevationMap:
         # Highest point of the ray inside the cell that the sample falls in: a cell spans at
         # most sqrt(2) cells of the ray's xy length.
         ztop = torch.addcmul((_SQRT2 * slope)[:, None], dz[:, None], t)
-        far_from_end = torch.rsub(t, 1.0).mul_(length[:, None]) >= 1.0
+        far_from_end = torch.rsub(t, 1.0).mul_(length[:, None])
+        torch.ge(far_from_end, 1.0, out=far_from_end)  # 1.0 / 0.0
+        # Samples near the end (and all of an unused ray) get grid x 0: the border ring, whose
+        # cells are never valid, so they never conflict.
+        pxy[0] *= far_from_end
         cij = pxy.to(torch.int32).clamp_(0, self._n + 1)
         ci = torch.addcmul(cij[1], cij[0], self._side_t)
-        ci *= far_from_end  # outside samples (and unused rays) sit in the border ring
         conflict = ztop < limit_c.index_select(0, ci.view(-1)).view_as(ztop)
-        hit = torch.zeros(self._c1, dtype=torch.bool, device=self._device)
-        hit[ci.masked_select(conflict)] = True
-        hit &= self._inner
-        n_hit = int(hit.sum())
+        # The few cells seen through, each once (sorted: the same result on every device).
+        cells = torch.unique(ci.masked_select(conflict))
+        n_hit = int(cells.shape[0])
         if n_hit:
-            self._p.add_(hit, alpha=cfg.visibility_variance_m2)
+            self._p.index_add_(0, cells, torch.full((n_hit,), cfg.visibility_variance_m2,
+                                                    dtype=self._dtype, device=self._device))
         return n_hit
 
     def _fuse(self, cell: torch.Tensor, zr: torch.Tensor, r: torch.Tensor, wc: torch.Tensor,
@@ -916,7 +971,10 @@ class ElevationMap:
         # Gate (h - z)^2 <= g^2 (P + r), evaluated as (h - z)^2 / g^2 - P <= r.
         lhs = torch.index_select(self._p.neg(), 0, cell, out=pair[1])
         lhs.addcmul_(ne, ne, value=1.0 / g2)
-        acc = torch.le(lhs, r, out=self._work("acc", n_pts, torch.bool))
+        # The decision as 1.0 / 0.0 in place (a comparison that writes floats is ~4x cheaper
+        # on the CPU than one that writes bools), then as int32 in the dead ij rows.
+        ints = self._work("ints", 3 * n_pts, torch.int32).view(3, n_pts)
+        acc = ints[1].copy_(torch.le(lhs, r, out=lhs))
         # One bin index per point carries its cell, a lane and the gate decision:
         # cell + c1 (2 lane + accepted). One bincount gives the counts, one complex
         # index_add_ the sums of w and w (h - z), of accepted and rejected points alike.
@@ -925,42 +983,44 @@ class ElevationMap:
         # slot is a chain of dependent read-modify-writes (~2.5x slower on a CPU).
         lanes = _LANES if n_pts >= 8 * c1 else 1
         bins = 2 * lanes * c1
-        idx = self._work("ints", 3 * n_pts, torch.int32)[:n_pts]  # the ij rows are dead here
+        idx = ints[0]
         if lanes > 1:
             torch.add(self._lanes(n_pts), acc, alpha=c1, out=idx)
+            idx += cell
         else:
-            torch.mul(acc, c1, out=idx)
-        idx += cell
+            torch.add(cell, acc, alpha=c1, out=idx)
         torch.mul(w, ne, out=wc[:, 1])
         sums = self._work("bins", bins, _COMPLEX[self._dtype])
         sums.zero_()
         sums.index_add_(0, idx, torch.view_as_complex(wc))
         by_bin = torch.view_as_real(sums)  # (bins, 2): sum w, sum w (h - z)
         if weights is None:
-            counts = torch.bincount(idx, minlength=bins).to(self._dtype)
+            counts = torch.bincount(idx, minlength=bins)  # int64; converted per touched cell
         else:
             counts = torch.zeros(bins, dtype=self._dtype, device=self._device)
             counts.index_add_(0, idx, weights)
 
-        def by_gate(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-            """(all points, accepted points) per cell from per-bin sums ``x`` (bins, ...)."""
+        def by_gate(x: torch.Tensor) -> torch.Tensor:
+            """Per-bin sums ``x`` (bins, ...) as (rejected, accepted) per cell, (2, c1, ...)."""
             x = x.view(lanes, 2, c1, *x.shape[1:])
-            x = x.sum(dim=0) if lanes > 1 else x[0]
-            return x[0] + x[1], x[1]
+            return x.sum(dim=0) if lanes > 1 else x[0]
 
-        n_all_c, n_acc_c = by_gate(counts)
-        w_acc_c, wne_c = by_gate(by_bin)[1].unbind(1)
+        counts = by_gate(counts)
+        n_all_c = counts[0] + counts[1]
+        n_all_c *= self._inner_as(n_all_c.dtype)  # border cells (dropped points) are never touched
         # The cell logic runs on the cells this frame touched only (K of them), and writes
         # every touched cell back (unchanged where it neither fuses nor re-seeds).
-        seen = ((n_all_c > 0) & self._inner).nonzero().squeeze(1)
+        seen = n_all_c.nonzero().squeeze(1)
 
         def at(x: torch.Tensor) -> torch.Tensor:
             return x.index_select(0, seen)
 
-        n_all, n_acc_k, w_acc_k, wne_k = at(n_all_c), at(n_acc_c), at(w_acc_c), at(wne_c)
+        n_rej_k, n_acc_k = counts.index_select(1, seen).to(self._dtype).unbind(0)
+        n_all = n_rej_k + n_acc_k
+        w_acc_k, wne_k = at(by_gate(by_bin)[1]).unbind(1)
         p_k, h_k = at(self._p), at(self._h)
         valid = p_k < math.inf
-        n_rej = n_all - n_acc_k
+        n_rej = n_rej_k
         # Frames in a row in which the rejected points outnumbered the accepted ones, and
         # the rejected points of those frames.
         disagree = n_rej > n_acc_k
@@ -988,12 +1048,13 @@ class ElevationMap:
         n_seed_acc = 0.0
         if seed is not None:
             cells, h_s, p_s, n_s = seed
-            self._h[cells] = h_s
-            self._p[cells] = p_s
-            self._count[cells] = n_s.round().to(torch.int32)
-            self._t_cell[cells] = t
-            self._rej[cells] = 0.0
-            self._rej_frames[cells] = 0
+            cells = cells.long()
+            self._h.index_copy_(0, cells, h_s)
+            self._p.index_copy_(0, cells, p_s)
+            self._count.index_copy_(0, cells, n_s.round().to(torch.int32))
+            self._t_cell.index_fill_(0, cells, t)
+            self._rej.index_fill_(0, cells, 0.0)
+            self._rej_frames.index_fill_(0, cells, 0)
             n_seed_acc = n_s.sum()
         tally = torch.stack([fuse.sum().to(self._dtype), n_acc_f.sum(),
                              reseed.sum().to(self._dtype), n_all.sum(),
@@ -1015,16 +1076,19 @@ class ElevationMap:
         idx = self._flagged(reseed, cell)
         if idx.numel() == 0:
             return None
-        c2, z2 = cell[idx], zr[idx]
+        # index_select throughout: indexing with a tensor (x[i]) costs several times more
+        # per call on these few hundred points.
+        c2, z2 = cell.index_select(0, idx), zr.index_select(0, idx)
         o1 = torch.argsort(z2, stable=True)
-        o2 = torch.argsort(c2[o1], stable=True)
-        perm = idx[o1[o2]]
-        cs, zs, rs, ws = cell[perm], zr[perm], r[perm], w[perm]
+        o2 = torch.argsort(c2.index_select(0, o1), stable=True)
+        perm = idx.index_select(0, o1.index_select(0, o2))
+        cs, zs = cell.index_select(0, perm), zr.index_select(0, perm)
+        rs, ws = r.index_select(0, perm), w.index_select(0, perm)
         cells, seg_n = torch.unique_consecutive(cs, return_counts=True)
         starts = torch.cumsum(seg_n, 0) - seg_n
-        med = zs[starts + (seg_n - 1) // 2]
+        med = zs.index_select(0, starts + (seg_n - 1) // 2)
         seg = torch.repeat_interleave(torch.arange(cells.shape[0], device=self._device), seg_n)
-        d = zs - med[seg]
+        d = zs - med.index_select(0, seg)
         acc = (d * d) <= rs * (2.0 * cfg.mahalanobis_gate**2)
         wa = ws * acc
         zk = torch.zeros(cells.shape[0], dtype=self._dtype, device=self._device)
@@ -1032,7 +1096,7 @@ class ElevationMap:
             na = acc.to(self._dtype)
             n_tot = seg_n.to(self._dtype)
         else:
-            wp = weights[perm]
+            wp = weights.index_select(0, perm)
             na = wp * acc
             n_tot = zk.index_add(0, seg, wp)
         w_sum = zk.index_add(0, seg, wa)
