@@ -34,13 +34,18 @@ Algorithm
   parent-feasible ``z`` (first-order optimality); minimised over ``z`` with
   the step in the half-space ``a' p <= c`` of a row of polygon ``i`` this is
   ``1/2 max(0, a' p_j* - c)^2 / (a' S_j a)`` with ``S_j = E_j H^-1 E_j'``,
-  and ``delta_i`` is the largest over the polygon's rows. A node's children
-  are one sibling group in the queue (sorted by key, built lazily).
-  Once the search has used a few QPs, children that provably violate the
-  footstep-only rows (no crossing) or the footstep bounds (end-of-swing
-  box) on every point of their polygon are dropped (before that, DAQP
-  rejects such a child with one QP). Far footholds are thus pruned without
-  ever solving their QP.
+  and ``delta_i`` is the largest over the polygon's rows. When the parent
+  was solved by DAQP, each row also gets a dual bound from the parent's
+  active rows and multipliers (``_Geometry._dual_rows``): the parent's
+  active set held as equalities makes moving the step far dearer when the
+  CoM box (its slack) is active, and the multipliers' signs limit how far
+  that holds. The larger bound is the key. A node's children are one
+  sibling group in the queue (sorted by key, built lazily), so far
+  footholds are pruned without ever solving their QP; a child no point of
+  its polygon can satisfy (no crossing, end-of-swing box) is rejected by
+  DAQP with one QP when popped.
+* The first guess (the previous solve's assignment) is solved as a leaf
+  once the search has processed one node without finding an incumbent.
 * Nodes are expanded best first; the search stops when the smallest key is
   no better than the incumbent (relative tolerance ``rel_tol``): the
   incumbent is then optimal.
@@ -51,7 +56,8 @@ Algorithm
 
 QPs are solved with DAQP (a dual active-set solver) through one
 ``daqp.Model`` per solve that holds every foothold row; a node switches rows
-on and off through their bounds and starts from its parent's working set
+on and off through DAQP's ``IMMUTABLE`` sense flag (an inactive immutable
+row is never added to the working set) and starts from its parent's working set
 (warm start; a child only adds rows, so the parent's active set stays
 valid), and stops as soon as its dual objective, a lower bound on the QP's
 optimum, passes the incumbent (``fval_bound``). DAQP's own mixed-binary
@@ -86,8 +92,6 @@ _DAQP_OK = (1, 2)
 _DAQP_INFEASIBLE = -1
 #: DAQP ``sense`` flag of a constraint whose working-set state is fixed.
 _DAQP_IMMUTABLE = 4
-#: QPs after which the search filters children geometrically (see ``solve_bnb``).
-_FILTER_AFTER_QPS = 1000
 
 
 def _next_in_group(starts: np.ndarray) -> np.ndarray:
@@ -395,12 +399,14 @@ class CondensedMIQP:
         if "h_solves" not in self._rows:
             rhs = _selector(self.nz, self.p_cols).copy()
             np.negative(self.f, out=rhs[:, 0])
-            self._rows["h_solves"] = np.linalg.solve(self.H, rhs)
+            _, X, info = _dposv(self.H, rhs)
+            self._rows["h_solves"] = X if info == 0 else np.linalg.solve(self.H, rhs)
         return self._rows["h_solves"]
 
     def h_inverse(self) -> np.ndarray:
         """``H^-1`` (nz, nz), symmetric (cached)."""
         if "h_inv" not in self._rows:
+            # (np.linalg.inv: SciPy's LAPACK goes multi-threaded on 32 right-hand sides.)
             Hi = np.linalg.inv(self.H)
             Hi += Hi.T
             Hi *= 0.5
@@ -644,24 +650,16 @@ def solve_assignment(
 
 
 class _Geometry:
-    """Per-solve data for child bounds and cheap infeasibility tests.
+    """Per-solve data for the child bounds (:meth:`deltas`).
 
-    * ``delta(j, p)``: for each foothold, ``max_r 1/2 max(0, a_r' p - c_r)^2 /
-      (a_r' S_j a_r)`` over its rows ``r``: the minimum of the quadratic lower
-      model ``1/2 (q - p)' S_j^-1 (q - p)`` over the half-space of row ``r``
-      alone, so a valid lower bound on its minimum over the polygon. (The
-      exact projection onto the polygon is tighter near corners; measured on
-      the benchmark instances it saved under 3 % of the QPs and cost more than
-      it saved.)
-    * ``feasible(assign, j)``: which footholds can host step ``j`` given the
-      other assigned steps, by the rows of ``G`` that involve footsteps only
-      (no crossing) and the simple bounds on footsteps (end-of-swing box),
-      each tested on the polygons' extreme values. Only provably infeasible
-      children are removed. Polygon corners are recomputed from the
-      half-spaces (intersections of consecutive rows) so the test never
-      depends on a vertex list that might disagree with the rows; a foothold
-      whose rows do not form such a cycle (``ok`` False) is never filtered.
-      Built on first use.
+    The half-space bound of a foothold for a step ``j`` now at ``p`` is
+    ``max_r 1/2 max(0, a_r' p - c_r)^2 / (a_r' S_j a_r)`` over its rows
+    ``r``: the minimum of the quadratic lower model ``1/2 (q - p)' S_j^-1 (q
+    - p)`` over the half-space of row ``r`` alone, so a valid lower bound on
+    its minimum over the polygon. (The exact projection onto the polygon is
+    tighter near corners; measured on the benchmark instances it saved under
+    3 % of the QPs and cost more than it saved.) :meth:`_dual_rows` adds the
+    parent's active rows to it.
     """
 
     def __init__(self, prob: CondensedMIQP, S_metric: np.ndarray) -> None:
@@ -677,69 +675,7 @@ class _Geometry:
         # Floor of the dual bounds' curvature (a rounding guard; a larger q only weakens).
         self.q_floor = 1e-6 * q_free
         self.S_list = coef.tolist()
-        self._feas_ready = False
-        self._ball: tuple[list[float], float] | None = None
-        # Leaves use the corner ball only once the corners exist.
-        self._ball_done = prob.n_footholds == 0
-
-    def _feasibility_data(self) -> None:
-        prob = self.prob
-        S = prob.n_steps
-        V, ok = prob.corners()
-        self.V, self.ok = V, ok
-        self.all_ok = bool(np.all(ok))
-        # Footstep-only rows of G and their per-step coefficients.
-        if prob.step_rows is not None:
-            rows = prob.step_rows
-        else:
-            pc = prob.p_cols.reshape(-1)
-            other = np.ones(prob.nz, dtype=bool)
-            other[pc] = False
-            rows = np.flatnonzero(~np.any(prob.G[:, other] != 0.0, axis=1)
-                                  & np.any(prob.G[:, pc] != 0.0, axis=1))
-        self.fs_bl, self.fs_bu = prob.bl[rows], prob.bu[rows]
-        # mn/mx[r, j, i]: extremes of row r's step-j term over polygon i.
-        w = prob.G[rows][:, prob.p_cols.reshape(-1)].reshape(rows.shape[0], S, 2)
-        self.uses = np.any(w != 0.0, axis=2)
-        vals = w @ V.T  # (rows, S, corners)
-        self.mn = np.minimum.reduceat(vals, self.starts, axis=2)
-        self.mx = np.maximum.reduceat(vals, self.starts, axis=2)
-        self.ext_min = np.minimum.reduceat(V, self.starts, axis=0)  # (nf, 2)
-        self.ext_max = np.maximum.reduceat(V, self.starts, axis=0)
-        if not self.all_ok:
-            bad = ~ok
-            self.mn[:, :, bad] = -np.inf
-            self.mx[:, :, bad] = np.inf
-            self.ext_min[bad] = -np.inf
-            self.ext_max[bad] = np.inf
-        self._feas_ready = True
-
-    @property
-    def filter_ready(self) -> bool:
-        """Whether the corner data of :meth:`feasible` has been computed."""
-        return self._feas_ready
-
-    @property
-    def ball(self) -> tuple[list[float], float] | None:
-        """``(centre, radius)`` of a ball holding every foothold corner in 3D.
-
-        None when unusable or while the corners have not been computed (they
-        are not computed for it).
-        """
-        if not self._feas_ready:
-            return None
-        if not self._ball_done:
-            self._ball_done = True
-            if self.all_ok:
-                prob = self.prob
-                owner = np.repeat(np.arange(prob.n_footholds), np.diff(prob.row_start))
-                n = prob.normal[owner]
-                h = (prob.offset[owner] - np.einsum("ij,ij->i", n[:, :2], self.V)) / n[:, 2]
-                P3 = np.column_stack([self.V, h])
-                centre = 0.5 * (P3.min(axis=0) + P3.max(axis=0))
-                self._ball = (centre.tolist(),
-                              float(np.sqrt(np.max(np.sum((P3 - centre) ** 2, axis=1)))))
-        return self._ball
+        self._per_free: dict[tuple[int, ...], tuple] = {}
 
     def deltas(self, free: list[int], z: np.ndarray, lam: np.ndarray | None = None,
                rows: np.ndarray | None = None) -> np.ndarray:
@@ -752,15 +688,22 @@ class _Geometry:
         of :meth:`_dual_rows`, and the larger is kept.
         """
         prob = self.prob
-        v = z[prob.p_cols[free]] @ prob.Fs.T  # (nfree, R): a' p_j - c per row
+        key = tuple(free)
+        per = self._per_free.get(key)
+        if per is None:
+            cols = prob.p_cols[free]
+            per = (cols, cols.reshape(-1), self.inv_curv[free], self.q_floor[free],
+                   [self.S_list[j] for j in free])
+            self._per_free[key] = per
+        v = z[per[0]] @ prob.Fs.T  # (nfree, R): a' p_j - c per row
         v -= prob.cs
         np.maximum(v, 0.0, out=v)
         out = v * v
-        out *= self.inv_curv[free]
+        out *= per[2]
         if lam is not None and rows is not None:
             act = np.flatnonzero(lam)
             if act.size:
-                dual = self._dual_rows(free, v, lam[act], rows[act])
+                dual = self._dual_rows(per, v, lam[act], rows[act])
                 if dual is not None:
                     np.maximum(out, dual, out=out)
         out = np.maximum.reduceat(out, self.starts, axis=1)
@@ -769,32 +712,30 @@ class _Geometry:
         out -= 1e-12
         return out
 
-    def _dual_rows(self, free: list[int], v: np.ndarray, lam: np.ndarray,
+    def _dual_rows(self, per: tuple, v: np.ndarray, lam: np.ndarray,
                    Aw: np.ndarray) -> np.ndarray | None:
         """Per-row dual bounds (nfree, R) from the parent's active rows, or None.
 
-        The parent QP ``min 1/2 z'Hz + f'z`` over its rows has the active rows
-        ``Aw z <= bw`` (signs folded so every multiplier ``y0 = |lam| > 0``).
-        Dropping the inactive rows and adding a foothold row ``a' p_j <= c``
-        relaxes the child, so any dual-feasible ``(y, t) >= 0`` of that small
-        problem bounds it. Along ``y = y0 + t Y a``, with ``Y`` the
-        least-norm multiplier change ``-(Aw H^-1 Aw')^-1 Aw H^-1 E_j'`` (the
-        active rows held as equalities), the dual value is exactly
-        ``parent + t v - t^2 q / 2`` with ``v = a' p_j* - c`` and ``q = || Aw'
-        Y a + E_j' a ||^2_{H^-1}``; ``y >= 0`` holds for ``t <= 1/g``, ``g =
-        max_k (-(Y a)_k / y0_k)``. The best such ``t`` gives ``t v - t^2 q /
-        2`` at ``t = v / max(q, v g)``. With ``Y = 0`` this is the half-space
-        bound; the active CoM-box rows (the slack) make ``q`` much smaller
-        than ``a' S_j a``, so the bound is much tighter where the parent
-        leans on the box.
+        The parent QP ``min 1/2 z'Hz + f'z`` has the active rows ``Aw z = bw``
+        with multipliers ``lam`` (DAQP's signs: ``> 0`` at an upper bound,
+        ``< 0`` at a lower one). Dropping the inactive rows and adding a
+        foothold row ``a' p_j <= c`` relaxes the child, so any dual-feasible
+        point of that small problem bounds it. Along ``y = lam + t Y a``, with
+        ``Y = -(Aw H^-1 Aw')^-1 Aw H^-1 E_j'`` the least-norm multiplier
+        change (the active rows held as equalities), the dual value is
+        exactly ``parent + t v - t^2 q / 2`` with ``v = a' p_j* - c`` and ``q
+        = || Aw' Y a + E_j' a ||^2_{H^-1}`` (the parent's stationarity and
+        complementarity cancel the rest). The multipliers keep their signs
+        while ``1 + t (Y a)_k / lam_k >= 0``, i.e. for ``t <= 1/g`` with ``g =
+        max_k (-(Y a)_k / lam_k)``; the best such ``t``, ``v / max(q, v g)``,
+        gives the bound. With ``Y = 0`` it is the half-space bound; where the
+        parent leans on the CoM box (the slack active), ``q`` is far below
+        ``a' S_j a`` and the bound far tighter.
         """
         prob = self.prob
-        neg = lam < 0.0
-        Aw[neg] *= -1.0
-        y0 = np.abs(lam)
         HA = Aw @ prob.h_inverse()  # (k, nz)
         Mw = HA @ Aw.T
-        B = HA[:, prob.p_cols[free].reshape(-1)]  # (k, 2 nfree)
+        B = HA[:, per[1]]  # (k, 2 nfree)
         _, Y, info = _dposv(Mw, B)
         if info != 0:
             return None
@@ -804,15 +745,15 @@ class _Geometry:
         P += B
         Cl = (B.T @ Y + Y.T @ P).tolist()
         coef = []
-        for f, j in enumerate(free):
+        for f, Sj in enumerate(per[4]):
             a, b = 2 * f, 2 * f + 1
-            Sj = self.S_list[j]
             coef.append([Sj[0] + Cl[a][a], Sj[1] + 0.5 * (Cl[a][b] + Cl[b][a]),
                          Sj[2] + Cl[b][b]])
         q = np.array(coef) @ self.quad  # (nfree, R)
-        np.maximum(q, self.q_floor[free], out=q)
-        Y /= y0[:, None]
-        g = np.matmul(prob.Fs, Y.T.reshape(len(free), 2, -1)).min(axis=2)  # -g, (nfree, R)
+        np.maximum(q, per[3], out=q)
+        Y /= lam[:, None]
+        # g: min_k (Y a)_k / lam_k per free step and row (negated below).
+        g = np.matmul(prob.Fs, Y.T.reshape(v.shape[0], 2, -1)).min(axis=2)
         g *= v
         np.negative(g, out=g)
         t = np.maximum(q, g, out=g)
@@ -822,33 +763,6 @@ class _Geometry:
         q += v
         q *= t
         return q
-
-    def feasible(self, assign: Sequence[int], j: int) -> np.ndarray:
-        """Footholds (nf,) bool that step ``j`` may use given the assigned steps."""
-        if not self._feas_ready:
-            self._feasibility_data()
-        prob = self.prob
-        tol = 1e-9
-        cols = prob.p_cols[j]
-        lb, ub = prob.lb[cols], prob.ub[cols]
-        ok = np.all(self.ext_min <= ub + tol, axis=1) & np.all(self.ext_max >= lb - tol, axis=1)
-        if self.fs_bl.shape[0]:
-            lo = np.zeros(self.fs_bl.shape[0])
-            hi = np.zeros(self.fs_bl.shape[0])
-            for jj, a in enumerate(assign):
-                if jj == j:
-                    continue
-                if a >= 0:
-                    lo += self.mn[:, jj, a]
-                    hi += self.mx[:, jj, a]
-                else:
-                    lo[self.uses[:, jj]] = -np.inf
-                    hi[self.uses[:, jj]] = np.inf
-            lo_i = lo[:, None] + self.mn[:, j]
-            hi_i = hi[:, None] + self.mx[:, j]
-            ok &= np.all((lo_i <= self.fs_bu[:, None] + tol)
-                         & (hi_i >= self.fs_bl[:, None] - tol), axis=0)
-        return ok
 
 
 def solve_bnb(
@@ -1008,10 +922,9 @@ def solve_bnb(
     # assignment, branching step, children as (key, foothold) sorted by key, position of
     # the next child, parent's DAQP working set, inherited bounds). A group is pushed
     # back with its next child's key when one is popped, so children that the incumbent
-    # prunes are never materialised. The last item holds the group's geometric filter
-    # (None until it is computed).
+    # prunes are never materialised.
     Group = tuple[float, int, tuple[int, ...], int, list[tuple[float, int]], int,
-                  "np.ndarray | None", "np.ndarray | None", list[list[bool] | None]]
+                  "np.ndarray | None", "np.ndarray | None"]
     heap: list[Group] = []
 
     def branch(assign: tuple[int, ...], z: np.ndarray, cost: float,
@@ -1041,28 +954,19 @@ def solve_bnb(
             if m > far:
                 far, j = m, jj
         keys = bounds[j].tolist()
-        state: list[list[bool] | None] = [None]
-        if filter_on():
-            allowed = geo.feasible(assign, j).tolist()
-            state[0] = allowed
-            children = sorted((k, i) for i, k in enumerate(keys) if allowed[i] and k < limit)
-        else:
-            children = sorted((k, i) for i, k in enumerate(keys) if k < limit)
+        # A child that no foothold point can host (no crossing, end-of-swing box) is
+        # rejected by DAQP with one QP when popped (cheaper than a geometric filter here).
+        children = sorted((k, i) for i, k in enumerate(keys) if k < limit)
         if children:
             counter += 1
             heapq.heappush(heap, (children[0][0], counter, assign, j, children, 0, warm,
-                                  bounds, state))
-
-    def filter_on() -> bool:
-        # The geometric child filter needs the polygon corners; easy instances (closed
-        # within a few QPs) never pay for them, DAQP rejects an infeasible child instead.
-        return qp_count() >= _FILTER_AFTER_QPS or bool(geo_cache and geo_cache[0].filter_ready)
+                                  bounds))
 
     branch(unassigned, z_root, root_cost, None, root_lam)
     limit = cutoff()
     while heap:
         entry = heapq.heappop(heap)
-        key, _, parent, j, children, pos, warm, inherited, state = entry
+        key, _, parent, j, children, pos, warm, inherited = entry
         if key >= limit:
             heap.clear()
             break
@@ -1086,18 +990,14 @@ def solve_bnb(
         if pos + 1 < len(children):
             counter += 1
             heapq.heappush(heap, (children[pos + 1][0], counter, parent, j, children, pos + 1,
-                                  warm, inherited, state))
-        if state[0] is None and filter_on():
-            state[0] = geometry().feasible(parent, j).tolist()
-        if state[0] is not None and not state[0][children[pos][1]]:
-            continue
+                                  warm, inherited))
         assign = parent[:j] + (children[pos][1],) + parent[j + 1:]
         nodes += 1
         is_leaf = -1 not in assign
         if is_leaf and assign in solved_leaves:
             continue
         if is_leaf:
-            z, cost = node_solver().solve_exact_leaf(assign, warm, geometry().ball, limit)
+            z, cost = node_solver().solve_exact_leaf(assign, warm, cutoff=limit)
         else:
             z, cost = node_solver().solve(assign, warm, limit)
         lam = node_solver().last_lam
