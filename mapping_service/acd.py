@@ -386,15 +386,16 @@ def _insert_points(ring: np.ndarray, hits: list[tuple[int, float, np.ndarray]]
     return new_ring, idx
 
 
-def _splice_hole_cut(poly: Polygon, hole_k: int, hit_pairs) -> list[Polygon] | None:
+def _splice_hole_cut(poly: Polygon, hole_k: int, hit_pairs, ext: np.ndarray,
+                     holes: list[np.ndarray], hole_rings: np.ndarray) -> list[Polygon] | None:
     """Split ``poly`` by two chords from hole ``hole_k`` to the exterior, splicing rings.
 
     ``hit_pairs`` is [((hole edge, s, q), (exterior edge, s, p)) for the two
-    chords], on the CCW-exterior / CW-hole orientation of ``poly``.
+    chords], on the CCW-exterior / CW-hole orientation of ``poly``; ``ext``
+    and ``holes`` are its rings' coordinates without the closing repeat and
+    ``hole_rings`` its interior LinearRings (reused as the pieces' holes).
     Returns None when the splice does not apply (the caller falls back).
     """
-    ext = shapely.get_coordinates(poly.exterior)[:-1]
-    holes = [shapely.get_coordinates(h)[:-1] for h in poly.interiors]
     hole = holes[hole_k]
     o = _insert_points(ext, [hit_pairs[0][1], hit_pairs[1][1]])
     h = _insert_points(hole, [hit_pairs[0][0], hit_pairs[1][0]])
@@ -405,15 +406,14 @@ def _splice_hole_cut(poly: Polygon, hole_k: int, hit_pairs) -> list[Polygon] | N
     ring_a = np.concatenate([_cyclic(o_ring, a1, a2), _cyclic(h_ring, b2, b1)])
     ring_b = np.concatenate([_cyclic(o_ring, a2, a1), _cyclic(h_ring, b1, b2)])
     pa, pb = Polygon(ring_a), Polygon(ring_b)
-    others = [holes[k] for k in range(len(holes)) if k != hole_k]
-    ha, hb = [], []
-    if others:
-        first = np.array([other[0] for other in others])
-        in_a = shapely.contains_xy(pa, first[:, 0], first[:, 1]).tolist()
-        for other, ia in zip(others, in_a, strict=True):
-            (ha if ia else hb).append(other)
-    pa = Polygon(ring_a, ha)
-    pb = Polygon(ring_b, hb)
+    others = np.array([k for k in range(len(holes)) if k != hole_k], dtype=np.intp)
+    in_a = np.zeros(others.size, dtype=bool)
+    if others.size:
+        first = np.array([holes[k][0] for k in others.tolist()])
+        in_a = shapely.contains_xy(pa, first[:, 0], first[:, 1])
+    # The other holes go, as the same LinearRings, to the piece holding their first point.
+    pa = shapely.polygons(shapely.linearrings(ring_a), holes=hole_rings[others[in_a]])
+    pb = shapely.polygons(shapely.linearrings(ring_b), holes=hole_rings[others[~in_a]])
     if not (pa.is_valid and pb.is_valid) or pa.area <= 0 or pb.area <= 0:
         return None
     if abs(pa.area + pb.area - poly.area) > 1e-9 * poly.area:
@@ -424,19 +424,31 @@ def _splice_hole_cut(poly: Polygon, hole_k: int, hit_pairs) -> list[Polygon] | N
 def _hole_cut(poly: Polygon) -> list[Polygon]:
     """Split a polygon with holes through its largest hole by two collinear chords."""
     poly = orient(poly, 1.0)
-    holes = [Polygon(h) for h in poly.interiors]
-    hole_k = max(range(len(holes)), key=lambda k: holes[k].area)
-    hole = holes[hole_k]
+    # Every ring's coordinates in one call (exterior first, closing repeats included),
+    # and the holes' areas in one vectorised call: no shapely object per hole.
+    rings_g = shapely.get_rings(poly)
+    coords, ring_id = shapely.get_coordinates(rings_g, return_index=True)
+    n_rings = rings_g.shape[0]
+    counts = np.bincount(ring_id, minlength=n_rings)
+    starts = np.concatenate(([0], np.cumsum(counts)[:-1]))
+    hole_rings = rings_g[1:]
+    hole_polys = shapely.polygons(hole_rings)
+    hole_k = int(np.argmax(shapely.area(hole_polys)))  # the first of equal largest
+    hole = hole_polys[hole_k]
     c = np.asarray(hole.centroid.coords[0])
     if not hole.contains(shapely.geometry.Point(c)):
         c = np.asarray(hole.representative_point().coords[0])
-    rings = [np.asarray(poly.exterior.coords)] + [np.asarray(h.coords) for h in poly.interiors]
-    a = np.concatenate([r[:-1] for r in rings])
-    b = np.concatenate([r[1:] for r in rings])
+    last = np.zeros(coords.shape[0], dtype=bool)
+    last[starts + counts - 1] = True
+    first_pt = np.zeros(coords.shape[0], dtype=bool)
+    first_pt[starts] = True
+    a = coords[~last]
+    b = coords[~first_pt]
     # Ring of each edge, and the edge's index within its ring.
-    sizes = [r.shape[0] - 1 for r in rings]
-    ring_of_edge = np.repeat(np.arange(len(rings)), sizes)
-    local = np.concatenate([np.arange(m) for m in sizes])
+    ring_of_edge = ring_id[~last]
+    local = np.arange(a.shape[0]) - np.repeat(starts - np.arange(n_rings), counts - 1)
+    open_rings = [coords[s:s + m - 1] for s, m in zip(starts.tolist(), counts.tolist(),
+                                                      strict=True)]
     scale = math.sqrt(max(poly.area, 1e-18))
     options = []
     # Every direction and its opposite against every edge at once: rows 2k and 2k + 1.
@@ -471,7 +483,8 @@ def _hole_cut(poly: Polygon) -> list[Polygon]:
             pairs = [((int(local[f]), float(np.clip(sp[f], 0, 1)), q),
                       (int(local[g]), float(np.clip(sp[g], 0, 1)), p2))
                      for (f, g, sp), (q, p2) in zip(hits, chords, strict=True)]
-            out = _splice_hole_cut(poly, hole_k, pairs)
+            out = _splice_hole_cut(poly, hole_k, pairs, open_rings[0], open_rings[1:],
+                                   hole_rings)
             if out is not None:
                 return out
         ext = 1e-7 * scale

@@ -712,7 +712,9 @@ def _break_diagonal_contacts(mask: np.ndarray) -> np.ndarray:
     pairs occur on ragged fringes, not along clean tread edges.
     """
     t = np.asarray(mask, dtype=bool)
-    for _ in range(64):
+    # Every pass that finds a contact drops at least one cell, so this ends (and ends
+    # contact-free, which _component_outline's contact_free relies on).
+    while True:
         a, b, c, d = t[:-1, :-1], t[:-1, 1:], t[1:, :-1], t[1:, 1:]
         main = a & d & ~b & ~c
         anti = b & c & ~a & ~d
@@ -732,7 +734,6 @@ def _break_diagonal_contacts(mask: np.ndarray) -> np.ndarray:
         i, j = i[still], j[still]
         drop_b = nb[i, j + 1] <= nb[i + 1, j]
         t[np.where(drop_b, i, i + 1), np.where(drop_b, j + 1, j)] = False
-    return t
 
 
 def _lattice_rings(contours: tuple, lat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -790,7 +791,7 @@ def _lattice_rings(contours: tuple, lat: np.ndarray) -> tuple[np.ndarray, np.nda
 
 
 def _component_outline(
-    comp: np.ndarray, i0: int, j0: int, geometry: GridGeometry
+    comp: np.ndarray, i0: int, j0: int, geometry: GridGeometry, contact_free: bool = False
 ) -> Polygon | MultiPolygon | None:
     """Exact union of a component's cell squares as shapely geometry (map frame).
 
@@ -799,7 +800,10 @@ def _component_outline(
     even indices from 2, corners at odd ones) and dilated by one lattice
     step, so each cell becomes its closed square and every boundary runs
     along cell edges (see :func:`_lattice_ring`; all rings are converted at
-    once by :func:`_lattice_rings`).
+    once by :func:`_lattice_rings`). ``contact_free=True`` states that no two
+    cells of ``comp`` touch only at a corner (as after
+    :func:`_break_diagonal_contacts`): a single traced ring then has no
+    pinch point and is simple, so its validity test is skipped.
     """
     h, w = comp.shape
     lat = np.zeros((2 * h + 3, 2 * w + 3), np.uint8)
@@ -820,7 +824,7 @@ def _component_outline(
         ij[:, 0] = i0 + (pq[:, 0] - 2.0) * 0.5
         ij[:, 1] = j0 + (pq[:, 1] - 2.0) * 0.5
         poly = shapely.polygons(geometry.index_to_xy(ij))
-        return poly if poly.is_valid else shapely.make_valid(poly)
+        return poly if contact_free or poly.is_valid else shapely.make_valid(poly)
     pq, rid = _lattice_rings(contours, lat)
     # Lattice (row p, col q) -> continuous grid index i = i0 + (p - 2) / 2.
     ij = np.empty_like(pq)
@@ -1298,7 +1302,8 @@ def extract_regions(
                     if hit is not None:
                         pending.append((new_lab, hit[0], n, b, rms, n_cells, key, hit[1]))
                         continue
-                outline = _component_outline(trace, y0, x0, geometry)
+                # Contact-free: broken above, or none in the whole-map search (see touch).
+                outline = _component_outline(trace, y0, x0, geometry, contact_free=True)
                 if outline is None:
                     continue
                 pending.append((new_lab, outline, n, b, rms, n_cells, key, None))

@@ -669,3 +669,45 @@ def test_split_planes_match_the_round_by_round_reference(seed: int) -> None:
         np.testing.assert_array_equal(i1, i2)
         np.testing.assert_allclose(n1, n2, rtol=0, atol=1e-12)
         assert b1 == pytest.approx(b2, abs=1e-12) and r1 == pytest.approx(r2, abs=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_extract_regions_outlines_are_valid_without_checks(seed: int) -> None:
+    """The traced cell sets are contact-free, so the outlines whose validity test is
+    skipped (single rings) are valid, and each is the exact union of its cells."""
+    import shapely as shp
+
+    import mapping_service.segmentation as seg
+
+    rng = np.random.default_rng(seed)
+    n = 90
+    # Separate discs with ragged fringes: many corner-only contacts between safe cells.
+    ii, jj = np.mgrid[0:n, 0:n]
+    safe = np.zeros((n, n), dtype=bool)
+    for ci in (15, 45, 75):
+        for cj in (15, 45, 75):
+            r = rng.uniform(6.0, 10.0)
+            dist = np.hypot(ii - ci + rng.uniform(-2, 2), jj - cj + rng.uniform(-2, 2))
+            safe |= (dist <= r) | ((dist <= r + 2.5) & (rng.random((n, n)) < 0.4))
+    geom = GridGeometry.grid_map((n, n), RES, (0.0, 0.0))
+    calls = []
+    real = seg._component_outline
+
+    def spy(comp, i0, j0, geometry, contact_free=False):
+        out = real(comp, i0, j0, geometry, contact_free)
+        calls.append((comp.copy(), i0, j0, contact_free, out))
+        return out
+
+    seg._component_outline = spy
+    try:
+        seg.extract_regions(safe, np.zeros((n, n)), geom, seg.RegionConfig(margin_m=0.0))
+    finally:
+        seg._component_outline = real
+    single = [c for c in calls if c[4] is not None and c[4].geom_type == "Polygon"
+              and len(c[4].interiors) == 0]
+    assert len(single) >= 3
+    for comp, _i0, _j0, contact_free, out in calls:
+        a, b, c, d = comp[:-1, :-1], comp[:-1, 1:], comp[1:, :-1], comp[1:, 1:]
+        assert not (contact_free and (np.any(a & d & ~b & ~c) or np.any(b & c & ~a & ~d)))
+        assert out is not None and shp.is_valid(out)
+        assert out.area == pytest.approx(comp.sum() * RES * RES, rel=1e-12)
