@@ -36,7 +36,9 @@ import logging
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
+import daqp
 import numpy as np
 import pinocchio as pin
 
@@ -62,6 +64,7 @@ __all__ = [
 logger = logging.getLogger(__name__)
 
 _EYE3 = np.eye(3)
+_SIDES = ("left", "right")
 
 
 @dataclass(frozen=True)
@@ -82,11 +85,21 @@ class TaskGains:
         object.__setattr__(self, "_w", np.array(self.weight, dtype=np.float64))
         object.__setattr__(self, "_kp", np.array(self.kp, dtype=np.float64))
         object.__setattr__(self, "_kd", np.array(self.kd, dtype=np.float64))
+        object.__setattr__(self, "_kp0", float(self.kp[0]))
+        object.__setattr__(self, "_kd0", float(self.kd[0]))
 
     def accel(self, err: np.ndarray, derr: np.ndarray, ff: np.ndarray | float = 0.0
               ) -> np.ndarray:
         """``ff + Kp err + Kd derr``."""
         return ff + self._kp * err + self._kd * derr  # type: ignore[attr-defined, no-any-return]
+
+    def accel1(self, err: float, derr: float) -> np.ndarray:
+        """(1,) ``Kp err + Kd derr`` of a one-axis task from scalars.
+
+        The same floating-point operations as :meth:`accel` on (1,) arrays with
+        ``ff = 0``, without building the arrays.
+        """
+        return np.array([0.0 + self._kp0 * err + self._kd0 * derr])  # type: ignore[attr-defined]
 
     @property
     def w(self) -> np.ndarray:
@@ -263,8 +276,6 @@ def solve_qp(h: np.ndarray, f: np.ndarray, a: np.ndarray, lo: np.ndarray, hi: np
     set up again when the problem size changes).
     """
     if solver == "daqp":
-        import daqp
-
         sense = np.zeros(a.shape[0], dtype=np.int32)
         sense[:n_eq] = 5
         x, _fval, flag, _info = daqp.solve(h, f, a, hi, lo, sense)
@@ -303,6 +314,35 @@ def solve_qp(h: np.ndarray, f: np.ndarray, a: np.ndarray, lo: np.ndarray, hi: np
     return np.asarray(res.x), "ok"
 
 
+_BIG = 1e20  # DAQP and OSQP take large finite numbers for "no bound"
+
+
+class _QPLayout(NamedTuple):
+    """What :class:`OscQP` builds once per contact set: variable offsets, the number of
+    variables, the vertical-force columns, the first torque-limit row, the constraint
+    matrix with its constant rows (point-contact friction pyramids), the bounds (2, m)
+    with the constant friction bounds, the flat-foot contacts and their first rows, and
+    DAQP's constraint types (equalities first)."""
+
+    offs: list[int]
+    n: int
+    fz_cols: list[int]
+    r_torque: int
+    a: np.ndarray
+    bounds: np.ndarray
+    flat_rows: tuple[tuple[int, int], ...]
+    sense: np.ndarray
+
+
+def _daqp_solve(h: np.ndarray, f: np.ndarray, a: np.ndarray, lo: np.ndarray, hi: np.ndarray,
+                sense: np.ndarray) -> tuple[np.ndarray | None, str]:
+    """:func:`solve_qp` with DAQP and a prepared ``sense`` (DAQP does not modify its inputs)."""
+    x, _fval, flag, _info = daqp.solve(h, f, a, hi, lo, sense)
+    if flag < 1:
+        return None, f"daqp exit flag {flag}"
+    return np.asarray(x), "ok"
+
+
 class OscQP:
     """The OSC quadratic program, assembled from dynamics, contacts and tasks.
 
@@ -331,6 +371,13 @@ class OscQP:
         self._osqp: dict = {}
         self.last_torques = np.zeros(len(self.act))
         self._pyramids: dict[float, np.ndarray] = {}
+        self._layouts: dict[tuple, _QPLayout] = {}
+        # The actuated rows as a slice when they are contiguous (the free-flyer biped's
+        # are 6..nv): a view instead of a fancy-indexed copy, same values.
+        na = len(self.act)
+        a0 = int(self.act[0]) if na else 0
+        contiguous = na > 0 and np.array_equal(self.act, np.arange(a0, a0 + na))
+        self._act_slice = slice(a0, a0 + na) if contiguous else None
 
     def _pyramid(self, mu: float) -> np.ndarray:
         """(5, 3) rows ``[f_z >= 0; +-f_x - mu f_z <= 0; +-f_y - mu f_z <= 0]`` (world axes)."""
@@ -366,13 +413,10 @@ class OscQP:
         """
         cfg = self.config
         nv, nc = self.nv, len(contacts)
-        dims = [c.dim for c in contacts]
-        offs = [0]
-        for d in dims:
-            offs.append(offs[-1] + d)
-        nf = offs[-1]
-        n = nv + nf
-        act = self.act
+        mu = cfg.friction_coefficient
+        lay = self._layout(tuple((c.dim, c.rotation is None) for c in contacts), mu)
+        offs, n, fz_cols, r0 = lay.offs, lay.n, lay.fz_cols, lay.r_torque
+        act = self.act if self._act_slice is None else self._act_slice
         tau_max = self.tau_max if torque_limits_nm is None else torque_limits_nm
         if nc:
             jc = np.concatenate([c.jacobian for c in contacts])
@@ -380,10 +424,10 @@ class OscQP:
         else:
             jc, jcdv = np.zeros((0, nv)), np.zeros(0)
         # tau = T x + t0 with T = [M_act, -Jc_act^T]
-        na = len(act)
+        na = len(self.act)
         t_mat = np.empty((na, n))
         t_mat[:, :nv] = mass[act]
-        t_mat[:, nv:] = -jc[:, act].T
+        np.negative(jc[:, act].T, out=t_mat[:, nv:])
         t0 = bias[act]
         hq = cfg.torque_reg * (t_mat.T @ t_mat)
         fq = cfg.torque_reg * (t_mat.T @ t0)
@@ -400,69 +444,62 @@ class OscQP:
             jcw = cfg.contact_weight * jc.T
             hv += jcw @ jc
             fq[:nv] += jcw @ jcdv
-        diag = np.einsum("ii->i", hq)  # a writable view of the diagonal
+        diag = hq.reshape(-1)[::n + 1]  # a writable view of the diagonal (hq is C-ordered)
         diag[:nv] += cfg.qdd_reg
         diag[nv:] += cfg.force_reg
         if torque_target:
             for i, target in torque_target.items():
                 row = t_mat[i]
-                hq += cfg.ankle_ff_weight * np.outer(row, row)
+                hq += cfg.ankle_ff_weight * (row[:, None] * row)
                 fq += cfg.ankle_ff_weight * (t0[i] - target) * row
-        fz_cols = [nv + offs[k] + 2 for k in range(nc)]
         if force_split is not None and nc:
             idx, alpha = force_split
             row = np.zeros(n)
             row[fz_cols] = -alpha
             for k in idx:
                 row[fz_cols[k]] += 1.0
-            hq += cfg.ds_split_weight * np.outer(row, row)
+            hq += cfg.ds_split_weight * (row[:, None] * row)
         hq *= 2.0
         fq *= 2.0
         n_eq = 6 if self.floating else 0
-        n_fric = sum(5 if d == 3 else 11 for d in dims)
-        m_rows = n_eq + n_fric + na
-        a = np.zeros((m_rows, n))
-        lo_v = np.empty(m_rows)
-        hi_v = np.empty(m_rows)
+        # Constant rows (friction pyramids of point contacts) and bounds come from the layout.
+        a = lay.a.copy()
+        bounds = lay.bounds.copy()
+        lo_v, hi_v = bounds[0], bounds[1]
         if self.floating:
             a[:6, :nv] = mass[:6]
-            a[:6, nv:] = -jc[:, :6].T
+            np.negative(jc[:, :6].T, out=a[:6, nv:])
             lo_v[:6] = hi_v[:6] = -bias[:6]
-        mu = cfg.friction_coefficient
-        r0 = n_eq
-        for k, c in enumerate(contacts):
+        for k, row0 in lay.flat_rows:
+            c = contacts[k]
             o = nv + offs[k]
-            k_rows = 5 if c.dim == 3 else 11
-            if c.rotation is None:
-                a[r0:r0 + 5, o:o + 3] = self._pyramid(mu)
-            else:
-                # Rows on the contact's own variables (local frame: f_l = R^T f, m_l = R^T m).
-                r_t = np.asarray(c.rotation).T
-                fz = r_t[2]
-                small = a[r0:r0 + 11, o:o + 6]
-                small[0, :3] = fz
-                small[1, :3] = r_t[0] - mu * fz
-                small[2, :3] = -r_t[0] - mu * fz
-                small[3, :3] = r_t[1] - mu * fz
-                small[4, :3] = -r_t[1] - mu * fz
-                lx, wy = c.half_length_m, c.half_width_m
-                small[5, 3:], small[5, :3] = r_t[0], -wy * fz  # roll: CoP across the sole
-                small[6, 3:], small[6, :3] = -r_t[0], -wy * fz
-                small[7, 3:], small[7, :3] = r_t[1], -lx * fz  # pitch: CoP along the sole
-                small[8, 3:], small[8, :3] = -r_t[1], -lx * fz
-                small[9, 3:], small[9, :3] = r_t[2], -mu * wy * fz  # yaw friction moment
-                small[10, 3:], small[10, :3] = -r_t[2], -mu * wy * fz
-            lo_v[r0:r0 + k_rows] = -np.inf
-            hi_v[r0:r0 + k_rows] = 0.0
-            lo_v[r0], hi_v[r0] = 0.0, np.inf
-            r0 += k_rows
+            # Rows on the contact's own variables (local frame: f_l = R^T f, m_l = R^T m).
+            r_t = np.asarray(c.rotation).T
+            fz = r_t[2]
+            small = a[row0:row0 + 11, o:o + 6]
+            small[0, :3] = fz
+            small[1, :3] = r_t[0] - mu * fz
+            small[2, :3] = -r_t[0] - mu * fz
+            small[3, :3] = r_t[1] - mu * fz
+            small[4, :3] = -r_t[1] - mu * fz
+            lx, wy = c.half_length_m, c.half_width_m
+            small[5, 3:], small[5, :3] = r_t[0], -wy * fz  # roll: CoP across the sole
+            small[6, 3:], small[6, :3] = -r_t[0], -wy * fz
+            small[7, 3:], small[7, :3] = r_t[1], -lx * fz  # pitch: CoP along the sole
+            small[8, 3:], small[8, :3] = -r_t[1], -lx * fz
+            small[9, 3:], small[9, :3] = r_t[2], -mu * wy * fz  # yaw friction moment
+            small[10, 3:], small[10, :3] = -r_t[2], -mu * wy * fz
         a[r0:] = t_mat
         lo_v[r0:] = -tau_max - t0
         hi_v[r0:] = tau_max - t0
-        big = 1e20  # DAQP and OSQP take large finite numbers for "no bound"
-        np.clip(lo_v, -big, big, out=lo_v)
-        np.clip(hi_v, -big, big, out=hi_v)
-        x, status = solve_qp(hq, fq, a, lo_v, hi_v, n_eq, cfg.solver, self._osqp)
+        # DAQP and OSQP take large finite numbers for "no bound" (what np.clip did, without
+        # its Python wrappers: clip(x, lo, hi) is max then min)
+        np.maximum(bounds, -_BIG, out=bounds)
+        np.minimum(bounds, _BIG, out=bounds)
+        if cfg.solver == "daqp":
+            x, status = _daqp_solve(hq, fq, a, lo_v, hi_v, lay.sense)
+        else:
+            x, status = solve_qp(hq, fq, a, lo_v, hi_v, n_eq, cfg.solver, self._osqp)
         if x is None and cfg.solver == "daqp":
             # DAQP can cycle on a degenerate active set (exit flag -2, seen at hard impacts);
             # OSQP, a different algorithm, solves the same QP.
@@ -471,12 +508,49 @@ class OscQP:
             status = status2 if x is not None else f"{status}; {status2}"
         if x is None:
             logger.warning("OSC QP failed (%s): holding the last torques", status)
-            return OscResult(self.last_torques.copy(), np.zeros(nv), np.zeros(nf), status,
+            return OscResult(self.last_torques.copy(), np.zeros(nv), np.zeros(n - nv), status,
                              math.nan)
-        tau = np.clip(t_mat @ x + t0, -tau_max, tau_max)
+        tau = t_mat @ x + t0
+        np.maximum(tau, -tau_max, out=tau)  # np.clip(tau, -tau_max, tau_max)
+        np.minimum(tau, tau_max, out=tau)
         self.last_torques = tau
         cost = float(0.5 * x @ hq @ x + fq @ x)
         return OscResult(tau, x[:nv], x[nv:], status, cost)
+
+    def _layout(self, key: tuple[tuple[int, bool], ...], mu: float) -> _QPLayout:
+        """The constant part of the QP for one contact set (cached: a walk has a few)."""
+        got = self._layouts.get((key, mu))
+        if got is not None:
+            return got
+        nv = self.nv
+        offs = [0]
+        for d, _ in key:
+            offs.append(offs[-1] + d)
+        n = nv + offs[-1]
+        n_eq = 6 if self.floating else 0
+        n_fric = sum(5 if d == 3 else 11 for d, _ in key)
+        m_rows = n_eq + n_fric + len(self.act)
+        a = np.zeros((m_rows, n))
+        bounds = np.zeros((2, m_rows))
+        flat_rows = []
+        r0 = n_eq
+        for k, (d, point) in enumerate(key):
+            o = nv + offs[k]
+            k_rows = 5 if d == 3 else 11
+            if point:
+                a[r0:r0 + 5, o:o + 3] = self._pyramid(mu)
+            else:
+                flat_rows.append((k, r0))
+            bounds[0, r0:r0 + k_rows] = -_BIG
+            bounds[1, r0:r0 + k_rows] = 0.0
+            bounds[0, r0], bounds[1, r0] = 0.0, _BIG
+            r0 += k_rows
+        sense = np.zeros(m_rows, dtype=np.int32)
+        sense[:n_eq] = 5
+        got = _QPLayout(offs, n, [nv + offs[k] + 2 for k in range(len(key))], r0, a, bounds,
+                        tuple(flat_rows), sense)
+        self._layouts[(key, mu)] = got
+        return got
 
 
 class WholeBodyModel:
@@ -516,10 +590,17 @@ class WholeBodyModel:
         self.total_mass_kg = float(pin.computeTotalMass(self.model))
         self.q = pin.neutral(self.model)
         self.v = np.zeros(self.nv)
-        self._zero = np.zeros(self.nv)
-        self._tril = np.tril_indices(self.nv, -1)
+        self._lower = np.tri(self.nv, self.nv, -1, dtype=bool)  # strictly below the diagonal
         self._order_names: tuple[str, ...] | None = None  # joint order of the last sample
         self._order = np.zeros(0, dtype=np.intp)
+        self._order_is_identity = False
+        self._neutral = pin.neutral(self.model)
+        # q / v indices of the joints as two slices when each is one contiguous block.
+        nj = len(qi)
+        q0, v0 = (qi[0], vi[0]) if nj else (0, 0)
+        self._qv_slices = ((slice(q0, q0 + nj), slice(v0, v0 + nj))
+                           if nj and qi == list(range(q0, q0 + nj))
+                           and vi == list(range(v0, v0 + nj)) else None)
 
     def frame_id(self, name: str) -> int:
         """pinocchio frame id of ``name``."""
@@ -532,42 +613,55 @@ class WholeBodyModel:
         self.q = np.asarray(q, dtype=np.float64)
         self.v = np.asarray(v, dtype=np.float64)
         m, d = self.model, self.data
+        # computeAllTerms also runs the forward kinematics to the joint accelerations at
+        # zero qdd (data.a: the bias accelerations ``Jdot v`` is read from), the same numbers
+        # as forwardKinematics(q, v, 0) (tests/controller_client/test_osc.py), so a second
+        # kinematics pass is not needed.
         pin.computeAllTerms(m, d, self.q, self.v)
-        pin.forwardKinematics(m, d, self.q, self.v, self._zero)
         pin.updateFramePlacements(m, d)
-        # From the kinematics just computed (the (q, v, a) overload would run them again).
-        pin.centerOfMass(m, d, pin.KinematicLevel.ACCELERATION)
+        # From the kinematics just computed (the (q, v, a) overload would run them again);
+        # the subtree CoMs are not used.
+        pin.centerOfMass(m, d, pin.KinematicLevel.ACCELERATION, False)
 
     def set_from_sample(self, s: RobotSample) -> None:
         """Set the state from a robot reading (world-frame base velocities)."""
-        q = pin.neutral(self.model)
+        q = self._neutral.copy()
         v = np.zeros(self.nv)
         if self.floating:
             r = s.base_rotation
-            w, x, y, z = s.base_quat_wxyz
+            quat = s.base_quat_wxyz
             q[0:3] = s.base_position
-            q[3:7] = (x, y, z, w)
+            q[3:6] = quat[1:4]  # pinocchio: (x, y, z, w)
+            q[6] = quat[0]
             v[0:3] = r.T @ s.base_linear_velocity
             v[3:6] = r.T @ s.base_angular_velocity
         names = s.joint_names
         if names != self._order_names:  # a backend sends the same names every tick
             idx = {n: i for i, n in enumerate(names)}
             try:
-                self._order = np.array([idx[n] for n in self.joint_names], dtype=np.intp)
+                order = np.array([idx[n] for n in self.joint_names], dtype=np.intp)
             except KeyError as exc:
                 raise RobotError(f"robot sample lacks joint {exc}") from None
+            self._order = order
             self._order_names = tuple(names)
-        order = self._order
-        q[self.q_index] = s.joint_positions[order]
-        v[self.v_index] = s.joint_velocities[order]
+            # Same order and one block of q / v: slices instead of fancy indexing.
+            self._order_is_identity = (len(names) == len(order)
+                                       and np.array_equal(order, np.arange(len(order))))
+        if self._order_is_identity and self._qv_slices is not None:
+            qs, vs = self._qv_slices
+            q[qs] = s.joint_positions
+            v[vs] = s.joint_velocities
+        else:
+            order = self._order
+            q[self.q_index] = s.joint_positions[order]
+            v[self.v_index] = s.joint_velocities[order]
         self.set_state(q, v)
 
     @property
     def mass_matrix(self) -> np.ndarray:
         """(nv, nv) symmetric mass matrix."""
         m = np.array(self.data.M)  # pinocchio fills the upper triangle
-        il = self._tril
-        m[il] = m.T[il]
+        np.copyto(m, m.T, where=self._lower)  # the lower triangle from the upper one
         return m
 
     @property
@@ -745,6 +839,9 @@ class BipedOsc:
                     raise RobotError(f"joint {s}_{j} missing from joint_names")
         self.tau_max = np.array([torque_limits_nm[n] for n in self.joint_names])
         self.qp = OscQP(w.nv, w.v_index, self.tau_max, self.config, floating_base=True)
+        self._w_alip = np.full(2, self.config.alip_com_weight)
+        self._point_names = {s: (f"{s}_toe", f"{s}_heel") for s in sides}
+        self._yaw_cache: tuple[float, np.ndarray] = (math.nan, _EYE3)
 
     def _joint_task(self, name: str, gains: TaskGains, q_des: float) -> TaskTerm:
         i = self.jidx[name]
@@ -752,24 +849,30 @@ class BipedOsc:
         jac[0, self.wbm.v_index[i]] = 1.0
         q = self.wbm.q[self.wbm.q_index[i]]
         qd = self.wbm.v[self.wbm.v_index[i]]
-        acc = gains.accel(np.array([q_des - q]), np.array([-qd]))
-        return TaskTerm(name, jac, np.zeros(1), acc, gains.w)
+        return TaskTerm(name, jac, np.zeros(1), gains.accel1(q_des - q, -qd), gains.w)
 
     def tasks_and_contacts(self, ref: OscReference
                            ) -> tuple[list[TaskTerm], list[ContactTerm]]:
         """The task and contact terms for ``ref`` at the model's current state."""
         cfg, w = self.config, self.wbm
-        r_y = yaw_rotation(ref.yaw_rad)
+        yaw, cached = ref.yaw_rad, self._yaw_cache[0]
+        # the walker's yaw changes at stance switches (the sign test tells 0.0 from -0.0)
+        if yaw != cached or math.copysign(1.0, yaw) != math.copysign(1.0, cached):
+            self._yaw_cache = (yaw, yaw_rotation(yaw))
+        r_y = self._yaw_cache[1]
+        r_yt = r_y.T
+        # Each read once (the properties copy out of pinocchio's data).
+        com, vcom, jcom, acom = w.com, w.com_velocity, w.com_jacobian, w.com_jdot_v
         tasks: list[TaskTerm] = []
         # CoM height on the plane: y = z - kx x_s - ky y_s (stance-frame coordinates) -> H.
         c_dir = r_y @ np.array([-ref.plane_kx, -ref.plane_ky, 1.0])
-        rel = w.com - ref.stance_foot
+        rel = com - ref.stance_foot
         y = float(c_dir @ rel)
-        yd = float(c_dir @ w.com_velocity)
-        jc = c_dir @ w.com_jacobian
+        yd = float(c_dir @ vcom)
+        jc = c_dir @ jcom
         h_des = ref.com_height_m if ref.com_height_target_m is None else ref.com_height_target_m
-        acc = cfg.com_z.accel(np.array([h_des - y]), np.array([-yd]))
-        tasks.append(TaskTerm("com_z", jc[None, :], np.array([c_dir @ w.com_jdot_v]), acc,
+        acc = cfg.com_z.accel1(h_des - y, -yd)
+        tasks.append(TaskTerm("com_z", jc[None, :], np.array([c_dir @ acom]), acc,
                               cfg.com_z.w))
         if ref.com_xy_target is None and cfg.alip_com_weight > 0 and (
                 not ref.double_stance or ref.ds_next_foot is not None):
@@ -780,40 +883,35 @@ class BipedOsc:
                 a = min(1.0, max(0.0, float(ref.ds_alpha)))
                 p = (1 - a) * p + a * np.asarray(ref.ds_next_foot, dtype=np.float64)
             g = 9.81
-            a_s = g / ref.com_height_m * (r_y.T @ (w.com - p))[:2]
+            a_s = g / ref.com_height_m * (r_yt @ (com - p))[:2]
             if not ref.double_stance:
                 a_s[0] += ref.stance_ankle_torque_nm / (w.total_mass_kg * ref.com_height_m)
             acc = (r_y @ np.array([a_s[0], a_s[1], 0.0]))[:2]
-            tasks.append(TaskTerm("com_xy_alip", w.com_jacobian[:2], w.com_jdot_v[:2], acc,
-                                  np.full(2, cfg.alip_com_weight)))
+            tasks.append(TaskTerm("com_xy_alip", jcom[:2], acom[:2], acc, self._w_alip))
         if ref.com_xy_target is not None:
-            acc = cfg.com_xy.accel(np.asarray(ref.com_xy_target) - w.com[:2],
-                                   -w.com_velocity[:2])
-            tasks.append(TaskTerm("com_xy", w.com_jacobian[:2], w.com_jdot_v[:2], acc,
-                                  cfg.com_xy.w))
+            acc = cfg.com_xy.accel(np.asarray(ref.com_xy_target) - com[:2], -vcom[:2])
+            tasks.append(TaskTerm("com_xy", jcom[:2], acom[:2], acc, cfg.com_xy.w))
         # Pelvis roll and pitch to zero in the yaw frame; yaw rate.
         r_p = w.frame_pose(self.f_pelvis)[:3, :3]
         err = pin.log3(r_y @ r_p.T)  # world-frame rotation vector taking R_p to R_des
-        err_y = r_y.T @ err
+        err_y = r_yt @ err
         jp = w.frame_jacobian(self.f_pelvis)[3:]
         om = w.frame_velocity(self.f_pelvis)[3:]
         jdv = w.frame_jdot_v(self.f_pelvis)[3:]
-        jp_y = r_y.T @ jp
-        om_y = r_y.T @ om
-        jdv_y = r_y.T @ jdv
+        jp_y = r_yt @ jp
+        om_y = r_yt @ om
+        jdv_y = r_yt @ jdv
         acc = cfg.pelvis_roll_pitch.accel(err_y[:2], -om_y[:2])
         tasks.append(TaskTerm("pelvis_roll_pitch", jp_y[:2], jdv_y[:2], acc,
                               cfg.pelvis_roll_pitch.w))
         yaw_p = math.atan2(r_p[1, 0], r_p[0, 0])
         yaw_err = math.remainder(ref.heading_rad - yaw_p, 2 * math.pi)
-        acc = cfg.pelvis_yaw_rate.accel(np.array([yaw_err]),
-                                        np.array([ref.yaw_rate_radps - om[2]]))
+        acc = cfg.pelvis_yaw_rate.accel1(yaw_err, ref.yaw_rate_radps - om[2])
         tasks.append(TaskTerm("pelvis_yaw_rate", jp[2:3], jdv[2:3], acc,
                               cfg.pelvis_yaw_rate.w))
-        sides = ("left", "right")
         stance = ref.stance_side
         swing_side = "right" if stance == "left" else "left"
-        active = sides if ref.double_stance else (stance,)
+        active = _SIDES if ref.double_stance else (stance,)
         contacts = []
         for s in active:
             if self.flat_foot:
@@ -824,7 +922,7 @@ class BipedOsc:
                 continue
             for k, fid in enumerate(self.f_points[s]):
                 jac = w.frame_jacobian(fid)[:3]
-                contacts.append(ContactTerm(f"{s}_{'toe' if k == 0 else 'heel'}", jac,
+                contacts.append(ContactTerm(self._point_names[s][k], jac,
                                             w.frame_jdot_v(fid)[:3]))
         if not ref.double_stance and ref.swing is not None:
             fid = self.f_foot[swing_side]
@@ -833,20 +931,20 @@ class BipedOsc:
             jf = w.frame_jacobian(fid)
             vf = w.frame_velocity(fid)
             jdv_f = w.frame_jdot_v(fid)
-            acc_w = r_y @ cfg.swing_foot.accel(r_y.T @ (p_des - pose[:3, 3]),
-                                               r_y.T @ (v_des - vf[:3]), r_y.T @ a_des)
-            tasks.append(TaskTerm("swing_foot", r_y.T @ jf[:3], r_y.T @ jdv_f[:3],
-                                  r_y.T @ acc_w, cfg.swing_foot.w))
+            acc_w = r_y @ cfg.swing_foot.accel(r_yt @ (p_des - pose[:3, 3]),
+                                               r_yt @ (v_des - vf[:3]), r_yt @ a_des)
+            tasks.append(TaskTerm("swing_foot", r_yt @ jf[:3], r_yt @ jdv_f[:3],
+                                  r_yt @ acc_w, cfg.swing_foot.w))
             # Swing toe: foot pitch (in the yaw frame) to -atan(k_x) (toe up when stepping up).
             rf = pose[:3, :3]
-            xf = r_y.T @ rf[:, 0]
+            xf = r_yt @ rf[:, 0]
             pitch = math.atan2(-xf[2], math.hypot(xf[0], xf[1]))
             pitch_des = (-math.atan(ref.plane_kx) if ref.swing_pitch_rad is None
                          else float(ref.swing_pitch_rad))
-            jang = (r_y.T @ jf[3:])[1:2]
-            om_f = (r_y.T @ vf[3:])[1]
-            acc = cfg.swing_toe.accel(np.array([pitch_des - pitch]), np.array([-om_f]))
-            tasks.append(TaskTerm("swing_toe", jang, (r_y.T @ jdv_f[3:])[1:2], acc,
+            jang = (r_yt @ jf[3:])[1:2]
+            om_f = (r_yt @ vf[3:])[1]
+            acc = cfg.swing_toe.accel1(pitch_des - pitch, -om_f)
+            tasks.append(TaskTerm("swing_toe", jang, (r_yt @ jdv_f[3:])[1:2], acc,
                                   cfg.swing_toe.w))
             tasks.append(self._joint_task(f"{swing_side}_hip_yaw", cfg.hip_yaw, 0.0))
         return tasks, contacts

@@ -252,6 +252,15 @@ def torque_vector(joint_names: Sequence[str], torques: Mapping[str, float]) -> n
     RobotError
         On a name not in ``joint_names`` or a non-finite value.
     """
+    if len(torques) == len(joint_names) and tuple(torques) == tuple(joint_names):
+        # Every joint, in order (what a controller sends each tick): one conversion and
+        # one finiteness check; anything unusual takes the per-name path below.
+        try:
+            fast = np.array([float(v) for v in torques.values()])
+        except (TypeError, ValueError):
+            fast = None
+        if fast is not None and bool(np.isfinite(fast).all()):
+            return fast
     index = {n: i for i, n in enumerate(joint_names)}
     out = np.zeros(len(joint_names))
     for name, value in torques.items():

@@ -91,6 +91,7 @@ class PyBulletRobot(SimulatedRobot):
         self._foot_side = {self._foot_links[s]: (f"{s}_toe", f"{s}_heel") for s in SIDES}
         self._joint_index = {nm: i for i, nm in enumerate(self._joints)}
         self._limits = np.array([self.model.torque_limits_nm[j] for j in self._joints])
+        self._neg_limits = -self._limits
 
     @property
     def joint_names(self) -> tuple[str, ...]:
@@ -129,11 +130,13 @@ class PyBulletRobot(SimulatedRobot):
 
     def step(self, n: int = 1) -> None:
         pb, c, body = self._pb, self.world.client, self._body
-        lim = self._limits
+        lim, neg_lim = self._limits, self._neg_limits
         for _ in range(n):
             # The torques were checked finite by send_torques: saturate and apply them in
             # one call (SimBiped.set_torques without re-validation), keep what was applied.
-            np.clip(self._tau, -lim, lim, out=self._applied)
+            # np.clip(tau, -lim, lim) is max then min; the ufuncs skip np.clip's wrappers
+            np.maximum(self._tau, neg_lim, out=self._applied)
+            np.minimum(self._applied, lim, out=self._applied)
             pb.setJointMotorControlArray(body, self._jidx, pb.TORQUE_CONTROL,
                                          forces=self._applied.tolist(), physicsClientId=c)
             if self._pending_force is not None:

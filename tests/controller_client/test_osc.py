@@ -13,6 +13,7 @@ from controller_client.osc import (
     OscConfig,
     OscQP,
     OscReference,
+    TaskGains,
     TaskTerm,
     WholeBodyModel,
 )
@@ -168,3 +169,118 @@ def test_config_rejects_bad_values() -> None:
         OscConfig(solver="gurobi")
     with pytest.raises(ConfigError):
         OscConfig(friction_coefficient=0.0)
+
+
+def _random_state(w: WholeBodyModel, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    q = pin.randomConfiguration(w.model, -np.ones(w.model.nq), np.ones(w.model.nq))
+    q[:3] = rng.normal(size=3)
+    return q, rng.normal(size=w.nv)
+
+
+def test_bias_accelerations_match_finite_differences(biped: tuple) -> None:
+    """``Jdot v`` of frames and of the CoM (read after the single computeAllTerms pass of
+    ``set_state``) against the central difference of their velocities along the qdd = 0
+    path ``q(t) = integrate(q, v t)``, and against pinocchio's forwardKinematics(q, v, 0)."""
+    model, urdf = biped
+    w = WholeBodyModel(urdf, model.joint_names)
+    ref = WholeBodyModel(urdf, model.joint_names)
+    rng = np.random.default_rng(3)
+    fids = [w.frame_id(f) for f in ("pelvis", "left_foot", "right_toe")]
+    dt = 1e-6
+    for _ in range(5):
+        q, v = _random_state(w, rng)
+        w.set_state(q, v)
+        for sign, store in ((1.0, "plus"), (-1.0, "minus")):
+            ref.set_state(pin.integrate(w.model, q, sign * dt * v), v)
+            vel = [ref.frame_velocity(f)[:3] for f in fids] + [ref.com_velocity]
+            if store == "plus":
+                plus = vel
+            else:
+                minus = vel
+        fd = [(a - b) / (2 * dt) for a, b in zip(plus, minus, strict=True)]
+        got = [w.frame_jdot_v(f)[:3] for f in fids] + [w.com_jdot_v]
+        for g, r in zip(got, fd, strict=True):
+            np.testing.assert_allclose(g, r, atol=1e-4 * max(1.0, float(np.abs(r).max())))
+        data = w.model.createData()
+        pin.forwardKinematics(w.model, data, q, v, np.zeros(w.nv))
+        pin.updateFramePlacements(w.model, data)
+        for f in fids:
+            a = pin.getFrameClassicalAcceleration(w.model, data, f,
+                                                  pin.ReferenceFrame.LOCAL_WORLD_ALIGNED)
+            np.testing.assert_allclose(w.frame_jdot_v(f), a.vector, rtol=0, atol=1e-12)
+
+
+def test_mass_matrix_is_pinocchios_crba_symmetrised(biped: tuple) -> None:
+    model, urdf = biped
+    w = WholeBodyModel(urdf, model.joint_names)
+    rng = np.random.default_rng(4)
+    q, v = _random_state(w, rng)
+    w.set_state(q, v)
+    m_ref = pin.crba(w.model, w.model.createData(), q)
+    m_ref = np.triu(m_ref) + np.triu(m_ref, 1).T
+    np.testing.assert_allclose(w.mass_matrix, m_ref, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(w.mass_matrix, w.mass_matrix.T)
+    np.testing.assert_allclose(w.bias, pin.rnea(w.model, w.model.createData(), q, v,
+                                                np.zeros(w.nv)), rtol=0, atol=1e-10)
+
+
+def test_sample_in_another_joint_order_gives_the_same_state(biped: tuple) -> None:
+    model, urdf = biped
+    w = WholeBodyModel(urdf, model.joint_names)
+    rng = np.random.default_rng(6)
+    s = _standing_sample(model, rng)
+    w.set_from_sample(s)
+    q, v = w.q.copy(), w.v.copy()
+    perm = rng.permutation(len(s.joint_names))
+    names = tuple(s.joint_names[i] for i in perm)
+    # the trusted constructor keeps the (already normalised) quaternion as it is
+    buf = np.concatenate([s.base_position, s.base_quat_wxyz, s.base_linear_velocity,
+                          s.base_angular_velocity, s.joint_positions[perm],
+                          s.joint_velocities[perm]])
+    s2 = RobotSample.trusted(0.0, buf, names, {}, {n: i for i, n in enumerate(names)}, False)
+    w.set_from_sample(s2)
+    np.testing.assert_array_equal(w.q, q)
+    np.testing.assert_array_equal(w.v, v)
+    # the joint angles sit where pinocchio's model says each joint is
+    for i, name in enumerate(s.joint_names):
+        jid = w.model.getJointId(name)
+        assert w.q[w.model.joints[jid].idx_q] == s.joint_positions[i]
+    w.set_from_sample(s)  # back to the first order
+    np.testing.assert_array_equal(w.q, q)
+
+
+@pytest.mark.parametrize("sole", [(0.0, 0.0), (0.09, 0.02)])
+def test_qp_built_for_changing_contact_sets_equals_a_fresh_qp(biped: tuple,
+                                                             sole: tuple[float, float]) -> None:
+    """The QP keeps the constant rows of each contact set between ticks: solving through a
+    sequence of single and double stances gives what a new QP gives for each tick."""
+    model, urdf = biped
+    rng = np.random.default_rng(8)
+    osc = BipedOsc(urdf, model.joint_names, model.torque_limits_nm,
+                   sole_half_length_m=sole[0], sole_half_width_m=sole[1])
+    for double in (False, True, True, False, True):
+        s = _standing_sample(model, rng)
+        osc.wbm.set_from_sample(s)
+        foot = osc.wbm.frame_pose(osc.f_foot["left"])[:3, 3]
+        start = osc.wbm.frame_pose(osc.f_foot["right"])[:3, 3]
+        traj = SwingTrajectory.plan(start, start + [0.2, 0.0, 0.0], 0.32, SwingConfig())
+        ref = OscReference("left", double, foot, 0.85, 0.05, 0.0, 0.1, 0.0, traj, 0.1, 2.0,
+                           ds_new_side="right" if double else None, ds_alpha=0.3)
+        tasks, contacts = osc.tasks_and_contacts(ref)
+        got = osc.solve_terms(ref, tasks, contacts)
+        fresh = BipedOsc(urdf, model.joint_names, model.torque_limits_nm,
+                         sole_half_length_m=sole[0], sole_half_width_m=sole[1])
+        fresh.wbm.set_from_sample(s)
+        want = fresh.solve_terms(ref, *fresh.tasks_and_contacts(ref))
+        assert got.status == want.status == "ok"
+        np.testing.assert_array_equal(got.torques, want.torques)
+        np.testing.assert_array_equal(got.forces, want.forces)
+        assert got.cost == want.cost
+
+
+def test_one_axis_accel_is_the_array_formula() -> None:
+    rng = np.random.default_rng(9)
+    for _ in range(50):
+        kp, kd, e, de = rng.normal(size=4) * 100
+        g = TaskGains((1.0,), (abs(kp),), (abs(kd),))
+        np.testing.assert_array_equal(g.accel1(e, de), g.accel(np.array([e]), np.array([de])))

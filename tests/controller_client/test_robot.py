@@ -67,6 +67,29 @@ def test_torque_vector_by_name() -> None:
         torque_vector(("a",), {"a": float("nan")})
 
 
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_torque_vector_of_every_joint_in_order(bad: object) -> None:
+    """All joints in order (the controller's tick) against a per-name reference; a bad
+    value among them is still an error, and large finite values are not."""
+    rng = np.random.default_rng(2)
+    names = tuple(f"j{i}" for i in range(10))
+    vals = rng.normal(size=10) * 50
+    got = torque_vector(names, {n: (np.float64(v) if i % 2 else float(v))
+                                for i, (n, v) in enumerate(zip(names, vals, strict=True))})
+    want = np.zeros(10)
+    for i, v in enumerate(vals):
+        want[i] = v
+    np.testing.assert_array_equal(got, want)
+    big = dict.fromkeys(names, 1e308)
+    np.testing.assert_array_equal(torque_vector(names, big), np.full(10, 1e308))
+    by_name = dict(zip(names, vals, strict=True))
+    np.testing.assert_array_equal(torque_vector(names[::-1], by_name), vals[::-1])
+    with pytest.raises(RobotError):
+        torque_vector(names, {n: (bad if i == 7 else 1.0) for i, n in enumerate(names)})
+    with pytest.raises(RobotError):
+        torque_vector(names, {**{n: 1.0 for n in names[:9]}, "zz": 1.0})
+
+
 def test_fake_robot_integrates_damped_joint() -> None:
     """Constant torque on a damped unit joint: qd -> tau / (I c) (steady state)."""
     r = FakeRobot(("j",), inertia_kgm2=0.5, damping_per_s=2.0, time_step_s=1e-3)
