@@ -494,3 +494,41 @@ def test_step_length_limit_validates() -> None:
         with pytest.raises(ConfigError):
             MPFCParams(max_step_length_m=bad)  # type: ignore[arg-type]
     assert MPFCParams(max_step_length_m=0.45).max_step_length_m == 0.45
+
+
+@pytest.mark.parametrize("n_footholds", [5, 15])
+def test_child_bounds_never_exceed_the_child_qp(n_footholds: int) -> None:
+    """Keys of the search (half-space and dual bounds) against every child's QP solved."""
+    from controller_client.mpfc_bnb import _Geometry, _NodeSolver
+
+    mpfc = MPFC(PARAMS)
+    n_checked = n_tighter = 0
+    for inst in random_instances(n_footholds, 12, seed=53):
+        prob = mpfc.build_problem(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
+                                  inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
+        miqp = condense(prob).miqp
+        S, nf = miqp.n_steps, miqp.n_footholds
+        solver = _NodeSolver(miqp)
+        geo = _Geometry(miqp, miqp.step_metric())
+        parents = [tuple([-1] * S)]
+        parents += [tuple(a if jj == j else -1 for jj in range(S))
+                    for j in range(S) for a in range(nf)]
+        for parent in parents:
+            z, cost = solver.solve(parent)
+            if z is None:
+                continue
+            lam = solver.last_lam.copy()
+            free = [j for j in range(S) if parent[j] < 0]
+            half = geo.deltas(free, z)
+            dual = geo.deltas(free, z, lam, solver.rows_full)
+            assert np.all(dual >= half - 1e-9 * max(1.0, cost))
+            for fi, j in enumerate(free):
+                for i in range(nf):
+                    child = parent[:j] + (i,) + parent[j + 1:]
+                    _, child_cost = solver.solve(child)
+                    assert cost + dual[fi, i] <= child_cost + 1e-9 * max(1.0, abs(child_cost))
+                    n_checked += 1
+                    if np.isfinite(child_cost) and dual[fi, i] > 1.5 * half[fi, i] + 1.0:
+                        n_tighter += 1
+    assert n_checked >= 500
+    assert n_tighter >= 20  # the multipliers really tighten some keys
