@@ -449,7 +449,6 @@ class ElevationMap:
         inner = torch.zeros((self._side, self._side), dtype=torch.bool, device=self._device)
         inner[1:-1, 1:-1] = True
         self._inner = inner.reshape(-1)
-        self._inner_cache: dict[torch.dtype, torch.Tensor] = {}
         self.reset()
 
     # ------------------------------------------------------------------ state
@@ -517,15 +516,6 @@ class ElevationMap:
             self._lane_cache = (torch.arange(n, dtype=torch.int32, device=self._device)
                                 % _LANES) * (2 * self._c1)
         return self._lane_cache[:n]
-
-    def _inner_as(self, dtype: torch.dtype) -> torch.Tensor:
-        """The inner-cell mask (c1,) as 1 / 0 of ``dtype``, cached (same-dtype products are
-        several times cheaper than products with a bool)."""
-        m = self._inner_cache.get(dtype)
-        if m is None:
-            m = self._inner.to(dtype)
-            self._inner_cache[dtype] = m
-        return m
 
     def _work(self, name: str, n: int, dtype: torch.dtype) -> torch.Tensor:
         """A reusable flat buffer of ``n`` elements (contents undefined).
@@ -991,9 +981,9 @@ class ElevationMap:
             torch.add(cell, acc, alpha=c1, out=idx)
         torch.mul(w, ne, out=wc[:, 1])
         sums = self._work("bins", bins, _COMPLEX[self._dtype])
-        sums.zero_()
+        acc_sums = sums.view(lanes, 2, c1)[:, 1]
+        acc_sums.zero_()  # the sums of rejected points are never read: not cleared
         sums.index_add_(0, idx, torch.view_as_complex(wc))
-        by_bin = torch.view_as_real(sums)  # (bins, 2): sum w, sum w (h - z)
         if weights is None:
             counts = torch.bincount(idx, minlength=bins)  # int64; converted per touched cell
         else:
@@ -1006,8 +996,10 @@ class ElevationMap:
             return x.sum(dim=0) if lanes > 1 else x[0]
 
         counts = by_gate(counts)
+        ring = counts.view(2, self._side, self._side)
+        for edge in (ring[:, 0], ring[:, -1], ring[:, :, 0], ring[:, :, -1]):
+            edge.zero_()  # border cells (dropped points) are never touched
         n_all_c = counts[0] + counts[1]
-        n_all_c *= self._inner_as(n_all_c.dtype)  # border cells (dropped points) are never touched
         # The cell logic runs on the cells this frame touched only (K of them), and writes
         # every touched cell back (unchanged where it neither fuses nor re-seeds).
         seen = n_all_c.nonzero().squeeze(1)
@@ -1017,7 +1009,8 @@ class ElevationMap:
 
         n_rej_k, n_acc_k = counts.index_select(1, seen).to(self._dtype).unbind(0)
         n_all = n_rej_k + n_acc_k
-        w_acc_k, wne_k = at(by_gate(by_bin)[1]).unbind(1)
+        acc_sums = torch.view_as_real(acc_sums)  # (lanes, c1, 2): sum w, sum w (h - z)
+        w_acc_k, wne_k = at(acc_sums.sum(dim=0) if lanes > 1 else acc_sums[0]).unbind(1)
         p_k, h_k = at(self._p), at(self._h)
         valid = p_k < math.inf
         n_rej = n_rej_k
