@@ -439,14 +439,13 @@ def _columns_fast(t: Any) -> _Columns | None:
         return None
     nh, nv = datas[1], datas[2]
     F = len(nh)
-    if F > _MAXF or (F and (min(nh) < 3 or max(nh) > _MAXV or min(nv) < 3 or max(nv) > _MAXV)):
+    if F > _MAXF or len(nv) != F or (F and (min(nh) < 3 or max(nh) > _MAXV
+                                            or min(nv) < 3 or max(nv) > _MAXV)):
         return None
-    M, K = sum(nh), sum(nv)
-    if shapes != [[F], [F], [F], [F, 3], [F], [F], [M, 2], [M], [K, 3]]:
+    lay = _layout(nh, nv)
+    if shapes != lay.shapes or list(map(len, datas)) != lay.nbytes:
         return None
-    if list(map(len, datas)) != [8 * F, F, F, 24 * F, 8 * F, 8 * F, 16 * M, 8 * M, 24 * K]:
-        return None
-    return datas, F, M, K
+    return datas, F, lay.M, lay.K
 
 
 def _columns_checked(t: Any) -> _Columns:
@@ -500,18 +499,21 @@ def _bad(field: str, j: int, what: str) -> DecodeError:
 class _Layout:
     """Index arrays of one table layout (its ``n_halfspaces`` and ``n_vertices`` bytes).
 
-    Sets of one map update after another mostly repeat a layout, so these are
-    cached (:func:`_layout`); every array is read-only.
+    Sets of one map update after another mostly repeat a layout, so layouts of
+    up to 64 footholds are cached (:func:`_layout`); every array is read-only.
     """
 
     def __init__(self, nh: bytes, nv: bytes) -> None:
         F = len(nh)
         self.a_idx = [0, *accumulate(nh)]
         self.v_idx = [0, *accumulate(nv)]
-        M, K = self.a_idx[-1], self.v_idx[-1]
+        M, K = self.M, self.K = self.a_idx[-1], self.v_idx[-1]
+        #: The shape and the byte count of each column, in _TABLE_FIELDS order.
+        self.shapes = [[F], [F], [F], [F, 3], [F], [F], [M, 2], [M], [K, 3]]
+        self.nbytes = [8 * F, F, F, 24 * F, 8 * F, 8 * F, 16 * M, 8 * M, 24 * K]
         # Starts of the rows of normals (3 wide) then half-spaces (2 wide) in one buffer.
-        self.norm_starts = np.concatenate([np.arange(0, 3 * F, 3), np.arange(3 * F, 3 * F + 2 * M,
-                                                                              2)])
+        self.norm_starts = np.concatenate([np.arange(0, 3 * F, 3),
+                                           np.arange(3 * F, 3 * F + 2 * M, 2)])
         v_start = np.array(self.v_idx, dtype=np.intp)
         self.v_starts = v_start[:-1]
         # Index of each vertex's successor on its polygon (the last one's is the first).
@@ -521,12 +523,17 @@ class _Layout:
         for a in (self.norm_starts, self.v_starts, self.nxt):
             a.setflags(write=False)
         # One (m, k) for all footholds: their arrays are the views of one reshape each.
-        self.uniform = (nh.count(nh[0]) == F and nv.count(nv[0]) == F) if F else False
+        self.uniform = bool(F) and nh.count(nh[0]) == F and nv.count(nv[0]) == F
 
 
-@functools.lru_cache(maxsize=64)
-def _layout(nh: bytes, nv: bytes) -> _Layout:
+@functools.lru_cache(maxsize=32)
+def _cached_layout(nh: bytes, nv: bytes) -> _Layout:
     return _Layout(nh, nv)
+
+
+def _layout(nh: bytes, nv: bytes) -> _Layout:
+    """The layout of valid counts (3..64 each); cached up to 64 footholds (<= 32 layouts)."""
+    return _cached_layout(nh, nv) if len(nh) <= 64 else _Layout(nh, nv)
 
 
 def _first_bad_foothold(bad_rows: np.ndarray, starts: list[int]) -> int:
@@ -539,42 +546,52 @@ _ALL = np.logical_and.reduce
 _ANY = np.logical_or.reduce
 
 
-def _dec_table(t: Any) -> tuple[ConvexFoothold, ...]:
-    """Decode the packed foothold table of a set, checking every invariant of ``ConvexFoothold``.
+#: A polygon whose batched doubled area exceeds this times max|x| max|y| of the set has a
+#: positive area by the constructor's formula too: either sum of k <= 64 products is within
+#: gamma_k k max|x| max|y| of the exact one (gamma_64 = 7.1e-15), so both doubled areas are
+#: within 2 gamma_64 64 = 9.1e-13 (times max|x| max|y|) of the exact; 1e-11 leaves margin.
+_AREA_GUARD = 1e-11
 
-    The checks are those of ``ConvexFoothold.__post_init__`` with the same
-    tolerances, evaluated for all footholds of the set at once on zero-copy,
-    read-only views of one buffer; the objects are then assembled without
-    re-running the constructor, whose per-object validation costs several
-    times more (a set carries up to 256 footholds). Where a batched formula
-    could round differently from the constructor's (a norm at the tolerance,
-    a polygon area near zero), the constructor's own formula decides.
-    ``tests/foothold_api/test_codec.py`` checks on random and corrupted
-    footholds that this path accepts exactly what the constructor accepts and
-    yields equal objects. A reason names the foothold
-    (``FootholdSet.footholds[j].vertices``) or, for a column that does not fit
-    the counts, the column (``FootholdSet.footholds.c``).
+
+def _certainly_valid(flat: np.ndarray, F: int, lay: _Layout) -> bool:
+    """Whether every foothold of the set surely passes the constructor's array checks.
+
+    A certificate in a few whole-set operations: one sum is finite only if every
+    value is; squared norms within :data:`_SQ_NORM_BAND` of 1 have norms within
+    the tolerance by any rounding; every n_z positive; doubled areas above the
+    rounding bound :data:`_AREA_GUARD`. False (any doubt, including overflow of
+    huge finite values) sends the set to :func:`_check_table`, which decides.
     """
-    cols = _columns_fast(t) or _columns_checked(t)
-    datas, F, M, K = cols
-    if F == 0:
-        return ()
-    ids = struct.unpack(f"<{F}Q", datas[0])
-    offsets = struct.unpack(f"<{F}d", datas[4])
-    areas = struct.unpack(f"<{F}d", datas[5])
-    if max(ids) > 2**63 - 1:
-        j = next(j for j, i in enumerate(ids) if i > 2**63 - 1)
-        raise _bad("id", j, f"integer {ids[j]} outside [0, {2**63 - 1}]")
-    lay = _layout(datas[1], datas[2])
-    # One buffer, four zero-copy read-only views: one finiteness pass for all arrays.
-    flat = np.frombuffer(b"".join((datas[3], datas[6], datas[7], datas[8])), dtype="<f8")
+    if not math.isfinite(np.add.reduce(flat)):
+        return False
+    head = flat[:3 * F + 2 * lay.M]
+    sq = np.add.reduceat(head * head, lay.norm_starts)
+    if not np.maximum.reduce(np.abs(sq - 1.0)) <= _SQ_NORM_BAND:
+        return False
+    if not np.minimum.reduce(flat[2:3 * F:3]) > 0.0:  # n_z of every normal
+        return False
+    V = flat[3 * F + 3 * lay.M:].reshape(lay.K, 3)
+    x, y, nxt, starts = V[:, 0], V[:, 1], lay.nxt, lay.v_starts
+    d = np.add.reduceat(x * y[nxt], starts) - np.add.reduceat(x[nxt] * y, starts)
+    xmax, ymax = np.maximum.reduce(np.abs(V[:, :2]), axis=0).tolist()
+    return bool(np.minimum.reduce(d) > _AREA_GUARD * xmax * ymax)
+
+
+def _check_table(flat: np.ndarray, F: int, lay: _Layout, ids: tuple[int, ...],
+                 offsets: tuple[float, ...], areas: tuple[float, ...]) -> None:
+    """Raise the constructor's first reason to reject a foothold of the set, if any.
+
+    The checks and their order are the constructor's: normal finite, normal unit
+    with n_z > 0, A / c / vertices finite, A rows unit, counter-clockwise with
+    positive area, id in range, offset and area finite; each evaluated for all
+    footholds at once, and by the constructor's own formula wherever a batched
+    one could round differently (a norm at the tolerance, an area near zero).
+    """
+    M, K = lay.M, lay.K
     normals = flat[:3 * F].reshape(F, 3)
     A_all = flat[3 * F:3 * F + 2 * M].reshape(M, 2)
     c_all = flat[3 * F + 2 * M:3 * F + 3 * M]
     V_all = flat[3 * F + 3 * M:].reshape(K, 3)
-    # The checks and their order are the constructor's: normal finite, normal unit with
-    # n_z > 0, A / c / vertices finite, A rows unit, counter-clockwise with positive area,
-    # offset and area finite.
     finite = bool(_ALL(np.isfinite(flat)))
     if not finite:
         fin = _ALL(np.isfinite(normals), axis=1)
@@ -584,12 +601,12 @@ def _dec_table(t: Any) -> tuple[ConvexFoothold, ...]:
     # where the norm might be off by more than the tolerance get the constructor's formula.
     head = flat[:3 * F + 2 * M]
     sq = np.add.reduceat(head * head, lay.norm_starts)
-    suspect = np.abs(sq - 1.0) > _SQ_NORM_BAND
-    if _ANY(suspect[:F]) or _ANY(normals[:, 2] <= 0.0):
-        for j in range(F):
-            n = normals[j]
-            if abs(np.linalg.norm(n) - 1.0) > _UNIT_TOL or n[2] <= 0.0:
-                raise _bad("normal", j, "must be a unit vector with positive z")
+    suspect = ~(np.abs(sq - 1.0) <= _SQ_NORM_BAND)
+    for j in range(F):
+        n = normals[j]
+        if (suspect[j] or n[2] <= 0.0) and (abs(np.linalg.norm(n) - 1.0) > _UNIT_TOL
+                                            or n[2] <= 0.0):
+            raise _bad("normal", j, "must be a unit vector with positive z")
     if not finite:
         for arr, field, starts in ((A_all, "A", lay.a_idx), (c_all, "c", lay.a_idx),
                                    (V_all, "vertices", lay.v_idx)):
@@ -598,13 +615,12 @@ def _dec_table(t: Any) -> tuple[ConvexFoothold, ...]:
                 fin = _ALL(fin, axis=1)
             if not _ALL(fin):
                 raise _bad(field, _first_bad_foothold(~fin, starts), "contains NaN or inf")
-    if _ANY(suspect[F:]):
-        rows = np.flatnonzero(suspect[F:])
-        owners = np.searchsorted(lay.a_idx, rows, side="right") - 1
-        for j in dict.fromkeys(owners.tolist()):
-            blk = A_all[lay.a_idx[j]:lay.a_idx[j + 1]]
-            if np.any(np.abs(np.linalg.norm(blk, axis=1) - 1.0) > _UNIT_TOL):
-                raise _bad("A", j, "rows must have unit norm")
+    rows = np.flatnonzero(suspect[F:])
+    owners = np.searchsorted(lay.a_idx, rows, side="right") - 1
+    for j in dict.fromkeys(owners.tolist()):
+        blk = A_all[lay.a_idx[j]:lay.a_idx[j + 1]]
+        if np.any(np.abs(np.linalg.norm(blk, axis=1) - 1.0) > _UNIT_TOL):
+            raise _bad("A", j, "rows must have unit norm")
     # Twice the signed xy area per polygon: sum x_i y_{i+1} - sum x_{i+1} y_i, where the
     # next of a polygon's last vertex is its first.
     x, y = V_all[:, 0], V_all[:, 1]
@@ -614,19 +630,55 @@ def _dec_table(t: Any) -> tuple[ConvexFoothold, ...]:
     # Surely positive where it exceeds the rounding guard; elsewhere (near zero, negative,
     # non-finite) the constructor's formula decides.
     sure = (s1 - s2) > 1e-9 * (np.abs(s1) + np.abs(s2))
-    if not _ALL(sure):
-        v_idx = lay.v_idx
-        for j in np.flatnonzero(~sure).tolist():
-            xs, ys = x[v_idx[j]:v_idx[j + 1]], y[v_idx[j]:v_idx[j + 1]]
-            nx = _NEXT_INDEX[v_idx[j + 1] - v_idx[j]]
-            exact = float(np.dot(xs, ys[nx]) - np.dot(xs[nx], ys))  # the constructor's formula
-            if not exact > 0.0:
-                raise _bad("vertices", j, "must be counter-clockwise with positive area")
-    if not finite or not (all(map(math.isfinite, offsets)) and all(map(math.isfinite, areas))):
-        for vals, field in ((offsets, "offset"), (areas, "area_m2")):
-            for j, v in enumerate(vals):
-                if not math.isfinite(v):
-                    raise _bad(field, j, f"must be finite, got {v!r}")
+    v_idx = lay.v_idx
+    for j in np.flatnonzero(~sure).tolist():
+        xs, ys = x[v_idx[j]:v_idx[j + 1]], y[v_idx[j]:v_idx[j + 1]]
+        nx = _NEXT_INDEX[v_idx[j + 1] - v_idx[j]]
+        exact = float(np.dot(xs, ys[nx]) - np.dot(xs[nx], ys))  # the constructor's formula
+        if not exact > 0.0:
+            raise _bad("vertices", j, "must be counter-clockwise with positive area")
+    for j, i in enumerate(ids):
+        if i > 2**63 - 1:
+            raise _bad("id", j, f"integer {i} outside [0, {2**63 - 1}]")
+    for vals, field in ((offsets, "offset"), (areas, "area_m2")):
+        for j, v in enumerate(vals):
+            if not math.isfinite(v):
+                raise _bad(field, j, f"must be finite, got {v!r}")
+
+
+def _dec_table(t: Any) -> tuple[ConvexFoothold, ...]:
+    """Decode the packed foothold table of a set, checking every invariant of ``ConvexFoothold``.
+
+    The checks are those of ``ConvexFoothold.__post_init__`` with the same
+    tolerances, evaluated for all footholds of the set at once on zero-copy,
+    read-only views of one buffer: :func:`_certainly_valid` accepts a valid
+    set in a few whole-set operations, and any doubt goes to
+    :func:`_check_table`, which applies the constructor's checks in its order
+    (and its formulas at the edges) and raises the first reason. The objects
+    are then assembled without re-running the constructor, whose per-object
+    validation costs several times more (a set carries up to 256 footholds).
+    ``tests/foothold_api/test_codec.py`` checks on random and corrupted
+    footholds that this path accepts exactly what the constructor accepts and
+    yields equal objects. A reason names the foothold
+    (``FootholdSet.footholds[j].vertices``) or, for a column that does not fit
+    the counts, the column (``FootholdSet.footholds.c``).
+    """
+    datas, F, M, K = _columns_fast(t) or _columns_checked(t)
+    if F == 0:
+        return ()
+    lay = _layout(datas[1], datas[2])
+    ids = struct.unpack(f"<{F}Q", datas[0])
+    offsets = struct.unpack(f"<{F}d", datas[4])
+    areas = struct.unpack(f"<{F}d", datas[5])
+    # One buffer of normals, A, c and vertices; zero-copy read-only views of it.
+    flat = np.frombuffer(b"".join((datas[3], datas[6], datas[7], datas[8])), dtype="<f8")
+    if not (_certainly_valid(flat, F, lay) and max(ids) <= 2**63 - 1
+            and all(map(math.isfinite, offsets)) and all(map(math.isfinite, areas))):
+        _check_table(flat, F, lay, ids, offsets, areas)
+    normals = flat[:3 * F].reshape(F, 3)
+    A_all = flat[3 * F:3 * F + 2 * M].reshape(M, 2)
+    c_all = flat[3 * F + 2 * M:3 * F + 3 * M]
+    V_all = flat[3 * F + 3 * M:].reshape(K, 3)
     # Each foothold's arrays are views of the buffer: of one reshape each when all polygons
     # have the same numbers of rows (iterating it yields the views), else of slices.
     As: Iterable[np.ndarray]
@@ -640,16 +692,16 @@ def _dec_table(t: Any) -> tuple[ConvexFoothold, ...]:
         As = [A_all[a0:a1] for a0, a1 in pairwise(a_idx)]
         cs = [c_all[a0:a1] for a0, a1 in pairwise(a_idx)]
         Vs = [V_all[v0:v1] for v0, v1 in pairwise(v_idx)]
-    new, setattr_ = object.__new__, object.__setattr__
+    new = object.__new__
     out = []
-    for vals in zip(normals, offsets, As, cs, Vs, ids, areas, strict=True):
+    for n, off, A, c, V, fid, area in zip(normals, offsets, As, cs, Vs, ids, areas, strict=True):
         f = new(ConvexFoothold)
-        setattr_(f, "__dict__", dict(zip(_FOOTHOLD_FIELDS, vals, strict=True)))
+        f.__dict__.update(normal=n, offset=off, A=A, c=c, vertices=V, foothold_id=fid,
+                          area_m2=area)
         out.append(f)
     return tuple(out)
 
 
-_FOOTHOLD_FIELDS = ("normal", "offset", "A", "c", "vertices", "foothold_id", "area_m2")
 _NEXT_INDEX = {k: np.r_[1:k, 0] for k in range(3, _MAXV + 1)}
 
 
@@ -659,15 +711,22 @@ _FS_KEYS = frozenset({"footholds", "map_stamp_ns", "drift_offset_m", "drift_sigm
 
 def _dec_foothold_set(h: Header, body: Any) -> FootholdSet:
     m = _expect_map("FootholdSet", body, _FS_KEYS)
-    return FootholdSet(
-        header=h,
-        footholds=_dec_table(m["footholds"]),
-        map_stamp_ns=_int("FootholdSet.map_stamp_ns", m["map_stamp_ns"], 0, 2**63 - 1),
-        drift_offset_m=_float("FootholdSet.drift_offset_m", m["drift_offset_m"]),
-        drift_sigma_m=_float("FootholdSet.drift_sigma_m", m["drift_sigma_m"]),
-        source_age_s=_float("FootholdSet.source_age_s", m["source_age_s"]),
-        stage_latency_s=_str_num_map("FootholdSet.stage_latency_s", m["stage_latency_s"], float),
-    )
+    footholds = _dec_table(m["footholds"])
+    map_stamp_ns = _int("FootholdSet.map_stamp_ns", m["map_stamp_ns"], 0, 2**63 - 1)
+    drift_offset_m = _float("FootholdSet.drift_offset_m", m["drift_offset_m"])
+    drift_sigma_m = _float("FootholdSet.drift_sigma_m", m["drift_sigma_m"])
+    source_age_s = _float("FootholdSet.source_age_s", m["source_age_s"])
+    if drift_sigma_m < 0 or source_age_s < 0:
+        raise _fail("FootholdSet", "drift_sigma_m and source_age_s must be >= 0")
+    stage = _str_num_map("FootholdSet.stage_latency_s", m["stage_latency_s"], float)
+    # Every check of FootholdSet.__post_init__ has been made above (a Header, <= 256
+    # ConvexFoothold in a tuple, stamp range, finite floats, the signs, the latency map):
+    # the object is assembled without running them twice.
+    fs = object.__new__(FootholdSet)
+    fs.__dict__.update(header=h, footholds=footholds, map_stamp_ns=map_stamp_ns,
+                       drift_offset_m=drift_offset_m, drift_sigma_m=drift_sigma_m,
+                       source_age_s=source_age_s, stage_latency_s=stage)
+    return fs
 
 
 _RS_KEYS = frozenset({"base_pose", "base_twist", "left_foot_pose", "right_foot_pose", "stance",

@@ -147,6 +147,25 @@ def test_round_trip_is_exact_and_canonical(name: str) -> None:
     check()
 
 
+def test_decoded_objects_are_assembled_with_every_field_of_their_class() -> None:
+    """The decoder builds some objects without their constructors: none may miss a field."""
+    import dataclasses
+
+    fs = FootholdSet(Header(seq=2), (ConvexFoothold.from_polygon(
+        [[0, 0], [1, 0], [0, 1]], (0, 0, 1), 0.1, 3),), stage_latency_s={"a": 0.5})
+    back = codec.decode(codec.encode(fs))
+    req = codec.decode(codec.encode(Request(Header(seq=4), kind="reset")))
+    assert isinstance(back, FootholdSet) and isinstance(req, Request)
+    for obj in (back, back.header, back.footholds[0], req, req.header):
+        names = [f.name for f in dataclasses.fields(obj)]  # type: ignore[arg-type]
+        assert list(vars(obj)) == names, type(obj).__name__
+    assert back == fs and req == Request(Header(seq=4), kind="reset")
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        back.map_stamp_ns = 1  # type: ignore[misc]
+    for bad in ({"drift_sigma_m": -1.0}, {"source_age_s": -0.5}):
+        check_rejected(_frame("FootholdSet", _set_body([_square()], **bad)), "must be >= 0")
+
+
 # ----------------------------------------------------------------------------- spec by hand
 
 
@@ -642,10 +661,10 @@ _STRUCT_MUTATIONS = ["none", "dtype_f4", "dtype_list", "shape_bool", "shape_floa
                      "shape_list_of_lists", "table_not_dict"]
 
 
-def _mutate_table(t: dict[str, object], mutation: str, rng: np.random.Generator) -> object:
-    """One structural corruption of a packed foothold table (or of one of its columns)."""
+def _mutate_table(t: dict[str, object], mutation: str, key: str, rng: np.random.Generator
+                  ) -> object:
+    """One structural corruption of a packed foothold table (or of its column ``key``)."""
     b: dict[str, object] = {k: dict(v) for k, v in t.items()}  # type: ignore[call-overload]
-    key = str(rng.choice(sorted(b)))
     arr = b[key]
     assert isinstance(arr, dict)
     shape = list(arr["shape"])
@@ -691,7 +710,7 @@ def _mutate_table(t: dict[str, object], mutation: str, rng: np.random.Generator)
     elif mutation == "cols" and len(shape) == 2:
         arr["shape"] = [shape[0] * shape[1], 1]
     elif mutation in ("count_low", "count_high", "count_sum"):
-        ck = str(rng.choice(["n_halfspaces", "n_vertices"]))
+        ck = key if key.startswith("n_") else str(rng.choice(["n_halfspaces", "n_vertices"]))
         counts = bytearray(b[ck]["data"])  # type: ignore[index]
         j = int(rng.integers(len(counts)))
         counts[j] = {"count_low": 2, "count_high": 65}.get(mutation, counts[j] + 1)
@@ -701,28 +720,40 @@ def _mutate_table(t: dict[str, object], mutation: str, rng: np.random.Generator)
     return b
 
 
-@SETTINGS
-@given(st.lists(footholds(), min_size=1, max_size=5), st.sampled_from(_STRUCT_MUTATIONS),
-       st.integers(0, 2**32 - 1))
-def test_fast_structure_check_accepts_exactly_what_the_checked_path_accepts(
-    fs: list[ConvexFoothold], mutation: str, seed: int
-) -> None:
-    """codec._columns_fast (C-level passes) vs codec._columns_checked (one column at a time)."""
-    rng = np.random.default_rng(seed)
-    t = _mutate_table(_table([_fields(f) for f in fs]), mutation, rng)
-    try:
-        checked = codec._columns_checked(t)
-    except DecodeError as exc:
-        checked = None
-        assert "FootholdSet.footholds" in str(exc), exc
-    fast = codec._columns_fast(t)
-    assert fast == checked
-    data = _frame("FootholdSet", _set_body([], t))  # type: ignore[arg-type]
-    if checked is None:
-        check_rejected(data, "FootholdSet.footholds")
-    elif mutation == "none":
-        back = codec.decode(data)
-        assert isinstance(back, FootholdSet) and list(back.footholds) == fs
+_TABLE_KEYS = ["id", "n_halfspaces", "n_vertices", "normal", "offset", "area_m2", "A", "c",
+               "vertices"]
+
+
+@pytest.mark.parametrize("mutation", _STRUCT_MUTATIONS)
+def test_fast_structure_check_accepts_exactly_what_the_checked_path_accepts(mutation: str
+                                                                            ) -> None:
+    """codec._columns_fast (C-level passes) vs codec._columns_checked (one column at a time).
+
+    Every mutation on every column, for sets of 1 to 4 footholds of random sizes.
+    """
+    @settings(max_examples=8, deadline=None,
+              suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+    @given(st.lists(footholds(), min_size=1, max_size=4), st.integers(0, 2**32 - 1))
+    def check(fs: list[ConvexFoothold], seed: int) -> None:
+        rng = np.random.default_rng(seed)
+        for key in _TABLE_KEYS:
+            t = _mutate_table(_table([_fields(f) for f in fs]), mutation, key, rng)
+            try:
+                checked = codec._columns_checked(t)
+            except DecodeError as exc:
+                checked = None
+                assert "FootholdSet.footholds" in str(exc), exc
+            fast = codec._columns_fast(t)
+            assert fast == checked, (key, fast is None)
+            data = _frame("FootholdSet", _set_body([], t))  # type: ignore[arg-type]
+            if checked is None:
+                reason = check_rejected(data, "FootholdSet.footholds")
+                assert "internal" not in reason
+            elif mutation == "none":
+                back = codec.decode(data)
+                assert isinstance(back, FootholdSet) and list(back.footholds) == fs
+
+    check()
 
 
 def test_layouts_are_cached_per_counts_and_give_the_right_rows() -> None:
