@@ -888,10 +888,8 @@ def solve_bnb(
         extra_qps += 1
         # At -H^-1 f the objective is r + f' z / 2.
         z_root, root_cost = z_unc, prob.r + 0.5 * float(prob.f @ z_unc)
-        root_lam = None
     else:
         z_root, root_cost = node_solver().solve(unassigned)
-        root_lam = node_solver().last_lam
     if z_root is None:
         return result("infeasible", float("inf"),
                       "relaxation infeasible: the CoM box, ankle-torque, no-crossing and "
@@ -962,7 +960,9 @@ def solve_bnb(
             heapq.heappush(heap, (children[0][0], counter, assign, j, children, 0, warm,
                                   bounds))
 
-    branch(unassigned, z_root, root_cost, None, root_lam)
+    # The root's children get the half-space keys only: on the benchmark instances the
+    # dual bounds at the root pruned no QP (they pay off below the root).
+    branch(unassigned, z_root, root_cost, None, None)
     limit = cutoff()
     while heap:
         entry = heapq.heappop(heap)
