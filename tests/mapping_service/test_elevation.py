@@ -13,6 +13,7 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
+import torch
 
 from foothold_api.config import from_mapping
 from foothold_api.errors import ConfigError
@@ -500,6 +501,79 @@ def test_dropped_points_around_the_kept_ones_change_nothing(pad):
         assert b.n_input == a.n_input + sum(pad)
 
 
+def test_dropped_points_inside_the_kept_span_change_nothing():
+    # Dropped points between kept ones are sent to the border ring (grid x 0, or an index
+    # that clamps there): NaN in any coordinate, too far, too high above the sensor, off
+    # the grid, coordinates whose grid index overflows int32. (Frames cannot hold inf.)
+    # The map and the counts must equal those of the bare frame.
+    rng = np.random.default_rng(24)
+    frames = [render(plane(0.05), SENSOR, rng) for _ in range(3)]
+    cfg = ElevationMapConfig(visibility_clearing=False, preprocess=BAND_OFF)
+    junk = np.array([[1.2, np.nan, -0.5], [1.2, 0.1, np.nan], [np.nan, 0.0, -0.5],
+                     [np.nan, np.nan, np.nan], [5.0, 0.0, -1.0], [1.2, 0.0, 2.0],
+                     [1.9, 50.0, -0.5], [1.9, -50.0, -0.5], [1.2, 1e30, -0.5],
+                     [1.2, -1e30, -0.5], [1.2, 0.0, -1e30]])
+
+    def go(mix: bool) -> tuple[list[np.ndarray], list]:
+        m = ElevationMap(cfg)
+        stats = []
+        for k, p in enumerate(frames):
+            q = p
+            if mix:  # one junk point after every 7 points, cycling through the kinds
+                at = np.arange(7, len(p), 7)
+                q = np.insert(p, at, junk[np.arange(len(at)) % len(junk)], axis=0)
+            stats.append(m.update(frame_of(q, SENSOR, image_shape=None), robot_at(), k * DT))
+        s = m.snapshot()
+        return [s.height_m, s.variance_m2, s.point_count, s.valid], stats
+
+    ref, ref_stats = go(False)
+    got, got_stats = go(True)
+    for a, b in zip(ref, got, strict=True):
+        np.testing.assert_array_equal(a, b)
+    for a, b in zip(ref_stats, got_stats, strict=True):
+        assert (a.n_kept, a.n_accepted, a.n_fused_cells, a.n_reseeded_cells) == (
+            b.n_kept, b.n_accepted, b.n_fused_cells, b.n_reseeded_cells)
+    assert ref_stats[-1].n_fused_cells > 1000
+
+
+def test_small_frames_run_on_one_thread_with_the_same_map(monkeypatch):
+    # Below cpu_parallel_min_points the update runs on one torch thread; the map must not
+    # depend on that, and the caller's thread count must come back, also after an error.
+    rng = np.random.default_rng(25)
+    frames = [render(plane(0.02), SENSOR, rng) for _ in range(4)]
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        maps = [ElevationMap(ElevationMapConfig(cpu_parallel_min_points=n)) for n in (0, 10**9)]
+        seen: list[int] = []
+        inner = maps[1]._update
+
+        def spy(*args, **kwargs):
+            seen.append(torch.get_num_threads())
+            return inner(*args, **kwargs)
+
+        monkeypatch.setattr(maps[1], "_update", spy)
+        for k, p in enumerate(frames):
+            for m in maps:
+                m.update(frame_of(p, SENSOR), robot_at(0.02 * k), k * DT)
+                assert torch.get_num_threads() == 2
+        assert seen == [1] * len(frames)
+        a, b = (m.snapshot() for m in maps)
+        for x, y in ((a.height_m, b.height_m), (a.variance_m2, b.variance_m2),
+                     (a.point_count, b.point_count)):
+            np.testing.assert_array_equal(x, y)
+
+        def boom(*args, **kwargs):
+            raise RuntimeError("boom")
+
+        monkeypatch.setattr(maps[1], "_update", boom)
+        with pytest.raises(RuntimeError, match="boom"):
+            maps[1].update(frame_of(frames[0], SENSOR), robot_at(), 1.0)
+        assert torch.get_num_threads() == 2
+    finally:
+        torch.set_num_threads(threads)
+
+
 def test_a_kept_point_in_the_last_few_of_a_frame_is_fused():
     # Frame sizes that are not multiples of 8 leave a tail of flags outside the eight-at-a-
     # time span test; a kept point there must count like the same point at the front.
@@ -636,6 +710,9 @@ def test_bad_input_and_config_raise_typed_errors():
         m.shift_heights(math.inf)
     with pytest.raises(ConfigError, match="whole number"):
         ElevationMapConfig(length_m=1.0, resolution_m=0.3)
+    for bad in (-1, 1.5, True):
+        with pytest.raises(ConfigError, match="cpu_parallel_min_points"):
+            ElevationMapConfig(cpu_parallel_min_points=bad)  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="unknown key 'resolution'"):
         from_mapping(ElevationMapConfig, {"resolution": 0.05})
     cfg = from_mapping(ElevationMapConfig, {"resolution_m": 0.05, "noise": {"scale": 2.0},

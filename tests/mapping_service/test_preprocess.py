@@ -14,7 +14,9 @@ from foothold_api.errors import ConfigError, MessageError
 from foothold_api.messages import Header, PointCloudFrame, RobotState
 from mapping_service.preprocess import (
     PreprocessConfig,
+    PreprocessError,
     crop_mask,
+    depth_band_mask,
     foot_box_corners_odom,
     points_tensor,
     preprocess,
@@ -144,6 +146,43 @@ def test_near_band_by_angle_without_image_shape():
     keep_top = crop_mask(points_tensor(frame.points, torch.device("cpu"), torch.float32),
                          frame.sensor_pose, None, None, cfg_top).numpy()
     np.testing.assert_array_equal(keep_top, [True, True, True, True, True, False, False])
+
+
+@pytest.mark.parametrize("image_shape", [(30, 40), None])
+@pytest.mark.parametrize("edge", ["bottom", "top"])
+def test_depth_band_mask_float_buffers_equal_the_bool_result(image_shape, edge):
+    # The map asks for 1.0 / 0.0 floats (cheaper comparisons); they must mark exactly the
+    # points a brute-force float64 check keeps.
+    rng = np.random.default_rng(8)
+    pts = rng.uniform([0.0, -1.0, -1.5], [2.5, 1.0, 1.5], size=(1200, 3)).astype(np.float32)
+    pts[::37] = np.nan
+    cfg = PreprocessConfig(near_edge=edge, near_band_fraction=0.1)
+    t = points_tensor(pts, torch.device("cpu"), torch.float32)
+    depth = t[:, 0].contiguous()
+    d = pts[:, 0].astype(np.float64)
+    with np.errstate(invalid="ignore"):
+        want = (d >= cfg.min_depth_m) & (d <= cfg.max_depth_m)
+        if image_shape is None:
+            s = -1.0 if edge == "bottom" else 1.0
+            want &= pts[:, 2] * s <= d * math.tan(cfg.near_band_angle_rad)
+        else:
+            band = np.zeros(image_shape, bool)
+            if edge == "bottom":
+                band[-3:] = True
+            else:
+                band[:3] = True
+            want &= ~band.reshape(-1)
+    as_bool = depth_band_mask(t, image_shape, cfg, depth).numpy()
+    out, scratch = torch.empty(1200), torch.empty(1200)
+    as_float = depth_band_mask(t, image_shape, cfg, depth, out=out, scratch=scratch)
+    assert as_float is out and as_float.dtype == torch.float32
+    assert set(np.unique(as_float.numpy())) <= {0.0, 1.0}
+    np.testing.assert_array_equal(as_bool, want)
+    np.testing.assert_array_equal(as_float.numpy() == 1.0, want)
+    assert 0 < want.sum() < len(want)
+    with pytest.raises(PreprocessError, match="floating scratch"):
+        depth_band_mask(t, image_shape, cfg, depth, out=out,
+                        scratch=torch.empty(1200, dtype=torch.bool))
 
 
 def test_voxel_downsample_matches_brute_force_grouping():
