@@ -17,7 +17,10 @@ Anchors, in the same run and on the same region polygons:
 
 Coverage is reported twice: of the decomposition's input (the safe polygons
 after the 5 cm margin, which is what an exact partition would cover) and of
-the safe cells themselves (which the margin necessarily eats into).
+the safe cells themselves (which the margin necessarily eats into); per frame
+(statistics) and as case totals (covered area over input area, all frames).
+The piece ratio is given per frame (median), per case (total pieces) and
+over all frames.
 
 Also measured: how often Algorithm 1's raw output leaves its input (random
 star polygons and the ACD pieces of the frames), and how far.
@@ -181,6 +184,10 @@ def run(args: argparse.Namespace) -> BenchReport:
     for name, maps in cases.items():
         times, n_fh, cov_in, cov_safe, n_exact, t_exact, ratio = [], [], [], [], [], [], []
         small_times, cpu_times, small_cpu = [], [], []
+        # Areas summed over the case's frames: covered / input (margin polygons, safe cells).
+        area_in = [0.0, 0.0]
+        area_safe = [0.0, 0.0]
+        case_exact = case_ours = 0
         for h in maps:
             grid = HeightGrid.from_array(h, RES)
             res = segment_terrain(grid, cfg)  # warm-up and the figures
@@ -197,14 +204,21 @@ def run(args: argparse.Namespace) -> BenchReport:
             n_fh.append(len(polys))
             inputs = shapely.union_all([r.polygon for r in res.regions]) if res.regions \
                 else Polygon()
+            safe_geom = _safe_geometry(res.safe, grid)
             cov_in.append(_coverage(polys, inputs))
-            cov_safe.append(_coverage(polys, _safe_geometry(res.safe, grid)))
+            cov_safe.append(_coverage(polys, safe_geom))
+            area_in[0] += cov_in[-1] * inputs.area
+            area_in[1] += inputs.area
+            area_safe[0] += cov_safe[-1] * safe_geom.area
+            area_safe[1] += safe_geom.area
             t0 = time.perf_counter()
             exact = [q for r in res.regions for q in exact_convex_partition(r.polygon)]
             t_exact.append((time.perf_counter() - t0) * 1e3)
             n_exact.append(len(exact))
             tot_exact += len(exact)
             tot_ours += len(polys)
+            case_exact += len(exact)
+            case_ours += len(polys)
             if polys:
                 ratio.append(len(exact) / len(polys))
             for pcs in res.pieces:
@@ -224,9 +238,17 @@ def run(args: argparse.Namespace) -> BenchReport:
         report.add_stats(case, "exact", "pieces_per_frame", "1", n_exact)
         report.add_stats(case, "exact", "partition_time", "ms", t_exact)
         report.add_value(case, "exact", "coverage_of_margin_polygons", "1", 1.0)
+        if area_in[1] > 0:
+            report.add_value(case, "footholds", "coverage_of_margin_polygons_total", "1",
+                             area_in[0] / area_in[1])
+        if area_safe[1] > 0:
+            report.add_value(case, "footholds", "coverage_of_safe_cells_total", "1",
+                             area_safe[0] / area_safe[1])
         if ratio:
             report.add_ratio(case, "exact/footholds pieces per frame (median)",
                              float(np.median(ratio)))
+        if case_ours:
+            report.add_ratio(case, "exact/footholds pieces, case total", case_exact / case_ours)
     if tot_ours:
         report.add_ratio({"map": "all"}, "exact/footholds pieces, all frames", tot_exact / tot_ours)
     report.params["load_average_1min"] = _load_average()
