@@ -25,6 +25,9 @@ repeated ``REPEATS`` times and the least of them (``solve_time_least_of_3``)
 is the instance's own cost, so the maximum of that over the instances is
 the slowest instance free of preemption and of time stolen from the
 virtual machine (which shows up even in the thread's CPU time).
+Before the timed solves of each count, ``WARM_UP`` instances from their own
+seed stream are solved untimed by each ``MPFC`` (it is set up once and then
+solves every tick; this keeps one-off first-call costs out of the maxima).
 Garbage-collector runs are recorded with ``gc.callbacks``: the number of our
 solves during which the collector ran, the longest collection, and the
 largest solve time among the solves it did not touch (``max_without_gc``),
@@ -37,6 +40,7 @@ from __future__ import annotations
 import argparse
 import gc
 import logging
+import os
 import pathlib
 import time
 from collections.abc import Sequence
@@ -58,6 +62,8 @@ log = logging.getLogger(__name__)
 FOOTHOLD_COUNTS = (1, 3, 5, 7, 10, 15)
 #: Back-to-back repeats per instance (see the module docstring).
 REPEATS = 3
+#: Untimed solves before the timed ones at each count (see the module docstring).
+WARM_UP = 5
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -106,6 +112,16 @@ def _plot(path: pathlib.Path, counts: Sequence[int], series: dict[str, dict[int,
     plt.close(fig)
 
 
+def _warm_up(mpfc: MPFC, rng: np.random.Generator, nf: int, n: int = WARM_UP) -> None:
+    """Solve ``n`` instances that are not timed, then forget them."""
+    for _ in range(n):
+        inst = random_instance(rng, mpfc, nf)
+        mpfc.reset()
+        mpfc.solve(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds, inst.v_des,
+                   inst.t_remaining_s, yaw_rad=inst.yaw_rad)
+    mpfc.reset()
+
+
 def run(args: argparse.Namespace) -> BenchReport:
     from controller_client.mpfc_backends import (
         GurobiMPFC,
@@ -144,11 +160,16 @@ def run(args: argparse.Namespace) -> BenchReport:
         else:
             gc_events.append(time.perf_counter() - gc_start[0])
 
+    report.params["load_average_start"] = list(os.getloadavg())
     gc.callbacks.append(on_gc)
     try:
         for nf in counts:
             rng = np.random.default_rng([args.seed, nf])
             mpfc = MPFC(params)
+            # Untimed warm-up solves (their own seed stream): the MPFC is set up once and
+            # then solves every tick, so lazily built structures and first-call costs of
+            # the process are not charged to the first timed instances.
+            _warm_up(mpfc, np.random.default_rng([args.seed, nf, 1]), nf)
             times, search, qps, g_times, diffs, s_times, s_diffs = [], [], [], [], [], [], []
             cpu, g_cpu = [], []
             gc_hit: list[bool] = []
@@ -190,6 +211,7 @@ def run(args: argparse.Namespace) -> BenchReport:
             # REPEATS times in a row; the first solve of each is the back-to-back time, the
             # least of them the instance's own cost without outside interference.
             again = MPFC(params)
+            _warm_up(again, np.random.default_rng([args.seed, nf, 1]), nf)
             b2b, least = [], []
             for inst in instances:
                 runs = []
@@ -207,6 +229,10 @@ def run(args: argparse.Namespace) -> BenchReport:
             report.add_stats(case, "footholds", "cpu_time", "ms", cpu)
             report.add_stats(case, "footholds", "solve_time_back_to_back", "ms", b2b)
             report.add_stats(case, "footholds", f"solve_time_least_of_{REPEATS}", "ms", least)
+            # The instance's own slowest solve: which one, and how many QPs it needed.
+            worst = int(np.argmax(least))
+            report.add_value(case, "footholds", "slowest_least_of_3_instance", "1", worst)
+            report.add_value(case, "footholds", "slowest_least_of_3_qps", "1", qps[worst])
             report.add_value(case, "footholds", "solves_with_gc", "1", int(sum(gc_hit)))
             report.add_value(case, "footholds", "longest_gc_pause", "ms",
                              max(gc_pauses, default=0.0) * 1e3)
@@ -240,6 +266,7 @@ def run(args: argparse.Namespace) -> BenchReport:
                                  np.median(s_times) / np.median(times))
             log.info("footholds=%d done", nf)
     finally:
+        report.params["load_average_end"] = list(os.getloadavg())
         gc.callbacks.remove(on_gc)
         if grb is not None:
             grb.close()
