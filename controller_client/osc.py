@@ -248,7 +248,6 @@ class ContactTerm:
         return 6 if self.half_length_m > 0 else 3
 
 
-@dataclass
 class OscResult:
     """Outcome of one OSC tick.
 
@@ -256,14 +255,37 @@ class OscResult:
     ``forces`` (sum of contact dims,) world-frame contact forces and
     moments in contact order (3 per point, 6 per flat foot); ``status`` is "ok" or
     the solver's failure reason (torques are then the gravity-free fallback
-    of the last good solve, see :class:`OscQP`).
+    of the last good solve, see :class:`OscQP`); ``cost`` the QP objective
+    ``0.5 x'Hx + f'x`` at the solution (NaN on failure).
+
+    ``cost`` may be given as ``cost_terms = (x, H, f)`` instead: it is then
+    evaluated on first access (the control loop never reads it).
     """
 
-    torques: np.ndarray
-    qdd: np.ndarray
-    forces: np.ndarray
-    status: str
-    cost: float
+    __slots__ = ("torques", "qdd", "forces", "status", "_cost", "_cost_terms")
+
+    def __init__(self, torques: np.ndarray, qdd: np.ndarray, forces: np.ndarray, status: str,
+                 cost: float = math.nan, *,
+                 cost_terms: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None) -> None:
+        self.torques = torques
+        self.qdd = qdd
+        self.forces = forces
+        self.status = status
+        self._cost = None if cost_terms is not None else float(cost)
+        self._cost_terms = cost_terms
+
+    @property
+    def cost(self) -> float:
+        """QP objective at the solution."""
+        if self._cost is None:
+            x, h, f = self._cost_terms  # type: ignore[misc]
+            self._cost = float(0.5 * x @ h @ x + f @ x)
+            self._cost_terms = None
+        return self._cost
+
+    def __repr__(self) -> str:
+        return (f"OscResult(torques={self.torques!r}, qdd={self.qdd!r}, forces={self.forces!r},"
+                f" status={self.status!r}, cost={self.cost!r})")
 
 
 def solve_qp(h: np.ndarray, f: np.ndarray, a: np.ndarray, lo: np.ndarray, hi: np.ndarray,
@@ -490,7 +512,8 @@ class OscQP:
             small[9, 3:], small[9, :3] = r_t[2], -mu * wy * fz  # yaw friction moment
             small[10, 3:], small[10, :3] = -r_t[2], -mu * wy * fz
         a[r0:] = t_mat
-        lo_v[r0:] = -tau_max - t0
+        neg_tau_max = -tau_max
+        lo_v[r0:] = neg_tau_max - t0
         hi_v[r0:] = tau_max - t0
         # DAQP and OSQP take large finite numbers for "no bound" (what np.clip did, without
         # its Python wrappers: clip(x, lo, hi) is max then min)
@@ -511,11 +534,10 @@ class OscQP:
             return OscResult(self.last_torques.copy(), np.zeros(nv), np.zeros(n - nv), status,
                              math.nan)
         tau = t_mat @ x + t0
-        np.maximum(tau, -tau_max, out=tau)  # np.clip(tau, -tau_max, tau_max)
+        np.maximum(tau, neg_tau_max, out=tau)  # np.clip(tau, -tau_max, tau_max)
         np.minimum(tau, tau_max, out=tau)
         self.last_torques = tau
-        cost = float(0.5 * x @ hq @ x + fq @ x)
-        return OscResult(tau, x[:nv], x[nv:], status, cost)
+        return OscResult(tau, x[:nv], x[nv:], status, cost_terms=(x, hq, fq))
 
     def _layout(self, key: tuple[tuple[int, bool], ...], mu: float) -> _QPLayout:
         """The constant part of the QP for one contact set (cached: a walk has a few)."""

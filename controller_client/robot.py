@@ -145,28 +145,27 @@ class RobotSample:
                    {nm: j for j, nm in enumerate(names)})
 
     def _fill(self, time_s: float, buf: np.ndarray, names: tuple[str, ...],
-              contacts: dict[str, bool], has_applied: bool, index: Mapping[str, int]) -> None:
+              contacts: dict[str, bool], has_applied: bool, index: Mapping[str, int],
+              rotation: np.ndarray | None = None) -> None:
         """Set every field as a read-only view of ``buf`` (layout of ``_BASE_FIELDS``)."""
         buf.setflags(write=False)
+        if rotation is not None:
+            rotation.setflags(write=False)
         n = len(names)
-        put = object.__setattr__
-        put(self, "time_s", time_s)
-        put(self, "base_position", buf[0:3])
-        put(self, "base_quat_wxyz", buf[3:7])
-        put(self, "base_linear_velocity", buf[7:10])
-        put(self, "base_angular_velocity", buf[10:13])
-        put(self, "joint_names", names)
-        put(self, "joint_positions", buf[13:13 + n])
-        put(self, "joint_velocities", buf[13 + n:13 + 2 * n])
-        put(self, "applied_torques", buf[13 + 2 * n:13 + 3 * n] if has_applied else None)
-        put(self, "contacts", contacts)
-        put(self, "_index", index)
-        put(self, "_rotation", None)
+        # One update of the instance dict (a frozen dataclass refuses attribute assignment).
+        self.__dict__.update(
+            time_s=time_s, base_position=buf[0:3], base_quat_wxyz=buf[3:7],
+            base_linear_velocity=buf[7:10], base_angular_velocity=buf[10:13],
+            joint_names=names, joint_positions=buf[13:13 + n],
+            joint_velocities=buf[13 + n:13 + 2 * n],
+            applied_torques=buf[13 + 2 * n:13 + 3 * n] if has_applied else None,
+            contacts=contacts, _index=index, _rotation=rotation)
 
     @classmethod
     def trusted(cls, time_s: float, buffer: np.ndarray, joint_names: tuple[str, ...],
                 contacts: dict[str, bool], joint_index: Mapping[str, int],
-                has_applied_torques: bool) -> RobotSample:
+                has_applied_torques: bool, rotation: np.ndarray | None = None
+                ) -> RobotSample:
         """A sample from a buffer the backend built itself, without re-validation.
 
         For backends only (the simulator): external input goes through the
@@ -191,6 +190,11 @@ class RobotSample:
             Position of each name in ``joint_names``; may be shared by many
             samples and is never modified.
         has_applied_torques : bool
+        rotation : (3, 3) float64 array, optional
+            :attr:`base_rotation` when the backend has it already: exactly what
+            :func:`quat_wxyz_to_matrix` gives for the buffer's quaternion. The
+            sample takes it over and makes it read-only. Computed on first use
+            when not given.
 
         Raises
         ------
@@ -202,7 +206,10 @@ class RobotSample:
             raise RobotError(f"RobotSample.trusted: buffer of shape {buffer.shape} does not "
                              f"match {n} joints")
         obj = cls.__new__(cls)
-        obj._fill(time_s, buffer, joint_names, contacts, has_applied_torques, joint_index)
+        if rotation is not None and rotation.shape != (3, 3):
+            raise RobotError(f"RobotSample.trusted: rotation of shape {rotation.shape}")
+        obj._fill(time_s, buffer, joint_names, contacts, has_applied_torques, joint_index,
+                  rotation)
         return obj
 
     def _i(self, name: str) -> int:

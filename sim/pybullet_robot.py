@@ -203,9 +203,13 @@ class PyBulletRobot(SimulatedRobot):
             raise RobotError(f"PyBulletRobot.read_state: base quaternion norm {norm}")
         w, x, y, z = w / norm, x / norm, y / norm, z / norm
         lx, ly, lz = self._p_li
-        ox = (1 - 2 * (y * y + z * z)) * lx + 2 * (x * y - w * z) * ly + 2 * (x * z + w * y) * lz
-        oy = 2 * (x * y + w * z) * lx + (1 - 2 * (x * x + z * z)) * ly + 2 * (y * z - w * x) * lz
-        oz = 2 * (x * z - w * y) * lx + 2 * (y * z + w * x) * ly + (1 - 2 * (x * x + y * y)) * lz
+        # the rotation matrix of (w, x, y, z), entries as quat_wxyz_to_matrix writes them
+        r00, r01, r02 = 1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)
+        r10, r11, r12 = 2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)
+        r20, r21, r22 = 2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+        ox = r00 * lx + r01 * ly + r02 * lz
+        oy = r10 * lx + r11 * ly + r12 * lz
+        oz = r20 * lx + r21 * ly + r22 * lz
         vals = [px - ox, py - oy, pz - oz, w, x, y, z,
                 vx - (wy * oz - wz * oy), vy - (wz * ox - wx * oz), vz - (wx * oy - wy * ox),
                 wx, wy, wz]
@@ -214,9 +218,10 @@ class PyBulletRobot(SimulatedRobot):
         vals += self._applied.tolist()
         if not math.isfinite(sum(vals)):
             raise RobotError("PyBulletRobot.read_state: the simulation state is not finite")
+        rot = np.array([[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]])
         return RobotSample.trusted(self.step_count * self.world.config.time_step_s,
                                    np.array(vals), self._joints, self._contact_flags(),
-                                   self._joint_index, True)
+                                   self._joint_index, True, rot)
 
     def foot_position(self, side: str) -> np.ndarray:
         """(3,) world position of the ``side`` foot frame (contact midpoint), for evaluation."""

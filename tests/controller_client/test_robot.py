@@ -176,6 +176,15 @@ def test_trusted_sample_equals_validated_sample() -> None:
         with pytest.raises(RobotError, match="does not match"):
             RobotSample.trusted(0.0, np.zeros(13 + 2 * n + 1), names,  # type: ignore[arg-type]
                                 {}, {}, False)
+        # a rotation handed over by the backend is kept (read-only) instead of recomputed
+        rot = quat_wxyz_to_matrix(fast.base_quat_wxyz)
+        given = RobotSample.trusted(f["time_s"], np.concatenate(parts), names,  # type: ignore
+                                    {}, {}, with_tau, rot)  # type: ignore[arg-type]
+        assert given.base_rotation is rot and not rot.flags.writeable
+        np.testing.assert_array_equal(given.base_rotation, fast.base_rotation)
+        with pytest.raises(RobotError, match="rotation"):
+            RobotSample.trusted(f["time_s"], np.concatenate(parts), names,  # type: ignore
+                                {}, {}, with_tau, np.eye(4))  # type: ignore[arg-type]
 
 
 def test_base_rotation_matches_scipy_and_is_computed_once() -> None:

@@ -7,7 +7,7 @@ import pytest
 
 pytest.importorskip("pybullet")
 
-from controller_client.robot import RobotError  # noqa: E402
+from controller_client.robot import RobotError, quat_wxyz_to_matrix  # noqa: E402
 from sim.pybullet_robot import PyBulletRobot  # noqa: E402
 from sim.terrain import make_terrain  # noqa: E402
 from sim.world import World  # noqa: E402
@@ -106,6 +106,9 @@ def test_read_state_matches_the_state_it_was_reset_to(robot: PyBulletRobot) -> N
                                                    s.base_angular_velocity]),
                                    robot.biped.base_twist(), atol=1e-12)
         assert s.q(robot.joint_names[3]) == pytest.approx(q[3], abs=1e-12)
+        # the rotation the backend hands over is the quaternion's, to the bit, and read-only
+        np.testing.assert_array_equal(s.base_rotation, quat_wxyz_to_matrix(s.base_quat_wxyz))
+        assert not s.base_rotation.flags.writeable
 
 
 def _reference_flags(robot: PyBulletRobot) -> dict[str, bool]:
