@@ -4,7 +4,10 @@ For each point count (20 k ... 1 M) and grid (160x160 at 2.5 cm and 400x400 at
 1 cm, both 4 m, the paper's map size) it times :meth:`ElevationMap.update` on
 synthetic depth frames (a 16:9 pinhole camera 1 m above a floor with a few
 boxes, structured-light noise, 1 % outliers) on the CPU with ``--threads``
-torch threads (2 by default) and on CUDA when present. The anchor is a
+torch threads (2 by default; the map's default configuration fuses frames
+under ``ElevationMapConfig.cpu_parallel_min_points`` on one of them) and on
+CUDA when present. The timed update is the whole :meth:`ElevationMap.update`,
+preprocessing (crop) included. The anchor is a
 straightforward NumPy implementation of the same update written here
 (``np.add.at`` scatter per point, ``np.lexsort`` for the re-seed median), run
 in the same process on the same frames; the final maps of the two are
@@ -395,7 +398,10 @@ def _run_here(opts: dict[str, Any]) -> BenchReport:
         "threads": args.threads, "devices": devices, "soak_updates": soak_n,
         "soak_points": args.soak_points, "quick": bool(args.quick), "map_length_m": 4.0,
         "omp_wait_policy": os.environ.get("OMP_WAIT_POLICY", "unset"),
-        "note": "wall-clock on a shared machine; update_cpu_time is process CPU time",
+        "map_cpu_parallel_min_points": ElevationMapConfig().cpu_parallel_min_points,
+        "note": "wall-clock on a shared machine; update_cpu_time is process CPU time; frames "
+                "under map_cpu_parallel_min_points are fused on one torch thread (the map's "
+                "default), larger ones on --threads",
     })
     for cells in grids:
         cfg = _cfg(cells)

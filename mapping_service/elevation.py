@@ -473,6 +473,7 @@ class ElevationMap:
         self._ws: dict[str, torch.Tensor] = {}
         self._word_index = torch.zeros(0, dtype=torch.int64, device=self._device)
         self._eight = torch.arange(8, device=self._device)
+        self._steps: dict[int, torch.Tensor] = {}
 
     @property
     def config(self) -> ElevationMapConfig:
@@ -910,7 +911,8 @@ class ElevationMap:
         floor -= cfg.mahalanobis_gate * torch.rsqrt(self._p.index_select(0, end)).reciprocal_()
         usable = self._inner.index_select(0, end)
         usable &= rays[2] >= floor
-        rays -= torch.tensor([[sgx], [sgy], [0.0]], dtype=self._dtype, device=self._device)
+        rays[0] -= sgx
+        rays[1] -= sgy
         rays = torch.where(usable, rays, 0.0)
         dxy, dz = rays[:2], rays[2]
         length = torch.hypot(dxy[0], dxy[1])  # cells
@@ -918,7 +920,10 @@ class ElevationMap:
         t0 = torch.where(dz < 0.0, level / dz.clamp_max(-1e-9), 0.0).clamp_(0.0, 1.0)
         span = 1.0 - t0
         k = int(math.ceil(float((span * length).max()))) + 1
-        u = (torch.arange(k, device=self._device, dtype=self._dtype) + 0.5) / k
+        u = self._steps.get(k)
+        if u is None:  # a handful of step counts recur: cache them
+            u = (torch.arange(k, device=self._device, dtype=self._dtype) + 0.5) / k
+            self._steps[k] = u
         t = torch.addcmul(t0[:, None], span[:, None], u[None, :])  # (rays, k), step <= 1 cell
         origin = torch.tensor([sgx, sgy], dtype=self._dtype, device=self._device)
         pxy = torch.addcmul(origin[:, None, None], dxy[:, :, None], t[None])  # (2, rays, k)
@@ -1049,10 +1054,10 @@ class ElevationMap:
             self._rej.index_fill_(0, cells, 0.0)
             self._rej_frames.index_fill_(0, cells, 0)
             n_seed_acc = n_s.sum()
-        tally = torch.stack([fuse.sum().to(self._dtype), n_acc_f.sum(),
-                             reseed.sum().to(self._dtype), n_all.sum(),
-                             torch.as_tensor(n_seed_acc, dtype=self._dtype, device=self._device)])
-        n_fused, n_accepted, n_reseed, n_kept, n_seeded = (int(round(v)) for v in tally.tolist())
+        tally = torch.stack([fuse.to(self._dtype), n_acc_f, reseed.to(self._dtype), n_all])
+        n_fused, n_accepted, n_reseed, n_kept = (int(round(v)) for v in
+                                                 tally.sum(dim=1, dtype=torch.float64).tolist())
+        n_seeded = 0 if seed is None else int(round(float(n_seed_acc)))
         return n_accepted + n_seeded, n_fused, n_reseed, n_kept
 
     def _reseed(self, reseed: torch.Tensor, cell: torch.Tensor, zr: torch.Tensor, r: torch.Tensor,
