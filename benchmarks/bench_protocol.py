@@ -7,8 +7,12 @@ The message is a ``FootholdSet`` of 20 footholds with 8 vertices each
   (decode validates everything);
 - ``round_trip``: a ``latest_footholds`` request over loopback TCP to a server
   in another process, until the decoded reply is in hand
-  (``RequestClient`` -> ``RequestServer``: the server decodes the request and
-  encodes the set for every request, the client decodes it);
+  (``RequestClient`` -> ``RequestServer``). Per round trip the client builds
+  and encodes the ``Request``, sends it and waits; the server decodes and
+  validates the request, calls its handler (which returns the same set
+  object every time, not a cached frame), encodes the set and sends it; the
+  client decodes and validates the set (protocol version 2: the packed
+  foothold table, ``foothold_api/PROTOCOL.md``);
 - ``max_sustained_rate_hz``: the highest publish rate (of the ones tried) at
   which a subscriber in another process that decodes every set loses none
   and keeps up over a ``--trial-s`` trial (its publish-to-decoded delay grows

@@ -654,6 +654,35 @@ def test_unit_norm_tolerance_edge_is_decided_as_the_constructor_decides(which: s
     assert outcomes == {True, False}  # the sweep straddles the tolerance
 
 
+@SETTINGS
+@given(st.floats(-1e3, 1e3), st.floats(-1e3, 1e3), st.floats(0, 2 * np.pi),
+       st.floats(1e-3, 10.0), st.floats(-30.0, -2.0), st.booleans())
+def test_sliver_polygons_far_from_the_origin_are_decided_as_the_constructor_decides(
+    cx: float, cy: float, angle: float, length: float, log_width: float, flip: bool
+) -> None:
+    """Areas at the rounding limit of the coordinates: the batched bound defers to the exact."""
+    u = np.array([np.cos(angle), np.sin(angle)])
+    w = np.array([-u[1], u[0]]) * length * 10.0**log_width
+    xy = np.array([cx, cy]) + np.array([[0, 0], length * u, length * u / 2 + w])
+    if flip:
+        xy = xy[::-1]
+    fh = ConvexFoothold.from_polygon([[0, 0], [1, 0], [0, 1]], (0, 0, 1), 0.0, 1)
+    A, c = fh.A, fh.c  # valid unit rows; the area check looks at the vertices only
+    V = np.column_stack([xy, np.zeros(3)])
+    try:
+        ConvexFoothold(normal=fh.normal, offset=0.0, A=A, c=c, vertices=V, area_m2=0.0)
+        ok = True
+    except MessageError:
+        ok = False
+    fields = {"id": 1, "normal": fh.normal, "offset": 0.0, "A": A, "c": c, "vertices": V,
+              "area_m2": 0.0}
+    data = _frame("FootholdSet", _set_body([_square(), fields]))
+    if ok:
+        assert isinstance(codec.decode(data), FootholdSet)
+    else:
+        check_rejected(data, "footholds[1].vertices", "counter-clockwise")
+
+
 _STRUCT_MUTATIONS = ["none", "dtype_f4", "dtype_list", "shape_bool", "shape_float",
                      "shape_extra_dim", "short_data", "data_str", "missing_key", "extra_key",
                      "array_extra_key", "array_missing_key", "rows", "too_many_rows", "not_a_map",
