@@ -338,9 +338,10 @@ def _time_map(m: Any, frames: list[PointCloudFrame], n: int, device: str,
     t = t0
     for k in range(n):
         fr = frames[k % len(frames)]
+        state = _robot(0.0)  # building the message (~0.2 ms of checks) is not the update
         _sync(device)
         w0, c0 = time.perf_counter(), time.process_time()
-        m.update(fr, _robot(0.0), t)
+        m.update(fr, state, t)
         _sync(device)
         wall.append((time.perf_counter() - w0) * 1e3)
         cpu.append((time.process_time() - c0) * 1e3)
@@ -466,9 +467,10 @@ def _soak(report: BenchReport, n_updates: int, n_points: int, rng: np.random.Gen
             pose = base.sensor_pose.copy()
             pose[0, 3] = x
             fr = PointCloudFrame(base.header, base.points, pose, image_shape=base.image_shape)
+            state = _robot(x)
             _sync(dev)
             w0, c0 = time.perf_counter(), time.process_time()
-            m.update(fr, _robot(x), t)
+            m.update(fr, state, t)
             _sync(dev)
             times.append((time.perf_counter() - w0) * 1e3)
             cpu.append((time.process_time() - c0) * 1e3)

@@ -471,7 +471,6 @@ class ElevationMap:
         self._lane_cache = torch.zeros(0, dtype=torch.int32, device=self._device)
         self._side_t = torch.tensor(self._side, dtype=torch.int32, device=self._device)
         self._ws: dict[str, torch.Tensor] = {}
-        self._word_index = torch.zeros(0, dtype=torch.int64, device=self._device)
         self._eight = torch.arange(8, device=self._device)
         self._steps: dict[int, torch.Tensor] = {}
 
@@ -543,16 +542,12 @@ class ElevationMap:
         """
         n = keep.shape[0]
         n8 = n - n % 8
-        words = keep[:n8].view(torch.int64)
-        nw = words.shape[0]
-        if self._word_index.shape[0] < nw:
-            self._word_index = torch.arange(nw, dtype=torch.int64, device=self._device)
-        at = self._word_index[:nw]
-        nz = words != 0
-        ends = torch.stack([torch.where(nz, at, nw).min() if nw else at.new_tensor(0),
-                            torch.where(nz, at, -1).max() if nw else at.new_tensor(-1)])
-        first, last = ends.tolist()
-        lo, hi = 8 * first, 8 * (last + 1)
+        nz = keep[:n8].view(torch.int64).nonzero()
+        if nz.shape[0]:
+            first, last = nz[[0, -1], 0].tolist()
+            lo, hi = 8 * first, 8 * (last + 1)
+        else:
+            lo, hi = n8, 0
         if n8 < n:  # the last few flags: keep them in the span
             lo, hi = min(lo, n8), n
         return lo, hi
@@ -572,10 +567,6 @@ class ElevationMap:
         if n8 < n:
             cand = torch.cat([cand, torch.arange(n8, n, device=self._device)])
         return cand[hit.index_select(0, cand)]
-
-    def _offset(self, ox: float, oy: float) -> torch.Tensor:
-        """``(2, 1)`` tensor ``(ox, oy)`` of the map's dtype, to add to the grid-coordinate rows."""
-        return torch.tensor([[ox], [oy]], dtype=self._dtype, device=self._device)
 
     def _frame_matrix(self, rot: np.ndarray) -> torch.Tensor:
         """``(4, 3)`` map from sensor-frame points to (grid x, grid y, height, depth) rows.
@@ -811,7 +802,8 @@ class ElevationMap:
         # Padded grid coordinates: the grid's cells are 1..n (see __init__). NaN, inf and far
         # points convert to indices that clamp into the border ring. Indices are int32 (half
         # the memory traffic of int64; index_select, index_add_ and bincount take them).
-        rows[:2] += self._offset(sgx + 1.0, sgy + 1.0)
+        rows[0] += sgx + 1.0
+        rows[1] += sgy + 1.0
         # Dropped points get grid x 0 (NaN stays NaN), i.e. row 0 of the padded grid: the
         # border ring. (Ray ends at dropped points are unusable either way.)
         rows[0] *= keep_f[lo:hi]
