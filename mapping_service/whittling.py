@@ -800,13 +800,24 @@ def _whittle_scalar(ext: np.ndarray, order: str, repair: bool) -> WhittleResult:
     nx, ny, cs = _s_halfspaces(px, py)
     ninf = -math.inf
     depth = [0.0] * n
+    # Bit h of beyond[i]: vertex i has a slack below sep_tol in half-plane h (the hull's
+    # edges, then the cuts), a half-plane that holds P from then on (P only shrinks).
+    # An input edge whose two ends share such a bit lies outside P shrunk by the
+    # repair test's inset (1e-9 scale), so its chord there is zero: the test is skipped.
+    sep_tol = 0.5e-9 * scale
+    beyond = [0] * n
     for i in range(n):
         d = math.inf
+        bits = 0
         for k in range(len(cs)):
             s = cs[k] - (xs0[i] * nx[k] + ys0[i] * ny[k])
             if s < d:
                 d = s
+            if s < sep_tol:
+                bits |= 1 << k
+        beyond[i] = bits
         depth[i] = d if d > eps else ninf
+    cut_bit = 1 << len(cs)
     cuts = 0
     for _ in range(4 * n + 8):
         if len(px) < 3:
@@ -832,14 +843,18 @@ def _whittle_scalar(ext: np.ndarray, order: str, repair: bool) -> WhittleResult:
             dk = depth[k]
             if dk != ninf:
                 s = b - (xs0[k] * ax + ys0[k] * ay)
+                if s < sep_tol:
+                    beyond[k] |= cut_bit
                 if s < dk:
                     dk = s
                 depth[k] = dk if dk > eps else ninf
         depth[i] = ninf
+        cut_bit <<= 1
         cuts += 1
     raw = np.column_stack([px, py]) if px else np.zeros((0, 2))
     # Input edges with the inside on their left.
     ex, ey = (xs0, ys0) if area0 > 0 else (xs0[::-1], ys0[::-1])
+    e_beyond = beyond if area0 > 0 else beyond[::-1]
     repair_cuts = 0
     contained = True
     for _ in range(n + 1):
@@ -850,6 +865,8 @@ def _whittle_scalar(ext: np.ndarray, order: str, repair: bool) -> WhittleResult:
         crossing = []
         for k in range(n):
             k1 = k + 1 if k + 1 < n else 0
+            if e_beyond[k] & e_beyond[k1]:
+                continue
             if _s_chord(ex[k], ey[k], ex[k1], ey[k1], nx, ny, cs_in) > 1e-7 * scale:
                 crossing.append(k)
         if not crossing:
