@@ -298,6 +298,40 @@ def _insert_and_split_point(v: np.ndarray, i: int, k: int, s: float, q: np.ndarr
     return w, ii, k + 1
 
 
+def _s_segments_clear(xs: list[float], ys: list[float], i: int, j: int, eps: float) -> bool:
+    """:func:`_segments_clear` on the ring's coordinate lists (same tests, same order of
+    operations), with ``eps = 1e-12 * scale**2`` given."""
+    n = len(xs)
+    px, py = xs[i], ys[i]
+    qx, qy = xs[j], ys[j]
+    ux, uy = qx - px, qy - py
+    for k in range(n):
+        k1 = k + 1 if k + 1 < n else 0
+        if k == i or k1 == i or k == j or k1 == j:
+            continue
+        ax, ay = xs[k], ys[k]
+        bx, by = xs[k1], ys[k1]
+        d1 = ux * (ay - py) - uy * (ax - px)
+        d2 = ux * (by - py) - uy * (bx - px)
+        if d1 * d2 <= eps:
+            ex, ey = bx - ax, by - ay
+            d3 = ex * (py - ay) - ey * (px - ax)
+            d4 = ex * (qy - ay) - ey * (qx - ax)
+            if d3 * d4 <= eps:
+                return False
+    return True
+
+
+def _s_in_wedge(xs: list[float], ys: list[float], i: int, dx: float, dy: float) -> bool:
+    """:func:`_in_wedge` on coordinate lists."""
+    n = len(xs)
+    ip = (i - 1) % n
+    i1 = (i + 1) % n
+    c1 = (xs[i1] - xs[i]) * dy - (ys[i1] - ys[i]) * dx
+    c2 = (xs[i] - xs[ip]) * dy - (ys[i] - ys[ip]) * dx
+    return c1 >= 0.0 and c2 >= 0.0
+
+
 def _cut_notch(v: np.ndarray, conc: np.ndarray, reflex: np.ndarray, r: int) -> list[np.ndarray]:
     """Resolve notch r of ring v; returns the two rings (or [] if no cut was found)."""
     best: tuple[float, np.ndarray, int, int] | None = None
@@ -309,21 +343,32 @@ def _cut_notch(v: np.ndarray, conc: np.ndarray, reflex: np.ndarray, r: int) -> l
         # Also the nearest reflex vertices: short cuts score well.
         dist = np.linalg.norm(v[cand] - v[r], axis=1)
         near = np.argsort(dist)[:_MAX_DIAGONAL_CANDIDATES]
-        for t in cand[np.unique(np.concatenate([order, near]))]:
-            d = v[t] - v[r]
-            ln = float(np.linalg.norm(d))
-            if ln <= 0:
+        # The tests of each candidate on Python floats (a few dozen vertices, where
+        # NumPy's per-call cost dominated), in the order and with the formulas of
+        # _in_wedge and _segments_clear; the cut length still by np.linalg.norm.
+        xs = v[:, 0].tolist()
+        ys = v[:, 1].tolist()
+        n = len(xs)
+        scale = max(max(xs) - min(xs), max(ys) - min(ys), 1e-12)
+        eps = 1e-12 * scale * scale
+        conc_r = float(conc[r])
+        for t in cand[np.unique(np.concatenate([order, near]))].tolist():
+            dx = xs[t] - xs[r]
+            dy = ys[t] - ys[r]
+            if dx == 0.0 and dy == 0.0:
+                continue  # zero length
+            if not (_s_in_wedge(xs, ys, r, dx, dy) and _s_in_wedge(xs, ys, t, -dx, -dy)):
                 continue
-            if not (_in_wedge(v, r, d) and _in_wedge(v, int(t), -d)):
-                continue
-            n = v.shape[0]
             if (t - r) % n in (1, n - 1):
                 continue
-            if not _segments_clear(v, r, int(t)):
+            if not _s_segments_clear(xs, ys, r, t, eps):
                 continue
-            score = (conc[r] + conc[t]) / ln
+            ln = float(np.linalg.norm(v[t] - v[r]))
+            if ln <= 0:
+                continue
+            score = (conc_r + float(conc[t])) / ln
             if best is None or score > best[0]:
-                best = (score, v, r, int(t))
+                best = (score, v, r, t)
     bis = _bisector_cut(v, r)
     if bis is not None:
         (w, ii, jj), ln = bis

@@ -171,3 +171,34 @@ def test_small_ring_tau_test_matches_vertex_concavity(seed: int) -> None:
         n_pass += expect
         n_fail += not expect
     assert n_pass > 20 and n_fail > 20
+
+
+def test_scalar_cut_tests_match_the_array_versions() -> None:
+    """The list-based wedge and segment tests of _cut_notch decide as the NumPy ones."""
+    from mapping_service import acd
+
+    rng = np.random.default_rng(41)
+    checked = 0
+    for k in range(30):
+        poly = star_polygon(rng, int(rng.integers(5, 28)))
+        if not poly.is_valid:
+            continue
+        v = acd.ring_of(poly)
+        if k % 3 == 0:
+            v = np.round(v * 25.0) / 25.0  # lattice-like rings: collinear and touching cases
+            if not Polygon(v).is_valid or len(np.unique(v, axis=0)) < v.shape[0]:
+                continue
+        xs, ys = v[:, 0].tolist(), v[:, 1].tolist()
+        n = v.shape[0]
+        scale = max(float(np.ptp(v[:, 0])), float(np.ptp(v[:, 1])), 1e-12)
+        eps = 1e-12 * scale * scale
+        for i in range(n):
+            for j in range(n):
+                if i == j:
+                    continue
+                d = v[j] - v[i]
+                assert acd._s_in_wedge(xs, ys, i, float(d[0]), float(d[1])) == \
+                    acd._in_wedge(v, i, d)
+                assert acd._s_segments_clear(xs, ys, i, j, eps) == acd._segments_clear(v, i, j)
+                checked += 1
+    assert checked > 2500
