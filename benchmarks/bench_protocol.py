@@ -31,8 +31,10 @@ ZeroMQ REQ/REP pair (``pickle+zmq``) and over a plain TCP socket
 instead of three); and the same encoded frame as bytes over a bare ZeroMQ
 REQ/REP pair, neither encoded per request nor decoded (``bytes+zmq``: what
 the transport and the machine cost alone). The four round trips are
-interleaved sample by sample, so they see the same load of the shared
-machine. Ratios are anchor / footholds, so a ratio below 1 means the
+interleaved sample by sample, in a seeded random order per sample, so they
+see the same load of the shared machine and none always follows the same
+other one (a method run right after another finds its caches warmed or
+evicted by it). Ratios are anchor / footholds, so a ratio below 1 means the
 validated codec is slower than the anchor. Targets: round trip p99 < 1 ms;
 >= 1 kHz sustained.
 
@@ -354,9 +356,14 @@ def _round_trips(args: argparse.Namespace, report: BenchReport, case: dict[str, 
         gc_hits = {m: 0 for m in methods}
         gct = _GcTimer()
         steal0 = _steal_jiffies()
-        # Interleaved, so that the three methods see the same load of the shared machine.
+        # Interleaved, so that the methods see the same load of the shared machine, in a
+        # seeded random order per sample, so that none always runs right after the same
+        # other one (whose code and data it would find warm or evicted in the caches).
+        order = list(methods.items())
+        rng = np.random.default_rng(args.seed)
         for _ in range(args.n):
-            for name, fn in methods.items():
+            for k in rng.permutation(len(order)):
+                name, fn = order[k]
                 n_gc = len(gct.pauses_ms)
                 c0, w0 = sched.read()
                 t0 = time.perf_counter()

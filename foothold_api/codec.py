@@ -109,8 +109,6 @@ _MAX_TYPE_CHARS = 32
 _MAX_KEY_CHARS = 64
 _MAX_DIMS = 2
 
-_U64_MAX = 2**64 - 1
-
 
 # --------------------------------------------------------------------------- encode
 
@@ -543,7 +541,6 @@ def _first_bad_foothold(bad_rows: np.ndarray, starts: list[int]) -> int:
 
 
 _ALL = np.logical_and.reduce
-_ANY = np.logical_or.reduce
 
 
 #: A polygon whose batched doubled area exceeds this times max|x| max|y| of the set has a
