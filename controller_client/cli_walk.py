@@ -174,6 +174,7 @@ def simulate_walk(setup: WalkSetup, clock: Callable[[], float] = time.perf_count
     mpfc_fields: dict[str, Any] = {
         "mass_kg": model.total_mass_kg, "com_height_m": setup.walker.com_height_m,
         "reset_hold": setup.walker.mpfc_reset_hold,
+        "stance_width_m": setup.walker.mpfc_stance_width_m,
         "max_step_length_m": setup.walker.mpfc_max_step_length_m}
     mpfc_fields.update(setup.mpfc_overrides)
     mpfc_params = MPFCParams(**mpfc_fields)

@@ -125,6 +125,13 @@ class WalkerConfig:
         (``ds_load_transfer_s``) matched what the robot does: measured on
         flat ground at 0.75 m/s, "foh" fell after 3-5 s on every seed, "zoh"
         walked 10 s on 5/5 seeds (docs/walking.md).
+    mpfc_stance_width_m : float
+        ``MPFCParams.stance_width_m`` set by :func:`make_walker` and
+        ``cli_walk.simulate_walk``. The authors' simulation uses 0.30 m for
+        Cassie; on this biped 0.30 m left a lateral oscillation with a
+        two-stride period that grew over 20 s at 0.75 m/s (per-side spread of
+        the touchdowns' y 0.14 m), 0.33 and 0.36 m walk 20 m with step
+        lengths constant to 0.5 mm (docs/walking.md, fourth round).
     mpfc_max_step_length_m : float or None
         ``MPFCParams.max_step_length_m`` set by :func:`make_walker` and
         ``cli_walk.simulate_walk``: a bound on the sagittal length of every
@@ -200,6 +207,14 @@ class WalkerConfig:
         Contact in the swing foot before this fraction of ``t_ss_s`` is ignored.
     touchdown_late_s : float
         Time fallback: switch stance this long after the planned touchdown.
+        Default 0: the stance switches at the planned end of swing at the
+        latest (earlier on a contact after ``touchdown_min_fraction``). With
+        0.05 s a late foot prolonged single stance by up to 50 ms the MPFC had
+        not planned for (it re-solves with no time left), and the sagittal
+        step lengths on flat ground at 0.75 m/s then oscillated with a
+        4-step period and a growing amplitude until a fall after 8-10 s
+        (9 of 20 benchmark seeds); with 0 the same walks keep their step
+        lengths (docs/walking.md, fourth round).
     foothold_window_half_m : float
         Half side of the window of true footholds around the robot (in-process source).
     stale_after_s, stale_limit_s : float
@@ -226,11 +241,12 @@ class WalkerConfig:
     com_height_blend_s: float = 0.2
     step_crouch_gain: float = 0.5
     mpfc_reset_hold: str = "zoh"
+    mpfc_stance_width_m: float = 0.33
     mpfc_max_step_length_m: float | None = None
     ds_load_transfer_s: float = 0.066
     speed_ramp_mps2: float = 0.5
     touchdown_min_fraction: float = 0.5
-    touchdown_late_s: float = 0.05
+    touchdown_late_s: float = 0.0
     foothold_window_half_m: float = 2.5
     stale_after_s: float = 0.2
     stale_limit_s: float = 1.0
@@ -245,6 +261,7 @@ class WalkerConfig:
             check_positive(o, name, getattr(self, name))
         check_nonnegative(o, "stand_time_s", self.stand_time_s)
         check_nonnegative(o, "touchdown_late_s", self.touchdown_late_s)
+        check_range(o, "mpfc_stance_width_m", self.mpfc_stance_width_m, 0.0, 1.0)
         check_range(o, "contact_edge_offset_m", self.contact_edge_offset_m, 0.0, 0.1)
         check_range(o, "foothold_margin_m", self.foothold_margin_m, 0.0, 0.5)
         check_nonnegative(o, "max_step_m", self.max_step_m)
@@ -989,6 +1006,7 @@ def make_walker(robot: SimulatedRobot, urdf_xml: str, footholds: FootholdSource,
     cfg = config or WalkerConfig()
     params = mpfc_params or MPFCParams(mass_kg=mass_kg, com_height_m=cfg.com_height_m,
                                        reset_hold=cfg.mpfc_reset_hold,
+                                       stance_width_m=cfg.mpfc_stance_width_m,
                                        max_step_length_m=cfg.mpfc_max_step_length_m)
     osc = BipedOsc(urdf_xml, robot.joint_names, robot.torque_limits(), osc_config,
                    sole_half_length_m=sole_half_size_m[0],

@@ -62,10 +62,13 @@ def test_recovers_from_lateral_push() -> None:
 
 @pytest.mark.timeout(240)
 def test_recovers_from_larger_lateral_push_with_first_order_hold() -> None:
-    """10 N s (0.31 m/s) with the paper's first-order-hold reset and the load moved over the
-    whole double stance: 3/3 seeds measured (this setting falls at 0.75 m/s)."""
+    """10 N s (0.31 m/s) with the paper's first-order-hold reset, the load moved over the
+    whole double stance and the 50 ms touchdown fallback of the second round: 3/3 seeds
+    measured (this setting falls at 0.75 m/s; with the default immediate fallback it fell,
+    seed 1 at 4.6 s, docs/walking.md)."""
     check_push_recovery(10.0, seed=1,
-                        walker=WalkerConfig(mpfc_reset_hold="foh", ds_load_transfer_s=0.1))
+                        walker=WalkerConfig(mpfc_reset_hold="foh", ds_load_transfer_s=0.1,
+                                            touchdown_late_s=0.05))
 
 
 @pytest.mark.timeout(240)
