@@ -1068,11 +1068,11 @@ class ElevationMap:
             return None
         # index_select throughout: indexing with a tensor (x[i]) costs several times more
         # per call on these few hundred points.
-        c2, z2 = cell.index_select(0, idx), zr.index_select(0, idx)
-        o1 = torch.argsort(z2, stable=True)
-        o2 = torch.argsort(c2.index_select(0, o1), stable=True)
+        # Sorted by cell, then by height (two stable sorts), without gathering twice.
+        z1, o1 = torch.sort(zr.index_select(0, idx), stable=True)
+        cs, o2 = torch.sort(cell.index_select(0, idx).index_select(0, o1), stable=True)
+        zs = z1.index_select(0, o2)
         perm = idx.index_select(0, o1.index_select(0, o2))
-        cs, zs = cell.index_select(0, perm), zr.index_select(0, perm)
         rs, ws = r.index_select(0, perm), w.index_select(0, perm)
         cells, seg_n = torch.unique_consecutive(cs, return_counts=True)
         starts = torch.cumsum(seg_n, 0) - seg_n
