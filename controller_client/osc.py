@@ -87,6 +87,8 @@ class TaskGains:
         object.__setattr__(self, "_kd", np.array(self.kd, dtype=np.float64))
         object.__setattr__(self, "_kp0", float(self.kp[0]))
         object.__setattr__(self, "_kd0", float(self.kd[0]))
+        object.__setattr__(self, "_kpkd", tuple((float(p), float(d))
+                                                for p, d in zip(self.kp, self.kd, strict=True)))
 
     def accel(self, err: np.ndarray, derr: np.ndarray, ff: np.ndarray | float = 0.0
               ) -> np.ndarray:
@@ -100,6 +102,21 @@ class TaskGains:
         ``ff = 0``, without building the arrays.
         """
         return np.array([0.0 + self._kp0 * err + self._kd0 * derr])  # type: ignore[attr-defined]
+
+    def accel_seq(self, err: Sequence[float], derr: Sequence[float],
+                  ff: Sequence[float] | None = None) -> np.ndarray:
+        """(n,) ``ff + Kp err + Kd derr`` from n floats each (``ff`` None: zero).
+
+        The same floating-point operations, in the same order, as :meth:`accel` on
+        (n,) arrays, in Python floats: cheaper than four array operations for the
+        two or three axes of a task.
+        """
+        kpkd: tuple[tuple[float, float], ...] = self._kpkd  # type: ignore[attr-defined]
+        if ff is None:
+            return np.array([0.0 + kp * e + kd * d
+                             for (kp, kd), e, d in zip(kpkd, err, derr, strict=True)])
+        return np.array([f + kp * e + kd * d
+                         for (kp, kd), e, d, f in zip(kpkd, err, derr, ff, strict=True)])
 
     @property
     def w(self) -> np.ndarray:
@@ -343,8 +360,9 @@ class _QPLayout(NamedTuple):
     """What :class:`OscQP` builds once per contact set: variable offsets, the number of
     variables, the vertical-force columns, the first torque-limit row, the constraint
     matrix with its constant rows (point-contact friction pyramids), the bounds (2, m)
-    with the constant friction bounds, the flat-foot contacts and their first rows, and
-    DAQP's constraint types (equalities first)."""
+    with the constant friction bounds, the flat-foot contacts and their first rows,
+    DAQP's constraint types (equalities first) and the regularisation added to the
+    Hessian's diagonal (n,)."""
 
     offs: list[int]
     n: int
@@ -354,6 +372,7 @@ class _QPLayout(NamedTuple):
     bounds: np.ndarray
     flat_rows: tuple[tuple[int, int], ...]
     sense: np.ndarray
+    reg_diag: np.ndarray
 
 
 def _daqp_solve(h: np.ndarray, f: np.ndarray, a: np.ndarray, lo: np.ndarray, hi: np.ndarray,
@@ -448,8 +467,9 @@ class OscQP:
         # tau = T x + t0 with T = [M_act, -Jc_act^T]
         na = len(self.act)
         t_mat = np.empty((na, n))
+        neg_jc = -jc
         t_mat[:, :nv] = mass[act]
-        np.negative(jc[:, act].T, out=t_mat[:, nv:])
+        t_mat[:, nv:] = neg_jc[:, act].T
         t0 = bias[act]
         hq = cfg.torque_reg * (t_mat.T @ t_mat)
         fq = cfg.torque_reg * (t_mat.T @ t0)
@@ -467,8 +487,7 @@ class OscQP:
             hv += jcw @ jc
             fq[:nv] += jcw @ jcdv
         diag = hq.reshape(-1)[::n + 1]  # a writable view of the diagonal (hq is C-ordered)
-        diag[:nv] += cfg.qdd_reg
-        diag[nv:] += cfg.force_reg
+        diag += lay.reg_diag  # qdd_reg on the qdd entries, force_reg on the forces'
         if torque_target:
             for i, target in torque_target.items():
                 row = t_mat[i]
@@ -490,7 +509,7 @@ class OscQP:
         lo_v, hi_v = bounds[0], bounds[1]
         if self.floating:
             a[:6, :nv] = mass[:6]
-            np.negative(jc[:, :6].T, out=a[:6, nv:])
+            a[:6, nv:] = neg_jc[:, :6].T
             lo_v[:6] = hi_v[:6] = -bias[:6]
         for k, row0 in lay.flat_rows:
             c = contacts[k]
@@ -513,8 +532,8 @@ class OscQP:
             small[10, 3:], small[10, :3] = -r_t[2], -mu * wy * fz
         a[r0:] = t_mat
         neg_tau_max = -tau_max
-        lo_v[r0:] = neg_tau_max - t0
-        hi_v[r0:] = tau_max - t0
+        np.subtract(neg_tau_max, t0, out=lo_v[r0:])
+        np.subtract(tau_max, t0, out=hi_v[r0:])
         # DAQP and OSQP take large finite numbers for "no bound" (what np.clip did, without
         # its Python wrappers: clip(x, lo, hi) is max then min)
         np.maximum(bounds, -_BIG, out=bounds)
@@ -541,7 +560,9 @@ class OscQP:
 
     def _layout(self, key: tuple[tuple[int, bool], ...], mu: float) -> _QPLayout:
         """The constant part of the QP for one contact set (cached: a walk has a few)."""
-        got = self._layouts.get((key, mu))
+        cfg = self.config
+        full_key = (key, mu, cfg.qdd_reg, cfg.force_reg)
+        got = self._layouts.get(full_key)
         if got is not None:
             return got
         nv = self.nv
@@ -569,9 +590,11 @@ class OscQP:
             r0 += k_rows
         sense = np.zeros(m_rows, dtype=np.int32)
         sense[:n_eq] = 5
+        reg = np.full(n, cfg.force_reg)
+        reg[:nv] = cfg.qdd_reg
         got = _QPLayout(offs, n, [nv + offs[k] + 2 for k in range(len(key))], r0, a, bounds,
-                        tuple(flat_rows), sense)
-        self._layouts[(key, mu)] = got
+                        tuple(flat_rows), sense, reg)
+        self._layouts[full_key] = got
         return got
 
 
@@ -905,10 +928,12 @@ class BipedOsc:
                 a = min(1.0, max(0.0, float(ref.ds_alpha)))
                 p = (1 - a) * p + a * np.asarray(ref.ds_next_foot, dtype=np.float64)
             g = 9.81
-            a_s = g / ref.com_height_m * (r_yt @ (com - p))[:2]
+            k = g / ref.com_height_m
+            c0, c1, _ = (r_yt @ (com - p)).tolist()
+            a0, a1 = k * c0, k * c1
             if not ref.double_stance:
-                a_s[0] += ref.stance_ankle_torque_nm / (w.total_mass_kg * ref.com_height_m)
-            acc = (r_y @ np.array([a_s[0], a_s[1], 0.0]))[:2]
+                a0 += ref.stance_ankle_torque_nm / (w.total_mass_kg * ref.com_height_m)
+            acc = (r_y @ np.array([a0, a1, 0.0]))[:2]
             tasks.append(TaskTerm("com_xy_alip", jcom[:2], acom[:2], acc, self._w_alip))
         if ref.com_xy_target is not None:
             acc = cfg.com_xy.accel(np.asarray(ref.com_xy_target) - com[:2], -vcom[:2])
@@ -923,7 +948,9 @@ class BipedOsc:
         jp_y = r_yt @ jp
         om_y = r_yt @ om
         jdv_y = r_yt @ jdv
-        acc = cfg.pelvis_roll_pitch.accel(err_y[:2], -om_y[:2])
+        e0, e1, _ = err_y.tolist()
+        o0, o1, _ = om_y.tolist()
+        acc = cfg.pelvis_roll_pitch.accel_seq((e0, e1), (-o0, -o1))
         tasks.append(TaskTerm("pelvis_roll_pitch", jp_y[:2], jdv_y[:2], acc,
                               cfg.pelvis_roll_pitch.w))
         yaw_p = math.atan2(r_p[1, 0], r_p[0, 0])
@@ -953,8 +980,9 @@ class BipedOsc:
             jf = w.frame_jacobian(fid)
             vf = w.frame_velocity(fid)
             jdv_f = w.frame_jdot_v(fid)
-            acc_w = r_y @ cfg.swing_foot.accel(r_yt @ (p_des - pose[:3, 3]),
-                                               r_yt @ (v_des - vf[:3]), r_yt @ a_des)
+            acc_w = r_y @ cfg.swing_foot.accel_seq((r_yt @ (p_des - pose[:3, 3])).tolist(),
+                                                   (r_yt @ (v_des - vf[:3])).tolist(),
+                                                   (r_yt @ a_des).tolist())
             tasks.append(TaskTerm("swing_foot", r_yt @ jf[:3], r_yt @ jdv_f[:3],
                                   r_yt @ acc_w, cfg.swing_foot.w))
             # Swing toe: foot pitch (in the yaw frame) to -atan(k_x) (toe up when stepping up).

@@ -284,3 +284,17 @@ def test_one_axis_accel_is_the_array_formula() -> None:
         kp, kd, e, de = rng.normal(size=4) * 100
         g = TaskGains((1.0,), (abs(kp),), (abs(kd),))
         np.testing.assert_array_equal(g.accel1(e, de), g.accel(np.array([e]), np.array([de])))
+
+
+def test_accel_from_floats_is_the_array_formula() -> None:
+    rng = np.random.default_rng(10)
+    for n in (2, 3):
+        for _ in range(50):
+            kp, kd = tuple(np.abs(rng.normal(size=n)) * 300), tuple(np.abs(rng.normal(size=n)) * 30)
+            g = TaskGains((1.0,) * n, kp, kd)
+            e, de, ff = rng.normal(size=(3, n)) * 10
+            np.testing.assert_array_equal(g.accel_seq(e.tolist(), de.tolist()), g.accel(e, de))
+            np.testing.assert_array_equal(g.accel_seq(e.tolist(), de.tolist(), ff.tolist()),
+                                          g.accel(e, de, ff))
+    with pytest.raises(ValueError):
+        TaskGains((1.0, 1.0), (1.0, 1.0), (1.0, 1.0)).accel_seq([1.0], [1.0, 2.0])
