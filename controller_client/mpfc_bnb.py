@@ -399,8 +399,7 @@ class CondensedMIQP:
         if "h_solves" not in self._rows:
             rhs = _selector(self.nz, self.p_cols).copy()
             np.negative(self.f, out=rhs[:, 0])
-            _, X, info = _dposv(self.H, rhs)
-            self._rows["h_solves"] = X if info == 0 else np.linalg.solve(self.H, rhs)
+            self._rows["h_solves"] = np.linalg.solve(self.H, rhs)
         return self._rows["h_solves"]
 
     def h_inverse(self) -> np.ndarray:
