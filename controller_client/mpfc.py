@@ -82,7 +82,8 @@ Warm start
 ----------
 The previous solve's foothold assignment (by ``foothold_id``; shifted by one
 step when the stance has switched) is the first incumbent of the
-branch-and-bound. :meth:`MPFC.reset` forgets it.
+branch-and-bound (tried once the search has processed one node without
+finding one). :meth:`MPFC.reset` forgets it.
 """
 
 from __future__ import annotations
