@@ -263,11 +263,13 @@ def torque_vector(joint_names: Sequence[str], torques: Mapping[str, float]) -> n
         # Every joint, in order (what a controller sends each tick): one conversion and
         # one finiteness check; anything unusual takes the per-name path below.
         try:
-            fast = np.array([float(v) for v in torques.values()])
+            fast = [float(v) for v in torques.values()]
         except (TypeError, ValueError):
             fast = None
-        if fast is not None and bool(np.isfinite(fast).all()):
-            return fast
+        # a non-finite value makes the sum non-finite (so may large finite ones: the
+        # per-name path below then accepts them)
+        if fast is not None and math.isfinite(sum(fast)):
+            return np.array(fast)
     index = {n: i for i, n in enumerate(joint_names)}
     out = np.zeros(len(joint_names))
     for name, value in torques.items():

@@ -87,7 +87,8 @@ class PyBulletRobot(SimulatedRobot):
         qx, qy, qz, qw = _quat_xyzw_of(t_li[:3, :3])
         self._q_li_conj = (-float(qx), -float(qy), -float(qz), float(qw))
         self._frame_links = {s: self.biped.link_index(self._foot_frames[s]) for s in SIDES}
-        self._frame_of_foot = {self._foot_links[s]: self._frame_links[s] for s in SIDES}
+        self._foot_link_list = [self._foot_links[s] for s in SIDES]
+        self._frame_link_list = [self._frame_links[s] for s in SIDES]
         self._foot_side = {self._foot_links[s]: (f"{s}_toe", f"{s}_heel") for s in SIDES}
         self._joint_index = {nm: i for i, nm in enumerate(self._joints)}
         self._limits = np.array([self.model.torque_limits_nm[j] for j in self._joints])
@@ -151,20 +152,23 @@ class PyBulletRobot(SimulatedRobot):
         pb, c, body = self._pb, self.world.client, self._body
         pts = pb.getContactPoints(bodyA=body, physicsClientId=c)
         force = {link: [0.0, 0.0] for link in self._foot_side}
-        axes: dict[int, tuple[float, ...]] = {}
+        axes: dict[int, tuple[float, ...]] | None = None
         for p in pts:
             link = p[3]
             f = force.get(link)
             if f is None or p[2] == body:
                 continue
-            ax = axes.get(link)
-            if ax is None:
-                st = pb.getLinkState(body, self._frame_of_foot[link],
-                                     computeForwardKinematics=True, physicsClientId=c)
-                (ox, oy, oz), (x, y, z, w) = st[4], st[5]
-                # the foot frame's origin and x axis (first column of its rotation)
-                ax = axes[link] = (ox, oy, oz, 1 - 2 * (y * y + z * z), 2 * (x * y + z * w),
-                                   2 * (x * z - y * w))
+            if axes is None:
+                # Both foot frames from one forward-kinematics pass (a second link costs
+                # nothing extra): origin and x axis (first column of the rotation).
+                axes = {}
+                states = pb.getLinkStates(body, self._frame_link_list,
+                                          computeForwardKinematics=True, physicsClientId=c)
+                for foot, st in zip(self._foot_link_list, states, strict=True):
+                    (ox, oy, oz), (x, y, z, w) = st[4], st[5]
+                    axes[foot] = (ox, oy, oz, 1 - 2 * (y * y + z * z), 2 * (x * y + z * w),
+                                  2 * (x * z - y * w))
+            ax = axes[link]
             px, py, pz = p[5]
             if (px - ax[0]) * ax[3] + (py - ax[1]) * ax[4] + (pz - ax[2]) * ax[5] >= 0.0:
                 f[0] += p[9]
