@@ -58,6 +58,11 @@ log = logging.getLogger(__name__)
 
 _MAX_CUTS = 512
 _N_HOLE_DIRECTIONS = 8
+# Rows 2k and 2k + 1: direction k (angle pi k / 8) and its opposite.
+_HOLE_RAYS = np.array([sgn * np.array([math.cos(math.pi * k / _N_HOLE_DIRECTIONS),
+                                       math.sin(math.pi * k / _N_HOLE_DIRECTIONS)])
+                       for k in range(_N_HOLE_DIRECTIONS) for sgn in (1.0, -1.0)])
+_HOLE_RAYS.setflags(write=False)
 _MAX_DIAGONAL_CANDIDATES = 6
 
 
@@ -450,25 +455,30 @@ def _splice_hole_cut(poly: Polygon, hole_k: int, hit_pairs, ext: np.ndarray,
     h_ring, (b1, b2) = h
     ring_a = np.concatenate([_cyclic(o_ring, a1, a2), _cyclic(h_ring, b2, b1)])
     ring_b = np.concatenate([_cyclic(o_ring, a2, a1), _cyclic(h_ring, b1, b2)])
-    pa, pb = Polygon(ring_a), Polygon(ring_b)
+    shell_a = shapely.linearrings(ring_a)
+    shell_b = shapely.linearrings(ring_b)
     others = np.array([k for k in range(len(holes)) if k != hole_k], dtype=np.intp)
     in_a = np.zeros(others.size, dtype=bool)
     if others.size:
         first = np.array([holes[k][0] for k in others.tolist()])
-        in_a = shapely.contains_xy(pa, first[:, 0], first[:, 1])
+        in_a = shapely.contains_xy(shapely.polygons(shell_a), first[:, 0], first[:, 1])
     # The other holes go, as the same LinearRings, to the piece holding their first point.
-    pa = shapely.polygons(shapely.linearrings(ring_a), holes=hole_rings[others[in_a]])
-    pb = shapely.polygons(shapely.linearrings(ring_b), holes=hole_rings[others[~in_a]])
-    if not (pa.is_valid and pb.is_valid) or pa.area <= 0 or pb.area <= 0:
+    pa = shapely.polygons(shell_a, holes=hole_rings[others[in_a]])
+    pb = shapely.polygons(shell_b, holes=hole_rings[others[~in_a]])
+    if not (pa.is_valid and pb.is_valid):
         return None
-    if abs(pa.area + pb.area - poly.area) > 1e-9 * poly.area:
+    area_a, area_b = pa.area, pb.area
+    if area_a <= 0 or area_b <= 0 or abs(area_a + area_b - poly.area) > 1e-9 * poly.area:
         return None
     return [orient(pa, 1.0), orient(pb, 1.0)]
 
 
 def _hole_cut(poly: Polygon) -> list[Polygon]:
-    """Split a polygon with holes through its largest hole by two collinear chords."""
-    poly = orient(poly, 1.0)
+    """Split a polygon with holes through its largest hole by two collinear chords.
+
+    ``poly`` must be oriented (CCW exterior, CW holes: ``orient(poly, 1.0)``), as
+    every polygon on :func:`acd_rings`'s stack is; the pieces come back oriented.
+    """
     # Every ring's coordinates in one call (exterior first, closing repeats included),
     # and the holes' areas in one vectorised call: no shapely object per hole.
     rings_g = shapely.get_rings(poly)
@@ -480,9 +490,9 @@ def _hole_cut(poly: Polygon) -> list[Polygon]:
     hole_polys = shapely.polygons(hole_rings)
     hole_k = int(np.argmax(shapely.area(hole_polys)))  # the first of equal largest
     hole = hole_polys[hole_k]
-    c = np.asarray(hole.centroid.coords[0])
-    if not hole.contains(shapely.geometry.Point(c)):
-        c = np.asarray(hole.representative_point().coords[0])
+    c = shapely.get_coordinates(shapely.centroid(hole))[0]
+    if not shapely.contains_xy(hole, c[0], c[1]):
+        c = shapely.get_coordinates(shapely.point_on_surface(hole))[0]
     last = np.zeros(coords.shape[0], dtype=bool)
     last[starts + counts - 1] = True
     first_pt = np.zeros(coords.shape[0], dtype=bool)
@@ -497,25 +507,29 @@ def _hole_cut(poly: Polygon) -> list[Polygon]:
     scale = math.sqrt(max(poly.area, 1e-18))
     options = []
     # Every direction and its opposite against every edge at once: rows 2k and 2k + 1.
-    dirs = []
+    t_all, s_all = _ray_hits_many(c, _HOLE_RAYS, a, b)
+    # The two nearest hits ahead of every ray at once (the first of equal distances
+    # by edge index), instead of a sort per ray.
+    rows = np.arange(t_all.shape[0])
+    tt = np.where(np.isfinite(t_all) & (t_all > 0), t_all, np.inf)
+    near1 = np.argmin(tt, axis=1)
+    t_near1 = tt[rows, near1]
+    tt[rows, near1] = np.inf
+    near2 = np.argmin(tt, axis=1)
+    t_near2 = tt[rows, near2]
+    two = np.isfinite(t_near2).tolist()  # at least two hits ahead
+    near1_l = near1.tolist()
+    near2_l = near2.tolist()
     for k in range(_N_HOLE_DIRECTIONS):
-        th = math.pi * k / _N_HOLE_DIRECTIONS
-        d = np.array([math.cos(th), math.sin(th)])
-        dirs.extend((d, -1.0 * d))
-    t_all, s_all = _ray_hits_many(c, np.asarray(dirs), a, b)
-    for k in range(_N_HOLE_DIRECTIONS):
-        th = math.pi * k / _N_HOLE_DIRECTIONS
-        d = np.array([math.cos(th), math.sin(th)])
+        d = _HOLE_RAYS[2 * k]
         chords = []
         hits = []
         for row, sgn in ((2 * k, 1.0), (2 * k + 1, -1.0)):
-            t, sp = t_all[row], s_all[row]
-            ok = np.flatnonzero(np.isfinite(t) & (t > 0))
-            if ok.size < 2:
+            if not two[row]:
                 break
-            first, second = ok[np.argsort(t[ok])[:2]]
-            chords.append((c + sgn * t[first] * d, c + sgn * t[second] * d))
-            hits.append((first, second, sp))
+            first, second = near1_l[row], near2_l[row]
+            chords.append((c + sgn * t_near1[row] * d, c + sgn * t_near2[row] * d))
+            hits.append((first, second, s_all[row]))
         if len(chords) == 2:
             length = sum(float(np.linalg.norm(q - p)) for p, q in chords)
             options.append((length, chords, hits))
