@@ -900,6 +900,9 @@ class BipedOsc:
                            ) -> tuple[list[TaskTerm], list[ContactTerm]]:
         """The task and contact terms for ``ref`` at the model's current state."""
         cfg, w = self.config, self.wbm
+        # np.dot: the same BLAS calls as ``@`` on these small operands (the walks are
+        # bit-identical), with less of matmul's per-call overhead.
+        dot = np.dot
         yaw, cached = ref.yaw_rad, self._yaw_cache[0]
         # the walker's yaw changes at stance switches (the sign test tells 0.0 from -0.0)
         if yaw != cached or math.copysign(1.0, yaw) != math.copysign(1.0, cached):
@@ -910,14 +913,14 @@ class BipedOsc:
         com, vcom, jcom, acom = w.com, w.com_velocity, w.com_jacobian, w.com_jdot_v
         tasks: list[TaskTerm] = []
         # CoM height on the plane: y = z - kx x_s - ky y_s (stance-frame coordinates) -> H.
-        c_dir = r_y @ np.array([-ref.plane_kx, -ref.plane_ky, 1.0])
+        c_dir = dot(r_y, np.array([-ref.plane_kx, -ref.plane_ky, 1.0]))
         rel = com - ref.stance_foot
-        y = float(c_dir @ rel)
-        yd = float(c_dir @ vcom)
-        jc = c_dir @ jcom
+        y = float(dot(c_dir, rel))
+        yd = float(dot(c_dir, vcom))
+        jc = dot(c_dir, jcom)
         h_des = ref.com_height_m if ref.com_height_target_m is None else ref.com_height_target_m
         acc = cfg.com_z.accel1(h_des - y, -yd)
-        tasks.append(TaskTerm("com_z", jc[None, :], np.array([c_dir @ acom]), acc,
+        tasks.append(TaskTerm("com_z", jc[None, :], np.array([dot(c_dir, acom)]), acc,
                               cfg.com_z.w))
         if ref.com_xy_target is None and cfg.alip_com_weight > 0 and (
                 not ref.double_stance or ref.ds_next_foot is not None):
@@ -929,25 +932,25 @@ class BipedOsc:
                 p = (1 - a) * p + a * np.asarray(ref.ds_next_foot, dtype=np.float64)
             g = 9.81
             k = g / ref.com_height_m
-            c0, c1, _ = (r_yt @ (com - p)).tolist()
+            c0, c1, _ = dot(r_yt, com - p).tolist()
             a0, a1 = k * c0, k * c1
             if not ref.double_stance:
                 a0 += ref.stance_ankle_torque_nm / (w.total_mass_kg * ref.com_height_m)
-            acc = (r_y @ np.array([a0, a1, 0.0]))[:2]
+            acc = dot(r_y, np.array([a0, a1, 0.0]))[:2]
             tasks.append(TaskTerm("com_xy_alip", jcom[:2], acom[:2], acc, self._w_alip))
         if ref.com_xy_target is not None:
             acc = cfg.com_xy.accel(np.asarray(ref.com_xy_target) - com[:2], -vcom[:2])
             tasks.append(TaskTerm("com_xy", jcom[:2], acom[:2], acc, cfg.com_xy.w))
         # Pelvis roll and pitch to zero in the yaw frame; yaw rate.
         r_p = w.frame_pose(self.f_pelvis)[:3, :3]
-        err = pin.log3(r_y @ r_p.T)  # world-frame rotation vector taking R_p to R_des
-        err_y = r_yt @ err
+        err = pin.log3(dot(r_y, r_p.T))  # world-frame rotation vector taking R_p to R_des
+        err_y = dot(r_yt, err)
         jp = w.frame_jacobian(self.f_pelvis)[3:]
         om = w.frame_velocity(self.f_pelvis)[3:]
         jdv = w.frame_jdot_v(self.f_pelvis)[3:]
-        jp_y = r_yt @ jp
-        om_y = r_yt @ om
-        jdv_y = r_yt @ jdv
+        jp_y = dot(r_yt, jp)
+        om_y = dot(r_yt, om)
+        jdv_y = dot(r_yt, jdv)
         e0, e1, _ = err_y.tolist()
         o0, o1, _ = om_y.tolist()
         acc = cfg.pelvis_roll_pitch.accel_seq((e0, e1), (-o0, -o1))
@@ -980,21 +983,21 @@ class BipedOsc:
             jf = w.frame_jacobian(fid)
             vf = w.frame_velocity(fid)
             jdv_f = w.frame_jdot_v(fid)
-            acc_w = r_y @ cfg.swing_foot.accel_seq((r_yt @ (p_des - pose[:3, 3])).tolist(),
-                                                   (r_yt @ (v_des - vf[:3])).tolist(),
-                                                   (r_yt @ a_des).tolist())
-            tasks.append(TaskTerm("swing_foot", r_yt @ jf[:3], r_yt @ jdv_f[:3],
-                                  r_yt @ acc_w, cfg.swing_foot.w))
+            acc_w = dot(r_y, cfg.swing_foot.accel_seq(dot(r_yt, p_des - pose[:3, 3]).tolist(),
+                                                      dot(r_yt, v_des - vf[:3]).tolist(),
+                                                      dot(r_yt, a_des).tolist()))
+            tasks.append(TaskTerm("swing_foot", dot(r_yt, jf[:3]), dot(r_yt, jdv_f[:3]),
+                                  dot(r_yt, acc_w), cfg.swing_foot.w))
             # Swing toe: foot pitch (in the yaw frame) to -atan(k_x) (toe up when stepping up).
             rf = pose[:3, :3]
-            xf = r_yt @ rf[:, 0]
+            xf = dot(r_yt, rf[:, 0])
             pitch = math.atan2(-xf[2], math.hypot(xf[0], xf[1]))
             pitch_des = (-math.atan(ref.plane_kx) if ref.swing_pitch_rad is None
                          else float(ref.swing_pitch_rad))
-            jang = (r_yt @ jf[3:])[1:2]
-            om_f = (r_yt @ vf[3:])[1]
+            jang = dot(r_yt, jf[3:])[1:2]
+            om_f = dot(r_yt, vf[3:])[1]
             acc = cfg.swing_toe.accel1(pitch_des - pitch, -om_f)
-            tasks.append(TaskTerm("swing_toe", jang, (r_yt @ jdv_f[3:])[1:2], acc,
+            tasks.append(TaskTerm("swing_toe", jang, dot(r_yt, jdv_f[3:])[1:2], acc,
                                   cfg.swing_toe.w))
             tasks.append(self._joint_task(f"{swing_side}_hip_yaw", cfg.hip_yaw, 0.0))
         return tasks, contacts
