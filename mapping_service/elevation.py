@@ -77,7 +77,7 @@ w)``), but with a gate the sequential result depends on the order of the
 points, which for a depth image is an accident of the pixel layout, and its
 chain of dependent updates cannot run in parallel. The batch form gates
 every point against the same prior, so it is order-free, deterministic and
-maps onto one ``bincount`` and one ``index_add_`` over all points at once. The
+maps onto three ``bincount`` passes over all points at once. The
 price is that the points of one frame cannot refine each other's gate; the
 median re-seed covers the case where that matters (empty or changed cells).
 Unlike elevation_mapping_cupy, points are not averaged per cell before the
@@ -106,9 +106,9 @@ view through the map). So an obstacle that is taken away leaves no ghost:
 rays to the floor or wall behind it pass through its old volume.
 
 Determinism: on the CPU the result is a deterministic function of the
-inputs and the sequence of calls (index_add_ runs in a fixed order; sorts
-are stable). On CUDA index_add_ uses atomics, so sums may differ in
-the last bits between runs.
+inputs and the sequence of calls (bincount and index_add_ add in point
+order; sorts are stable), whatever the number of torch threads. On CUDA
+they use atomics, so sums may differ in the last bits between runs.
 
 Examples
 --------
@@ -173,8 +173,6 @@ _SQRT2 = math.sqrt(2.0)
 _FAR = 1e30
 #: Interleaved accumulators per cell in the per-cell sums (see ElevationMap._fuse).
 _LANES = 4
-#: Complex type whose real and imaginary parts carry two sums in one index_add_ pass.
-_COMPLEX = {torch.float32: torch.complex64, torch.float64: torch.complex128}
 
 
 class MapInputError(FootholdsError, ValueError):
@@ -823,10 +821,10 @@ class ElevationMap:
         n_dropped = self._drop_uncertain()
 
         r = cfg.noise.height_variance_m2(depth, float(rot[2, 0]), out=self._work("r", m, dtype))
-        wc = self._work("wc", 2 * m, dtype).view(m, 2)
-        torch.reciprocal(r, out=wc[:, 0])
+        wc = self._work("wc", 2 * m, dtype).view(2, m)
+        torch.reciprocal(r, out=wc[0])
         if weights is not None:
-            wc[:, 0] *= weights
+            wc[0] *= weights
         n_acc, n_fused, n_reseed, n_kept = self._fuse(cell, zr, r, wc, weights, t, tz)
         return UpdateStats(n_input=n_input, n_kept=n_kept, n_accepted=n_acc,
                            n_rejected=n_kept - n_acc, n_fused_cells=n_fused,
@@ -944,14 +942,14 @@ class ElevationMap:
         """Gate against the prior, fuse in information form, re-seed changed or empty cells.
 
         ``zr`` are point heights relative to the sensor height ``tz``; ``wc`` is
-        an ``(N, 2)`` buffer whose column 0 holds the weights ``w`` (column 1 is
-        written here).
+        a ``(2, N)`` buffer whose row 0 holds the weights ``w`` (row 1 is written
+        here).
         """
         cfg = self._cfg
         c1 = self._c1
         g2 = cfg.mahalanobis_gate**2
         n_pts = cell.shape[0]
-        w = wc[:, 0]
+        w = wc[0]
         pair = self._work("pair", 2 * n_pts, self._dtype).view(2, n_pts)
         ne = torch.index_select(self._h - tz, 0, cell, out=pair[0])
         ne -= zr  # h - z: minus the innovation
@@ -963,8 +961,10 @@ class ElevationMap:
         ints = self._work("ints", 3 * n_pts, torch.int32).view(3, n_pts)
         acc = ints[1].copy_(torch.le(lhs, r, out=lhs))
         # One bin index per point carries its cell, a lane and the gate decision:
-        # cell + c1 (2 lane + accepted). One bincount gives the counts, one complex
-        # index_add_ the sums of w and w (h - z), of accepted and rejected points alike.
+        # cell + c1 (2 lane + accepted). Three bincounts give the counts and the sums of w
+        # and w (h - z), of accepted and rejected points alike (a weighted bincount adds in
+        # point order like index_add_, and is 2.5x cheaper on the CPU than a complex
+        # index_add_ of both sums).
         # Lanes are interleaved copies of the grid, added up afterwards, used when the
         # frame is dense: consecutive points mostly share a cell, and adding them into one
         # slot is a chain of dependent read-modify-writes (~2.5x slower on a CPU).
@@ -976,16 +976,11 @@ class ElevationMap:
             idx += cell
         else:
             torch.add(cell, acc, alpha=c1, out=idx)
-        torch.mul(w, ne, out=wc[:, 1])
-        sums = self._work("bins", bins, _COMPLEX[self._dtype])
-        acc_sums = sums.view(lanes, 2, c1)[:, 1]
-        acc_sums.zero_()  # the sums of rejected points are never read: not cleared
-        sums.index_add_(0, idx, torch.view_as_complex(wc))
-        if weights is None:
-            counts = torch.bincount(idx, minlength=bins)  # int64; converted per touched cell
-        else:
-            counts = torch.zeros(bins, dtype=self._dtype, device=self._device)
-            counts.index_add_(0, idx, weights)
+        torch.mul(w, ne, out=wc[1])
+        w_sum = torch.bincount(idx, weights=w, minlength=bins)
+        wne_sum = torch.bincount(idx, weights=wc[1], minlength=bins)
+        # int64 counts (converted per touched cell), or the voxel weights.
+        counts = torch.bincount(idx, weights=weights, minlength=bins)
 
         def by_gate(x: torch.Tensor) -> torch.Tensor:
             """Per-bin sums ``x`` (bins, ...) as (rejected, accepted) per cell, (2, c1, ...)."""
@@ -1006,8 +1001,12 @@ class ElevationMap:
 
         n_rej_k, n_acc_k = counts.index_select(1, seen).to(self._dtype).unbind(0)
         n_all = n_rej_k + n_acc_k
-        acc_sums = torch.view_as_real(acc_sums)  # (lanes, c1, 2): sum w, sum w (h - z)
-        w_acc_k, wne_k = at(acc_sums.sum(dim=0) if lanes > 1 else acc_sums[0]).unbind(1)
+        def accepted(x: torch.Tensor) -> torch.Tensor:
+            """The accepted points' per-cell sums of per-bin sums ``x`` (bins,), (c1,)."""
+            x = x.view(lanes, 2, c1)[:, 1]
+            return x.sum(dim=0) if lanes > 1 else x[0]
+
+        w_acc_k, wne_k = at(accepted(w_sum)), at(accepted(wne_sum))
         p_k, h_k = at(self._p), at(self._h)
         valid = p_k < math.inf
         n_rej = n_rej_k
