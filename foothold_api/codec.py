@@ -1,20 +1,23 @@
 """Bytes codec of the foothold wire protocol (pure bytes, no sockets).
 
-A frame is a 6-byte preamble followed by one msgpack value::
+A frame is a 4-byte preamble followed by one msgpack value::
 
     b"FH" | version (uint16, little-endian) | msgpack [type, seq, stamp_ns, frame_id, body]
 
 ``body`` is a msgpack map whose keys are exactly the fields of the message
 type (no key missing, none extra); arrays travel as maps
 ``{"dtype": "<f8", "shape": [k, 3], "data": <bin>}`` with little-endian
-C-order data. ``PROTOCOL.md`` beside this file is the normative
-specification; this module implements it.
+C-order data. A ``FootholdSet`` carries its footholds as one packed table,
+an array per field for the whole set (protocol version 2). ``PROTOCOL.md``
+beside this file is the normative specification; this module implements it.
 
 :func:`decode` validates everything and raises only
 :class:`~foothold_api.errors.DecodeError` (with a reason) on any input, however
 malformed: hard caps on total bytes (per message type), string lengths,
 container lengths, nesting depth, points, footholds and vertices; exact
-dtypes, shapes and finiteness (through the message constructors).
+dtypes, shapes and finiteness; every invariant of the message constructors
+(run by them, or for ``FootholdSet``, its footholds, ``Header`` and
+``Request`` by the codec's own batched checks, tested against them).
 
 Examples
 --------
