@@ -884,7 +884,8 @@ class BipedOsc:
                     raise RobotError(f"joint {s}_{j} missing from joint_names")
         self.tau_max = np.array([torque_limits_nm[n] for n in self.joint_names])
         self.qp = OscQP(w.nv, w.v_index, self.tau_max, self.config, floating_base=True)
-        self._w_alip = np.full(2, self.config.alip_com_weight)
+        self._w_alip = np.full(2, self.config.alip_com_weight)  # shared by every tick's task
+        self._w_alip.setflags(write=False)
         self._point_names = {s: (f"{s}_toe", f"{s}_heel") for s in sides}
         self._yaw_cache: tuple[float, np.ndarray] = (math.nan, _EYE3)
 
