@@ -454,14 +454,14 @@ class ElevationMap:
     def reset(self) -> None:
         """Forget every measurement; the grid returns to being centred on odom (0, 0)."""
         c1 = self._c1
-        kw = {"device": self._device}
-        self._h = torch.zeros(c1, dtype=self._dtype, **kw)
-        self._p = torch.full((c1,), math.inf, dtype=self._dtype, **kw)  # inf: invalid
-        self._count = torch.zeros(c1, dtype=torch.int32, **kw)
-        self._t_cell = torch.full((c1,), math.nan, dtype=torch.float64, **kw)
+        dev = self._device
+        self._h = torch.zeros(c1, dtype=self._dtype, device=dev)
+        self._p = torch.full((c1,), math.inf, dtype=self._dtype, device=dev)  # inf: invalid
+        self._count = torch.zeros(c1, dtype=torch.int32, device=dev)
+        self._t_cell = torch.full((c1,), math.nan, dtype=torch.float64, device=dev)
         # Rejected points over consecutive disagreeing frames (see reseed_min_points).
-        self._rej = torch.zeros(c1, dtype=self._dtype, **kw)
-        self._rej_frames = torch.zeros(c1, dtype=torch.int32, **kw)
+        self._rej = torch.zeros(c1, dtype=self._dtype, device=dev)
+        self._rej_frames = torch.zeros(c1, dtype=torch.int32, device=dev)
         half = self._n // 2
         self._origin_idx = (-half, -half)
         self._t_last: float | None = None
@@ -1034,7 +1034,7 @@ class ElevationMap:
         n_acc_f = torch.where(fuse, n_acc_k, 0.0)
         self._count.index_add_(0, seen, n_acc_f.round().to(torch.int32))
         self._t_cell.index_copy_(0, seen, torch.where(fuse, t, at(self._t_cell)))
-        n_seed_acc = 0.0
+        n_seeded = 0
         if seed is not None:
             cells, h_s, p_s, n_s = seed
             cells = cells.long()
@@ -1044,11 +1044,10 @@ class ElevationMap:
             self._t_cell.index_fill_(0, cells, t)
             self._rej.index_fill_(0, cells, 0.0)
             self._rej_frames.index_fill_(0, cells, 0)
-            n_seed_acc = n_s.sum()
+            n_seeded = int(round(float(n_s.sum())))
         tally = torch.stack([fuse.to(self._dtype), n_acc_f, reseed.to(self._dtype), n_all])
         n_fused, n_accepted, n_reseed, n_kept = (int(round(v)) for v in
                                                  tally.sum(dim=1, dtype=torch.float64).tolist())
-        n_seeded = 0 if seed is None else int(round(float(n_seed_acc)))
         return n_accepted + n_seeded, n_fused, n_reseed, n_kept
 
     def _reseed(self, reseed: torch.Tensor, cell: torch.Tensor, zr: torch.Tensor, r: torch.Tensor,
