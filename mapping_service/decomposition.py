@@ -46,7 +46,7 @@ from foothold_api.errors import ConfigError
 from foothold_api.messages import ConvexFoothold
 from mapping_service._ring import ring_next as _nxt
 from mapping_service.acd import acd_rings
-from mapping_service.whittling import whittle, whittle_ring
+from mapping_service.whittling import _SCALAR_MAX_VERTICES, _whittle_scalar, whittle, whittle_ring
 
 __all__ = [
     "DecompositionConfig",
@@ -211,12 +211,19 @@ def decompose_polygon_detailed(poly: Polygon, config: DecompositionConfig,
     """
     cfg = config
     kept: list[np.ndarray | Polygon]
+    positive: set[int] = set()  # ids of kept ACD rings with a positive area
     if cfg.acd_method == "acd":
         # Rings straight from the ACD (CCW, so the shoelace area is the area).
         rings = acd_rings(poly, cfg.concavity_tau_m, min_area_m2=cfg.min_piece_area_m2,
                           check_valid=not trusted)
-        kept = [v for v in rings if v.shape[0] >= cfg.min_piece_vertices
-                and _area(v) >= cfg.min_piece_area_m2]
+        kept = []
+        for v in rings:
+            if v.shape[0] >= cfg.min_piece_vertices:
+                a = _area(v)
+                if a >= cfg.min_piece_area_m2:
+                    kept.append(v)
+                    if a > 0:
+                        positive.add(id(v))
     else:
         if cfg.acd_method == "coacd":
             pieces = coacd_pieces(poly, cfg.coacd_threshold, cfg.coacd_thickness_m)
@@ -233,6 +240,11 @@ def decompose_polygon_detailed(poly: Polygon, config: DecompositionConfig,
     for piece in kept:
         if isinstance(piece, Polygon):
             r = whittle(piece, normalisation=cfg.whittle_normalisation, order=cfg.whittle_order)
+        elif (id(piece) in positive and cfg.whittle_normalisation == "linear"
+              and piece.shape[0] <= _SCALAR_MAX_VERTICES):
+            # An ACD ring (finite, CCW, its area just computed): whittle_ring's checks
+            # hold, so straight to its scalar path.
+            r = _whittle_scalar(piece, cfg.whittle_order, True)
         else:
             r = whittle_ring(piece, normalisation=cfg.whittle_normalisation,
                              order=cfg.whittle_order)
