@@ -693,6 +693,9 @@ class Walker:
         standing = self.phase == "stand"
         want = (np.zeros(2) if self.stopping or standing
                 else np.asarray(self.speed_command(t_s), float))
+        if want[0] == self.v_cmd[0] and want[1] == self.v_cmd[1]:  # at the command: dv = 0
+            self.v_cmd = want
+            return
         dv = want - self.v_cmd
         step = self.config.speed_ramp_mps2 * self.dt
         n = float(np.linalg.norm(dv))
