@@ -217,24 +217,6 @@ class WalkerConfig:
         lengths (docs/walking.md, fourth round).
     foothold_window_half_m : float
         Half side of the window of true footholds around the robot (in-process source).
-    alip_disturbance_gain : float
-        Feed-forward of the ALIP's measured sagittal momentum residual. In
-        single stance the walker measures, each tick, ``r = dL_y/dt - m g x -
-        u`` (what the ALIP model ``dL_y/dt = m g x + u`` leaves out: about
-        +6.4 N m on average over a stance on flat ground at 0.75 m/s, 9-15
-        N m early in it, measured: the centre of pressure sits near the ankle
-        axis, 3.5 cm behind the foot frame the ALIP pivots about) and keeps an
-        exponential average of it per tick of the stance
-        (``alip_disturbance_alpha`` per stance). Before each MPFC solve the
-        state's ``L_y`` gets ``gain`` times the sum of that profile over the
-        stance time still to come (the momentum the residual will add before
-        touchdown), so the MPFC's prediction of the touchdown state includes it.
-        Measured (docs/walking.md, fourth round): flat 0.75 m/s 0.79 -> 0.77
-        m/s, curb and flat 8/8 seeds; both stair cases climb further (the
-        0.5 m stairs ascend cleanly and 4/8 reach the goal, with touchdowns
-        off faces on the descent). 0: off.
-    alip_disturbance_alpha : float
-        Weight of the newest stance in the residual's average (0 < alpha <= 1).
     stale_after_s, stale_limit_s : float
         Stale-footholds policy (200 ms, 1 s).
     fall_height_m : float
@@ -262,8 +244,6 @@ class WalkerConfig:
     mpfc_stance_width_m: float = 0.33
     mpfc_max_step_length_m: float | None = None
     ds_load_transfer_s: float = 0.066
-    alip_disturbance_gain: float = 1.0
-    alip_disturbance_alpha: float = 0.2
     speed_ramp_mps2: float = 0.5
     touchdown_min_fraction: float = 0.5
     touchdown_late_s: float = 0.0
@@ -281,10 +261,6 @@ class WalkerConfig:
             check_positive(o, name, getattr(self, name))
         check_nonnegative(o, "stand_time_s", self.stand_time_s)
         check_nonnegative(o, "touchdown_late_s", self.touchdown_late_s)
-        check_range(o, "alip_disturbance_gain", self.alip_disturbance_gain, 0.0, 2.0)
-        if not (0.0 < self.alip_disturbance_alpha <= 1.0):
-            raise ConfigError(f"{o}.alip_disturbance_alpha must be in (0, 1], "
-                              f"got {self.alip_disturbance_alpha!r}")
         check_range(o, "mpfc_stance_width_m", self.mpfc_stance_width_m, 0.0, 1.0)
         check_range(o, "contact_edge_offset_m", self.contact_edge_offset_m, 0.0, 0.1)
         check_range(o, "foothold_margin_m", self.foothold_margin_m, 0.0, 0.5)
@@ -643,7 +619,6 @@ class Walker:
         self.log = log if log is not None else WalkLog()
         p = mpfc.params
         self.t_ss, self.t_ds = p.t_ss_s, p.t_ds_s
-        self._gravity = p.gravity_mps2
         self.dt = 1.0 / self.config.control_rate_hz
         self.mpfc_every = round(self.config.control_rate_hz / self.config.mpfc_rate_hz)
         self.phase = "stand"  # "stand" | "single" | "double"
@@ -665,9 +640,6 @@ class Walker:
         self.yaw = 0.0
         self.heading = 0.0
         self.v_cmd = np.zeros(2)
-        #: Average sagittal ALIP residual (N m) per tick of single stance.
-        self._alip_residual = np.zeros(max(1, round(2.0 * self.t_ss / self.dt)))
-        self._residual_prev: tuple[int, float, float, float] | None = None
         self.stopping = False
         self.last_solution: MPFCSolution | None = None
         self.last_footholds: Sequence[ConvexFoothold] = ()
@@ -716,21 +688,6 @@ class Walker:
         else:  # "hybrid": lateral from the CoM motion, sagittal about the contact
             lam = np.array([l_com[0], l_contact[1], 0.0])
         return np.array([rel[0], rel[1], lam[0], lam[1]])
-
-    def _track_alip_residual(self) -> None:
-        """Update the per-tick average of ``dL_y/dt - m g x - u`` (``alip_disturbance_gain``)."""
-        if self.phase != "single":
-            self._residual_prev = None
-            return
-        x = self.alip_state()
-        k = self.ticks_in_phase
-        prev = self._residual_prev
-        if prev is not None and prev[0] == k - 1 and k < len(self._alip_residual):
-            m_g_x = self.osc.wbm.total_mass_kg * self._gravity * prev[1]
-            r = (x[3] - prev[2]) / self.dt - m_g_x - prev[3]
-            a = self.config.alip_disturbance_alpha
-            self._alip_residual[k] += a * (r - self._alip_residual[k])
-        self._residual_prev = (k, float(x[0]), float(x[3]), float(self.ankle_u))
 
     def _update_speed(self, t_s: float) -> None:
         standing = self.phase == "stand"
@@ -822,9 +779,6 @@ class Walker:
         t_rem = min(max(self.t_ss - self.ticks_in_phase * self.dt, 0.0), self.t_ss)
         fhs = self._footholds(t_s)
         x0 = self.alip_state()
-        if self.config.alip_disturbance_gain:
-            rest = float(self._alip_residual[self.ticks_in_phase + 1:].sum()) * self.dt
-            x0[3] += self.config.alip_disturbance_gain * rest
         t0 = self.clock()
         try:
             sol = self.mpfc.solve(x0, self.stance_foot, self.stance, fhs, self.v_cmd, t_rem,
@@ -934,8 +888,6 @@ class Walker:
         """One control tick: torques by joint name for the state ``s``."""
         t = s.time_s
         self.osc.wbm.set_from_sample(s)
-        if self.config.alip_disturbance_gain:
-            self._track_alip_residual()
         self._update_speed(t)
         if self.tick_count == 0:
             self.stance_foot = self._contact_point(self.stance)

@@ -65,10 +65,10 @@ def test_recovers_from_larger_lateral_push_with_first_order_hold() -> None:
     """10 N s (0.31 m/s) with the paper's first-order-hold reset, the load moved over the
     whole double stance and the 50 ms touchdown fallback of the second round: 3/3 seeds
     measured (this setting falls at 0.75 m/s; with the default immediate fallback it fell,
-    seed 1 at 4.6 s, and with the ALIP residual feed-forward at 7.2 s, docs/walking.md)."""
+    seed 1 at 4.6 s, docs/walking.md)."""
     check_push_recovery(10.0, seed=1,
                         walker=WalkerConfig(mpfc_reset_hold="foh", ds_load_transfer_s=0.1,
-                                            touchdown_late_s=0.05, alip_disturbance_gain=0.0))
+                                            touchdown_late_s=0.05))
 
 
 @pytest.mark.timeout(240)
@@ -151,32 +151,3 @@ def test_footholds_from_the_mapping_service_over_foothold_api() -> None:
     assert not s["fell"], s
     assert s["foothold_policy"].get("fresh", 0) > 0.9 * sum(s["foothold_policy"].values())
     assert res.log.footholds_seen
-
-
-@pytest.mark.timeout(240)
-def test_alip_residual_is_learned_and_fed_to_the_mpfc() -> None:
-    """The walker's per-tick ALIP residual ``dL_y/dt - m g x - u`` on flat ground at 0.75 m/s:
-    positive (the centre of pressure behind the foot frame), of the measured size (a
-    stance's mean a few N m), and fed forward it brings the walk closer to the command
-    than without it (0.77 against 0.79-0.80 m/s measured)."""
-    import controller_client.walker as walker_module
-
-    seen: list[np.ndarray] = []
-    orig = walker_module.Walker._solve_mpfc
-
-    def spy(self: walker_module.Walker, t_s: float) -> None:
-        seen.append(self._alip_residual.copy())
-        orig(self, t_s)
-
-    walker_module.Walker._solve_mpfc = spy  # type: ignore[method-assign]
-    try:
-        res = simulate_walk(WalkSetup(terrain="flat", speed_mps=0.75, duration_s=8.0, seed=0))
-    finally:
-        walker_module.Walker._solve_mpfc = orig  # type: ignore[method-assign]
-    profile = seen[-1][1:320]
-    assert 2.0 < float(profile.mean()) < 12.0, profile.mean()
-    off = simulate_walk(WalkSetup(terrain="flat", speed_mps=0.75, duration_s=8.0, seed=0,
-                                  walker=WalkerConfig(alip_disturbance_gain=0.0)))
-    assert not res.summary["fell"] and not off.summary["fell"]
-    assert (abs(res.summary["mean_velocity_mps"] - 0.75)
-            < abs(off.summary["mean_velocity_mps"] - 0.75))

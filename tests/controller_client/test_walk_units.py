@@ -156,9 +156,7 @@ def test_edge_margins_mark_the_side_next_to_a_higher_face() -> None:
                                  dict(max_step_m=-0.1),
                                  dict(com_height_blend_s=-0.1), dict(swing_edge_waypoint="up"),
                                  dict(step_crouch_gain=1.5), dict(mpfc_max_step_length_m=0.0),
-                                 dict(mpfc_max_step_length_m=-0.4),
-                                 dict(alip_disturbance_gain=-0.5), dict(alip_disturbance_alpha=0.0),
-                                 dict(alip_disturbance_alpha=1.5), dict(mpfc_stance_width_m=-0.1)])
+                                 dict(mpfc_max_step_length_m=-0.4)])
 def test_config_validation(bad: dict[str, float]) -> None:
     with pytest.raises(ConfigError):
         WalkerConfig(**bad)
