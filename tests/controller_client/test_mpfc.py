@@ -121,6 +121,21 @@ def random_instances(n_footholds: int, count: int, seed: int) -> list[Instance]:
     return [random_instance(rng, mpfc, n_footholds) for _ in range(count)]
 
 
+def solve_like_brute_force(mpfc: MPFC, inst: Instance) -> tuple[MPFCSolution, bool]:
+    """Solve ``inst``; check feasibility against brute-force enumeration and, when feasible,
+    the optimal status, the cost (1e-7 relative), the paper's cost and the plan."""
+    sol = solve(mpfc, inst)
+    assert sol.problem is not None
+    ref = solve_brute_force(sol.problem)
+    assert bool(sol) == ref.feasible, sol.reason
+    if ref.feasible:
+        assert sol.status is MPFCStatus.OPTIMAL
+        assert abs(sol.cost - ref.cost) <= 1e-7 * max(1.0, abs(ref.cost))
+        assert paper_cost(sol) == pytest.approx(sol.cost, rel=1e-8, abs=1e-8)
+        check_plan(sol, inst)
+    return sol, ref.feasible
+
+
 @pytest.mark.parametrize("n_footholds", [1, 3, 5, 10])
 def test_optimal_against_brute_force(n_footholds: int) -> None:
     """>= 200 seeded terrains per count: same optimum as enumerating every assignment."""
@@ -128,19 +143,12 @@ def test_optimal_against_brute_force(n_footholds: int) -> None:
     n_feasible = 0
     for inst in random_instances(n_footholds, 200, seed=11):
         mpfc.reset()
-        sol = solve(mpfc, inst)
-        assert sol.problem is not None
-        ref = solve_brute_force(sol.problem)
-        assert bool(sol) == ref.feasible, sol.reason
-        if not ref.feasible:
+        sol, feasible = solve_like_brute_force(mpfc, inst)
+        if not feasible:
             assert sol.status is MPFCStatus.INFEASIBLE
             continue
         n_feasible += 1
-        assert sol.status is MPFCStatus.OPTIMAL
-        assert abs(sol.cost - ref.cost) <= 1e-7 * max(1.0, abs(ref.cost))
         assert sol.lower_bound <= sol.cost + 1e-9 * max(1.0, abs(sol.cost))
-        assert paper_cost(sol) == pytest.approx(sol.cost, rel=1e-8, abs=1e-8)
-        check_plan(sol, inst)
     assert n_feasible >= 150
 
 
@@ -447,17 +455,10 @@ def test_step_length_limit_against_brute_force(n_footholds: int) -> None:
     for inst in random_instances(n_footholds, 50, seed=41):
         mpfc.reset()
         free.reset()
-        sol = solve(mpfc, inst)
-        assert sol.problem is not None
-        ref = solve_brute_force(sol.problem)
-        assert bool(sol) == ref.feasible, sol.reason
-        if not ref.feasible:
+        sol, feasible = solve_like_brute_force(mpfc, inst)
+        if not feasible:
             continue
         n_feasible += 1
-        assert sol.status is MPFCStatus.OPTIMAL
-        assert abs(sol.cost - ref.cost) <= 1e-7 * max(1.0, abs(ref.cost))
-        assert paper_cost(sol) == pytest.approx(sol.cost, rel=1e-8, abs=1e-8)
-        check_plan(sol, inst)
         assert np.all(np.abs(step_lengths_x(sol)) <= STEP_LIMIT_M + 1e-7)
         unc = solve(free, inst)
         if unc and np.max(np.abs(step_lengths_x(unc))) > STEP_LIMIT_M + 1e-6:
