@@ -328,16 +328,11 @@ class CondensedMIQP:
         return [int(i) for i in np.flatnonzero(viol <= self.primal_tol)]
 
     def big_m_satisfied(self, assignment: Sequence[int], z: np.ndarray,
-                        ball: tuple[list[float], float] | None = None,
                         viol: np.ndarray | None = None) -> bool:
         """Whether ``z`` satisfies every relaxed (big-M) row of ``assignment``.
 
         The chosen foothold's own rows hold at ``z`` already, so checking all
-        rows against ``M`` is the same as checking the unchosen ones.
-        ``ball`` (centre (3,) sequence, radius) must contain every foothold's corners:
-        each relaxed row is at most the distance from the step to a corner of
-        its foothold (unit rows and normals), so a step within ``M - radius``
-        of the centre satisfies them all without the full test. ``viol``: the
+        rows against ``M`` is the same as checking the unchosen ones. ``viol``: the
         half-space residuals ``Fs @ P' - cs`` (sum m_i, S) when already known.
         """
         if self.n_footholds <= 1 or self.n_steps == 0:
@@ -352,12 +347,6 @@ class CondensedMIQP:
             n = normals[a]
             px, py = zl[pcols[j][0]], zl[pcols[j][1]]
             pts.append((px, py, (offsets[a] - n[0] * px - n[1] * py) / n[2]))
-        if ball is not None and ball[1] <= M:
-            # Plain floats: this runs at every leaf.
-            (cx, cy, cz), reach2 = ball[0], (M - ball[1]) ** 2
-            if all((px - cx) ** 2 + (py - cy) ** 2 + (pz - cz) ** 2 <= reach2
-                   for px, py, pz in pts):
-                return True
         P3 = np.array(pts)  # (S, 3)
         if viol is None:
             viol = self.Fs @ P3[:, :2].T - self.cs[:, None]
@@ -595,12 +584,11 @@ class _NodeSolver:
         return None, float("inf")
 
     def solve_exact_leaf(self, assignment: Sequence[int], warm: np.ndarray | None = None,
-                         ball: tuple[list[float], float] | None = None,
                          cutoff: float = math.inf,
                          ) -> tuple[np.ndarray | None, float]:
         """Leaf QP, exact: re-solved with every big-M row when the first solve violates one."""
         z, cost = self.solve(assignment, warm, cutoff)
-        if z is None or self.prob.big_m_satisfied(assignment, z, ball):
+        if z is None or self.prob.big_m_satisfied(assignment, z):
             return z, cost
         log.debug("leaf %s violates a big-M row; solving again with all of them", assignment)
         z, cost = solve_assignment(self.prob, assignment, count=self)
