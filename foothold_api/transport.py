@@ -391,12 +391,9 @@ class _Endpoint:
             if ms > 0 and not zmq.zmq_poll([(sock, zmq.POLLIN)], ms):
                 return None
         try:
-            frames = [sock.recv(flags, copy=True)]
+            return sock.recv_multipart(flags, copy=True)
         except zmq.Again:
             return None
-        while sock.getsockopt(zmq.RCVMORE):  # the rest of a multi-frame message is there
-            frames.append(sock.recv(flags, copy=True))
-        return frames
 
     def _decode_frames(self, frames: list[bytes], expect: Collection[str]) -> Message | None:
         if len(frames) != 1:
