@@ -108,7 +108,6 @@ MAX_STRING_CHARS = 4096
 #: the msgpack parser itself stops at its fixed stack limit (1024) before allocating more.
 MAX_NESTING = 5
 _MAX_CONTAINER_LEN = max(FootholdSet.MAX_FOOTHOLDS, 64)
-_MAX_TYPE_CHARS = 32
 _MAX_KEY_CHARS = 64
 _MAX_DIMS = 2
 
