@@ -999,8 +999,9 @@ class ElevationMap:
         def at(x: torch.Tensor) -> torch.Tensor:
             return x.index_select(0, seen)
 
-        n_rej_k, n_acc_k = counts.index_select(1, seen).to(self._dtype).unbind(0)
-        n_all = n_rej_k + n_acc_k
+        n_rej, n_acc_k = counts.index_select(1, seen).to(self._dtype).unbind(0)
+        n_all = n_rej + n_acc_k
+
         def accepted(x: torch.Tensor) -> torch.Tensor:
             """The accepted points' per-cell sums of per-bin sums ``x`` (bins,), (c1,)."""
             x = x.view(lanes, 2, c1)[:, 1]
@@ -1009,7 +1010,6 @@ class ElevationMap:
         w_acc_k, wne_k = at(accepted(w_sum)), at(accepted(wne_sum))
         p_k, h_k = at(self._p), at(self._h)
         valid = p_k < math.inf
-        n_rej = n_rej_k
         # Frames in a row in which the rejected points outnumbered the accepted ones, and
         # the rejected points of those frames.
         disagree = n_rej > n_acc_k
