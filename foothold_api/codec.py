@@ -946,7 +946,6 @@ def decode(
 
 #: Types whose validation runs NumPy arithmetic on received values.
 _NUMERIC_TYPES = frozenset({"FootholdSet", "RobotState", "PointCloudFrame"})
-_HEADER_FIELDS = ("seq", "stamp_ns", "frame_id")
 
 
 def _decode_frame(frame: Any, name: str) -> Message:
@@ -958,8 +957,8 @@ def _decode_frame(frame: Any, name: str) -> Message:
     # The checks of Header.__post_init__ (ints in [0, 2**63), a str of <= 128 chars), so the
     # header is assembled without running them twice.
     header = object.__new__(Header)
-    object.__setattr__(header, "__dict__", dict(zip(_HEADER_FIELDS, (
-        _int("header.seq", frame[1], 0, 2**63 - 1),
-        _int("header.stamp_ns", frame[2], 0, 2**63 - 1),
-        _str("header.frame_id", frame[3], 128)), strict=True)))
+    object.__setattr__(header, "__dict__", {
+        "seq": _int("header.seq", frame[1], 0, 2**63 - 1),
+        "stamp_ns": _int("header.stamp_ns", frame[2], 0, 2**63 - 1),
+        "frame_id": _str("header.frame_id", frame[3], 128)})
     return _DECODERS[name](header, frame[4])  # type: ignore[no-any-return]
