@@ -317,10 +317,7 @@ def solve_qp(h: np.ndarray, f: np.ndarray, a: np.ndarray, lo: np.ndarray, hi: np
     if solver == "daqp":
         sense = np.zeros(a.shape[0], dtype=np.int32)
         sense[:n_eq] = 5
-        x, _fval, flag, _info = daqp.solve(h, f, a, hi, lo, sense)
-        if flag < 1:
-            return None, f"daqp exit flag {flag}"
-        return np.asarray(x), "ok"
+        return _daqp_solve(h, f, a, lo, hi, sense)
     import osqp
     from scipy import sparse
 
