@@ -30,10 +30,16 @@ from typing import Any
 
 import numpy as np
 
-from controller_client.mpfc import MPFCParams
 from controller_client.osc import OscConfig
 from controller_client.swing import SwingConfig
-from controller_client.walker import TerrainFootholds, WalkerConfig, WalkLog, make_walker, run_walk
+from controller_client.walker import (
+    TerrainFootholds,
+    WalkerConfig,
+    WalkLog,
+    make_walker,
+    run_walk,
+    walker_mpfc_params,
+)
 
 __all__ = ["WalkSetup", "WalkResult", "simulate_walk", "summarize", "register",
            "BLADE_FOOT_WIDTH_M", "TERRAIN_CHOICES", "course_end_x", "terrain_params"]
@@ -171,13 +177,8 @@ def simulate_walk(setup: WalkSetup, clock: Callable[[], float] = time.perf_count
     else:
         source, closers = _service_source(
             terrain, lambda: round(robot.step_count * robot.time_step_s * 1e9))
-    mpfc_fields: dict[str, Any] = {
-        "mass_kg": model.total_mass_kg, "com_height_m": setup.walker.com_height_m,
-        "reset_hold": setup.walker.mpfc_reset_hold,
-        "stance_width_m": setup.walker.mpfc_stance_width_m,
-        "max_step_length_m": setup.walker.mpfc_max_step_length_m}
-    mpfc_fields.update(setup.mpfc_overrides)
-    mpfc_params = MPFCParams(**mpfc_fields)
+    mpfc_params = walker_mpfc_params(setup.walker, model.total_mass_kg,
+                                     **setup.mpfc_overrides)
     walker = make_walker(
         robot, generate_urdf(model), source, mass_kg=model.total_mass_kg,
         speed_command=lambda t: (setup.speed_mps, 0.0), config=setup.walker, clock=clock,

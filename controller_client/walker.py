@@ -31,7 +31,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 
@@ -56,6 +56,7 @@ __all__ = [
     "run_walk",
     "least_inclined_plane",
     "make_walker",
+    "walker_mpfc_params",
     "inset_foothold",
     "entry_edge",
     "inset_foothold_by_edge",
@@ -995,6 +996,18 @@ def run_walk(robot: SimulatedRobot, walker: Walker, duration_s: float,
     return walker.log
 
 
+def walker_mpfc_params(config: WalkerConfig, mass_kg: float, **overrides: Any) -> MPFCParams:
+    """The MPFC parameters a walker with ``config`` uses: the robot's mass and the
+    config's ``com_height_m`` and ``mpfc_*`` fields, then ``overrides`` (``MPFCParams``
+    field names, experiments)."""
+    fields: dict[str, Any] = {
+        "mass_kg": mass_kg, "com_height_m": config.com_height_m,
+        "reset_hold": config.mpfc_reset_hold, "stance_width_m": config.mpfc_stance_width_m,
+        "max_step_length_m": config.mpfc_max_step_length_m}
+    fields.update(overrides)
+    return MPFCParams(**fields)
+
+
 def make_walker(robot: SimulatedRobot, urdf_xml: str, footholds: FootholdSource, *,
                 mass_kg: float, speed_command: Callable[[float], tuple[float, float]],
                 config: WalkerConfig | None = None, osc_config: OscConfig | None = None,
@@ -1007,10 +1020,7 @@ def make_walker(robot: SimulatedRobot, urdf_xml: str, footholds: FootholdSource,
     each stance foot as a flat sole (see :class:`~controller_client.osc.BipedOsc`).
     """
     cfg = config or WalkerConfig()
-    params = mpfc_params or MPFCParams(mass_kg=mass_kg, com_height_m=cfg.com_height_m,
-                                       reset_hold=cfg.mpfc_reset_hold,
-                                       stance_width_m=cfg.mpfc_stance_width_m,
-                                       max_step_length_m=cfg.mpfc_max_step_length_m)
+    params = mpfc_params or walker_mpfc_params(cfg, mass_kg)
     osc = BipedOsc(urdf_xml, robot.joint_names, robot.torque_limits(), osc_config,
                    sole_half_length_m=sole_half_size_m[0],
                    sole_half_width_m=sole_half_size_m[1])
