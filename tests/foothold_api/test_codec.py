@@ -278,8 +278,7 @@ def test_hand_written_table_of_mixed_polygons_splits_rows_by_the_counts() -> Non
     tri = ConvexFoothold.from_polygon([[2, 0], [3, 0], [2, 1]], (0.1, 0, 1), 0.2, 4)
     hexa = ConvexFoothold.from_polygon(
         [[np.cos(a), np.sin(a)] for a in np.arange(6) * np.pi / 3], (0, 0.2, 1), -0.1, 2**63 - 1)
-    fhs = [{"id": f.foothold_id, "normal": f.normal, "offset": f.offset, "A": f.A, "c": f.c,
-            "vertices": f.vertices, "area_m2": f.area_m2} for f in (tri, hexa, tri)]
+    fhs = [_fields(f) for f in (tri, hexa, tri)]
     data = _frame("FootholdSet", _set_body(fhs))
     msg = codec.decode(data)
     assert isinstance(msg, FootholdSet) and list(msg.footholds) == [tri, hexa, tri]
