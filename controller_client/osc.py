@@ -408,7 +408,6 @@ class OscQP:
         self.floating = floating_base
         self._osqp: dict = {}
         self.last_torques = np.zeros(len(self.act))
-        self._pyramids: dict[float, np.ndarray] = {}
         self._layouts: dict[tuple, _QPLayout] = {}
         # The actuated rows as a slice when they are contiguous (the free-flyer biped's
         # are 6..nv): a view instead of a fancy-indexed copy, same values.
@@ -417,14 +416,11 @@ class OscQP:
         contiguous = na > 0 and np.array_equal(self.act, np.arange(a0, a0 + na))
         self._act_slice = slice(a0, a0 + na) if contiguous else None
 
-    def _pyramid(self, mu: float) -> np.ndarray:
+    @staticmethod
+    def _pyramid(mu: float) -> np.ndarray:
         """(5, 3) rows ``[f_z >= 0; +-f_x - mu f_z <= 0; +-f_y - mu f_z <= 0]`` (world axes)."""
-        got = self._pyramids.get(mu)
-        if got is None:
-            got = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, -mu], [-1.0, 0.0, -mu],
-                            [0.0, 1.0, -mu], [0.0, -1.0, -mu]])
-            self._pyramids[mu] = got
-        return got
+        return np.array([[0.0, 0.0, 1.0], [1.0, 0.0, -mu], [-1.0, 0.0, -mu],
+                         [0.0, 1.0, -mu], [0.0, -1.0, -mu]])
 
     def solve(self, mass: np.ndarray, bias: np.ndarray, contacts: Sequence[ContactTerm],
               tasks: Sequence[TaskTerm], torque_target: Mapping[int, float] | None = None,
