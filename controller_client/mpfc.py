@@ -1098,15 +1098,10 @@ def condense(prob: MPFCProblem, tail: TailStructure | None = None) -> Condensed:
     return Condensed(miqp=miqp, n_u=n_u, p_cols=p_cols, slack_col=slack_col, _X0=X0, _Gx=Gx)
 
 
-def n_step_rows(par: MPFCParams, n_steps: int) -> int:
-    """Number of footstep-only general rows (no crossing, step length) at the end of ``G``."""
-    return n_steps * (1 if par.max_step_length_m is None else 2)
-
-
 def _miqp(prob: MPFCProblem, H: np.ndarray, f: np.ndarray, r: float, lb: np.ndarray,
           ub: np.ndarray, G: np.ndarray, bl: np.ndarray, bu: np.ndarray,
           p_cols: np.ndarray) -> CondensedMIQP:
-    par, S = prob.params, prob.n_steps
+    par = prob.params
     return CondensedMIQP(
         H=H, f=f, r=r, lb=lb, ub=ub, G=G, bl=bl, bu=bu,
         p_cols=p_cols,
@@ -1115,7 +1110,6 @@ def _miqp(prob: MPFCProblem, H: np.ndarray, f: np.ndarray, r: float, lb: np.ndar
         big_m=par.big_m, primal_tol=par.qp_primal_tol_m,
         corners_xy=prob.fh.corners, corners_ok=prob.fh.corners_ok,
         corner_source=prob.fh.corner_source,
-        step_rows=np.arange(G.shape[0] - n_step_rows(par, S), G.shape[0]),
     )
 
 

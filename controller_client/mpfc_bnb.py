@@ -188,9 +188,6 @@ class CondensedMIQP:
         :func:`corners_from_halfspaces` of the footholds, when already known.
     corner_source : callable, optional
         Returns ``(corners_xy, corners_ok)`` on demand (used when they are not given).
-    step_rows : int array, optional
-        Indices of the rows of ``G`` that involve footsteps only (detected
-        when absent).
     """
 
     H: np.ndarray
@@ -211,7 +208,6 @@ class CondensedMIQP:
     primal_tol: float = 1e-9
     corners_xy: np.ndarray | None = None
     corners_ok: np.ndarray | None = None
-    step_rows: np.ndarray | None = None
     corner_source: Callable[[], tuple[np.ndarray, np.ndarray]] | None = field(
         default=None, repr=False)
     _rows: dict[str, np.ndarray] = field(default_factory=dict, init=False, repr=False)
