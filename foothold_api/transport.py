@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import ipaddress
 import logging
+import time
 from collections.abc import Callable, Collection
 from dataclasses import dataclass, field
 from typing import Any
@@ -395,6 +396,23 @@ class _Endpoint:
         except zmq.Again:
             return None
 
+    def _receive_valid(self, timeout_s: float | None, expect: Collection[str]) -> Message | None:
+        """Next valid message of a type in ``expect`` within ``timeout_s`` (None: no limit).
+
+        Invalid frames are rejected (counted, logged) and the wait goes on for
+        whatever is left of ``timeout_s``: a bad frame must not cut short the
+        wait for a good one still in flight.
+        """
+        deadline = None if timeout_s is None else time.monotonic() + max(timeout_s, 0.0)
+        frames = self._recv_frames(timeout_s)
+        while frames is not None:
+            msg = self._decode_frames(frames, expect)
+            if msg is not None:
+                return msg
+            remaining = None if deadline is None else deadline - time.monotonic()
+            frames = self._recv_frames(remaining if remaining is None or remaining > 0 else 0.0)
+        return None
+
     def _decode_frames(self, frames: list[bytes], expect: Collection[str]) -> Message | None:
         if len(frames) != 1:
             self._reject(f"expected one frame, got {len(frames)}", sum(len(f) for f in frames))
@@ -501,13 +519,7 @@ class FootholdSubscriber(_Endpoint):
         Invalid frames are logged, counted in ``stats.rejected`` and skipped;
         ``timeout_s=None`` waits indefinitely.
         """
-        frames = self._recv_frames(timeout_s)
-        while frames is not None:
-            msg = self._decode_frames(frames, ("FootholdSet",))
-            if msg is not None:
-                return msg  # type: ignore[return-value]
-            frames = self._recv_frames(0.0)
-        return None
+        return self._receive_valid(timeout_s, ("FootholdSet",))  # type: ignore[return-value]
 
     def receive_latest(self, timeout_s: float | None = 0.0) -> FootholdSet | None:
         """Wait up to ``timeout_s`` for a set, then drain the queue; return the newest.
@@ -570,13 +582,8 @@ class StateReceiver(_Endpoint):
 
         Invalid frames are logged, counted and skipped.
         """
-        frames = self._recv_frames(timeout_s)
-        while frames is not None:
-            msg = self._decode_frames(frames, ("RobotState", "PointCloudFrame"))
-            if msg is not None:
-                return msg  # type: ignore[return-value]
-            frames = self._recv_frames(0.0)
-        return None
+        return self._receive_valid(  # type: ignore[return-value]
+            timeout_s, ("RobotState", "PointCloudFrame"))
 
     def drain(self, max_messages: int = 1000) -> list[RobotState | PointCloudFrame]:
         """Every valid message already queued (at most ``max_messages``), oldest first."""

@@ -172,6 +172,26 @@ def test_bad_frames_on_pub_sub_are_counted_and_skipped(ctx: zmq.Context) -> None
     sub.close()
 
 
+def test_a_bad_frame_does_not_cut_short_the_wait_for_a_good_one(ctx: zmq.Context) -> None:
+    pub, sub = _connected_pub_sub(ctx)
+    pub.publish_bytes(b"garbage")
+    later = threading.Timer(0.3, lambda: pub.publish(_set(7)))
+    later.start()
+    try:
+        m = sub.receive(5.0)
+    finally:
+        later.join()
+    assert m == _set(7)
+    assert sub.stats.rejected == 1
+    t0 = time.monotonic()
+    pub.publish_bytes(b"garbage")
+    assert sub.receive(0.3) is None  # the deadline still holds after a rejection
+    assert 0.25 < time.monotonic() - t0 < 3.0
+    assert sub.stats.rejected == 2
+    pub.close()
+    sub.close()
+
+
 @pytest.mark.parametrize("conflate", [True, False])
 def test_latest_only_returns_the_newest_set(ctx: zmq.Context, conflate: bool) -> None:
     pub, sub = _connected_pub_sub(ctx, latest_only=conflate)
