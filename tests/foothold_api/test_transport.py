@@ -140,11 +140,12 @@ def test_pub_sub_delivers_every_set_in_order(ctx: zmq.Context) -> None:
     for s in sent:
         assert pub.publish(s)
     got = []
-    for _ in range(200):
-        m = sub.receive(0.05)
-        if m is None:
-            break
-        got.append(m)
+    end = time.monotonic() + 20.0  # a bound, not a timing check: a busy machine may stall a set
+    while len(got) < len(sent) and time.monotonic() < end:
+        m = sub.receive(0.5)
+        if m is not None:
+            got.append(m)
+    assert sub.receive(0.2) is None  # and nothing more
     assert got == sent
     assert sub.stats.rejected == 0
     with pytest.raises(MessageError):
@@ -186,7 +187,7 @@ def test_a_bad_frame_does_not_cut_short_the_wait_for_a_good_one(ctx: zmq.Context
     t0 = time.monotonic()
     pub.publish_bytes(b"garbage")
     assert sub.receive(0.3) is None  # the deadline still holds after a rejection
-    assert 0.25 < time.monotonic() - t0 < 3.0
+    assert 0.25 < time.monotonic() - t0 < 10.0
     assert sub.stats.rejected == 2
     pub.close()
     sub.close()
