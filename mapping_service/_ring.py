@@ -1,10 +1,32 @@
-"""Cyclic neighbours of polygon rings, shared by the segmentation stages."""
+"""Ring helpers shared by the segmentation stages: cyclic neighbours and a compiled hypot.
+
+:func:`hypot` is the compiled kernels' ``math.hypot``: numba lowers
+``math.hypot`` to the C library's, which differs from CPython's in the last bit
+for about 0.2 % of arguments, and the compiled whittling and ACD kernels must
+give the interpreted algorithm's results bit for bit. CPython (3.10 and later)
+computes ``hypot(x, y)`` as ``sqrt(x^2 + y^2)`` in doubled precision: both
+arguments scaled by a power of two so the larger lies in [0.5, 1), each
+square split exactly into a rounded part and its error (Veltkamp-Dekker
+splitting, Dekker, Numer. Math. 18 (1971) 224-242), the squares summed with
+Neumaier's compensated summation against an initial 1.0, and the square root
+given one differential (Newton) correction (Borges, "An improved algorithm for
+hypot(a, b)", arXiv:1904.09481, 2019). The same steps here give the same
+double: tested equal to ``math.hypot`` on random arguments over the whole
+exponent range (``tests/mapping_service/test_whittling.py``).
+"""
 
 from __future__ import annotations
 
+import math
+
+import numba
 import numpy as np
 
-__all__ = ["ring_next", "ring_prev"]
+__all__ = ["ring_next", "ring_prev", "hypot"]
+
+# 2**27 + 1: splits a double into two halves of 26 bits whose products are exact.
+_VELTKAMP = 134217729.0
+_DBL_MIN = 2.2250738585072014e-308
 
 
 def ring_next(a: np.ndarray) -> np.ndarray:
@@ -15,3 +37,71 @@ def ring_next(a: np.ndarray) -> np.ndarray:
 def ring_prev(a: np.ndarray) -> np.ndarray:
     """``a[-1], a[0], ..., a[-2]``."""
     return np.concatenate((a[-1:], a[:-1]))
+
+
+@numba.njit(cache=True, inline="always")
+def _exact_square(x: float) -> tuple[float, float]:
+    """``x * x`` as ``hi + lo`` exactly (Dekker's product of Veltkamp halves)."""
+    t = x * _VELTKAMP
+    hi = t - (t - x)
+    lo = x - hi
+    p = hi * hi
+    q = hi * lo + lo * hi
+    z = p + q
+    return z, p - z + q + lo * lo
+
+
+@numba.njit(cache=True)
+def hypot(x: float, y: float) -> float:
+    """``sqrt(x*x + y*y)`` equal to CPython's ``math.hypot(x, y)`` bit for bit (compiled).
+
+    Examples
+    --------
+    >>> hypot(3.0, 4.0)
+    5.0
+    """
+    x = abs(x)
+    y = abs(y)
+    mx = 0.0  # the largest magnitude, NaNs skipped (as CPython finds it)
+    if x > mx:
+        mx = x
+    if y > mx:
+        mx = y
+    if math.isinf(mx):
+        return mx
+    if math.isnan(x) or math.isnan(y):
+        return math.nan
+    if mx == 0.0:
+        return mx
+    _, e = math.frexp(mx)
+    post = 1.0
+    if e < -1023:
+        # Subnormal: ldexp(1, -e) would overflow; scale into the normal range first.
+        x = x / _DBL_MIN
+        y = y / _DBL_MIN
+        _, e = math.frexp(x if x > y else y)
+        post = _DBL_MIN
+    scale = math.ldexp(1.0, -e)
+    csum = 1.0
+    frac1 = 0.0
+    frac2 = 0.0
+    ph, pl = _exact_square(x * scale)
+    s = csum + ph
+    frac2 += (csum - s) + ph
+    csum = s
+    frac1 += pl
+    ph, pl = _exact_square(y * scale)
+    s = csum + ph
+    frac2 += (csum - s) + ph
+    csum = s
+    frac1 += pl
+    h = math.sqrt(csum - 1.0 + (frac1 + frac2))
+    ph, pl = _exact_square(h)
+    ph = -ph
+    pl = -pl
+    s = csum + ph
+    frac2 += (csum - s) + ph
+    csum = s
+    frac1 += pl
+    h += (csum - 1.0 + (frac1 + frac2)) / (2.0 * h)
+    return post * (h / scale)

@@ -35,7 +35,9 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 
+import numba
 import numpy as np
 import shapely
 from shapely.geometry import LineString, MultiLineString, Polygon
@@ -114,46 +116,88 @@ def hull_indices(v: np.ndarray) -> np.ndarray | None:
     return idx
 
 
-def monotone_hull(xs: list[float], ys: list[float]) -> list[int] | None:
+def monotone_hull(xs: Sequence[float], ys: Sequence[float]) -> list[int] | None:
     """Convex hull corner indices of a few points, counter-clockwise from the lowest (x, y).
 
-    Andrew's monotone chain in plain Python (cheaper than NumPy for the handful
-    of corners of a region ring); collinear points are dropped. None when the
+    Andrew's monotone chain, compiled (``_k_monotone_hull``); collinear points
+    (turns up to 1e-12 of the squared extent) are dropped. None when the
     points are flat (fewer than three hull corners).
     """
-    n = len(xs)
-    ext = max(max(xs) - min(xs), max(ys) - min(ys))
+    h = _k_monotone_hull(np.asarray(xs, dtype=np.float64), np.asarray(ys, dtype=np.float64))
+    return h.tolist() if h.shape[0] else None
+
+
+@numba.njit(cache=True)
+def _k_chain(xs: np.ndarray, ys: np.ndarray, order: np.ndarray, forward: bool, tol: float,
+             out: np.ndarray) -> int:
+    """One monotone chain over the points in ``order`` (or its reverse); its indices in
+    out[:m], m returned."""
+    n = order.shape[0]
+    m = 0
+    for r in range(n):
+        i = order[r] if forward else order[n - 1 - r]
+        xi = xs[i]
+        yi = ys[i]
+        while m >= 2:
+            a = out[m - 2]
+            b = out[m - 1]
+            cr = (xs[b] - xs[a]) * (yi - ys[a]) - (ys[b] - ys[a]) * (xi - xs[a])
+            if cr > tol:
+                break
+            m -= 1
+        out[m] = i
+        m += 1
+    return m
+
+
+@numba.njit(cache=True)
+def _k_monotone_hull(xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """Hull corner indices (int64, CCW from the lowest (x, y)); empty when flat."""
+    n = xs.shape[0]
+    empty = np.zeros(0, dtype=np.int64)
+    if n == 0:
+        return empty
+    x0 = x1 = xs[0]
+    y0 = y1 = ys[0]
+    for k in range(1, n):
+        x1 = xs[k] if xs[k] > x1 else x1
+        x0 = xs[k] if xs[k] < x0 else x0
+        y1 = ys[k] if ys[k] > y1 else y1
+        y0 = ys[k] if ys[k] < y0 else y0
+    ext = y1 - y0 if y1 - y0 > x1 - x0 else x1 - x0
     if not ext > 0:
-        return None
+        return empty
     tol = 1e-12 * ext * ext
-    order = sorted(range(n), key=lambda i: (xs[i], ys[i]))
-
-    def chain(seq: list[int]) -> list[int]:
-        out: list[int] = []
-        for i in seq:
-            xi, yi = xs[i], ys[i]
-            while len(out) >= 2:
-                a, b = out[-2], out[-1]
-                cr = (xs[b] - xs[a]) * (yi - ys[a]) - (ys[b] - ys[a]) * (xi - xs[a])
-                if cr > tol:
-                    break
-                out.pop()
-            out.append(i)
-        return out
-
-    lower = chain(order)
-    upper = chain(order[::-1])
-    hull = lower[:-1] + upper[:-1]
-    return hull if len(hull) >= 3 else None
+    # Sorted by (x, y), ties in index order (Python's stable sort on that key), by
+    # insertion: a few dozen points, and a hand loop compiles far faster than np.argsort.
+    order = np.empty(n, dtype=np.int64)
+    for k in range(n):
+        xk = xs[k]
+        yk = ys[k]
+        j = k
+        while j > 0 and (xs[order[j - 1]] > xk
+                         or (xs[order[j - 1]] == xk and ys[order[j - 1]] > yk)):
+            order[j] = order[j - 1]
+            j -= 1
+        order[j] = k
+    lower = np.empty(n, dtype=np.int64)
+    upper = np.empty(n, dtype=np.int64)
+    nl = _k_chain(xs, ys, order, True, tol, lower)
+    nu = _k_chain(xs, ys, order, False, tol, upper)
+    if nl - 1 + nu - 1 < 3:
+        return empty
+    out = np.empty(nl + nu - 2, dtype=np.int64)
+    for k in range(nl - 1):
+        out[k] = lower[k]
+    for k in range(nu - 1):
+        out[nl - 1 + k] = upper[k]
+    return out
 
 
 def _monotone_chain(v: np.ndarray) -> np.ndarray | None:
     """Convex hull corner indices of a few points v (n, 2), counter-clockwise; None if flat."""
-    pts = v.tolist()
-    hull = monotone_hull([p[0] for p in pts], [p[1] for p in pts])
-    if hull is None:
-        return None
-    return np.asarray(hull, dtype=np.int64)
+    h = _k_monotone_hull(np.ascontiguousarray(v[:, 0]), np.ascontiguousarray(v[:, 1]))
+    return h if h.shape[0] else None
 
 
 def vertex_concavity(v: np.ndarray) -> np.ndarray:

@@ -50,15 +50,18 @@ from __future__ import annotations
 
 import logging
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
+from mapping_service._ring import hypot
 from mapping_service._ring import ring_next as _nxt
 from mapping_service._ring import ring_prev as _prv
-from mapping_service.acd import hull_indices, monotone_hull
+from mapping_service.acd import _k_monotone_hull, hull_indices
 
 __all__ = [
     "WhittleResult",
@@ -521,23 +524,33 @@ def _whittle_arrays(poly: Polygon, ext: np.ndarray, holes: list[np.ndarray],
     return WhittleResult(p, raw, bool(contained), out_area, out_dist, cuts, repair_cuts)
 
 
-# --------------------------------------------------------------------------- scalar path
+# --------------------------------------------------------------------------- compiled path
 #
 # ACD pieces and region polygons have 4-30 vertices, where each NumPy call
 # costs more than the arithmetic it does (about 850 calls for one whittled
-# stairs tread). The functions below are the same algorithm on Python lists
-# of floats, written out vertex by vertex: same formulas, same order of the
-# cuts, same tolerances; `whittle` uses them for hole-free inputs of up to
-# `_SCALAR_MAX_VERTICES` vertices (tests compare both paths on random
-# polygons). Measured on the bench frames' hole-free rings of 33-158 vertices
-# (ACD pieces and whole regions), the scalar path still took 0.3-0.65 of the
-# array path's time, hence the limit of 160 (it was 32).
+# stairs tread). The kernels below are the same algorithm written out vertex
+# by vertex and compiled with numba: same formulas in the same order, same
+# tolerances, same order of the cuts, and CPython's hypot (`_ring.hypot`), so
+# they give what the interpreted list version of rounds 2-4 gave, bit for bit
+# (checked on the 36 bench frames; the array path above is the independent
+# reference in the tests). `whittle` uses them for hole-free inputs of up to
+# `_SCALAR_MAX_VERTICES` vertices with the linear normalisation. Two rare
+# cases leave the kernel and take the array path for the whole ring: a cut
+# vertex at the centroid of P (MakeCut then needs the unit normalisation) and
+# a hinge loss whose bisection finds no zero (then every interval is
+# enumerated); neither occurs on the bench frames.
 
 _SCALAR_MAX_VERTICES = 160
 
+# Kernel status codes.
+_OK = 0
+_DEGENERATE = 1  # no convex hull (flat input)
+_FALLBACK = 2  # needs the array path (unit-normalised cut or interval enumeration)
 
-def _s_area(xs: list[float], ys: list[float]) -> float:
-    n = len(xs)
+
+@numba.njit(cache=True)
+def _k_area(xs: np.ndarray, ys: np.ndarray) -> float:
+    n = xs.shape[0]
     s = 0.0
     for k in range(n):
         k1 = k + 1 if k + 1 < n else 0
@@ -545,9 +558,12 @@ def _s_area(xs: list[float], ys: list[float]) -> float:
     return 0.5 * s
 
 
-def _s_centroid(xs: list[float], ys: list[float]) -> tuple[float, float]:
-    n = len(xs)
-    sa = sx = sy = 0.0
+@numba.njit(cache=True)
+def _k_centroid(xs: np.ndarray, ys: np.ndarray) -> tuple[float, float]:
+    n = xs.shape[0]
+    sa = 0.0
+    sx = 0.0
+    sy = 0.0
     for k in range(n):
         k1 = k + 1 if k + 1 < n else 0
         cr = xs[k] * ys[k1] - xs[k1] * ys[k]
@@ -556,74 +572,182 @@ def _s_centroid(xs: list[float], ys: list[float]) -> tuple[float, float]:
         sy += (ys[k] + ys[k1]) * cr
     a = 0.5 * sa
     if abs(a) <= 1e-300:
-        return sum(xs) / n, sum(ys) / n
+        tx = 0.0
+        ty = 0.0
+        for k in range(n):
+            tx += xs[k]
+            ty += ys[k]
+        return tx / n, ty / n
     return sx / (6.0 * a), sy / (6.0 * a)
 
 
-def _s_halfspaces(xs: list[float], ys: list[float]
-                  ) -> tuple[list[float], list[float], list[float]]:
+@numba.njit(cache=True)
+def _k_extent(xs: np.ndarray, ys: np.ndarray) -> float:
+    """``max(max(xs) - min(xs), max(ys) - min(ys))``."""
+    x0 = x1 = xs[0]
+    y0 = y1 = ys[0]
+    for k in range(1, xs.shape[0]):
+        x = xs[k]
+        y = ys[k]
+        if x > x1:
+            x1 = x
+        if x < x0:
+            x0 = x
+        if y > y1:
+            y1 = y
+        if y < y0:
+            y0 = y
+    dx = x1 - x0
+    dy = y1 - y0
+    return dy if dy > dx else dx
+
+
+@numba.njit(cache=True)
+def _k_halfspaces(xs: np.ndarray, ys: np.ndarray
+                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Outward unit normals (nx, ny) and offsets c of a CCW convex ring (zero edges skipped)."""
-    n = len(xs)
-    nx: list[float] = []
-    ny: list[float] = []
-    cs: list[float] = []
+    n = xs.shape[0]
+    nx = np.empty(n)
+    ny = np.empty(n)
+    cs = np.empty(n)
+    m = 0
     for k in range(n):
         k1 = k + 1 if k + 1 < n else 0
         ex = xs[k1] - xs[k]
         ey = ys[k1] - ys[k]
-        ln = math.hypot(ex, ey)
+        ln = hypot(ex, ey)
         if ln > 0:
             ax = ey / ln
             ay = -ex / ln
-            nx.append(ax)
-            ny.append(ay)
-            cs.append(ax * xs[k] + ay * ys[k])
-    return nx, ny, cs
+            nx[m] = ax
+            ny[m] = ay
+            cs[m] = ax * xs[k] + ay * ys[k]
+            m += 1
+    return nx[:m], ny[:m], cs[:m]
 
 
-def _s_clip(xs: list[float], ys: list[float], ax: float, ay: float, b: float
-            ) -> tuple[list[float], list[float]]:
-    """:func:`clip_convex` on lists."""
-    n = len(xs)
-    s = [xs[k] * ax + ys[k] * ay - b for k in range(n)]
-    ox: list[float] = []
-    oy: list[float] = []
+@numba.njit(cache=True)
+def _k_clip(xs: np.ndarray, ys: np.ndarray, ax: float, ay: float, b: float
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`clip_convex` of the ring (xs, ys)."""
+    n = xs.shape[0]
+    s = np.empty(n)
+    for k in range(n):
+        s[k] = xs[k] * ax + ys[k] * ay - b
+    ox = np.empty(n + 1)
+    oy = np.empty(n + 1)
+    m = 0
     for k in range(n):
         k1 = k + 1 if k + 1 < n else 0
         sk = s[k]
         if sk <= 0:
-            ox.append(xs[k])
-            oy.append(ys[k])
+            ox[m] = xs[k]
+            oy[m] = ys[k]
+            m += 1
         s2 = s[k1]
         if sk * s2 < 0:
             t = sk / (sk - s2)
-            ox.append(xs[k] + t * (xs[k1] - xs[k]))
-            oy.append(ys[k] + t * (ys[k1] - ys[k]))
-    return ox, oy
+            ox[m] = xs[k] + t * (xs[k1] - xs[k])
+            oy[m] = ys[k] + t * (ys[k1] - ys[k])
+            m += 1
+    return ox[:m], oy[:m]
 
 
-def _s_newton(alpha: list[float], beta: list[float]) -> float | None:
-    """:func:`_newton_hinge` on lists."""
+@numba.njit(cache=True)
+def _k_newton(alpha: np.ndarray, beta: np.ndarray) -> tuple[float, bool]:
+    """:func:`_newton_hinge`: (minimiser, settled)."""
+    n = alpha.shape[0]
     s = 0.0
-    prev: list[bool] | None = None
-    n = len(alpha)
-    for _ in range(16):
-        act = [alpha[k] + s * beta[k] > 0 for k in range(n)]
-        if act == prev:
-            return s
-        sab = sbb = 0.0
+    act = np.zeros(n, dtype=np.bool_)
+    prev = np.zeros(n, dtype=np.bool_)
+    for it in range(16):
+        same = it > 0
+        for k in range(n):
+            a = alpha[k] + s * beta[k] > 0
+            act[k] = a
+            if a != prev[k]:
+                same = False
+        if same:
+            return s, True
+        sab = 0.0
+        sbb = 0.0
         for k in range(n):
             if act[k]:
                 sab += alpha[k] * beta[k]
                 sbb += beta[k] * beta[k]
         if sbb <= 0:
-            return None
+            return 0.0, False
         s = -sab / sbb
-        prev = act
-    return None
+        act, prev = prev, act
+    return 0.0, False
 
 
-def _s_sweep_hinge(alpha: list[float], beta: list[float]) -> float | None:
+@numba.njit(cache=True)
+def _k_hinge_slope(alpha: np.ndarray, beta: np.ndarray, t: float) -> float:
+    tot = 0.0
+    for k in range(alpha.shape[0]):
+        r = alpha[k] + t * beta[k]
+        if r > 0:
+            tot += r * beta[k]
+    return tot
+
+
+@numba.njit(cache=True)
+def _k_sweep_hinge(alpha: np.ndarray, beta: np.ndarray) -> tuple[float, bool]:
+    """:func:`_s_sweep_hinge`: (minimiser, found)."""
+    n = alpha.shape[0]
+    bps = np.empty(n)
+    m = 0
+    for k in range(n):
+        if abs(beta[k]) > 1e-15 * (abs(alpha[k]) + 1.0):
+            bps[m] = -alpha[k] / beta[k]
+            m += 1
+    # Sorted by insertion (a few dozen values; compiles far faster than np.sort).
+    for k in range(1, m):
+        x = bps[k]
+        j = k
+        while j > 0 and bps[j - 1] > x:
+            bps[j] = bps[j - 1]
+            j -= 1
+        bps[j] = x
+    lo_i = 0
+    hi_i = m  # first breakpoint with g >= 0, by bisection
+    while lo_i < hi_i:
+        mid = (lo_i + hi_i) // 2
+        if _k_hinge_slope(alpha, beta, bps[mid]) >= 0:
+            hi_i = mid
+        else:
+            lo_i = mid + 1
+    lo = bps[lo_i - 1] if lo_i > 0 else -np.inf
+    hi = bps[lo_i] if lo_i < m else np.inf
+    if lo == -np.inf and hi == np.inf:
+        probe = 0.0
+    elif lo == -np.inf:
+        probe = hi - 1.0
+    elif hi == np.inf:
+        probe = lo + 1.0
+    else:
+        probe = 0.5 * (lo + hi)
+    sab = 0.0
+    sbb = 0.0
+    for k in range(n):
+        if alpha[k] + probe * beta[k] > 0:
+            sab += alpha[k] * beta[k]
+            sbb += beta[k] * beta[k]
+    if sbb > 0:
+        # Python's min(max(r, lo), hi): the first argument unless the second is beyond it.
+        r = -sab / sbb
+        if lo > r:
+            r = lo
+        if hi < r:
+            r = hi
+        return r, True
+    if math.isfinite(hi):
+        return hi, True
+    return 0.0, False
+
+
+def _s_sweep_hinge(alpha: Sequence[float], beta: Sequence[float]) -> float | None:
     """Exact minimiser of ``sum max(alpha + s beta, 0)^2`` by bisection over its breakpoints.
 
     The half derivative ``g(s) = sum max(alpha + s beta, 0) beta`` is
@@ -632,85 +756,52 @@ def _s_sweep_hinge(alpha: list[float], beta: list[float]) -> float | None:
     (each g evaluated afresh, O(n log n) in all), where g is linear and its
     zero is the stationary point of that interval's active set. Used when
     Newton on the active set cycles. None when g has no zero (not for a
-    vertex inside the polygon).
+    vertex inside the polygon). Compiled (``_k_sweep_hinge``).
     """
-    n = len(alpha)
-    bps = sorted(-alpha[k] / beta[k] for k in range(n)
-                 if abs(beta[k]) > 1e-15 * (abs(alpha[k]) + 1.0))
-
-    def g(t: float) -> float:
-        tot = 0.0
-        for k in range(n):
-            r = alpha[k] + t * beta[k]
-            if r > 0:
-                tot += r * beta[k]
-        return tot
-
-    lo_i, hi_i = 0, len(bps)  # first breakpoint with g >= 0, by bisection
-    while lo_i < hi_i:
-        mid = (lo_i + hi_i) // 2
-        if g(bps[mid]) >= 0:
-            hi_i = mid
-        else:
-            lo_i = mid + 1
-    lo = bps[lo_i - 1] if lo_i > 0 else -math.inf
-    hi = bps[lo_i] if lo_i < len(bps) else math.inf
-    if lo == -math.inf and hi == math.inf:
-        probe = 0.0
-    elif lo == -math.inf:
-        probe = hi - 1.0
-    elif hi == math.inf:
-        probe = lo + 1.0
-    else:
-        probe = 0.5 * (lo + hi)
-    sab = sbb = 0.0
-    for k in range(n):
-        if alpha[k] + probe * beta[k] > 0:
-            sab += alpha[k] * beta[k]
-            sbb += beta[k] * beta[k]
-    if sbb > 0:
-        return min(max(-sab / sbb, lo), hi)
-    if math.isfinite(hi):
-        return hi
-    return None
+    s, ok = _k_sweep_hinge(np.asarray(alpha, dtype=np.float64),
+                           np.asarray(beta, dtype=np.float64))
+    return float(s) if ok else None
 
 
-def _s_make_cut(vx: float, vy: float, xs: list[float], ys: list[float]) -> tuple[float, float]:
-    """:func:`make_cut` with the linear normalisation on lists: unit normal (ax, ay)."""
-    cx, cy = _s_centroid(xs, ys)
+@numba.njit(cache=True)
+def _k_make_cut(vx: float, vy: float, xs: np.ndarray, ys: np.ndarray
+                ) -> tuple[float, float, bool]:
+    """:func:`make_cut` with the linear normalisation: unit normal (ax, ay), or False when
+    the kernel cannot decide (vertex at the centroid, no zero of the hinge slope)."""
+    cx, cy = _k_centroid(xs, ys)
     gx = vx - cx
     gy = vy - cy
-    scale = max(max(xs) - min(xs), max(ys) - min(ys))
-    if math.hypot(gx, gy) <= 1e-9 * max(scale, 1e-12):
-        a = make_cut_unit(np.array([vx, vy]), np.column_stack([xs, ys]))
-        return float(a[0]), float(a[1])
+    scale = _k_extent(xs, ys)
+    if hypot(gx, gy) <= 1e-9 * (scale if scale > 1e-12 else 1e-12):
+        return 0.0, 0.0, False
     gg = gx * gx + gy * gy
     a0x = gx / gg
     a0y = gy / gg
     rg = math.sqrt(gg)
     wx = -gy / rg
     wy = gx / rg
-    n = len(xs)
-    alpha = [0.0] * n
-    beta = [0.0] * n
+    n = xs.shape[0]
+    alpha = np.empty(n)
+    beta = np.empty(n)
     for k in range(n):
         dx = xs[k] - vx
         dy = ys[k] - vy
         alpha[k] = dx * a0x + dy * a0y
         beta[k] = dx * wx + dy * wy
-    s = _s_newton(alpha, beta)
-    if s is None:
-        s = _s_sweep_hinge(alpha, beta)
-    if s is None:
-        s = _enumerate_hinge(np.asarray(alpha), np.asarray(beta))
+    s, ok = _k_newton(alpha, beta)
+    if not ok:
+        s, ok = _k_sweep_hinge(alpha, beta)
+        if not ok:
+            return 0.0, 0.0, False
     ax = a0x + s * wx
     ay = a0y + s * wy
-    ln = math.hypot(ax, ay)
-    return ax / ln, ay / ln
+    ln = hypot(ax, ay)
+    return ax / ln, ay / ln, True
 
 
-def _s_chord(x0: float, y0: float, x1: float, y1: float,
-             nx: list[float], ny: list[float], cs: list[float]) -> float:
+@numba.njit(cache=True)
+def _k_chord(x0: float, y0: float, x1: float, y1: float,
+             nx: np.ndarray, ny: np.ndarray, cs: np.ndarray) -> float:
     """:func:`_chord_lengths` of one segment against {x : n_k . x <= c_k}."""
     dx = x1 - x0
     dy = y1 - y0
@@ -718,7 +809,7 @@ def _s_chord(x0: float, y0: float, x1: float, y1: float,
     # so the length is 0 as soon as it is empty.
     t0 = 0.0
     t1 = 1.0
-    for k in range(len(cs)):
+    for k in range(cs.shape[0]):
         num = cs[k] - (x0 * nx[k] + y0 * ny[k])
         den = dx * nx[k] + dy * ny[k]
         if den < 0:
@@ -733,12 +824,13 @@ def _s_chord(x0: float, y0: float, x1: float, y1: float,
             return 0.0  # parallel to a half-plane's line and outside it
         if t0 >= t1:
             return 0.0
-    return (t1 - t0) * math.hypot(dx, dy)
+    return (t1 - t0) * hypot(dx, dy)
 
 
-def _s_inside(xs: list[float], ys: list[float], px: float, py: float) -> bool:
+@numba.njit(cache=True)
+def _k_inside(xs: np.ndarray, ys: np.ndarray, px: float, py: float) -> bool:
     """Crossing-number test of (px, py) against one closed ring."""
-    n = len(xs)
+    n = xs.shape[0]
     inside = False
     for k in range(n):
         k1 = k + 1 if k + 1 < n else 0
@@ -751,35 +843,74 @@ def _s_inside(xs: list[float], ys: list[float], px: float, py: float) -> bool:
     return inside
 
 
-def _whittle_scalar(ext: np.ndarray, order: str, repair: bool) -> WhittleResult:
-    """:func:`whittle` of a hole-free ring ext (n, 2) with the linear normalisation, on lists."""
-    xs0 = ext[:, 0].tolist()
-    ys0 = ext[:, 1].tolist()
-    n = len(xs0)
-    scale = max(max(xs0) - min(xs0), max(ys0) - min(ys0))
+@numba.njit(cache=True)
+def _k_stack(xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    out = np.empty((xs.shape[0], 2))
+    for k in range(xs.shape[0]):
+        out[k, 0] = xs[k]
+        out[k, 1] = ys[k]
+    return out
+
+
+@numba.njit(cache=True)
+def _k_set_bit(bits: np.ndarray, i: int, h: int) -> None:
+    bits[i, h >> 6] |= np.uint64(1) << np.uint64(h & 63)
+
+
+@numba.njit(cache=True)
+def _k_share_bit(bits: np.ndarray, i: int, j: int) -> bool:
+    for w in range(bits.shape[1]):
+        if bits[i, w] & bits[j, w]:
+            return True
+    return False
+
+
+@numba.njit(cache=True)
+def _k_whittle(ext: np.ndarray, deepest: bool, repair: bool):
+    """:func:`whittle` of a hole-free ring ext (n, 2) with the linear normalisation.
+
+    Returns (vertices (k, 2), raw vertices (k0, 2), contained, cuts, repair
+    cuts, status); status ``_DEGENERATE`` or ``_FALLBACK`` leaves the rest
+    undefined.
+    """
+    empty2 = np.zeros((0, 2))
+    n = ext.shape[0]
+    xs0 = np.empty(n)
+    ys0 = np.empty(n)
+    # The ring reversed (CW input): the hull test and the repair's edges run CCW.
+    xr = np.empty(n)
+    yr = np.empty(n)
+    for k in range(n):
+        xs0[k] = ext[k, 0]
+        ys0[k] = ext[k, 1]
+        xr[n - 1 - k] = ext[k, 0]
+        yr[n - 1 - k] = ext[k, 1]
+    scale = _k_extent(xs0, ys0)
     eps = 1e-9 * scale
-    area0 = _s_area(xs0, ys0)
+    area0 = _k_area(xs0, ys0)
     # Convex input: its own hull (as in `whittle`).
-    if area0 > 0:
-        cx, cy = xs0, ys0
-    else:
-        cx, cy = xs0[::-1], ys0[::-1]
-    keep_x: list[float] = []
-    keep_y: list[float] = []
+    cx = xs0 if area0 > 0 else xr
+    cy = ys0 if area0 > 0 else yr
+    keep_x = np.empty(n)
+    keep_y = np.empty(n)
+    m = 0
     lim = 1e-12 * scale
     for k in range(n):
         k1 = k + 1 if k + 1 < n else 0
-        if max(abs(cx[k1] - cx[k]), abs(cy[k1] - cy[k])) > lim:
-            keep_x.append(cx[k])
-            keep_y.append(cy[k])
-    m = len(keep_x)
+        ddx = abs(cx[k1] - cx[k])
+        ddy = abs(cy[k1] - cy[k])
+        if (ddy if ddy > ddx else ddx) > lim:
+            keep_x[m] = cx[k]
+            keep_y[m] = cy[k]
+            m += 1
     if m >= 3:
         tol = 1e-12 * scale * scale
         convex = True
-        hx: list[float] = []
-        hy: list[float] = []
+        hx = np.empty(m)
+        hy = np.empty(m)
+        nh = 0
         for k in range(m):
-            kp = k - 1
+            kp = k - 1 if k > 0 else m - 1
             k1 = k + 1 if k + 1 < m else 0
             t = ((keep_x[k] - keep_x[kp]) * (keep_y[k1] - keep_y[k])
                  - (keep_y[k] - keep_y[kp]) * (keep_x[k1] - keep_x[k]))
@@ -787,44 +918,47 @@ def _whittle_scalar(ext: np.ndarray, order: str, repair: bool) -> WhittleResult:
                 convex = False
                 break
             if t > tol:
-                hx.append(keep_x[k])
-                hy.append(keep_y[k])
-        if convex and len(hx) >= 3:
-            hull = np.column_stack([hx, hy])
-            return WhittleResult(hull, hull.copy(), True, 0.0, 0.0, 0, 0)
-    hidx = monotone_hull(xs0, ys0)
-    if hidx is None:
-        raise ValueError("whittle: degenerate polygon")
-    px = [xs0[i] for i in hidx]
-    py = [ys0[i] for i in hidx]
-    nx, ny, cs = _s_halfspaces(px, py)
-    ninf = -math.inf
-    depth = [0.0] * n
+                hx[nh] = keep_x[k]
+                hy[nh] = keep_y[k]
+                nh += 1
+        if convex and nh >= 3:
+            return (_k_stack(hx[:nh], hy[:nh]), _k_stack(hx[:nh], hy[:nh]), True, 0, 0,
+                    _OK)
+    hidx = _k_monotone_hull(xs0, ys0)
+    if hidx.shape[0] == 0:
+        return empty2, empty2, False, 0, 0, _DEGENERATE
+    px = np.empty(hidx.shape[0])
+    py = np.empty(hidx.shape[0])
+    for k in range(hidx.shape[0]):
+        px[k] = xs0[hidx[k]]
+        py[k] = ys0[hidx[k]]
+    nx, ny, cs = _k_halfspaces(px, py)
+    ninf = -np.inf
+    depth = np.empty(n)
     # Bit h of beyond[i]: vertex i has a slack below sep_tol in half-plane h (the hull's
     # edges, then the cuts), a half-plane that holds P from then on (P only shrinks).
     # An input edge whose two ends share such a bit lies outside P shrunk by the
     # repair test's inset (1e-9 scale), so its chord there is zero: the test is skipped.
     sep_tol = 0.5e-9 * scale
-    beyond = [0] * n
+    max_cuts = 4 * n + 8
+    beyond = np.zeros((n, (cs.shape[0] + max_cuts) // 64 + 1), dtype=np.uint64)
     for i in range(n):
-        d = math.inf
-        bits = 0
-        for k in range(len(cs)):
+        d = np.inf
+        for k in range(cs.shape[0]):
             s = cs[k] - (xs0[i] * nx[k] + ys0[i] * ny[k])
             if s < d:
                 d = s
             if s < sep_tol:
-                bits |= 1 << k
-        beyond[i] = bits
+                _k_set_bit(beyond, i, k)
         depth[i] = d if d > eps else ninf
-    cut_bit = 1 << len(cs)
+    cut_bit = cs.shape[0]
     cuts = 0
-    for _ in range(4 * n + 8):
-        if len(px) < 3:
+    for _ in range(max_cuts):
+        if px.shape[0] < 3:
             break
-        if order == "deepest":
+        i = -1
+        if deepest:
             best = ninf
-            i = -1
             for k in range(n):
                 if depth[k] > best:
                     best = depth[k]
@@ -832,72 +966,110 @@ def _whittle_scalar(ext: np.ndarray, order: str, repair: bool) -> WhittleResult:
             if i < 0 or best <= eps:
                 break
         else:
-            i = next((k for k in range(n) if depth[k] > eps), -1)
+            for k in range(n):
+                if depth[k] > eps:
+                    i = k
+                    break
             if i < 0:
                 break
-        vx, vy = xs0[i], ys0[i]
-        ax, ay = _s_make_cut(vx, vy, px, py)
+        vx = xs0[i]
+        vy = ys0[i]
+        ax, ay, ok = _k_make_cut(vx, vy, px, py)
+        if not ok:
+            return empty2, empty2, False, 0, 0, _FALLBACK
         b = ax * vx + ay * vy
-        px, py = _s_clip(px, py, ax, ay, b)
+        px, py = _k_clip(px, py, ax, ay, b)
         for k in range(n):
             dk = depth[k]
             if dk != ninf:
                 s = b - (xs0[k] * ax + ys0[k] * ay)
                 if s < sep_tol:
-                    beyond[k] |= cut_bit
+                    _k_set_bit(beyond, k, cut_bit)
                 if s < dk:
                     dk = s
                 depth[k] = dk if dk > eps else ninf
         depth[i] = ninf
-        cut_bit <<= 1
+        cut_bit += 1
         cuts += 1
-    raw = np.column_stack([px, py]) if px else np.zeros((0, 2))
+    raw_x = px
+    raw_y = py
     # Input edges with the inside on their left.
-    ex, ey = (xs0, ys0) if area0 > 0 else (xs0[::-1], ys0[::-1])
-    e_beyond = beyond if area0 > 0 else beyond[::-1]
+    ccw = area0 > 0
+    ex = xs0 if ccw else xr
+    ey = ys0 if ccw else yr
     repair_cuts = 0
     contained = True
+    crossing = np.empty(n, dtype=np.int64)
     for _ in range(n + 1):
-        if len(px) < 3:
+        if px.shape[0] < 3:
             break
-        nx, ny, cs = _s_halfspaces(px, py)
-        cs_in = [c - 1e-9 * scale for c in cs]
-        crossing = []
+        nx, ny, cs = _k_halfspaces(px, py)
+        inset = 1e-9 * scale
+        cs_in = np.empty(cs.shape[0])
+        for k in range(cs.shape[0]):
+            cs_in[k] = cs[k] - inset
+        nc = 0
         for k in range(n):
             k1 = k + 1 if k + 1 < n else 0
-            if e_beyond[k] & e_beyond[k1]:
+            if (_k_share_bit(beyond, k, k1) if ccw
+                    else _k_share_bit(beyond, n - 1 - k, n - 1 - k1)):
                 continue
-            if _s_chord(ex[k], ey[k], ex[k1], ey[k1], nx, ny, cs_in) > 1e-7 * scale:
-                crossing.append(k)
-        if not crossing:
+            if _k_chord(ex[k], ey[k], ex[k1], ey[k1], nx, ny, cs_in) > 1e-7 * scale:
+                crossing[nc] = k
+                nc += 1
+        if nc == 0:
             break
         contained = False
         if not repair:
             break
         best_area = -1.0
-        bx, by = px, py
-        for k in crossing:
+        bx = px
+        by = py
+        for c in range(nc):
+            k = crossing[c]
             k1 = k + 1 if k + 1 < n else 0
             dx = ex[k1] - ex[k]
             dy = ey[k1] - ey[k]
-            ln = math.hypot(dx, dy)
+            ln = hypot(dx, dy)
             nxk = dy / ln
             nyk = -dx / ln
-            qx, qy = _s_clip(px, py, nxk, nyk, nxk * ex[k] + nyk * ey[k])
-            ar = _s_area(qx, qy) if len(qx) >= 3 else 0.0
+            qx, qy = _k_clip(px, py, nxk, nyk, nxk * ex[k] + nyk * ey[k])
+            ar = _k_area(qx, qy) if qx.shape[0] >= 3 else 0.0
             if ar > best_area:
-                best_area, bx, by = ar, qx, qy
-        px, py = bx, by
+                best_area = ar
+                bx = qx
+                by = qy
+        px = bx
+        py = by
         repair_cuts += 1
     empty = False
-    if contained and len(raw) >= 3 and not _s_inside(ex, ey, *_s_centroid(raw[:, 0].tolist(),
-                                                                          raw[:, 1].tolist())):
-        contained = False
-        empty = True
-    if not empty and repair and len(px) >= 3 and repair_cuts:
-        if not _s_inside(ex, ey, *_s_centroid(px, py)):
+    if contained and raw_x.shape[0] >= 3:
+        gx, gy = _k_centroid(raw_x, raw_y)
+        if not _k_inside(ex, ey, gx, gy):
+            contained = False
             empty = True
-    if not empty and len(px) >= 3 and _s_area(px, py) <= 0:
+    if not empty and repair and px.shape[0] >= 3 and repair_cuts:
+        gx, gy = _k_centroid(px, py)
+        if not _k_inside(ex, ey, gx, gy):
+            empty = True
+    if not empty and px.shape[0] >= 3 and _k_area(px, py) <= 0:
         empty = True
-    out = np.zeros((0, 2)) if empty or not px else np.column_stack([px, py])
-    return WhittleResult(out, raw, bool(contained), 0.0, 0.0, cuts, repair_cuts)
+    out = empty2 if empty or px.shape[0] == 0 else _k_stack(px, py)
+    return out, _k_stack(raw_x, raw_y), contained, cuts, repair_cuts, _OK
+
+
+def _whittle_scalar(ext: np.ndarray, order: str, repair: bool) -> WhittleResult:
+    """:func:`whittle` of a hole-free ring ext (n, 2) with the linear normalisation, compiled.
+
+    Raises
+    ------
+    ValueError
+        On a flat ring (no convex hull).
+    """
+    v = np.ascontiguousarray(ext, dtype=np.float64)
+    out, raw, contained, cuts, repair_cuts, status = _k_whittle(v, order == "deepest", repair)
+    if status == _DEGENERATE:
+        raise ValueError("whittle: degenerate polygon")
+    if status == _FALLBACK:
+        return _whittle_arrays(Polygon(v), v, [], "linear", order, repair, False)
+    return WhittleResult(out, raw, bool(contained), 0.0, 0.0, int(cuts), int(repair_cuts))

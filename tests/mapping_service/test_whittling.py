@@ -261,3 +261,30 @@ def test_bisection_hinge_minimiser_matches_enumeration() -> None:
         assert s1 is not None
         assert f(s1) <= f(s2) + 1e-12 * (1.0 + f(s2))
         assert f(s2) <= f(s1) + 1e-12 * (1.0 + f(s1))
+
+
+def test_compiled_hypot_equals_math_hypot() -> None:
+    """The kernels' hypot gives CPython's math.hypot bit for bit (numba's libm one does not).
+
+    Random magnitudes over the whole exponent range, subnormals, zeros, signs,
+    infinities and NaN; numba's own ``math.hypot`` (the C library's) differs
+    in the last bit for about 0.2 % of such pairs, which is why the kernels
+    carry their own.
+    """
+    import math
+
+    from mapping_service._ring import hypot
+
+    rng = np.random.default_rng(43)
+    n = 20000
+    mant = rng.uniform(-1.0, 1.0, (n, 2))
+    expo = rng.integers(-1074, 1023, (n, 2)).astype(float)
+    pairs = (mant * np.exp2(expo)).tolist()
+    # Same-scale pairs (the geometry's case), where rounding matters most.
+    pairs += rng.uniform(-1.0, 1.0, (n, 2)).tolist()
+    pairs += [[0.0, 0.0], [-0.0, 3.0], [5e-324, 5e-324], [1.7e308, 1.7e308],
+              [math.inf, math.nan], [math.nan, 1.0], [-math.inf, 2.0], [3.0, 4.0]]
+    for x, y in pairs:
+        want = math.hypot(x, y)
+        got = hypot(x, y)
+        assert got == want or (math.isnan(got) and math.isnan(want)), (x, y, got, want)
