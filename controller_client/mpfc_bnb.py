@@ -77,6 +77,7 @@ from dataclasses import dataclass, field
 import daqp
 import numpy as np
 from scipy.linalg.lapack import dposv as _dposv
+from scipy.linalg.lapack import dtrtri as _dtrtri
 
 __all__ = ["CondensedMIQP", "BnBResult", "solve_bnb", "solve_assignment", "INF",
            "corners_from_halfspaces"]
@@ -139,6 +140,12 @@ def corners_from_halfspaces(
     slack = np.where(owner[:, None] == owner[None, :], F @ V.T - c[:, None], -np.inf).max(axis=0)
     ok = np.logical_and.reduceat(good & (slack <= 1e-9), row_start[:-1])
     return V, ok
+
+
+@functools.lru_cache(maxsize=8)
+def _identity(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(I (n, n), 0 (n,))``: the whitened node QPs' Hessian and linear term (cached)."""
+    return np.eye(n), np.zeros(n)
 
 
 @functools.lru_cache(maxsize=16)
@@ -380,18 +387,44 @@ class CondensedMIQP:
         return self._rows["next_row"]
 
     def _h_solves(self) -> np.ndarray:
-        """``H^-1 [-f, E]`` with ``E`` selecting the footstep columns (cached), (nz, 1 + 2S)."""
+        """``H^-1 [-f, E]`` with ``E`` selecting the footstep columns (cached), (nz, 1 + 2S).
+
+        One LAPACK ``dposv`` (Cholesky, ``H = U' U``), whose factor is kept
+        for :meth:`cholesky_inverse`. Measured right after a Gurobi solve (the
+        benchmark's cold caches) it costs about 55 us against 115 us for
+        ``np.linalg.solve`` (LU), 10 against 22 us warm.
+        """
         if "h_solves" not in self._rows:
             rhs = _selector(self.nz, self.p_cols).copy()
             np.negative(self.f, out=rhs[:, 0])
-            self._rows["h_solves"] = np.linalg.solve(self.H, rhs)
+            U, X, info = _dposv(self.H, rhs)
+            if info != 0:
+                raise ValueError(f"CondensedMIQP: H is not positive definite (dposv info {info})")
+            self._rows["h_solves"] = X
+            self._rows["chol_raw"] = U
         return self._rows["h_solves"]
 
+    def cholesky_inverse(self) -> np.ndarray:
+        """``U^-1`` (nz, nz), upper triangular, with ``H = U' U`` (cached).
+
+        ``z = z_unc + U^-1 w`` turns the objective into ``1/2 w'w`` plus the
+        unconstrained minimum (``z_unc = -H^-1 f``): the node QPs are handed to
+        DAQP in ``w`` (:class:`_NodeSolver`).
+        """
+        if "chol_inv" not in self._rows:
+            self._h_solves()
+            Ui, info = _dtrtri(self._rows["chol_raw"], lower=0)
+            if info != 0:
+                raise ValueError(f"CondensedMIQP: singular Cholesky factor (dtrtri info {info})")
+            # dposv leaves H's strict lower triangle in its factor; dtrtri keeps it.
+            self._rows["chol_inv"] = np.triu(Ui)
+        return self._rows["chol_inv"]
+
     def h_inverse(self) -> np.ndarray:
-        """``H^-1`` (nz, nz), symmetric (cached)."""
+        """``H^-1 = U^-1 U^-T`` (nz, nz), symmetric (cached)."""
         if "h_inv" not in self._rows:
-            # (np.linalg.inv: SciPy's LAPACK goes multi-threaded on 32 right-hand sides.)
-            Hi = np.linalg.inv(self.H)
+            Ui = self.cholesky_inverse()
+            Hi = Ui @ Ui.T
             Hi += Hi.T
             Hi *= 0.5
             self._rows["h_inv"] = Hi
@@ -475,50 +508,83 @@ class _NodeSolver:
         nz, n_gen, S = prob.nz, prob.G.shape[0], prob.n_steps
         mt = prob.Fs.shape[0]
         self.n_gen = n_gen
-        self.off = nz + n_gen
+        self.off = off = nz + n_gen
         self.m_total = mt
-        # Every foothold row of every step, step-major (see foothold_row_blocks).
-        A = np.zeros((n_gen + S * mt, nz))
-        A[:n_gen] = prob.G
+        # DAQP gets every node QP in whitened coordinates: with H = U'U and z_unc = -H^-1 f,
+        # z = z_unc + U^-1 w makes the objective 1/2 w'w + const, so DAQP's set-up takes its
+        # diagonal-Hessian path (no Cholesky, no triangular transform of every row: about 35
+        # instead of 80 us warm for the ~280 rows at 15 footholds). Every row, the simple
+        # bounds on z included, becomes a general row a' U^-1 w in DAQP's order [I; G;
+        # foothold rows]: the same LDP DAQP forms internally, so the same iterates, the same
+        # multipliers (a row's multiplier does not depend on the coordinates) and the same
+        # objective (DAQP's internal one, 1/2 w'w; see ``_offset``).
+        z0 = prob.unconstrained_minimiser()
+        Ui = prob.cholesky_inverse()
+        self._z0, self._Ui = z0, Ui
+        m = off + S * mt
+        M = np.empty((m, nz))
+        M[:nz] = Ui
+        np.matmul(prob.G, Ui, out=M[nz:off])
         pc = prob.p_cols.tolist()
-        for j in range(S):
-            A[n_gen + j * mt:n_gen + (j + 1) * mt, pc[j][0]:pc[j][0] + 2] = prob.Fs
-        self.A = A
-        m = nz + A.shape[0]
-        self.lower = np.full(m, -INF)
-        self.lower[:nz] = prob.lb
-        self.lower[nz:self.off] = prob.bl
+        shift = np.empty(m)
+        shift[:nz] = z0
+        np.matmul(prob.G, z0, out=shift[nz:off])
+        np.matmul(z0[prob.p_cols], prob.Fs.T, out=shift[off:].reshape(S, mt))
         upper = np.empty(m)
-        upper[:nz] = prob.ub
-        upper[nz:self.off] = prob.bu
-        upper[self.off:] = np.tile(prob.cs, S)
+        lower = np.empty(m)
+        upper[:nz], lower[:nz] = prob.ub, prob.lb
+        upper[nz:off], lower[nz:off] = prob.bu, prob.bl
+        upper[off:].reshape(S, mt)[:] = prob.cs
+        lower[off:] = -INF
+        for j in range(S):
+            c = pc[j][0]
+            np.matmul(prob.Fs, Ui[c:c + 2], out=M[off + j * mt:off + (j + 1) * mt])
+        # (+-INF minus a shift of a few metres stays +-INF in floating point.)
+        upper -= shift
+        lower -= shift
         # Foothold rows are switched off by DAQP's IMMUTABLE flag: an inactive immutable
         # row is never added to the working set, so the node QP ignores it (cheaper than
         # changing bounds, which makes DAQP transform every bound again).
         self._off_flags = np.zeros(m, dtype=np.int32)
-        self._off_flags[self.off:] = _DAQP_IMMUTABLE
+        self._off_flags[off:] = _DAQP_IMMUTABLE
         self._disabled = self._off_flags != 0
         self._applied: list[int] = [-1] * S
+        eye, zero = _identity(nz)
         self.model = daqp.Model()
-        self.model.setup(prob.H, prob.f, A, upper, self.lower, self._off_flags.copy())
+        self.model.setup(eye, zero, M, upper, lower, self._off_flags.copy())
         self.model.settings = {"primal_tol": prob.primal_tol, "eps_prox": 0.0}
-        # DAQP compares its bound with its own objective, which exceeds the nominal
+        # DAQP compares its bound with its own objective 1/2 w'w, which exceeds the nominal
         # 1/2 z'Hz + f'z by 1/2 f'H^-1 f (checked in the tests).
-        self._offset = float(-0.5 * prob.f @ prob.unconstrained_minimiser()) - prob.r
+        self._offset = float(-0.5 * prob.f @ z0) - prob.r
         self._bound = INF
         self.qp_count = 0
         self._lam: np.ndarray | None = None
         self._rows_full: np.ndarray | None = None
         rs = prob.row_start.tolist()
         # Stacked-row range (in the DAQP row order) of step j on foothold a.
-        self.ranges = [[(self.off + j * mt + rs[a], self.off + j * mt + rs[a + 1])
+        self.ranges = [[(off + j * mt + rs[a], off + j * mt + rs[a + 1])
                         for a in range(prob.n_footholds)] for j in range(S)]
 
     @property
-    def rows_full(self) -> np.ndarray:
-        """Every constraint row in DAQP's order, ``[I; A]`` (nz + rows, nz) (built once)."""
+    def A(self) -> np.ndarray:  # noqa: N802 - the module's symbol
+        """General rows in ``z`` and DAQP's order, ``[G; foothold rows]`` (built on first use)."""
         if self._rows_full is None:
-            self._rows_full = np.vstack([np.eye(self.prob.nz), self.A])
+            prob = self.prob
+            nz, mt = prob.nz, self.m_total
+            full = np.zeros((self.off + prob.n_steps * mt, nz))
+            full[:nz] = np.eye(nz)
+            full[nz:self.off] = prob.G
+            for j, (c, _) in enumerate(prob.p_cols.tolist()):
+                full[self.off + j * mt:self.off + (j + 1) * mt, c:c + 2] = prob.Fs
+            self._rows_full = full
+        return self._rows_full[self.prob.nz:]
+
+    @property
+    def rows_full(self) -> np.ndarray:
+        """Every constraint row in ``z`` and DAQP's order, ``[I; A]`` (nz + rows, nz) (cached)."""
+        if self._rows_full is None:
+            self.A  # noqa: B018 - builds it
+        assert self._rows_full is not None
         return self._rows_full
 
     @property
@@ -571,10 +637,12 @@ class _NodeSolver:
         # parent's rows); np.where guards against a caller's stale set all the same.
         self.model.update(sense=flags if warm is None else np.where(disabled, flags, warm))
         self.qp_count += 1
-        x, fval, flag, info = self.model.solve()
+        w, fval, flag, info = self.model.solve()
         if flag in _DAQP_OK:
             self._lam = info["lam"]
-            return np.array(x, dtype=float), float(fval) + self.prob.r
+            z = self._Ui @ w
+            z += self._z0
+            return z, float(fval) - self._offset
         if flag != _DAQP_INFEASIBLE:
             log.warning("DAQP exit flag %d on a node QP; treating the node as infeasible", flag)
         return None, float("inf")
