@@ -36,6 +36,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import cv2
+import numba
 import numpy as np
 import shapely
 from shapely.geometry import MultiPolygon, Polygon
@@ -476,111 +477,141 @@ def recover_edge_cells(
         ``safe`` with the recovered cells set.
     """
     h, w = np.shape(safe)
-    # Padded by one cell (outside the map: never safe, never free; step heights NaN
-    # there, so no jump is seen across the border) so the four neighbours of any cell
-    # are flat offsets or shifted views, without bounds checks.
-    h2, w2 = h + 2, w + 2
+    return _k_recover_edge_cells(
+        np.ascontiguousarray(safe, dtype=np.bool_),
+        np.ascontiguousarray(heights, dtype=np.float64),
+        np.ascontiguousarray(plane_height, dtype=np.float64),
+        np.ascontiguousarray(slope_u, dtype=np.float64),
+        np.ascontiguousarray(slope_v, dtype=np.float64),
+        np.ascontiguousarray(step_heights, dtype=np.float64),
+        np.ascontiguousarray(valid, dtype=np.bool_),
+        int(rings), float(tolerance_m), float(max_step_m))
 
-    def pad(a: np.ndarray, dtype: type, fill: float = 0.0) -> np.ndarray:
-        out = np.full((h2, w2), fill, dtype=dtype)
-        out[1:-1, 1:-1] = a
-        return out
 
-    outp = pad(safe, bool)
-    of = outp.ravel()
-    pz = pad(plane_height, np.float64).ravel()
-    su = pad(slope_u, np.float64).ravel()
-    sv = pad(slope_v, np.float64).ravel()
-    z = pad(heights, np.float64).ravel()
-    free = pad(np.asarray(valid, dtype=bool) & ~np.asarray(safe, dtype=bool), bool)
-    free_f = free.ravel()
-    # The four neighbours (di, dj) in np.argmin's order of the four-row formulation:
-    # ties between equal errors go to the first.
-    dirs = ((1, 0), (-1, 0), (0, 1), (0, -1))
+# The four neighbours (di, dj) in the order of the four-row formulation of rounds 1-4
+# (np.argmin's order): of equal errors the first neighbour's plane is kept.
+_DIRS = np.array([[1, 0], [-1, 0], [0, 1], [0, -1]], dtype=np.int64)
+_DIRS.setflags(write=False)
 
-    def view(a: np.ndarray, di: int, dj: int) -> np.ndarray:
-        """(h, w) view of a padded (h2, w2) array at offset (di, dj) from the map cells."""
-        return a[1 + di:h2 - 1 + di, 1 + dj:w2 - 1 + dj]
 
-    # Static per call: the pairs across a jump, and whether the neighbour is higher.
-    jumps: list[tuple[np.ndarray, np.ndarray]] = []
-    if max_step_m > 0:
-        d = pad(step_heights, np.float64, np.nan)
-        # Each pair once per axis (|a - b| == |b - a| exactly); NaN outside: no jump.
-        jv = np.abs(d[1:] - d[:-1]) > max_step_m  # (h + 1, w2): rows k, k + 1
-        jh = np.abs(d[:, 1:] - d[:, :-1]) > max_step_m  # (h2, w + 1)
-        up_v = jv & (d[:-1] < d[1:])  # row k + 1 is the higher one
-        dn_v = jv & (d[:-1] > d[1:])
-        up_h = jh & (d[:, :-1] < d[:, 1:])
-        dn_h = jh & (d[:, :-1] > d[:, 1:])
-        jumps = [
-            (jv[1:, 1:-1], up_v[1:, 1:-1]),  # (1, 0): pair rows i + 1, i + 2 (padded)
-            (jv[:-1, 1:-1], dn_v[:-1, 1:-1]),  # (-1, 0): the neighbour above is higher
-            (jh[1:-1, 1:], up_h[1:-1, 1:]),
-            (jh[1:-1, :-1], dn_h[1:-1, :-1]),
-        ]
-    cross = np.array([[0, 1, 0], [1, 1, 1], [0, 1, 0]], np.uint8)
-    ring4 = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], np.float32)
-    best = np.empty(of.size)
-    b_pred = np.empty(of.size)
-    b_su = np.empty(of.size)
-    b_sv = np.empty(of.size)
-    cand = np.zeros((h2, w2), dtype=bool)
+@numba.njit(cache=True)
+def _k_recover_edge_cells(safe: np.ndarray, z: np.ndarray, plane_height: np.ndarray,
+                          slope_u: np.ndarray, slope_v: np.ndarray, step_h: np.ndarray,
+                          valid: np.ndarray, rings: int, tolerance_m: float,
+                          max_step_m: float) -> np.ndarray:
+    """:func:`recover_edge_cells`, compiled: per ring, every cell in one pass.
+
+    The arithmetic per (cell, neighbour) pair is the interpreted version's
+    (``pred = pz - su * di - sv * dj``, ``err = |z - pred|``, a strictly
+    smaller error replaces), so the mask and the inherited planes are the same
+    bit for bit; the whole-map boolean passes of that version become loops.
+    """
+    h, w = safe.shape
+    out = safe.copy()
+    free = np.empty((h, w), dtype=np.bool_)
+    pz = plane_height.copy()
+    su = slope_u.copy()
+    sv = slope_v.copy()
+    for i in range(h):
+        for j in range(w):
+            free[i, j] = valid[i, j] and not safe[i, j]
+    b_pred = np.empty((h, w))
+    b_su = np.empty((h, w))
+    b_sv = np.empty((h, w))
+    cand = np.zeros((h, w), dtype=np.bool_)
+    keep = np.zeros((h, w), dtype=np.bool_)
+    cells = np.empty(h * w, dtype=np.int64)
     for _ in range(rings):
-        # The ring: free cells with a safe 4-neighbour (sparse from here on).
-        ring = cv2.dilate(outp.view(np.uint8), cross, borderType=cv2.BORDER_CONSTANT,
-                          borderValue=0).view(bool) & free
-        fi = np.flatnonzero(ring)
-        if fi.size == 0:
+        # The ring: free cells with a safe 4-neighbour, and each one's best neighbour plane.
+        nc = 0
+        for i in range(h):
+            for j in range(w):
+                if not free[i, j]:
+                    continue
+                bi = np.inf
+                found = False
+                for d in range(4):
+                    di = _DIRS[d, 0]
+                    dj = _DIRS[d, 1]
+                    ni = i + di
+                    nj = j + dj
+                    if ni < 0 or ni >= h or nj < 0 or nj >= w or not out[ni, nj]:
+                        continue
+                    found = True
+                    n_su = su[ni, nj]
+                    n_sv = sv[ni, nj]
+                    pred = pz[ni, nj] - n_su * float(di) - n_sv * float(dj)
+                    err = abs(z[i, j] - pred)
+                    if err < bi:
+                        bi = err
+                        b_pred[i, j] = pred
+                        b_su[i, j] = n_su
+                        b_sv[i, j] = n_sv
+                if found and bi <= tolerance_m:
+                    cand[i, j] = True
+                    cells[nc] = i * w + j
+                    nc += 1
+        if nc == 0:
             break
-        best[fi] = np.inf
-        inner = view(ring, 0, 0)
-        # Per direction only the (ring cell, safe neighbour) pairs: the smallest error
-        # of a cell's neighbours' planes, the first of equal ones (strictly smaller
-        # replaces), with the plane it came from.
-        for di, dj in dirs:
-            ij = np.flatnonzero(inner & view(outp, di, dj))
-            if ij.size == 0:
-                continue
-            c = ij + (ij // w) * 2 + w2 + 1  # map cell -> padded flat index
-            nb = c + (di * w2 + dj)
-            n_su = su.take(nb)
-            n_sv = sv.take(nb)
-            pred = pz.take(nb) - n_su * di - n_sv * dj
-            err = np.abs(z.take(c) - pred)
-            upd = err < best.take(c)
-            cu = c[upd]
-            best[cu] = err[upd]
-            b_pred[cu] = pred[upd]
-            b_su[cu] = n_su[upd]
-            b_sv[cu] = n_sv[upd]
-        fc = fi[best.take(fi) <= tolerance_m]
-        if fc.size == 0:
-            break
-        cf = cand.ravel()
-        cf[fc] = True
-        inner_c = view(cand, 0, 0)
-        if jumps:
-            # Across a jump: never next to a safe cell; of two candidates the lower goes.
-            drop = np.zeros((h, w), dtype=bool)
-            for (di, dj), (jmp, higher) in zip(dirs, jumps, strict=True):
-                drop |= (jmp & view(outp, di, dj)) | (higher & view(cand, di, dj))
-            inner_c &= ~drop
+        # Across a jump: never next to a safe cell; of two candidates the lower goes.
+        for c in range(nc):
+            i = cells[c] // w
+            j = cells[c] % w
+            ok = True
+            if max_step_m > 0:
+                d0 = step_h[i, j]
+                for d in range(4):
+                    ni = i + _DIRS[d, 0]
+                    nj = j + _DIRS[d, 1]
+                    if ni < 0 or ni >= h or nj < 0 or nj >= w:
+                        continue
+                    dn = step_h[ni, nj]
+                    if abs(dn - d0) > max_step_m and (out[ni, nj] or (cand[ni, nj]
+                                                                      and d0 < dn)):
+                        ok = False
+                        break
+            keep[i, j] = ok
+        for c in range(nc):
+            i = cells[c] // w
+            j = cells[c] % w
+            cand[i, j] = keep[i, j]
         # A recovered cell with a single safe 4-neighbour is a one-cell tooth: it adds
         # outline vertices and, one cell wide, no foothold area after the margin.
-        held = (outp | cand).view(np.uint8).astype(np.float32)
-        n_held = cv2.filter2D(held, -1, ring4, borderType=cv2.BORDER_CONSTANT)
-        inner_c &= view(n_held, 0, 0) >= 2
-        fc = fc[cf.take(fc)]
-        cf[:] = False
-        if fc.size == 0:
+        for c in range(nc):
+            i = cells[c] // w
+            j = cells[c] % w
+            if not cand[i, j]:
+                continue
+            held = 0
+            for d in range(4):
+                ni = i + _DIRS[d, 0]
+                nj = j + _DIRS[d, 1]
+                if 0 <= ni < h and 0 <= nj < w and (out[ni, nj] or cand[ni, nj]):
+                    held += 1
+            keep[i, j] = held >= 2
+        m = 0
+        for c in range(nc):
+            i = cells[c] // w
+            j = cells[c] % w
+            if cand[i, j] and keep[i, j]:
+                cells[m] = cells[c]
+                m += 1
+        for c in range(nc):
+            i = cells[c] // w
+            j = cells[c] % w
+            cand[i, j] = False
+            keep[i, j] = False
+        if m == 0:
             break
-        of[fc] = True
-        free_f[fc] = False
-        pz[fc] = b_pred.take(fc)
-        su[fc] = b_su.take(fc)
-        sv[fc] = b_sv.take(fc)
-    return outp[1:-1, 1:-1].copy()
+        for c in range(m):
+            i = cells[c] // w
+            j = cells[c] % w
+            out[i, j] = True
+            free[i, j] = False
+            pz[i, j] = b_pred[i, j]
+            su[i, j] = b_su[i, j]
+            sv[i, j] = b_sv[i, j]
+    return out
 
 
 def _mark_pairs(out: np.ndarray, along_rows: np.ndarray, along_cols: np.ndarray) -> None:
