@@ -476,7 +476,6 @@ def recover_edge_cells(
     (H, W) bool
         ``safe`` with the recovered cells set.
     """
-    h, w = np.shape(safe)
     return _k_recover_edge_cells(
         np.ascontiguousarray(safe, dtype=np.bool_),
         np.ascontiguousarray(heights, dtype=np.float64),
@@ -1078,11 +1077,12 @@ def _label_planes(
     """PCA plane of every kept component at once, from per-label moments.
 
     The same plane as :func:`fit_plane` on the component's cell centres and
-    heights (smallest eigenvector of the covariance), but the sums come from
-    one ``np.bincount`` per moment over the whole map and the 3x3
-    eigenproblems are solved as one batch, instead of gathering each
-    component's points. Coordinates are centred on the map first so the
-    moments do not cancel.
+    heights (smallest eigenvector of the covariance), but the per-label sums
+    of all moments come from one compiled pass over the kept cells
+    (:func:`_k_label_moments`, the same sums as one ``np.bincount`` per
+    moment) and the 3x3 eigenproblems are solved as one batch, instead of
+    gathering each component's points. Coordinates are centred on the map
+    first so the moments do not cancel.
 
     Parameters
     ----------
@@ -1120,14 +1120,16 @@ def _label_planes(
     xc.take(idx, out=p[0])
     yc.take(idx, out=p[1])
     np.subtract(zs, ref[2], out=p[2])
-    cnt = np.maximum(np.bincount(lab, minlength=n_lab), 1).astype(np.float64)
-    mean = np.stack([np.bincount(lab, weights=p[k], minlength=n_lab) for k in range(3)], 1)
-    mean /= cnt[:, None]
+    counts, sums = _k_label_moments(lab, p, n_lab)
+    cnt = np.maximum(counts, 1).astype(np.float64)
+    mean = sums[:, :3] / cnt[:, None]
     cov = np.empty((n_lab, 3, 3))
+    col = 3
     for a in range(3):
         for b in range(a, 3):
-            m2 = np.bincount(lab, weights=p[a] * p[b], minlength=n_lab) / cnt
+            m2 = sums[:, col] / cnt
             cov[:, a, b] = cov[:, b, a] = m2 - mean[:, a] * mean[:, b]
+            col += 1
     cov[~keep] = np.eye(3)
     w, v = np.linalg.eigh(cov)
     n = v[:, :, 0]
@@ -1136,12 +1138,52 @@ def _label_planes(
     off_c = np.einsum("ij,ij->i", n, mean)
     offsets = off_c + n @ ref
     rms = np.sqrt(np.maximum(w[:, 0], 0.0))
-    # Point-to-plane distance of every cell: three 1-D gathers instead of an (N, 3) one.
-    nt = np.ascontiguousarray(n.T)
-    resid = np.abs(nt[0].take(lab) * p[0] + nt[1].take(lab) * p[1] + nt[2].take(lab) * p[2]
-                   - off_c.take(lab))
-    bent = np.bincount(lab[resid > max_error_m], minlength=n_lab) > 0
+    bent = _k_bent_labels(lab, p, np.ascontiguousarray(n), off_c, float(max_error_m))
     return n, offsets, rms, bent
+
+
+@numba.njit(cache=True)
+def _k_label_moments(lab: np.ndarray, p: np.ndarray, n_lab: int
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Per-label cell count and sums of p (3, N) and of its products, in one pass.
+
+    Columns of the sums: x, y, z, xx, xy, xz, yy, yz, zz. Each sum adds the
+    cells in index order, as ``np.bincount(lab, weights=...)`` does, so the
+    moments are the same doubles as those ten bincount passes.
+    """
+    counts = np.zeros(n_lab, dtype=np.int64)
+    sums = np.zeros((n_lab, 9))
+    for i in range(lab.shape[0]):
+        k = lab[i]
+        x = p[0, i]
+        y = p[1, i]
+        z = p[2, i]
+        counts[k] += 1
+        sums[k, 0] += x
+        sums[k, 1] += y
+        sums[k, 2] += z
+        sums[k, 3] += x * x
+        sums[k, 4] += x * y
+        sums[k, 5] += x * z
+        sums[k, 6] += y * y
+        sums[k, 7] += y * z
+        sums[k, 8] += z * z
+    return counts, sums
+
+
+@numba.njit(cache=True)
+def _k_bent_labels(lab: np.ndarray, p: np.ndarray, n: np.ndarray, off_c: np.ndarray,
+                   max_error_m: float) -> np.ndarray:
+    """Labels with a cell farther than ``max_error_m`` from their plane ``n . p = off_c``."""
+    bent = np.zeros(n.shape[0], dtype=np.bool_)
+    for i in range(lab.shape[0]):
+        k = lab[i]
+        if bent[k]:
+            continue
+        r = abs(n[k, 0] * p[0, i] + n[k, 1] * p[1, i] + n[k, 2] * p[2, i] - off_c[k])
+        if r > max_error_m:
+            bent[k] = True
+    return bent
 
 
 def _split_planes(
