@@ -91,7 +91,6 @@ from __future__ import annotations
 import dataclasses
 import enum
 import functools
-import itertools
 import logging
 import math
 import time
@@ -429,18 +428,34 @@ def _stance_corners(W: StackedFootholds, stance_foot: np.ndarray, R: np.ndarray,
 
 def stack_footholds(footholds: Sequence[ConvexFoothold]) -> StackedFootholds:
     """Stack ``footholds`` (non-empty) for :func:`select_footholds`."""
-    As = [f.A for f in footholds]
-    Vl = [f.vertices for f in footholds]
+    # One pass over the footholds (this runs on every solve with new foothold objects).
+    As, cs, Vl, normals, offsets, ids = [], [], [], [], [], []
+    rows, verts = [0], [0]
+    for f in footholds:
+        A, V = f.A, f.vertices
+        As.append(A)
+        cs.append(f.c)
+        Vl.append(V)
+        normals.append(f.normal)
+        offsets.append(f.offset)
+        ids.append(f.foothold_id)
+        rows.append(rows[-1] + A.shape[0])
+        verts.append(verts[-1] + V.shape[0])
     n = len(As)
-    rows = np.array([0, *itertools.accumulate(a.shape[0] for a in As)], dtype=np.intp)
-    verts = np.array([0, *itertools.accumulate(v.shape[0] for v in Vl)], dtype=np.intp)
-    return StackedFootholds(A=np.concatenate(As), c=np.concatenate([f.c for f in footholds]),
-                            V=np.concatenate(Vl),
-                            normals=np.concatenate([f.normal for f in footholds]).reshape(n, 3),
-                            offsets=np.array([f.offset for f in footholds], dtype=float),
-                            rows=rows, verts=verts,
-                            ids=np.array([f.foothold_id for f in footholds], dtype=np.int64),
-                            source=np.arange(n, dtype=np.intp))
+    return StackedFootholds(A=np.concatenate(As), c=np.concatenate(cs), V=np.concatenate(Vl),
+                            normals=np.concatenate(normals).reshape(n, 3),
+                            offsets=np.array(offsets, dtype=float),
+                            rows=np.array(rows, dtype=np.intp),
+                            verts=np.array(verts, dtype=np.intp),
+                            ids=np.array(ids, dtype=np.int64), source=_arange(n))
+
+
+@functools.lru_cache(maxsize=8)
+def _arange(n: int) -> np.ndarray:
+    """``np.arange(n)`` as intp, read-only (cached: the identity source index of a stack)."""
+    a = np.arange(n, dtype=np.intp)
+    a.setflags(write=False)
+    return a
 
 
 def select_footholds(
@@ -514,8 +529,12 @@ def _select(
     rows, verts = W.rows, W.verts
     dist: np.ndarray | None = None
     a = V_s[:, :2]
-    if need_distances or n > max_count or float(
-            np.max(np.sum((a - anchor_xy) ** 2, axis=1))) > radius_m * radius_m:
+    measure = need_distances or n > max_count
+    if not measure:
+        d2 = a - anchor_xy
+        d2 *= d2
+        measure = float(np.maximum.reduce(np.add.reduce(d2, axis=1))) > radius_m * radius_m
+    if measure:
         # Distance from the anchor to each polygon: 0 inside, else to the nearest edge.
         inside = np.maximum.reduceat(F_s @ anchor_xy - c_s, rows[:-1]) <= 0.0
         nxt, inv_len2 = W.edges()

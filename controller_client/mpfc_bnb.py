@@ -94,6 +94,11 @@ _DAQP_INFEASIBLE = -1
 #: DAQP ``sense`` flag of a constraint whose working-set state is fixed.
 _DAQP_IMMUTABLE = 4
 
+# Reductions as ufunc methods: ``ndarray.max`` goes through numpy's Python-level wrappers,
+# which cost more than the reduction on these small arrays.
+_max = np.maximum.reduce
+_min = np.minimum.reduce
+
 
 def _next_in_group(starts: np.ndarray) -> np.ndarray:
     """For stacked groups ``starts[i]:starts[i+1]``, the cyclic next index of each item."""
@@ -140,6 +145,14 @@ def corners_from_halfspaces(
     slack = np.where(owner[:, None] == owner[None, :], F @ V.T - c[:, None], -np.inf).max(axis=0)
     ok = np.logical_and.reduceat(good & (slack <= 1e-9), row_start[:-1])
     return V, ok
+
+
+@functools.lru_cache(maxsize=8)
+def _upper_mask(n: int) -> np.ndarray:
+    """(n, n) float mask of the upper triangle (diagonal included) (cached)."""
+    m = np.triu(np.ones((n, n)))
+    m.setflags(write=False)
+    return m
 
 
 @functools.lru_cache(maxsize=8)
@@ -353,11 +366,12 @@ class CondensedMIQP:
         P3 = np.array(pts)  # (S, 3)
         if viol is None:
             viol = self.Fs @ P3[:, :2].T - self.cs[:, None]
-        if float(viol.max()) > M + tol:
+        if float(_max(viol, axis=None)) > M + tol:
             return False
         plane = self.normal @ P3.T
         plane -= self.offset[:, None]
-        return float(np.abs(plane).max()) <= M + tol
+        np.abs(plane, out=plane)
+        return float(_max(plane, axis=None)) <= M + tol
 
     def corners(self) -> tuple[np.ndarray, np.ndarray]:
         """Polygon corners recomputed from the half-spaces (see :func:`corners_from_halfspaces`).
@@ -417,7 +431,8 @@ class CondensedMIQP:
             if info != 0:
                 raise ValueError(f"CondensedMIQP: singular Cholesky factor (dtrtri info {info})")
             # dposv leaves H's strict lower triangle in its factor; dtrtri keeps it.
-            self._rows["chol_inv"] = np.triu(Ui)
+            Ui *= _upper_mask(self.nz)
+            self._rows["chol_inv"] = Ui
         return self._rows["chol_inv"]
 
     def h_inverse(self) -> np.ndarray:
@@ -451,7 +466,11 @@ class CondensedMIQP:
         tol = self.primal_tol
         lower, upper = self.bounds_all()
         v = np.concatenate([z, self.G @ z])
-        return float((lower - v).max()) <= tol and float((v - upper).max()) <= tol
+        lo = lower - v
+        if float(_max(lo)) > tol:
+            return False
+        np.subtract(v, upper, out=lo)
+        return float(_max(lo)) <= tol
 
     def objective(self, z: np.ndarray) -> float:
         """The paper's cost at ``z``."""
@@ -560,10 +579,8 @@ class _NodeSolver:
         self.qp_count = 0
         self._lam: np.ndarray | None = None
         self._rows_full: np.ndarray | None = None
-        rs = prob.row_start.tolist()
-        # Stacked-row range (in the DAQP row order) of step j on foothold a.
-        self.ranges = [[(off + j * mt + rs[a], off + j * mt + rs[a + 1])
-                        for a in range(prob.n_footholds)] for j in range(S)]
+        # Rows of step j on foothold a (DAQP order): off + j mt + rs[a] .. off + j mt + rs[a + 1].
+        self._rs = prob.row_start.tolist()
 
     @property
     def A(self) -> np.ndarray:  # noqa: N802 - the module's symbol
@@ -619,16 +636,18 @@ class _NodeSolver:
         """
         applied = self._applied
         flags, disabled = self._off_flags, self._disabled
+        rs, off, mt = self._rs, self.off, self.m_total
         for j, a in enumerate(assignment):
             b = applied[j]
             if a == b:
                 continue
+            base = off + j * mt
             if b >= 0:
-                lo, hi = self.ranges[j][b]
+                lo, hi = base + rs[b], base + rs[b + 1]
                 flags[lo:hi] = _DAQP_IMMUTABLE
                 disabled[lo:hi] = True
             if a >= 0:
-                lo, hi = self.ranges[j][a]
+                lo, hi = base + rs[a], base + rs[a + 1]
                 flags[lo:hi] = 0
                 disabled[lo:hi] = False
             applied[j] = a
@@ -999,7 +1018,7 @@ def solve_bnb(
             else:
                 np.maximum(bounds[jj], b, out=bounds[jj])
             # Branch on the step that is farthest (in cost) from every foothold.
-            m = float(bounds[jj].min())
+            m = float(_min(bounds[jj]))
             if m > far:
                 far, j = m, jj
         keys = bounds[j].tolist()
