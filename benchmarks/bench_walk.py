@@ -7,7 +7,11 @@ random stepping stones (sides 0.5-0.7 m drawn per trial, gaps 0.2 m) at
 perturbation, stone sizes), so a trial's outcome depends on its case and seed
 only. A trial succeeds when the pelvis passes 1 m beyond the last height
 change of the course without a fall and every touchdown lies on a true
-steppable face (2 cm tolerance). Ground-truth footholds in-process (the
+steppable face: the toe and heel points of the foot where it came to rest
+(both in contact), within 2 cm of a face (``cli_walk.touchdown_on_face``); the
+JSON also counts the touchdowns whose foot frame was off a face at first
+contact (the rule of rounds 1-4: a foot landing pitched has its frame several
+cm above the face it rests on). Ground-truth footholds in-process (the
 service's wire adds nothing to these figures; ``footholds walk --footholds
 service`` runs it).
 
@@ -125,7 +129,13 @@ def run_trial(case_name: str, seed: int, max_time_s: float) -> TrialResult:
         ``record`` is JSON-ready; an exception inside the trial is recorded in
         ``record["error"]`` and counts as a failure.
     """
-    from controller_client.cli_walk import WalkSetup, course_end_x, simulate_walk, terrain_params
+    from controller_client.cli_walk import (
+        WalkSetup,
+        course_end_x,
+        simulate_walk,
+        terrain_params,
+        touchdown_on_face,
+    )
     from sim.terrain import make_terrain
 
     case = CASES[case_name]
@@ -152,7 +162,7 @@ def run_trial(case_name: str, seed: int, max_time_s: float) -> TrialResult:
     cpu_s, wall_s = time.process_time() - cpu0, time.perf_counter() - wall0
     s = res.summary
     off = [[round(float(v), 4) for v in td.position] for td in res.log.touchdowns
-           if not res.terrain.is_on_steppable_face(td.position, tol_m=0.02)]
+           if not touchdown_on_face(res.terrain, td)]
     record.update(
         success=bool(s["reached_goal"] and s["touchdowns_off_footholds"] == 0),
         reached_goal=bool(s["reached_goal"]), goal_x_m=goal, fell=bool(s["fell"]),
@@ -160,6 +170,8 @@ def run_trial(case_name: str, seed: int, max_time_s: float) -> TrialResult:
         distance_m=s["distance_m"],
         mean_velocity_mps=s["mean_velocity_mps"], touchdowns=s["touchdowns"],
         touchdowns_off_footholds=s["touchdowns_off_footholds"], touchdowns_off_xyz_m=off,
+        touchdowns_off_footholds_first_contact=s["touchdowns_off_footholds_first_contact"],
+        touchdowns_never_flat=s["touchdowns_never_flat"],
         mpfc_failures=s["mpfc_failures"], osc_failures=s["osc_failures"],
         real_time_factor=s["real_time_factor"],
         real_time_factor_cpu=s["sim_time_s"] / cpu_s if cpu_s > 0 else math.nan,
@@ -301,6 +313,10 @@ def _case_rows(report: BenchReport, name: str, rows: list[TrialResult]) -> None:
                      sum(r.get("touchdowns_off_footholds", 0) > 0 for r in recs))
     report.add_value(key, "footholds", "touchdowns_off_footholds", "count",
                      sum(r.get("touchdowns_off_footholds", 0) for r in recs))
+    report.add_value(key, "footholds", "touchdowns_off_footholds_first_contact", "count",
+                     sum(r.get("touchdowns_off_footholds_first_contact", 0) for r in recs))
+    report.add_value(key, "footholds", "reached_goal", "count",
+                     sum(bool(r.get("reached_goal")) for r in recs))
     report.add_value(key, "footholds", "errors", "count", sum("error" in r for r in recs))
     fall_t = [r["fall_time_s"] for r in recs if r.get("fell") and r.get("fall_time_s")]
     if fall_t:

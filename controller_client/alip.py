@@ -64,6 +64,7 @@ __all__ = [
     "ResetHold",
     "stance_sign",
     "STATE_NAMES",
+    "SagittalResidual",
 ]
 
 #: Names of the ALIP state entries, in order.
@@ -336,3 +337,78 @@ class AlipModel:
             step_from_left=np.append(u_left, 0.0),
             step_from_right=np.append(u_right, 0.0),
         )
+
+
+class SagittalResidual:
+    """Per-tick average, over stances, of what the ALIP's sagittal row leaves out.
+
+    The ALIP (eq. ``alip``) has ``dL_y/dt = m g x + u``. On the robot the ground
+    moment about the contact point differs from the planned ``u`` (the centre of
+    pressure sits behind the foot frame, docs/walking.md), so this tracks the
+    residual ``r = dL_y/dt - m g x - u`` over each tick interval of single stance
+    and keeps an exponential average per tick index: ``profile[k]`` is the mean
+    residual over the interval from tick ``k - 1`` to tick ``k`` of a stance.
+
+    Over one interval of length ``dt`` the estimate is
+    ``r = (L_k - L_{k-1}) / dt - m g (x_{k-1} + x_k) / 2 - u_{k-1}``
+    (trapezoidal ``x``; ``u`` held over the interval, as the controller applies
+    it). On exact ALIP motion with a constant extra moment ``d`` it returns
+    ``d`` up to ``O(dt^2)`` (tests/controller_client/test_alip.py).
+
+    Parameters
+    ----------
+    mass_kg, gravity_mps2 : float
+        ``m`` and ``g`` of the ALIP.
+    dt_s : float
+        Control period (s).
+    n_ticks : int
+        Length of the profile (ticks; at least the longest stance).
+    alpha : float
+        Weight of the newest stance in the average, in (0, 1].
+    """
+
+    __slots__ = ("_mg", "dt_s", "alpha", "profile", "_prev_k", "_prev_x", "_prev_l",
+                 "_prev_u")
+
+    def __init__(self, mass_kg: float, gravity_mps2: float, dt_s: float, n_ticks: int,
+                 alpha: float) -> None:
+        check_positive("SagittalResidual", "mass_kg", mass_kg)
+        check_positive("SagittalResidual", "gravity_mps2", gravity_mps2)
+        check_positive("SagittalResidual", "dt_s", dt_s)
+        if not (isinstance(n_ticks, int) and n_ticks >= 1):
+            raise ConfigError(f"SagittalResidual.n_ticks must be an int >= 1, got {n_ticks!r}")
+        if not (0.0 < alpha <= 1.0):
+            raise ConfigError(f"SagittalResidual.alpha must be in (0, 1], got {alpha!r}")
+        self._mg = float(mass_kg) * float(gravity_mps2)
+        self.dt_s = float(dt_s)
+        self.alpha = float(alpha)
+        #: (n_ticks,) mean residual (N m) of each tick interval of a stance.
+        self.profile = np.zeros(n_ticks)
+        self._prev_k = -2
+        self._prev_x = self._prev_l = self._prev_u = 0.0
+
+    def break_sequence(self) -> None:
+        """Forget the last sample (a stance switch, an impact): the next one starts anew."""
+        self._prev_k = -2
+
+    def update(self, k: int, x_m: float, l_y: float, u_nm: float) -> None:
+        """Record tick ``k`` of the stance: CoM ``x`` (m) and ``L_y`` (kg m^2/s) about the
+        contact point, and the ankle torque ``u`` (N m) applied from this tick on.
+
+        A residual is taken only when the previous call was tick ``k - 1`` of the
+        same sequence (see :meth:`break_sequence`).
+        """
+        if not (math.isfinite(x_m) and math.isfinite(l_y) and math.isfinite(u_nm)):
+            raise ValueError(f"SagittalResidual.update: non-finite input {(x_m, l_y, u_nm)!r}")
+        if k == self._prev_k + 1 and 0 < k < len(self.profile):
+            r = ((l_y - self._prev_l) / self.dt_s - 0.5 * self._mg * (self._prev_x + x_m)
+                 - self._prev_u)
+            old = float(self.profile[k])
+            self.profile[k] = old + self.alpha * (r - old)
+        self._prev_k = k
+        self._prev_x, self._prev_l, self._prev_u = x_m, l_y, u_nm
+
+    def remaining_impulse(self, k: int) -> float:
+        """The residual's expected momentum from tick ``k`` to the end of the profile,
+        ``dt * sum(profile[k+1:])`` (kg m^2/s)."""
+        return float(self.profile[max(k, 0) + 1:].sum()) * self.dt_s

@@ -34,6 +34,7 @@ from controller_client.osc import OscConfig
 from controller_client.swing import SwingConfig
 from controller_client.walker import (
     TerrainFootholds,
+    Touchdown,
     WalkerConfig,
     WalkLog,
     make_walker,
@@ -42,6 +43,7 @@ from controller_client.walker import (
 )
 
 __all__ = ["WalkSetup", "WalkResult", "simulate_walk", "summarize", "register",
+           "touchdown_on_face", "TOUCHDOWN_TOL_M",
            "BLADE_FOOT_WIDTH_M", "TERRAIN_CHOICES", "course_end_x", "terrain_params"]
 
 logger = logging.getLogger(__name__)
@@ -53,6 +55,33 @@ logger = logging.getLogger(__name__)
 BLADE_FOOT_WIDTH_M = 0.01
 
 TERRAIN_CHOICES = ("flat", "stairs", "stairs_short", "curb", "stepping_stones")
+
+#: Tolerance (m) of the touchdown check, horizontal and vertical (the benchmark's rule).
+TOUCHDOWN_TOL_M = 0.02
+
+
+def touchdown_on_face(terrain: Any, td: Touchdown, tol_m: float = TOUCHDOWN_TOL_M,
+                      at: str = "settled") -> bool:
+    """Whether a touchdown lies on a true steppable face of ``terrain``.
+
+    ``at="settled"`` (the benchmark's rule): where the foot came to rest, its toe
+    point, its heel point and the foot frame between them (the whole blade,
+    ``Touchdown.settled_toe`` / ``settled_heel``) each within ``tol_m`` of a
+    steppable face, so a foot resting across a nosing (heel on the upper tread,
+    toe on the lower, its middle in the air: seen pitched 47 deg on the 1 m
+    stairs) is off; a touchdown whose foot never rested with toe and heel in
+    contact falls back to its first-contact foot frame. ``at="first"``:
+    the foot frame at the first toe or heel contact (a foot landing pitched has it
+    several cm above the face it then rests on: the rule of rounds 1-4).
+    """
+    if at not in ("settled", "first"):
+        raise ValueError(f"touchdown_on_face: at must be 'settled' or 'first', got {at!r}")
+    if at == "settled" and td.settled_toe is not None and td.settled_heel is not None:
+        pts = np.stack([td.settled_toe, td.settled_heel,
+                        0.5 * (td.settled_toe + td.settled_heel)])
+        return bool(np.all(terrain.is_on_steppable_face(pts, tol_m=tol_m)))
+    return bool(terrain.is_on_steppable_face(td.position, tol_m=tol_m))
+
 
 
 def course_end_x(terrain: Any, default_m: float = 6.0) -> float:
@@ -124,7 +153,8 @@ def summarize(log: WalkLog, terrain: Any, wall_s: float, speed_mps: float) -> di
     """Distance, falls, touchdowns off true footholds, timing and real-time factor."""
     path = log.path()
     sim_s = log.times_s[-1] if log.times_s else 0.0
-    on = [bool(terrain.is_on_steppable_face(td.position, tol_m=0.02)) for td in log.touchdowns]
+    on = [touchdown_on_face(terrain, td) for td in log.touchdowns]
+    on_first = [touchdown_on_face(terrain, td, at="first") for td in log.touchdowns]
     v = np.array(log.com_velocity) if log.com_velocity else np.zeros((1, 3))
     n = len(v)
     walk_v = v[int(0.4 * n):, 0] if n > 10 else v[:, 0]
@@ -139,6 +169,8 @@ def summarize(log: WalkLog, terrain: Any, wall_s: float, speed_mps: float) -> di
         "fall_time_s": log.fall_time_s,
         "touchdowns": len(log.touchdowns),
         "touchdowns_off_footholds": int(len(on) - sum(on)),
+        "touchdowns_off_footholds_first_contact": int(len(on_first) - sum(on_first)),
+        "touchdowns_never_flat": sum(td.settled_toe is None for td in log.touchdowns),
         "mean_velocity_mps": float(walk_v.mean()) if len(walk_v) else math.nan,
         "velocity_error_mps": float(abs(walk_v.mean() - speed_mps)) if len(walk_v) else math.nan,
         "mpfc_ms_median": pct(log.mpfc_times_ms, 50), "mpfc_ms_p99": pct(log.mpfc_times_ms, 99),
@@ -255,7 +287,7 @@ def plot_walk(result: WalkResult, path: str) -> None:
     p = result.log.path()
     ax.plot(p[:, 0], p[:, 1], "k-", lw=1, label="pelvis")
     for td in result.log.touchdowns:
-        ok = bool(result.terrain.is_on_steppable_face(td.position, tol_m=0.02))
+        ok = touchdown_on_face(result.terrain, td)
         ax.plot(td.position[0], td.position[1], "o" if ok else "x",
                 color="tab:blue" if td.side == "left" else "tab:red", ms=4)
     ax.set_aspect("equal")
@@ -282,7 +314,8 @@ def _run(args: argparse.Namespace) -> int:
     print(f"falls             {int(s['fell'])}" + (f" (at {s['fall_time_s']:.2f} s)"
                                                    if s["fell"] else ""))
     print(f"touchdowns        {s['touchdowns']}, outside true footholds: "
-          f"{s['touchdowns_off_footholds']}")
+          f"{s['touchdowns_off_footholds']} (resting foot; at first contact "
+          f"{s['touchdowns_off_footholds_first_contact']})")
     print(f"MPFC solve        median {s['mpfc_ms_median']:.2f} ms, p99 {s['mpfc_ms_p99']:.2f} ms"
           f" ({s['mpfc_failures']} failed)")
     print(f"OSC tick          median {s['osc_ms_median']:.2f} ms, p99 {s['osc_ms_p99']:.2f} ms"
@@ -292,7 +325,11 @@ def _run(args: argparse.Namespace) -> int:
         rec = {"summary": s, "times_s": res.log.times_s[::10],
                "base_xyz": [p.tolist() for p in res.log.base_xyz[::10]],
                "touchdowns": [{"time_s": t.time_s, "side": t.side,
-                               "position": t.position.tolist(), "target": t.target.tolist()}
+                               "position": t.position.tolist(), "target": t.target.tolist(),
+                               "settled_toe": None if t.settled_toe is None
+                               else t.settled_toe.tolist(),
+                               "settled_heel": None if t.settled_heel is None
+                               else t.settled_heel.tolist()}
                               for t in res.log.touchdowns]}
         with open(args.record, "w") as fh:
             json.dump(rec, fh, indent=1, default=float)

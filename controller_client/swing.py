@@ -80,6 +80,14 @@ class SwingConfig:
         Step up with a known edge (the nosing where the swing path enters the
         target foothold, :meth:`SwingTrajectory.plan`): the mid waypoint puts
         the sole this far above the nosing...
+    step_down_edge_clearance_m : float or None
+        ``edge_clearance_m`` for a step down over a known nosing (the one the
+        swing foot leaves); None: the same. 0.08 m: with 0.05 m and the
+        sagittal ALIP residual fed forward (``WalkerConfig.alip_residual_gain``)
+        the trailing foot, hanging from the pelvis as the CoM came down to its
+        lower plane, touched the curb's top again 9 cm in front of where it
+        had stood (3 of 10 curb seeds: a fall, a toe over the edge); with
+        0.08 m 10/10 (docs/walking.md, fifth round).
     edge_toe_offset_m : float
         ...with the foot frame this far before the nosing along the step
         (the blade's toe half-length 0.09 m plus 3 cm), so the toe is past
@@ -105,6 +113,7 @@ class SwingConfig:
     step_up_mid_fraction: float = 0.2
     step_up_mid_time_fraction: float = 0.5
     edge_clearance_m: float = 0.05
+    step_down_edge_clearance_m: float | None = 0.08
     edge_toe_offset_m: float = 0.12
     edge_mid_time_bounds: tuple[float, float] = (0.25, 0.6)
     edge_max_raise_m: float = 0.25
@@ -124,6 +133,8 @@ class SwingConfig:
             if not 0.1 <= getattr(self, name) <= 0.9:
                 raise ConfigError(f"{o}.{name} must be in [0.1, 0.9]")
         check_nonnegative(o, "edge_clearance_m", self.edge_clearance_m)
+        if self.step_down_edge_clearance_m is not None:
+            check_nonnegative(o, "step_down_edge_clearance_m", self.step_down_edge_clearance_m)
         check_nonnegative(o, "edge_toe_offset_m", self.edge_toe_offset_m)
         check_positive(o, "edge_max_raise_m", self.edge_max_raise_m)
         v = self.step_end_velocity_z_mps
@@ -328,7 +339,8 @@ class SwingTrajectory:
         closer than that, so it lifts before it moves on). Down: the corner the
         heel must clear, ``edge_toe_offset_m`` past the nosing the foot leaves
         (not past the target). Either way ``edge_clearance_m`` above the
-        higher of nosing and start. The two segments'
+        higher of nosing and start (``step_down_edge_clearance_m`` down, when
+        set). The two segments'
         durations split the swing so that their accelerations, about
         proportional to length / duration^2, are equal:
         ``tau = sqrt(L1) / (sqrt(L1) + sqrt(L2))``, clipped to
@@ -344,7 +356,9 @@ class SwingTrajectory:
         s_w = (s_n - config.edge_toe_offset_m if up
                else min(s_n + config.edge_toe_offset_m, horiz))
         mid[:2] = start[:2] + s_w * e
-        mid[2] = min(max(float(edge[2]), float(start[2])) + config.edge_clearance_m,
+        clearance = (config.edge_clearance_m if up or config.step_down_edge_clearance_m is None
+                     else config.step_down_edge_clearance_m)
+        mid[2] = min(max(float(edge[2]), float(start[2])) + clearance,
                      max(float(start[2]), float(target[2])) + config.edge_max_raise_m)
         l1 = math.sqrt(float(np.linalg.norm(mid - start)))
         l2 = math.sqrt(float(np.linalg.norm(target - mid)))

@@ -35,6 +35,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from controller_client.alip import SagittalResidual
 from controller_client.mpfc import MPFC, MPFCParams, MPFCSolution
 from controller_client.osc import BipedOsc, OscConfig, OscReference, yaw_rotation
 from controller_client.robot import RobotSample, SimulatedRobot
@@ -218,6 +219,22 @@ class WalkerConfig:
         lengths (docs/walking.md, fourth round).
     foothold_window_half_m : float
         Half side of the window of true footholds around the robot (in-process source).
+    alip_residual_gain : float
+        Feed-forward of the ALIP's measured sagittal momentum residual. In
+        single stance (the swing foot off the ground) the walker measures, each
+        tick, ``r = dL_y/dt - m g x - u`` (what the ALIP row ``dL_y/dt = m g x +
+        u`` leaves out: +6.4 N m on average over a stance on flat ground at
+        0.75 m/s, 9-15 N m early in it, measured: the centre of pressure sits
+        near the ankle axis, 3.5 cm behind the foot frame the ALIP pivots
+        about) from the whole-body centroidal momentum the OSC's dynamics pass
+        already computed, and averages it per tick of the stance
+        (:class:`~controller_client.alip.SagittalResidual`, weight
+        ``alip_residual_alpha`` per stance). Before each MPFC solve the state's
+        ``L_y`` gets ``gain`` times the residual's momentum over the stance
+        time still to come, so the MPFC's touchdown prediction includes it
+        (docs/walking.md, fourth and fifth rounds). 0: off.
+    alip_residual_alpha : float
+        Weight of the newest stance in the residual's average, in (0, 1].
     stale_after_s, stale_limit_s : float
         Stale-footholds policy (200 ms, 1 s).
     fall_height_m : float
@@ -245,6 +262,8 @@ class WalkerConfig:
     mpfc_stance_width_m: float = 0.33
     mpfc_max_step_length_m: float | None = None
     ds_load_transfer_s: float = 0.066
+    alip_residual_gain: float = 1.0
+    alip_residual_alpha: float = 0.2
     speed_ramp_mps2: float = 0.5
     touchdown_min_fraction: float = 0.5
     touchdown_late_s: float = 0.0
@@ -262,6 +281,10 @@ class WalkerConfig:
             check_positive(o, name, getattr(self, name))
         check_nonnegative(o, "stand_time_s", self.stand_time_s)
         check_nonnegative(o, "touchdown_late_s", self.touchdown_late_s)
+        check_range(o, "alip_residual_gain", self.alip_residual_gain, 0.0, 2.0)
+        if not (0.0 < self.alip_residual_alpha <= 1.0):
+            raise ConfigError(f"{o}.alip_residual_alpha must be in (0, 1], "
+                              f"got {self.alip_residual_alpha!r}")
         check_range(o, "mpfc_stance_width_m", self.mpfc_stance_width_m, 0.0, 1.0)
         check_range(o, "contact_edge_offset_m", self.contact_edge_offset_m, 0.0, 0.1)
         check_range(o, "foothold_margin_m", self.foothold_margin_m, 0.0, 0.5)
@@ -559,12 +582,23 @@ class Touchdown:
     Time and position are those of the first toe or heel contact; when the
     stance switched on the time fallback with the foot still in the air, of the
     first contact in the double stance that follows (or at its end without one).
+
+    ``settled_time_s``, ``settled_toe`` and ``settled_heel`` (3,): where the
+    foot came to rest, the first control tick at or after the first contact
+    with both its toe and its heel in contact (the sole flat on what it stands
+    on), before that foot next lifts off; None while it has not (or never did:
+    a foot left on its toe or heel). A foot pitched at first contact (heel
+    first stepping down, 25-42 deg measured) has its frame 3-6 cm above the
+    face it then rests on (docs/walking.md, fifth round).
     """
 
     time_s: float
     side: str
     position: np.ndarray
     target: np.ndarray
+    settled_time_s: float | None = None
+    settled_toe: np.ndarray | None = None
+    settled_heel: np.ndarray | None = None
 
 
 @dataclass
@@ -635,6 +669,7 @@ class Walker:
         self.kx = self.ky = 0.0
         self.swing_pitch: float | None = None
         self._pending_touchdown: tuple[str, np.ndarray] | None = None
+        self._unsettled: list[Touchdown] = []  # touchdowns whose foot is not yet flat
         self._com_gap0 = 0.0
         self._crouch = 0.0
         self._prev_stance_z = 0.0
@@ -642,6 +677,12 @@ class Walker:
         self.heading = 0.0
         self.v_cmd = np.zeros(2)
         self.stopping = False
+        #: Per-tick sagittal ALIP residual (``alip_residual_gain``), None when off.
+        self.residual: SagittalResidual | None = (
+            SagittalResidual(osc.wbm.total_mass_kg, p.gravity_mps2, self.dt,
+                             max(1, round(2.0 * self.t_ss / self.dt)),
+                             self.config.alip_residual_alpha)
+            if self.config.alip_residual_gain > 0 else None)
         self.last_solution: MPFCSolution | None = None
         self.last_footholds: Sequence[ConvexFoothold] = ()
         self._state_seq = 0
@@ -689,6 +730,35 @@ class Walker:
         else:  # "hybrid": lateral from the CoM motion, sagittal about the contact
             lam = np.array([l_com[0], l_contact[1], 0.0])
         return np.array([rel[0], rel[1], lam[0], lam[1]])
+
+    def sagittal_x_ly(self) -> tuple[float, float]:
+        """``x`` (m) and ``L_y`` (kg m^2/s) of :meth:`alip_state`, from the centroidal
+        momentum the last :meth:`WholeBodyModel.set_state` computed (Python floats;
+        the per-tick residual's input)."""
+        d = self.osc.wbm.data
+        cx, cy, cz = d.com[0].tolist()
+        hg = d.hg
+        mvx, mvy, mvz = hg.linear.tolist()
+        p = self.stance_foot
+        dx, dy, dz = cx - float(p[0]), cy - float(p[1]), cz - float(p[2])
+        lwx = dy * mvz - dz * mvy
+        lwy = dz * mvx - dx * mvz
+        if self.config.alip_momentum != "com":  # "contact" and "hybrid": L_y about the contact
+            ax, ay, _ = hg.angular.tolist()
+            lwx += ax
+            lwy += ay
+        c, s = math.cos(self.yaw), math.sin(self.yaw)
+        return c * dx + s * dy, c * lwy - s * lwx
+
+    def _track_residual(self, s: RobotSample, res: SagittalResidual) -> None:
+        """Record this tick in the sagittal residual (single stance, swing foot in the air)."""
+        swing = _other(self.stance)
+        if (self.phase != "single" or s.in_contact(f"{swing}_toe")
+                or s.in_contact(f"{swing}_heel")):
+            res.break_sequence()
+            return
+        x, ly = self.sagittal_x_ly()
+        res.update(self.ticks_in_phase, x, ly, self.ankle_u)
 
     def _update_speed(self, t_s: float) -> None:
         standing = self.phase == "stand"
@@ -780,6 +850,9 @@ class Walker:
         t_rem = min(max(self.t_ss - self.ticks_in_phase * self.dt, 0.0), self.t_ss)
         fhs = self._footholds(t_s)
         x0 = self.alip_state()
+        if self.residual is not None:
+            x0[3] += self.config.alip_residual_gain * self.residual.remaining_impulse(
+                self.ticks_in_phase)
         t0 = self.clock()
         try:
             sol = self.mpfc.solve(x0, self.stance_foot, self.stance, fhs, self.v_cmd, t_rem,
@@ -878,6 +951,28 @@ class Walker:
         shift = self.config.weight_shift_fraction * (self._foot("left")[:2] - mid)
         return mid + frac * shift
 
+    def _log_touchdown(self, td: Touchdown) -> None:
+        self.log.touchdowns.append(td)
+        self._unsettled.append(td)
+
+    def _settle_touchdowns(self, s: RobotSample) -> None:
+        """Fill ``settled_*`` of the touchdowns whose foot is now flat (toe and heel in
+        contact); drop those whose foot swings again without having been flat."""
+        keep = []
+        for td in self._unsettled:
+            side = td.side
+            if self.phase == "single" and self.stance != side:  # that foot swings again
+                continue
+            if s.in_contact(f"{side}_toe") and s.in_contact(f"{side}_heel"):
+                f_toe, f_heel = self.osc.f_points[side]
+                w = self.osc.wbm
+                td.settled_time_s = s.time_s
+                td.settled_toe = w.frame_pose(f_toe)[:3, 3].copy()
+                td.settled_heel = w.frame_pose(f_heel)[:3, 3].copy()
+            else:
+                keep.append(td)
+        self._unsettled = keep
+
     def _check_fall(self, s: RobotSample) -> bool:
         r = s.base_rotation
         tilt = math.acos(max(-1.0, min(1.0, r[2, 2])))
@@ -889,6 +984,8 @@ class Walker:
         """One control tick: torques by joint name for the state ``s``."""
         t = s.time_s
         self.osc.wbm.set_from_sample(s)
+        if self.residual is not None:
+            self._track_residual(s, self.residual)
         self._update_speed(t)
         if self.tick_count == 0:
             self.stance_foot = self._contact_point(self.stance)
@@ -906,7 +1003,7 @@ class Walker:
                 pos = self._foot(swing_side)
                 tgt = self.target if self.target is not None else pos
                 if touched:
-                    self.log.touchdowns.append(Touchdown(t, swing_side, pos, tgt.copy()))
+                    self._log_touchdown(Touchdown(t, swing_side, pos, tgt.copy()))
                 else:  # time fallback in the air: log where the foot really lands (below)
                     self._pending_touchdown = (swing_side, tgt.copy())
                 self.phase = "double"
@@ -918,10 +1015,12 @@ class Walker:
             ds_over = self.ticks_in_phase * self.dt >= self.t_ds
             if pend is not None and (ds_over or s.in_contact(f"{pend[0]}_toe")
                                      or s.in_contact(f"{pend[0]}_heel")):
-                self.log.touchdowns.append(Touchdown(t, pend[0], self._foot(pend[0]), pend[1]))
+                self._log_touchdown(Touchdown(t, pend[0], self._foot(pend[0]), pend[1]))
                 self._pending_touchdown = None
             if ds_over:
                 self._start_single(_other(self.stance), t)
+        if self._unsettled:
+            self._settle_touchdowns(s)
         ref = OscReference(
             stance_side=self.stance, double_stance=self.phase != "single",
             stance_foot=self.stance_foot, com_height_m=self.config.com_height_m,

@@ -7,7 +7,7 @@ import pytest
 import scipy.linalg
 from scipy.integrate import solve_ivp
 
-from controller_client.alip import AlipModel, stance_sign
+from controller_client.alip import AlipModel, SagittalResidual, stance_sign
 from foothold_api.errors import ConfigError
 
 M, H, G = 33.0, 0.85, 9.81
@@ -130,3 +130,56 @@ def test_stance_sign_and_validation() -> None:
         ALIP.reference_orbit((np.nan, 0.0), 0.3, 0.32, 0.1)
     with pytest.raises(ConfigError):
         ALIP.reset_map(0.1, hold="soh")  # type: ignore[arg-type]
+
+
+def _sagittal_alip_with_moment(x0: float, l0: float, d: float, t: np.ndarray
+                               ) -> tuple[np.ndarray, np.ndarray]:
+    """Closed form of ``dx/dt = L / (m H)``, ``dL/dt = m g x + d`` (sagittal ALIP, constant
+    extra moment ``d``, no ankle torque): written out here, not taken from the module."""
+    w = np.sqrt(G / H)
+    xs = -d / (M * G)  # the equilibrium the constant moment shifts
+    x = xs + (x0 - xs) * np.cosh(w * t) + l0 / (M * H * w) * np.sinh(w * t)
+    lam = M * H * w * (x0 - xs) * np.sinh(w * t) + l0 * np.cosh(w * t)
+    return x, lam
+
+
+@pytest.mark.parametrize("d", [6.4, -3.0, 0.0])
+def test_sagittal_residual_recovers_a_constant_moment(d: float) -> None:
+    """Exact ALIP motion with an extra constant moment ``d``: every tick's residual is ``d`` to
+    O(dt^2), the profile converges to it over stances, and the remaining impulse is the sum of
+    the rest of the stance's ticks; a planned ankle torque is not counted as residual."""
+    dt, n = 1e-3, 320
+    t = np.arange(n) * dt
+    x, lam = _sagittal_alip_with_moment(-0.12, 22.0, d, t)
+    res = SagittalResidual(M, G, dt, 2 * n, alpha=0.5)
+    for _ in range(12):
+        res.break_sequence()
+        for k in range(n):
+            res.update(k, float(x[k]), float(lam[k]), 0.0)
+    prof = res.profile
+    assert prof[0] == 0.0 and np.all(prof[n:] == 0.0)  # no interval before tick 0 / past n
+    np.testing.assert_allclose(prof[1:n], d, atol=2e-3)
+    assert res.remaining_impulse(100) == pytest.approx(d * (n - 101) * dt, abs=1e-3)
+    # The same motion produced by an ankle torque u = d (the MPFC's plan): no residual.
+    res_u = SagittalResidual(M, G, dt, n, alpha=1.0)
+    for k in range(n):
+        res_u.update(k, float(x[k]), float(lam[k]), d)
+    np.testing.assert_allclose(res_u.profile[1:], 0.0, atol=2e-3)
+
+
+def test_sagittal_residual_skips_gaps_and_rejects_bad_input() -> None:
+    res = SagittalResidual(M, G, 1e-3, 10, alpha=1.0)
+    res.update(1, 0.0, 0.0, 0.0)
+    res.update(3, 0.0, 5.0, 0.0)  # tick 2 missing: no residual from this pair
+    assert np.all(res.profile == 0.0)
+    res.update(4, 0.0, 6.0, 0.0)  # (6 - 5) / 1 ms
+    assert res.profile[4] == pytest.approx(1000.0)
+    res.break_sequence()
+    res.update(5, 0.0, 0.0, 0.0)
+    assert res.profile[5] == 0.0
+    with pytest.raises(ValueError):
+        res.update(6, float("nan"), 0.0, 0.0)
+    for bad in (dict(alpha=0.0), dict(alpha=1.5), dict(n_ticks=0), dict(dt_s=0.0)):
+        kw = dict(mass_kg=M, gravity_mps2=G, dt_s=1e-3, n_ticks=10, alpha=0.2) | bad
+        with pytest.raises(ConfigError):
+            SagittalResidual(**kw)  # type: ignore[arg-type]

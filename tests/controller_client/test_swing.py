@@ -89,6 +89,8 @@ def test_minimum_snap_optimality_against_perturbations() -> None:
 def test_bad_input() -> None:
     with pytest.raises(ConfigError):
         SwingConfig(end_velocity_z_mps=0.5)
+    with pytest.raises(ConfigError):
+        SwingConfig(step_down_edge_clearance_m=-0.01)
     with pytest.raises(ValueError):
         SwingTrajectory.plan(np.zeros(3), np.array([np.nan, 0, 0]), 0.3, SwingConfig())
     with pytest.raises(ValueError):
@@ -180,7 +182,10 @@ def test_step_down_over_a_known_edge_clears_the_nosing(x0: float, x2: float) -> 
     start, target = np.array([x0, -0.1, 0.15]), np.array([x2, -0.1, 0.0])
     tr = SwingTrajectory.plan(start, target, 0.32, cfg, np.array([1.5, -0.1, 0.15]))
     np.testing.assert_allclose(tr.mid, [min(1.5 + cfg.edge_toe_offset_m, x2), -0.1,
-                                        0.15 + cfg.edge_clearance_m], atol=1e-12)
+                                        0.15 + 0.08], atol=1e-12)  # step_down_edge_clearance_m
+    same = SwingConfig(target_offset_z_m=0.0, step_down_edge_clearance_m=None)
+    assert SwingTrajectory.plan(start, target, 0.32, same, np.array([1.5, -0.1, 0.15])).mid[
+        2] == pytest.approx(0.15 + same.edge_clearance_m)
     np.testing.assert_allclose(tr.evaluate(0.32)[0], target, atol=1e-9)
     p = np.array([tr.evaluate(t)[0] for t in np.linspace(0.0, 0.32, 3201)])
     heel_over = p[:, 0] - 0.09 <= 1.5

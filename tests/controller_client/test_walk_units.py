@@ -156,7 +156,73 @@ def test_edge_margins_mark_the_side_next_to_a_higher_face() -> None:
                                  dict(max_step_m=-0.1),
                                  dict(com_height_blend_s=-0.1), dict(swing_edge_waypoint="up"),
                                  dict(step_crouch_gain=1.5), dict(mpfc_max_step_length_m=0.0),
-                                 dict(mpfc_max_step_length_m=-0.4)])
+                                 dict(mpfc_max_step_length_m=-0.4),
+                                 dict(alip_residual_gain=-0.5), dict(alip_residual_alpha=0.0),
+                                 dict(alip_residual_alpha=1.5)])
 def test_config_validation(bad: dict[str, float]) -> None:
     with pytest.raises(ConfigError):
         WalkerConfig(**bad)
+
+
+@pytest.mark.parametrize("mode", ["contact", "com"])
+def test_sagittal_x_ly_matches_the_alip_state(mode: str) -> None:
+    """The per-tick residual's input (from the centroidal momentum the dynamics pass computed)
+    equals ``alip_state``'s x and L_y (its own pinocchio centroidal-momentum call) on random
+    states, stance feet and headings."""
+    sim_biped = pytest.importorskip("sim.biped")
+    from controller_client.mpfc import MPFC, MPFCParams
+    from controller_client.osc import BipedOsc
+    from controller_client.robot import RobotSample
+    from controller_client.walker import Walker
+
+    model = sim_biped.biped_model()
+    osc = BipedOsc(sim_biped.generate_urdf(model), model.joint_names, model.torque_limits_nm)
+    walker = Walker(osc, MPFC(MPFCParams(mass_kg=model.total_mass_kg)),
+                    footholds=ServiceFootholds(lambda: None, lambda s: None),
+                    config=WalkerConfig(alip_momentum=mode))
+    rng = np.random.default_rng(3)
+    names = model.joint_names
+    for _ in range(5):
+        s = RobotSample(time_s=0.0, base_position=np.array([0.3, -0.2, 0.9]),
+                        base_quat_wxyz=np.array([0.95, 0.02, -0.03, 0.3]) / np.linalg.norm(
+                            [0.95, 0.02, -0.03, 0.3]),
+                        base_linear_velocity=rng.normal(scale=0.5, size=3),
+                        base_angular_velocity=rng.normal(scale=0.5, size=3),
+                        joint_names=names,
+                        joint_positions=model.nominal_vector() + rng.normal(scale=0.1,
+                                                                            size=len(names)),
+                        joint_velocities=rng.normal(scale=1.0, size=len(names)))
+        osc.wbm.set_from_sample(s)
+        walker.stance_foot = rng.normal(scale=0.3, size=3)
+        walker.yaw = float(rng.uniform(-np.pi, np.pi))
+        x, ly = walker.sagittal_x_ly()
+        ref = walker.alip_state()
+        assert x == pytest.approx(ref[0], abs=1e-12)
+        assert ly == pytest.approx(ref[3], rel=1e-10, abs=1e-10)
+
+
+def test_touchdown_on_face_uses_the_resting_foot() -> None:
+    """A foot landing heel first on a lower tread (frame 3.7 cm up, measured) counts by where
+    it rests; a resting foot whose heel overhangs the nosing does not; without a resting pose
+    the first-contact frame decides."""
+    terrain_mod = pytest.importorskip("sim.terrain")
+    from controller_client.cli_walk import touchdown_on_face
+    from controller_client.walker import Touchdown
+
+    stairs = terrain_mod.make_terrain("stairs", rise_m=0.15, tread_m=0.5, n_steps=3,
+                                      direction="up_down")  # tread at z 0.30 on x 3.5-4.0
+    pitched = np.array([3.597, 0.3, 0.337])
+    td = Touchdown(7.674, "left", pitched, pitched.copy())
+    assert not touchdown_on_face(stairs, td)  # no resting pose: the first contact decides
+    td.settled_toe, td.settled_heel = np.array([3.684, 0.3, 0.30]), np.array([3.504, 0.3, 0.30])
+    assert touchdown_on_face(stairs, td)
+    assert not touchdown_on_face(stairs, td, at="first")
+    td.settled_toe, td.settled_heel = np.array([3.55, 0.3, 0.30]), np.array([3.37, 0.3, 0.30])
+    assert not touchdown_on_face(stairs, td)  # the heel 13 cm over the upper tread's nosing
+    # resting across the nosing at x 3.5: heel on the upper tread, toe on the lower one
+    td.settled_toe, td.settled_heel = np.array([3.56, 0.3, 0.30]), np.array([3.44, 0.3, 0.45])
+    assert bool(np.all(stairs.is_on_steppable_face(np.stack([td.settled_toe, td.settled_heel]),
+                                                   tol_m=0.02)))
+    assert not touchdown_on_face(stairs, td)
+    with pytest.raises(ValueError):
+        touchdown_on_face(stairs, td, at="middle")
