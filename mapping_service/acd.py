@@ -43,6 +43,7 @@ import shapely
 from shapely.geometry import LineString, MultiLineString, Polygon
 from shapely.geometry.polygon import orient
 
+from mapping_service._ring import hypot
 from mapping_service._ring import ring_next as _nxt
 from mapping_service._ring import ring_prev as _prv
 
@@ -710,69 +711,120 @@ def _small_tau_convex(v: np.ndarray, tau_m: float) -> np.ndarray | None:
     """Ring v (n, 2) without repeated vertices when it is tau-convex, else None (small rings).
 
     The test of the ACD loop (:func:`_drop_duplicates`, :func:`vertex_concavity`
-    of the reflex vertices against ``tau_m``) on Python floats: most pieces
-    and regions pass it, and at a few vertices NumPy's per-call cost is most
-    of the time. A ring with fewer than 3 distinct vertices comes back as it
-    is (the caller drops it).
+    of the reflex vertices against ``tau_m``), compiled
+    (:func:`_k_small_tau_convex`): most pieces and regions pass it, and at a
+    few vertices NumPy's per-call cost is most of the time. A ring with fewer
+    than 3 distinct vertices comes back as it is (the caller drops it).
     """
-    xs = v[:, 0].tolist()
-    ys = v[:, 1].tolist()
-    n = len(xs)
-    scale = max(max(xs) - min(xs), max(ys) - min(ys), 1e-12)
+    keep, status = _k_small_tau_convex(np.ascontiguousarray(v, dtype=np.float64), tau_m)
+    if status == 1:
+        return None
+    return v if keep.shape[0] == v.shape[0] else v[keep]
+
+
+@numba.njit(cache=True)
+def _k_small_tau_convex(v: np.ndarray, tau_m: float) -> tuple[np.ndarray, int]:
+    """(indices of the distinct vertices, 0 = tau-convex or degenerate / 1 = not)."""
+    n0 = v.shape[0]
+    xs = np.empty(n0)
+    ys = np.empty(n0)
+    for k in range(n0):
+        xs[k] = v[k, 0]
+        ys[k] = v[k, 1]
+    scale = _k_extent_floor(xs, ys)
     lim = 1e-12 * scale
-    keep = []
+    keep = np.empty(n0, dtype=np.int64)
+    n = 0
+    for k in range(n0):
+        k1 = k + 1 if k + 1 < n0 else 0
+        if hypot(xs[k] - xs[k1], ys[k] - ys[k1]) > lim:
+            keep[n] = k
+            n += 1
+    keep = keep[:n]
+    if n < 3:
+        return keep, 0
+    if n < n0:
+        wx = np.empty(n)
+        wy = np.empty(n)
+        for k in range(n):
+            wx[k] = xs[keep[k]]
+            wy[k] = ys[keep[k]]
+        xs = wx
+        ys = wy
+    s1 = _k_extent_floor(xs, ys)
+    scale2 = s1 * s1
+    n_reflex = 0
+    reflex = np.empty(n, dtype=np.int64)
     for k in range(n):
-        k1 = k + 1 if k + 1 < n else 0
-        if math.hypot(xs[k] - xs[k1], ys[k] - ys[k1]) > lim:
-            keep.append(k)
-    if len(keep) < n:
-        if len(keep) < 3:
-            return v[keep]
-        xs = [xs[k] for k in keep]
-        ys = [ys[k] for k in keep]
-        n = len(xs)
-        w = v[keep]
-    else:
-        w = v
-    scale2 = max(max(xs) - min(xs), max(ys) - min(ys), 1e-12) ** 2
-    reflex = []
-    for k in range(n):
-        kp = k - 1
+        kp = k - 1 if k > 0 else n - 1
         k1 = k + 1 if k + 1 < n else 0
         t = ((xs[k] - xs[kp]) * (ys[k1] - ys[k]) - (ys[k] - ys[kp]) * (xs[k1] - xs[k]))
         if t < -1e-12 * scale2:
-            reflex.append(k)
-    if not reflex:
-        return w
-    if n < 4:
-        return w  # vertex_concavity is zero below 4 vertices
-    hull = _monotone_chain(w)
-    if hull is None:
-        return w
-    hv = sorted(hull.tolist())
-    on_hull = set(hv)
-    m = len(hv)
+            reflex[n_reflex] = k
+            n_reflex += 1
+    if n_reflex == 0 or n < 4:
+        return keep, 0  # convex, or vertex_concavity is zero below 4 vertices
+    hull = _k_monotone_hull(xs, ys)
+    m = hull.shape[0]
+    if m == 0:
+        return keep, 0
+    hv = hull.copy()  # sorted by insertion (compiles far faster than np.sort)
+    for k in range(1, m):
+        x = hv[k]
+        i = k
+        while i > 0 and hv[i - 1] > x:
+            hv[i] = hv[i - 1]
+            i -= 1
+        hv[i] = x
+    on_hull = np.zeros(n, dtype=np.bool_)
+    for k in range(m):
+        on_hull[hv[k]] = True
     j = 0
-    for k in reflex:
-        if k in on_hull:
+    for r in range(n_reflex):
+        k = reflex[r]
+        if on_hull[k]:
             continue
         while j + 1 < m and hv[j + 1] <= k:
             j += 1
         if hv[j] <= k:
-            a, b = hv[j], hv[(j + 1) % m]
+            a = hv[j]
+            b = hv[(j + 1) % m]
         else:
-            a, b = hv[-1], hv[0]
-        ax, ay = xs[a], ys[a]
-        bx, by = xs[b], ys[b]
-        ex, ey = bx - ax, by - ay
+            a = hv[m - 1]
+            b = hv[0]
+        ax = xs[a]
+        ay = ys[a]
+        ex = xs[b] - ax
+        ey = ys[b] - ay
         ll = ex * ex + ey * ey
         t = ((xs[k] - ax) * ex + (ys[k] - ay) * ey) / ll if ll > 0 else 0.0
-        t = min(max(t, 0.0), 1.0)
+        if 0.0 > t:  # Python's min(max(t, 0.0), 1.0)
+            t = 0.0
+        if 1.0 < t:
+            t = 1.0
         dx = xs[k] - (ax + t * ex)
         dy = ys[k] - (ay + t * ey)
         if math.sqrt(dx * dx + dy * dy) > tau_m:
-            return None
-    return w
+            return keep, 1
+    return keep, 0
+
+
+@numba.njit(cache=True)
+def _k_extent_floor(xs: np.ndarray, ys: np.ndarray) -> float:
+    """``max(max(xs) - min(xs), max(ys) - min(ys), 1e-12)`` (Python's max: first of equals)."""
+    x0 = x1 = xs[0]
+    y0 = y1 = ys[0]
+    for k in range(1, xs.shape[0]):
+        x1 = xs[k] if xs[k] > x1 else x1
+        x0 = xs[k] if xs[k] < x0 else x0
+        y1 = ys[k] if ys[k] > y1 else y1
+        y0 = ys[k] if ys[k] < y0 else y0
+    e = x1 - x0
+    if y1 - y0 > e:
+        e = y1 - y0
+    if 1e-12 > e:
+        e = 1e-12
+    return e
 
 
 def _ring_area(v: np.ndarray) -> float:

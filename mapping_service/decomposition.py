@@ -36,6 +36,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import numba
 import numpy as np
 import shapely
 from shapely.geometry import Polygon
@@ -44,9 +45,17 @@ from shapely.geometry.polygon import orient
 from foothold_api.config import check_choice, check_nonnegative, check_positive
 from foothold_api.errors import ConfigError
 from foothold_api.messages import ConvexFoothold
+from mapping_service._ring import hypot
 from mapping_service._ring import ring_next as _nxt
 from mapping_service.acd import acd_rings
-from mapping_service.whittling import _SCALAR_MAX_VERTICES, _whittle_scalar, whittle, whittle_ring
+from mapping_service.whittling import (
+    _OK,
+    _SCALAR_MAX_VERTICES,
+    _k_whittle,
+    _whittle_scalar,
+    whittle,
+    whittle_ring,
+)
 
 __all__ = [
     "DecompositionConfig",
@@ -149,52 +158,104 @@ def clean_convex(v: np.ndarray, max_vertices: int = ConvexFoothold.MAX_VERTICES)
     Polygons with more than ``max_vertices`` corners are simplified by
     removing the corners whose removal loses the least area (a convex
     polygon with a corner removed stays convex and inside the original).
-    Returns an empty (0, 2) array for a degenerate polygon.
+    Returns an empty (0, 2) array for a degenerate polygon. Compiled
+    (:func:`_k_clean_convex`).
     """
     v = np.asarray(v, dtype=np.float64)
     if v.ndim != 2 or v.shape[0] < 3:
         return np.zeros((0, 2))
-    xs = v[:, 0].tolist()
-    ys = v[:, 1].tolist()
-    scale = max(max(xs) - min(xs), max(ys) - min(ys))
+    return _k_clean_convex(np.ascontiguousarray(v), int(max_vertices))
+
+
+@numba.njit(cache=True)
+def _k_whittle_clean(ring: np.ndarray, deepest: bool, max_vertices: int
+                     ) -> tuple[np.ndarray, bool, int]:
+    """:func:`clean_convex` of the repaired whittling of a hole-free ring (compiled path).
+
+    Returns (polygon (k, 2), raw output contained, status); a status other than
+    ``_OK`` (a flat ring, or a case for the array path) leaves the rest undefined.
+    """
+    out, _raw, contained, _cuts, _repairs, status = _k_whittle(ring, deepest, True)
+    if status != _OK:
+        return out, contained, status
+    if out.shape[0] < 3:
+        return np.zeros((0, 2)), contained, status
+    return _k_clean_convex(out, max_vertices), contained, status
+
+
+@numba.njit(cache=True)
+def _k_clean_convex(v: np.ndarray, max_vertices: int) -> np.ndarray:
+    """:func:`clean_convex` of a (k >= 3, 2) float64 ring."""
+    n = v.shape[0]
+    xs = np.empty(n)
+    ys = np.empty(n)
+    x0 = x1 = v[0, 0]
+    y0 = y1 = v[0, 1]
+    for k in range(n):
+        xs[k] = v[k, 0]
+        ys[k] = v[k, 1]
+        x1 = xs[k] if xs[k] > x1 else x1
+        x0 = xs[k] if xs[k] < x0 else x0
+        y1 = ys[k] if ys[k] > y1 else y1
+        y0 = ys[k] if ys[k] < y0 else y0
+    scale = y1 - y0 if y1 - y0 > x1 - x0 else x1 - x0
     if not scale > 0:
         return np.zeros((0, 2))
     tol = 1e-9 * scale
-    # Repeated corners first (a corner within tol of its successor goes), then straight
-    # ones; lists of floats: the polygons have a handful of corners.
-    n = len(xs)
-    keep = [k for k in range(n)
-            if math.hypot(xs[k + 1 if k + 1 < n else 0] - xs[k],
-                          ys[k + 1 if k + 1 < n else 0] - ys[k]) > tol]
-    xs = [xs[k] for k in keep]
-    ys = [ys[k] for k in keep]
-    for _ in range(len(xs) + 1):
-        n = len(xs)
+    # Repeated corners first (a corner within tol of its successor goes), then straight ones.
+    m = 0
+    for k in range(n):
+        k1 = k + 1 if k + 1 < n else 0
+        if hypot(xs[k1] - xs[k], ys[k1] - ys[k]) > tol:
+            xs[m] = xs[k]
+            ys[m] = ys[k]
+            m += 1
+    n = m
+    cross = np.empty(n)
+    straight = np.zeros(n, dtype=np.bool_)
+    for _ in range(n + 1):
         if n < 3:
             return np.zeros((0, 2))
-        cross = [0.0] * n
-        straight = []
+        any_straight = False
         for k in range(n):
+            kp = k - 1 if k > 0 else n - 1
             k1 = k + 1 if k + 1 < n else 0
-            e1x, e1y = xs[k] - xs[k - 1], ys[k] - ys[k - 1]
-            e2x, e2y = xs[k1] - xs[k], ys[k1] - ys[k]
+            e1x = xs[k] - xs[kp]
+            e1y = ys[k] - ys[kp]
+            e2x = xs[k1] - xs[k]
+            e2y = ys[k1] - ys[k]
             cr = e1x * e2y - e1y * e2x
             cross[k] = cr
-            if abs(cr) <= tol * (math.hypot(e1x, e1y) + math.hypot(e2x, e2y)):
-                straight.append(k)
-        if straight:
-            drop = set(straight)
-            xs = [xs[k] for k in range(n) if k not in drop]
-            ys = [ys[k] for k in range(n) if k not in drop]
+            st = abs(cr) <= tol * (hypot(e1x, e1y) + hypot(e2x, e2y))
+            straight[k] = st
+            any_straight = any_straight or st
+        if any_straight:
+            m = 0
+            for k in range(n):
+                if not straight[k]:
+                    xs[m] = xs[k]
+                    ys[m] = ys[k]
+                    m += 1
+            n = m
         elif n > max_vertices:
-            # Triangle area lost by removing each corner.
-            k = min(range(n), key=lambda i: abs(cross[i]))
-            del xs[k], ys[k]
+            # Triangle area lost by removing each corner: the first smallest goes.
+            kmin = 0
+            for k in range(1, n):
+                if abs(cross[k]) < abs(cross[kmin]):
+                    kmin = k
+            for k in range(kmin, n - 1):
+                xs[k] = xs[k + 1]
+                ys[k] = ys[k + 1]
+            n -= 1
         else:
             break
-    if len(xs) < 3:
+    if n < 3:
         return np.zeros((0, 2))
-    return np.column_stack([xs, ys])
+    out = np.empty((n, 2))
+    for k in range(n):
+        out[k, 0] = xs[k]
+        out[k, 1] = ys[k]
+    return out
 
 
 def _polygon_parts(geom: object) -> list[Polygon]:
@@ -243,7 +304,17 @@ def decompose_polygon_detailed(poly: Polygon, config: DecompositionConfig,
         elif (id(piece) in positive and cfg.whittle_normalisation == "linear"
               and piece.shape[0] <= _SCALAR_MAX_VERTICES):
             # An ACD ring (finite, CCW, its area just computed): whittle_ring's checks
-            # hold, so straight to its scalar path.
+            # hold, so straight to the compiled whittling and cleaning in one call.
+            v, contained, status = _k_whittle_clean(np.ascontiguousarray(piece),
+                                                    cfg.whittle_order == "deepest",
+                                                    ConvexFoothold.MAX_VERTICES)
+            if status == _OK:
+                raw_bad += not contained
+                if v.shape[0] >= 3 and _area(v) >= max(cfg.min_foothold_area_m2, 1e-12):
+                    v.setflags(write=False)  # may be shared across frames (RegionCache)
+                    convex.append(v)
+                continue
+            # Degenerate or a rare case of the array path: the checked route below.
             r = _whittle_scalar(piece, cfg.whittle_order, True)
         else:
             r = whittle_ring(piece, normalisation=cfg.whittle_normalisation,
