@@ -339,31 +339,9 @@ def steppability(
     res = float(resolution_m)
     # Covariance of (u, v, z) over a full window: diag(s, s) in xy, u and v in metres.
     s = res * res * (k * k - 1) / 12.0
-    # In place where a temporary is not needed again (the same operations and order).
-    a = mu * res
-    b = mv * res
-    c = np.subtract(sq, np.multiply(mean, mean), out=sq)
-    np.maximum(c, 0.0, out=c)
-    half = 0.5 * (s + c)
-    aa = a * a
-    bb = b * b
-    t = np.subtract(c, s, out=mu)
-    t *= 0.5
-    np.square(t, out=t)
-    t += aa
-    t += bb
-    lam = np.subtract(half, np.sqrt(t, out=t), out=half)
-    np.maximum(lam, 0.0, out=lam)
-    # Eigenvector (a, b, lam - s): see the module docstring.
-    nz = s - lam
-    aa += bb  # a * a + b * b
-    nrm = np.add(aa, np.multiply(nz, nz, out=bb), out=aa)
-    np.sqrt(nrm, out=nrm)
-    inv_n = np.divide(1.0, nrm, out=np.zeros_like(nrm), where=nrm > 0)
-    # Upward unit eigenvector: -(a, b, lam - s) / |.|; its z is the inclination's cosine.
-    nx = -a * inv_n
-    ny = -b * inv_n
-    cos_incl = nz * inv_n
+    # Per cell in one compiled pass: the closed-form eigenpair (see the module docstring)
+    # and the upward unit normal -(a, b, lam - s) / |.|, whose z is cos(inclination).
+    a, b, lam, nz, nx, ny, cos_incl = _k_local_planes(mean, mu, mv, sq, res, s)
 
     curv = None
     relax = 1.0
@@ -393,18 +371,12 @@ def steppability(
         strict = safe.copy()
         safe |= prev & passes(relax)
 
-    jump = np.zeros(z.shape, dtype=bool)
-    if cfg.max_step_m > 0:
-        d = np.asarray(step_heights, dtype=np.float64)
-        _mark_pairs(jump, np.abs(np.diff(d, axis=0)) > cfg.max_step_m,
-                    np.abs(np.diff(d, axis=1)) > cfg.max_step_m)
-    crease = np.zeros(z.shape, dtype=bool)
-    if cfg.max_normal_change_deg > 0:
-        nzz = cos_incl
-        cos_lim = math.cos(math.radians(cfg.max_normal_change_deg))
-        dot_x = nx[1:] * nx[:-1] + ny[1:] * ny[:-1] + nzz[1:] * nzz[:-1]
-        dot_y = nx[:, 1:] * nx[:, :-1] + ny[:, 1:] * ny[:, :-1] + nzz[:, 1:] * nzz[:, :-1]
-        _mark_pairs(crease, dot_x < cos_lim, dot_y < cos_lim)
+    # Both cells of a 4-neighbour pair across a jump (> max_step_m) or a crease (normals
+    # more than max_normal_change_deg apart); either test off at 0.
+    jump, crease = _k_jump_crease(
+        np.ascontiguousarray(step_heights, dtype=np.float64), nx, ny, cos_incl,
+        float(cfg.max_step_m), math.cos(math.radians(cfg.max_normal_change_deg)),
+        cfg.max_step_m > 0, cfg.max_normal_change_deg > 0)
     safe &= ~(jump | crease)
     safe &= np.asarray(valid, dtype=bool)
     if cfg.edge_recovery_cells > 0:
@@ -422,6 +394,81 @@ def steppability(
         kern = np.ones((cfg.opening_cells, cfg.opening_cells), np.uint8)
         safe = cv2.morphologyEx(safe.astype(np.uint8), cv2.MORPH_OPEN, kern).astype(bool)
     return Steppability(cos_incl, lam, nx, ny, curv, jump, crease, safe)
+
+
+@numba.njit(cache=True)
+def _k_local_planes(mean: np.ndarray, mu: np.ndarray, mv: np.ndarray, sq: np.ndarray,
+                    res: float, s: float):
+    """Window plane of every cell from its moments (all (H, W)), compiled.
+
+    ``a, b`` (the z-u and z-v covariances), the smallest eigenvalue ``lam``,
+    ``nz = s - lam`` and the upward unit normal (nx, ny, cos_incl), each cell
+    by the formulas and in the order of the whole-map NumPy expressions of
+    rounds 1-4 (``np.maximum``'s choice of the first argument at equality
+    included), so the same doubles.
+    """
+    h, w = mean.shape
+    a = np.empty((h, w))
+    b = np.empty((h, w))
+    lam = np.empty((h, w))
+    nz = np.empty((h, w))
+    nx = np.empty((h, w))
+    ny = np.empty((h, w))
+    cz = np.empty((h, w))
+    for i in range(h):
+        for j in range(w):
+            ai = mu[i, j] * res
+            bi = mv[i, j] * res
+            c = sq[i, j] - mean[i, j] * mean[i, j]
+            if not (c >= 0.0 or math.isnan(c)):
+                c = 0.0
+            half = 0.5 * (s + c)
+            aa = ai * ai
+            bb = bi * bi
+            t = (c - s) * 0.5
+            t = t * t
+            t += aa
+            t += bb
+            li = half - math.sqrt(t)
+            if not (li >= 0.0 or math.isnan(li)):
+                li = 0.0
+            zi = s - li
+            nrm = math.sqrt((aa + bb) + zi * zi)
+            inv_n = 1.0 / nrm if nrm > 0 else 0.0
+            a[i, j] = ai
+            b[i, j] = bi
+            lam[i, j] = li
+            nz[i, j] = zi
+            nx[i, j] = -ai * inv_n
+            ny[i, j] = -bi * inv_n
+            cz[i, j] = zi * inv_n
+    return a, b, lam, nz, nx, ny, cz
+
+
+@numba.njit(cache=True)
+def _k_jump_crease(d: np.ndarray, nx: np.ndarray, ny: np.ndarray, nzz: np.ndarray,
+                   max_step_m: float, cos_lim: float, test_jump: bool, test_crease: bool
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Cells of 4-neighbour pairs with ``|d - d'| > max_step_m`` (jump) or normals whose dot
+    product is below ``cos_lim`` (crease); (H, W) bool each."""
+    h, w = d.shape
+    jump = np.zeros((h, w), dtype=np.bool_)
+    crease = np.zeros((h, w), dtype=np.bool_)
+    for i in range(h):
+        for j in range(w):
+            for di, dj in ((1, 0), (0, 1)):
+                i2 = i + di
+                j2 = j + dj
+                if i2 >= h or j2 >= w:
+                    continue
+                if test_jump and abs(d[i2, j2] - d[i, j]) > max_step_m:
+                    jump[i, j] = True
+                    jump[i2, j2] = True
+                if test_crease and (nx[i2, j2] * nx[i, j] + ny[i2, j2] * ny[i, j]
+                                    + nzz[i2, j2] * nzz[i, j]) < cos_lim:
+                    crease[i, j] = True
+                    crease[i2, j2] = True
+    return jump, crease
 
 
 def recover_edge_cells(
@@ -611,14 +658,6 @@ def _k_recover_edge_cells(safe: np.ndarray, z: np.ndarray, plane_height: np.ndar
             su[i, j] = b_su[i, j]
             sv[i, j] = b_sv[i, j]
     return out
-
-
-def _mark_pairs(out: np.ndarray, along_rows: np.ndarray, along_cols: np.ndarray) -> None:
-    """Set both cells of every flagged 4-neighbour pair in ``out`` (H, W)."""
-    out[:-1] |= along_rows
-    out[1:] |= along_rows
-    out[:, :-1] |= along_cols
-    out[:, 1:] |= along_cols
 
 
 def shift_mask(mask: np.ndarray, di: int, dj: int) -> np.ndarray:
