@@ -835,6 +835,82 @@ class _Geometry:
         return q
 
 
+@functools.lru_cache(maxsize=16)
+def _row_pairs(m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Every pair ``(i, k)``, ``i < k < m``, of a polygon's rows (cached)."""
+    i, k = np.triu_indices(m, 1)
+    i.setflags(write=False)
+    k.setflags(write=False)
+    return i, k
+
+
+def _child_by_projection(prob: CondensedMIQP, j: int, a: int, z_unc: np.ndarray,
+                         root_cost: float) -> tuple[np.ndarray, float] | None:
+    """QP of "step ``j`` on foothold ``a``" below an unconstrained root, or None.
+
+    Without the general rows, the child minimises ``1/2 z'Hz + f'z`` with
+    step ``j``'s xy ``p`` in polygon ``a``; over the other variables that is
+    ``root_cost + 1/2 (p - p*)' S_j^-1 (p - p*)`` (``p* = z_unc[p_cols[j]]``,
+    ``S_j = E_j H^-1 E_j'``) at ``z = z_unc + H^-1 E_j' S_j^-1 (p - p*)``.
+    The minimiser over the polygon is ``p*`` itself, the projection onto one
+    row's line, or the intersection of two rows, whichever of those that lies
+    in the polygon (within ``primal_tol``) costs least: every candidate is
+    feasible and the minimiser is one of them, so this is exact. When ``z``
+    also meets the simple bounds and general rows it is the child QP's
+    (unique) minimiser; otherwise None (the caller asks DAQP).
+    """
+    lo, hi = prob._row_start_list[a], prob._row_start_list[a + 1]
+    F, c = prob.Fs[lo:hi], prob.cs[lo:hi]
+    m = hi - lo
+    X = prob._h_solves()
+    c0 = int(prob.p_cols[j, 0])
+    Xj = X[:, 1 + 2 * j:3 + 2 * j]  # H^-1 E_j'  (nz, 2)
+    Sj = Xj[c0:c0 + 2]  # E_j H^-1 E_j'  (2, 2)
+    ps = z_unc[c0:c0 + 2]
+    tol = prob.primal_tol
+    # Candidates: the projections onto each row's line, the pairwise intersections, p*.
+    ii, kk = _row_pairs(m)
+    cand = np.empty((m + ii.shape[0] + 1, 2))
+    r = F @ ps
+    r -= c
+    SF = F @ Sj  # rows S_j a (S_j symmetric)
+    aSa = np.add.reduce(SF * F, axis=1)
+    np.multiply(SF, (r / aSa)[:, None], out=cand[:m])
+    np.subtract(ps, cand[:m], out=cand[:m])
+    Fi, Fk = F[ii], F[kk]
+    det = Fi[:, 0] * Fk[:, 1] - Fi[:, 1] * Fk[:, 0]
+    ok = np.abs(det) > 1e-12
+    det[~ok] = 1.0
+    ci, ck = c[ii], c[kk]
+    cand[m:-1, 0] = (Fk[:, 1] * ci - Fi[:, 1] * ck) / det
+    cand[m:-1, 1] = (Fi[:, 0] * ck - Fk[:, 0] * ci) / det
+    cand[-1] = ps
+    viol = np.maximum.reduce(cand @ F.T - c, axis=1)
+    feasible = viol <= tol
+    feasible[m:-1] &= ok
+    if not feasible.any():
+        return None
+    d = cand[feasible] - ps
+    w = _solve2(Sj, d)
+    q = np.add.reduce(d * w, axis=1)
+    best = int(np.argmin(q))
+    z = Xj @ w[best]
+    z += z_unc
+    if not prob.satisfies_general_rows(z):
+        return None
+    return z, root_cost + 0.5 * float(q[best])
+
+
+def _solve2(S: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """Rows of ``d`` (k, 2) multiplied by ``S^-1`` for a symmetric positive-definite 2x2 ``S``."""
+    (s00, s01), (_, s11) = S.tolist()
+    inv_det = 1.0 / (s00 * s11 - s01 * s01)
+    out = np.empty_like(d)
+    out[:, 0] = (s11 * d[:, 0] - s01 * d[:, 1]) * inv_det
+    out[:, 1] = (s00 * d[:, 1] - s01 * d[:, 0]) * inv_det
+    return out
+
+
 def solve_bnb(
     prob: CondensedMIQP,
     *,
@@ -954,7 +1030,8 @@ def solve_bnb(
     # easy terrain): one Cholesky solve, and no DAQP set-up at all if it also closes.
     z_unc = prob.unconstrained_minimiser()
     z_root: np.ndarray | None
-    if prob.satisfies_general_rows(z_unc):
+    root_unconstrained = prob.satisfies_general_rows(z_unc)
+    if root_unconstrained:
         extra_qps += 1
         # At -H^-1 f the objective is r + f' z / 2.
         z_root, root_cost = z_unc, prob.r + 0.5 * float(prob.f @ z_unc)
@@ -1000,7 +1077,7 @@ def solve_bnb(
         # Children start DAQP from this node's working set (it stays valid: a child only
         # adds rows).
         nonlocal counter
-        warm = node_solver().last_working_set
+        warm = made[0].last_working_set if made else None
         limit = cutoff()
         free = [j for j in range(S) if assign[j] < 0]
         geo = geometry()
@@ -1066,6 +1143,23 @@ def solve_bnb(
         is_leaf = -1 not in assign
         if is_leaf and assign in solved_leaves:
             continue
+        if root_unconstrained and not is_leaf and parent == unassigned:
+            # A child of the unconstrained root: its QP is the root's minimiser moved by one
+            # step's projection onto the foothold (no DAQP model needed) whenever that point
+            # also meets the general rows; it is kept when it closes or is pruned.
+            proj = _child_by_projection(prob, j, children[pos][1], z_root, root_cost)
+            if proj is not None:
+                z, cost = proj
+                if cost >= limit:
+                    extra_qps += 1
+                    continue
+                full = completion(assign, z)
+                if full is not None:
+                    extra_qps += 1
+                    best_z, best_a, best = z, tuple(full), cost
+                    limit = cutoff()
+                    continue
+                # It branches: solve it with DAQP for the multipliers and working set.
         if is_leaf:
             z, cost = node_solver().solve_exact_leaf(assign, warm, cutoff=limit)
         else:

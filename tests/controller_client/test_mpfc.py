@@ -533,3 +533,38 @@ def test_child_bounds_never_exceed_the_child_qp(n_footholds: int) -> None:
                         n_tighter += 1
     assert n_checked >= 500
     assert n_tighter >= 20  # the multipliers really tighten some keys
+
+
+@pytest.mark.parametrize("n_footholds", [5, 15])
+def test_root_child_projection_matches_daqp(n_footholds: int) -> None:
+    """The projection that solves a child of the unconstrained root equals DAQP's child QP."""
+    from controller_client.mpfc_bnb import _child_by_projection, _NodeSolver
+
+    mpfc = MPFC(PARAMS)
+    n_projected = n_declined = 0
+    for inst in random_instances(n_footholds, 30, seed=61):
+        prob = mpfc.build_problem(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
+                                  inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
+        miqp = condense(prob).miqp
+        z_unc = miqp.unconstrained_minimiser()
+        if not miqp.satisfies_general_rows(z_unc):
+            continue
+        root_cost = miqp.objective(z_unc)
+        solver = _NodeSolver(miqp)
+        S, nf = miqp.n_steps, miqp.n_footholds
+        for j in range(S):
+            for a in range(nf):
+                child = tuple(a if jj == j else -1 for jj in range(S))
+                z_ref, cost_ref = solver.solve(child)
+                got = _child_by_projection(miqp, j, a, z_unc, root_cost)
+                if got is None:
+                    n_declined += 1
+                    continue
+                n_projected += 1
+                z, cost = got
+                assert z_ref is not None  # the projection found a feasible point
+                assert cost == pytest.approx(cost_ref, rel=1e-9, abs=1e-9)
+                assert cost == pytest.approx(miqp.objective(z), rel=1e-9, abs=1e-9)
+                np.testing.assert_allclose(z, z_ref, atol=1e-9)
+    assert n_projected >= 100
+    assert n_declined >= 5  # the general rows (CoM box, no crossing) decline some
