@@ -1246,6 +1246,8 @@ def _split_planes(
     first of equal counts in increasing key order, as ``np.unique`` of the
     remaining keys would give.
     """
+    pts = np.ascontiguousarray(pts, dtype=np.float64)
+    nrm = np.ascontiguousarray(nrm, dtype=np.float64)
     remaining = np.ones(pts.shape[0], dtype=bool)
     cos_lim = math.cos(math.radians(10.0))
     out: list[tuple[np.ndarray, np.ndarray, float, float]] = []
@@ -1254,40 +1256,136 @@ def _split_planes(
            + np.round(nrm[:, 1] / 0.05).astype(np.int64)) * 1_000_003 \
         + np.round(b_all / 0.02).astype(np.int64)
     _, inv = np.unique(key, return_inverse=True)
-    inv = inv.ravel()
+    inv = inv.ravel().astype(np.int64)
     n_bins = int(inv.max()) + 1 if inv.size else 0
     counts = np.bincount(inv, minlength=n_bins)
     n_left = pts.shape[0]
+    no_cells = np.zeros(0, dtype=np.int64)
     for _ in range(4 * cfg.max_planes_per_region):
         if len(out) >= cfg.max_planes_per_region or n_left < min_cells:
             break
-        seed = np.flatnonzero((inv == int(np.argmax(counts))) & remaining)
+        seed = _k_bin_cells(inv, int(np.argmax(counts)), remaining)
         if seed.size < 3:
-            remaining[seed] = False
-            counts -= np.bincount(inv.take(seed), minlength=n_bins)
-            n_left -= seed.size
+            n_left = _k_remove_cells(inv, seed, no_cells, remaining, counts)
             continue
-        n, b, _ = _fit_plane(pts[seed])
+        n, b = _plane_of_cells(pts, seed)
         inl = seed
         for _refit in range(2):
-            # Over all cells, then restricted to the remaining ones (the same values per
-            # cell as on the gathered rows, without gathering them).
-            ok = (np.abs(pts @ n - b) < cfg.max_plane_error_m) & (nrm @ n > cos_lim)
-            ok &= remaining
-            inl = np.flatnonzero(ok)
+            inl = _k_plane_inliers(pts, nrm, remaining, n, b, cfg.max_plane_error_m, cos_lim)
             if inl.size < 3:
                 break
-            n, b, _ = _fit_plane(pts[inl])
-        gone = np.zeros(remaining.shape, dtype=bool)
-        gone[seed] = True
+            n, b = _plane_of_cells(pts, inl)
         if inl.size >= min_cells:
-            rms = float(np.sqrt(np.mean((pts[inl] @ n - b) ** 2)))
-            out.append((inl, n, b, rms))
-            gone[inl] = True
-        remaining &= ~gone
-        counts -= np.bincount(inv[gone], minlength=n_bins)
-        n_left = int(np.count_nonzero(remaining))
+            out.append((inl, n, b, _k_plane_rms(pts, inl, n, b)))
+            n_left = _k_remove_cells(inv, seed, inl, remaining, counts)
+        else:
+            n_left = _k_remove_cells(inv, seed, no_cells, remaining, counts)
     return out
+
+
+def _plane_of_cells(pts: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, float]:
+    """PCA plane (upward unit normal, offset) of the points pts[idx] (:func:`_fit_plane`).
+
+    The centred covariance comes from one compiled pass (sequential sums, where
+    ``_fit_plane`` gathers the rows and multiplies ``q.T @ q`` in BLAS): the
+    same plane up to rounding, about 1e-16 in the normal.
+    """
+    c, cov = _k_centred_moments(pts, idx)
+    _, v = np.linalg.eigh(cov)
+    n = v[:, 0]
+    if n[2] < 0:
+        n = -n
+    return n, float(n @ c)
+
+
+@numba.njit(cache=True)
+def _k_bin_cells(inv: np.ndarray, bin_k: int, remaining: np.ndarray) -> np.ndarray:
+    """Indices of the remaining cells in histogram bin ``bin_k``, increasing."""
+    out = np.empty(inv.shape[0], dtype=np.int64)
+    m = 0
+    for i in range(inv.shape[0]):
+        if inv[i] == bin_k and remaining[i]:
+            out[m] = i
+            m += 1
+    return out[:m].copy()
+
+
+@numba.njit(cache=True)
+def _k_centred_moments(pts: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Mean (3,) of pts[idx] (N, 3) and the covariance (3, 3) of the centred points."""
+    m = idx.shape[0]
+    c = np.zeros(3)
+    for r in range(m):
+        i = idx[r]
+        for k in range(3):
+            c[k] += pts[i, k]
+    for k in range(3):
+        c[k] /= m
+    cov = np.zeros((3, 3))
+    for r in range(m):
+        i = idx[r]
+        q0 = pts[i, 0] - c[0]
+        q1 = pts[i, 1] - c[1]
+        q2 = pts[i, 2] - c[2]
+        cov[0, 0] += q0 * q0
+        cov[0, 1] += q0 * q1
+        cov[0, 2] += q0 * q2
+        cov[1, 1] += q1 * q1
+        cov[1, 2] += q1 * q2
+        cov[2, 2] += q2 * q2
+    cov[1, 0] = cov[0, 1]
+    cov[2, 0] = cov[0, 2]
+    cov[2, 1] = cov[1, 2]
+    for a in range(3):
+        for b in range(3):
+            cov[a, b] /= m
+    return c, cov
+
+
+@numba.njit(cache=True)
+def _k_plane_inliers(pts: np.ndarray, nrm: np.ndarray, remaining: np.ndarray, n: np.ndarray,
+                     b: float, max_error_m: float, cos_lim: float) -> np.ndarray:
+    """Remaining cells within ``max_error_m`` of ``n . p = b`` whose normal is within the
+    angle of ``cos_lim`` of ``n``; indices, increasing."""
+    out = np.empty(pts.shape[0], dtype=np.int64)
+    m = 0
+    for i in range(pts.shape[0]):
+        if not remaining[i]:
+            continue
+        d = pts[i, 0] * n[0] + pts[i, 1] * n[1] + pts[i, 2] * n[2] - b
+        if abs(d) < max_error_m and (nrm[i, 0] * n[0] + nrm[i, 1] * n[1]
+                                     + nrm[i, 2] * n[2]) > cos_lim:
+            out[m] = i
+            m += 1
+    return out[:m].copy()
+
+
+@numba.njit(cache=True)
+def _k_plane_rms(pts: np.ndarray, idx: np.ndarray, n: np.ndarray, b: float) -> float:
+    """RMS distance of pts[idx] to the plane ``n . p = b``."""
+    s = 0.0
+    for r in range(idx.shape[0]):
+        i = idx[r]
+        d = pts[i, 0] * n[0] + pts[i, 1] * n[1] + pts[i, 2] * n[2] - b
+        s += d * d
+    return math.sqrt(s / idx.shape[0])
+
+
+@numba.njit(cache=True)
+def _k_remove_cells(inv: np.ndarray, seed: np.ndarray, inl: np.ndarray, remaining: np.ndarray,
+                    counts: np.ndarray) -> int:
+    """Take the cells seed and inl out of ``remaining`` and their bins' counts (in place);
+    the number of cells left."""
+    for idx in (seed, inl):
+        for r in range(idx.shape[0]):
+            i = idx[r]
+            if remaining[i]:
+                remaining[i] = False
+                counts[inv[i]] -= 1
+    left = 0
+    for i in range(remaining.shape[0]):
+        left += remaining[i]
+    return left
 
 
 def extract_regions(
