@@ -859,6 +859,90 @@ def _lattice_rings(contours: tuple, lat: np.ndarray) -> tuple[np.ndarray, np.nda
     return np.column_stack([p[keep], q[keep]]).astype(np.float64), rid[keep]
 
 
+@numba.njit(cache=True)
+def _k_single_ring(comp: np.ndarray) -> tuple[np.ndarray, bool]:
+    """Corners of the boundary of a cell set (h, w) bool as lattice (row, col) points.
+
+    Cell (i, j) spans the corners (i, j)..(i + 1, j + 1); corner (r, c) is
+    lattice point (2 r + 1, 2 c + 1), the numbering of :func:`_component_outline`.
+    The walk starts at the top-left corner of the first cell in raster order and
+    goes down its left edge with the cells on its right-hand side (in (row,
+    col)), turning at every corner: the start and direction of OpenCV's outer
+    border trace on the dilated lattice, so the same ring as
+    :func:`_lattice_ring_list` gives. Returns (ring (m, 2), True) when that ring
+    is the set's whole boundary (one 4-connected set without holes: the walk
+    covers every boundary edge; the set must have no corner-only contacts),
+    else (empty, False).
+    """
+    h, w = comp.shape
+    edges = 0
+    i0 = -1
+    j0 = -1
+    for i in range(h):
+        for j in range(w):
+            if not comp[i, j]:
+                continue
+            if i0 < 0:
+                i0 = i
+                j0 = j
+            edges += 4
+            if i > 0 and comp[i - 1, j]:
+                edges -= 1
+            if i + 1 < h and comp[i + 1, j]:
+                edges -= 1
+            if j > 0 and comp[i, j - 1]:
+                edges -= 1
+            if j + 1 < w and comp[i, j + 1]:
+                edges -= 1
+    empty = np.zeros((0, 2))
+    if i0 < 0:
+        return empty, False
+    out = np.empty((edges + 1, 2))
+    m = 0
+    r = i0
+    c = j0
+    # Arriving at the start along the top edge of its cell, moving left.
+    dr = 0
+    dc = -1
+    steps = 0
+    while True:
+        # The two cells ahead of corner (r, c) in direction (dr, dc): on the inside
+        # (sr, sc) = (-dc, dr) and on the outside.
+        sr = -dc
+        sc = dr
+        ai = r + (dr + sr - 1) // 2
+        aj = c + (dc + sc - 1) // 2
+        bi = r + (dr - sr - 1) // 2
+        bj = c + (dc - sc - 1) // 2
+        a_in = 0 <= ai < h and 0 <= aj < w and comp[ai, aj]
+        b_in = 0 <= bi < h and 0 <= bj < w and comp[bi, bj]
+        if b_in:
+            ndr = -sr  # turn to the outside
+            ndc = -sc
+        elif a_in:
+            ndr = dr
+            ndc = dc
+        else:
+            ndr = sr  # turn to the inside
+            ndc = sc
+        if ndr != dr or ndc != dc:
+            out[m, 0] = 2.0 * r + 1.0
+            out[m, 1] = 2.0 * c + 1.0
+            m += 1
+        dr = ndr
+        dc = ndc
+        r += dr
+        c += dc
+        steps += 1
+        if r == i0 and c == j0:
+            break
+        if steps > edges:
+            return empty, False
+    if steps != edges:
+        return empty, False
+    return out[:m].copy(), True
+
+
 def _component_outline(
     comp: np.ndarray, i0: int, j0: int, geometry: GridGeometry, contact_free: bool = False
 ) -> Polygon | MultiPolygon | None:
@@ -874,6 +958,15 @@ def _component_outline(
     :func:`_break_diagonal_contacts`): a single traced ring then has no
     pinch point and is simple, so its validity test is skipped.
     """
+    if contact_free:
+        # One 4-connected set without holes (the usual tread): its ring by a compiled
+        # corner walk, the ring OpenCV's trace gives below (tested), without the lattice.
+        pq, single = _k_single_ring(np.ascontiguousarray(comp, dtype=np.bool_))
+        if single:
+            ij = np.empty_like(pq)
+            ij[:, 0] = i0 + (pq[:, 0] - 2.0) * 0.5
+            ij[:, 1] = j0 + (pq[:, 1] - 2.0) * 0.5
+            return shapely.polygons(geometry.index_to_xy(ij))
     h, w = comp.shape
     lat = np.zeros((2 * h + 3, 2 * w + 3), np.uint8)
     lat[2:-1:2, 2:-1:2] = comp
@@ -885,7 +978,7 @@ def _component_outline(
         return None
     hier = hier[0]
     if len(contours) == 1:
-        # One ring (the usual tread): a loop over its few corners, no ring bookkeeping.
+        # One ring: a loop over its few corners, no ring bookkeeping.
         pq = _lattice_ring_list(contours[0], lat)
         if pq.shape[0] < 3:
             return None

@@ -711,3 +711,31 @@ def test_extract_regions_outlines_are_valid_without_checks(seed: int) -> None:
         assert not (contact_free and (np.any(a & d & ~b & ~c) or np.any(b & c & ~a & ~d)))
         assert out is not None and shp.is_valid(out)
         assert out.area == pytest.approx(comp.sum() * RES * RES, rel=1e-12)
+
+
+def test_compiled_single_ring_walk_gives_the_opencv_trace_ring() -> None:
+    """The corner walk of a contact-free cell set gives the ring of the OpenCV trace
+    (same start, direction and corners) when the set is one ring, and declines otherwise."""
+    import cv2
+
+    import mapping_service.segmentation as seg
+
+    rng = np.random.default_rng(47)
+    n_single = n_other = 0
+    for _ in range(1500):
+        h, w = (int(v) for v in rng.integers(1, 14, 2))
+        m = seg._break_diagonal_contacts(rng.random((h, w)) < rng.uniform(0.3, 0.95))
+        if not m.any():
+            continue
+        pq, single = seg._k_single_ring(np.ascontiguousarray(m))
+        lat = np.zeros((2 * h + 3, 2 * w + 3), np.uint8)
+        lat[2:-1:2, 2:-1:2] = m
+        lat = cv2.dilate(lat, np.ones((3, 3), np.uint8))
+        contours, _ = cv2.findContours(lat, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+        assert single == (len(contours) == 1)
+        if single:
+            np.testing.assert_array_equal(pq, seg._lattice_ring_list(contours[0], lat))
+            n_single += 1
+        else:
+            n_other += 1
+    assert n_single > 200 and n_other > 200
