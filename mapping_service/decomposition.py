@@ -168,22 +168,6 @@ def clean_convex(v: np.ndarray, max_vertices: int = ConvexFoothold.MAX_VERTICES)
 
 
 @numba.njit(cache=True)
-def _k_whittle_clean(ring: np.ndarray, deepest: bool, max_vertices: int
-                     ) -> tuple[np.ndarray, bool, int]:
-    """:func:`clean_convex` of the repaired whittling of a hole-free ring (compiled path).
-
-    Returns (polygon (k, 2), raw output contained, status); a status other than
-    ``_OK`` (a flat ring, or a case for the array path) leaves the rest undefined.
-    """
-    out, _raw, contained, _cuts, _repairs, status = _k_whittle(ring, deepest, True)
-    if status != _OK:
-        return out, contained, status
-    if out.shape[0] < 3:
-        return np.zeros((0, 2)), contained, status
-    return _k_clean_convex(out, max_vertices), contained, status
-
-
-@numba.njit(cache=True)
 def _k_clean_convex(v: np.ndarray, max_vertices: int) -> np.ndarray:
     """:func:`clean_convex` of a (k >= 3, 2) float64 ring."""
     n = v.shape[0]
@@ -304,12 +288,13 @@ def decompose_polygon_detailed(poly: Polygon, config: DecompositionConfig,
         elif (id(piece) in positive and cfg.whittle_normalisation == "linear"
               and piece.shape[0] <= _SCALAR_MAX_VERTICES):
             # An ACD ring (finite, CCW, its area just computed): whittle_ring's checks
-            # hold, so straight to the compiled whittling and cleaning in one call.
-            v, contained, status = _k_whittle_clean(np.ascontiguousarray(piece),
-                                                    cfg.whittle_order == "deepest",
-                                                    ConvexFoothold.MAX_VERTICES)
+            # hold, so straight to the compiled whittling and cleaning.
+            w, _raw, contained, _c, _r, status = _k_whittle(
+                np.ascontiguousarray(piece), cfg.whittle_order == "deepest", True)
             if status == _OK:
                 raw_bad += not contained
+                v = (_k_clean_convex(w, ConvexFoothold.MAX_VERTICES) if w.shape[0] >= 3
+                     else w)
                 if v.shape[0] >= 3 and _area(v) >= max(cfg.min_foothold_area_m2, 1e-12):
                     v.setflags(write=False)  # may be shared across frames (RegionCache)
                     convex.append(v)
