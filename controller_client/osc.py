@@ -747,8 +747,12 @@ class WholeBodyModel:
         return np.asarray(self.data.acom[0]).copy()
 
     def angular_momentum_about(self, point: np.ndarray) -> np.ndarray:
-        """(3,) whole-body angular momentum about a world point, kg m^2/s."""
-        pin.computeCentroidalMomentum(self.model, self.data, self.q, self.v)
+        """(3,) whole-body angular momentum about a world point, kg m^2/s.
+
+        From the centroidal momentum ``data.hg`` that :meth:`set_state`'s
+        ``computeAllTerms`` already filled (the same numbers as a separate
+        ``computeCentroidalMomentum``, tests/controller_client/test_osc.py).
+        """
         hg = self.data.hg
         l_com = np.asarray(hg.angular)
         p = np.asarray(hg.linear)  # m * vcom

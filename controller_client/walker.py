@@ -190,6 +190,14 @@ class WalkerConfig:
         the walks on the 15 cm stairs ended at x 3.0-3.5 m (0.5 m treads) and
         3.7-4.8 m (1 m treads) against 1.8-2.4 and 2.1-2.3 m before, the
         first riser at 1.5 m; curb 3/3 (docs/walking.md, third round).
+    step_down_crouch_gain : float
+        While the next footstep goes down (by at least the swing's step
+        threshold), the CoM-height target is lowered by this fraction of the
+        drop. Stepping 15 cm down with the CoM on the plane through both feet
+        the swing leg reaches the lower tread at full stretch (hip about 0.96 m
+        above it, reach 0.975 m): measured on the 15 cm x 0.5 m stairs its foot
+        was 5-7 cm above its spline at the end of swing and landed heel first,
+        toe up 25-42 deg (docs/walking.md, fifth round). 0: off.
     ds_alip_task : bool
         In double stance, also ask the OSC for the ALIP CoM acceleration about
         the virtual CoP moving to the new foot (the MPFC's reset model). Off
@@ -258,6 +266,7 @@ class WalkerConfig:
     max_step_m: float = 0.0
     com_height_blend_s: float = 0.2
     step_crouch_gain: float = 0.5
+    step_down_crouch_gain: float = 0.0
     mpfc_reset_hold: str = "zoh"
     mpfc_stance_width_m: float = 0.33
     mpfc_max_step_length_m: float | None = None
@@ -293,6 +302,7 @@ class WalkerConfig:
             check_range(o, "foothold_margin_wall_m", self.foothold_margin_wall_m, 0.0, 0.5)
         check_nonnegative(o, "com_height_blend_s", self.com_height_blend_s)
         check_range(o, "step_crouch_gain", self.step_crouch_gain, 0.0, 1.0)
+        check_range(o, "step_down_crouch_gain", self.step_down_crouch_gain, 0.0, 1.0)
         check_choice(o, "alip_momentum", self.alip_momentum, ("com", "contact", "hybrid"))
         check_choice(o, "mpfc_reset_hold", self.mpfc_reset_hold, ("zoh", "foh"))
         if self.mpfc_max_step_length_m is not None:
@@ -924,6 +934,8 @@ class Walker:
         thr = self.swing_config.step_height_threshold_m
         rise = max(h_step, h_prev)
         self._crouch = self.config.step_crouch_gain * rise if rise >= thr else 0.0
+        if -h_step >= thr:
+            self._crouch = max(self._crouch, self.config.step_down_crouch_gain * -h_step)
         self._com_gap0 = (self.config.com_height_m - self._crouch - self._com_plane_height()
                           if max(abs(h_step), abs(h_prev)) >= thr else 0.0)
 

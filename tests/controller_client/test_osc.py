@@ -224,6 +224,33 @@ def test_mass_matrix_is_pinocchios_crba_symmetrised(biped: tuple) -> None:
                                                 np.zeros(w.nv)), rtol=0, atol=1e-10)
 
 
+def test_angular_momentum_about_a_point_against_pinocchio_and_a_body_sum(biped: tuple) -> None:
+    """``angular_momentum_about`` (from ``set_state``'s centroidal momentum) equals a fresh
+    ``computeCentroidalMomentum`` shifted by hand, and the sum over bodies of
+    ``I_i w_i + m_i (c_i - p) x v_i`` (spatial inertias and velocities from pinocchio)."""
+    model, urdf = biped
+    w = WholeBodyModel(urdf, model.joint_names)
+    rng = np.random.default_rng(6)
+    for _ in range(3):
+        q, v = _random_state(w, rng)
+        w.set_state(q, v)
+        p = rng.normal(scale=0.5, size=3)
+        got = w.angular_momentum_about(p)
+        d = w.model.createData()
+        pin.computeCentroidalMomentum(w.model, d, q, v)
+        c = np.asarray(d.com[0])
+        ref = np.asarray(d.hg.angular) + np.cross(c - p, np.asarray(d.hg.linear))
+        np.testing.assert_allclose(got, ref, rtol=0, atol=1e-10)
+        d2 = w.model.createData()
+        pin.forwardKinematics(w.model, d2, q, v)
+        total = np.zeros(3)
+        for j in range(1, w.model.njoints):
+            omf = d2.oMi[j]
+            h = omf.act(w.model.inertias[j] * d2.v[j])  # body momentum in world axes at origin
+            total += np.asarray(h.angular) - np.cross(p, np.asarray(h.linear))
+        np.testing.assert_allclose(got, total, rtol=0, atol=1e-9)
+
+
 def test_sample_in_another_joint_order_gives_the_same_state(biped: tuple) -> None:
     model, urdf = biped
     w = WholeBodyModel(urdf, model.joint_names)
