@@ -607,6 +607,9 @@ class MPFCProblem:
         :class:`MPFC`; derived from ``Q``/``Qf`` when absent).
     phi0 : (K, 4, 4) array, optional
         ``Ad[0]^k`` for ``k < K`` (closed form, from :class:`MPFC`).
+    x_ref_tail_w : ((N-1) K 4,) array, optional
+        ``Lw x_ref`` of modes 2..N (``Lw`` of :meth:`sqrt_weights`), from
+        :class:`MPFC`'s reference map; derived when absent.
     """
 
     params: MPFCParams
@@ -625,6 +628,7 @@ class MPFCProblem:
     eos_center: np.ndarray | None = None
     sqrt_w: np.ndarray | None = field(default=None, repr=False)
     phi0: np.ndarray | None = field(default=None, repr=False)
+    x_ref_tail_w: np.ndarray | None = field(default=None, repr=False)
 
     @functools.cached_property
     def footholds(self) -> list[StanceFoothold]:
@@ -811,6 +815,8 @@ class TailStructure:
     #: Mode 1's knot weight when knots 1..K-1 share it and the last has none (else None),
     #: and the doubled Gram blocks ``CC + CC'``, ``2 CT``, ``2 LC'``, ``2 LT'``.
     Q1: np.ndarray | None = field(default=None, repr=False)
+    #: ``kron(I_{K-1}, Q1)``: the weight of mode 1's stacked knots 1..K-1 (with ``Q1``).
+    W1: np.ndarray | None = field(default=None, repr=False)
     CC2: np.ndarray | None = field(default=None, repr=False)
     CT2: np.ndarray | None = field(default=None, repr=False)
     LC2T: np.ndarray | None = field(default=None, repr=False)
@@ -901,10 +907,13 @@ def tail_structure(prob: MPFCProblem) -> TailStructure:
     LT2T = np.ascontiguousarray(2.0 * LT.T)
     for a in (C, T, LT, LC, CC, CT, TT, T_pos, C_pos, CC2, CT2, LC2T, LT2T):
         a.setflags(write=False)
+    W1 = None
     if Q1 is not None:
         Q1.setflags(write=False)
+        W1 = np.kron(np.eye(K - 1), Q1)
+        W1.setflags(write=False)
     return TailStructure(Mfree=Mfree, C=C, A_r=prob.A_r, key=key, T=T, LT=LT, LC=LC, CC=CC,
-                         CT=CT, TT=TT, Lw=Lw, T_pos=T_pos, C_pos=C_pos, Q1=Q1, CC2=CC2,
+                         CT=CT, TT=TT, Lw=Lw, T_pos=T_pos, C_pos=C_pos, Q1=Q1, W1=W1, CC2=CC2,
                          CT2=CT2, LC2T=LC2T, LT2T=LT2T)
 
 
@@ -965,28 +974,30 @@ def _cost_fast(prob: MPFCProblem, tail: TailStructure, X0: np.ndarray,
     Lw = tail.Lw if tail.Lw is not None else prob.sqrt_weights()
     g = Gam0[K - 1]  # (4, K-1): effect of mode 1's inputs on its last state
     et = tail.LT @ X0[0, K - 1]
-    et -= (Lw[1:] @ prob.x_ref[1:, ..., None]).reshape(-1)
-    if tail.Q1 is not None and tail.CC2 is not None:
+    if prob.x_ref_tail_w is not None:
+        et -= prob.x_ref_tail_w
+    else:
+        et -= (Lw[1:] @ prob.x_ref[1:, ..., None]).reshape(-1)
+    if tail.W1 is not None and tail.CC2 is not None:
         # Mode 1's knots 1..K-1 share the weight Q1 and its last knot has none (N > 1):
-        # Y0' Y0 = sum_k Gam0[k]' Q1 Gam0[k], Y0' e0 = sum_k Gam0[k]' Q1 d_k, e0' e0 = sum d' Q1 d.
-        Q1 = tail.Q1
-        G3 = Gam0[: K - 1].reshape(-1, K - 1)
-        YY = G3.T @ (Q1 @ Gam0[: K - 1]).reshape(-1, K - 1)
-        d = X0[0, : K - 1] - prob.x_ref[0, : K - 1]
-        Qd = (d @ Q1).reshape(-1)
-        Ye = G3.T @ Qd
-        e0e0 = float(d.reshape(-1) @ Qd)
+        # with Gd = [Gam0[1..K-1] stacked, d] (d the mode's free-response error), one Gram
+        # Gd' kron(I, Q1) Gd holds Y0'Y0 = sum_k Gam0[k]' Q1 Gam0[k], Y0'e0 = sum_k Gam0[k]'
+        # Q1 d_k and e0'e0 = sum d_k' Q1 d_k.
+        Gd = np.empty((4 * (K - 1), K))
+        Gd[:, : K - 1] = Gam0[: K - 1].reshape(-1, K - 1)
+        Gd[:, K - 1] = (X0[0, : K - 1] - prob.x_ref[0, : K - 1]).reshape(-1)
+        Mg = Gd.T @ (tail.W1 @ Gd)
         H = tail.CC2.copy()
         B1 = tail.CT2 @ g
         H[:, : K - 1] += B1
         H[: K - 1] += B1.T
         D = g.T @ (tail.TT @ g)
-        D += YY
+        D += Mg[: K - 1, : K - 1]
         H[: K - 1, : K - 1] += D
         H[: K - 1, : K - 1] += D.T
         f = tail.LC2T @ et
-        f[: K - 1] += g.T @ (tail.LT2T @ et) + 2.0 * Ye
-        return H, f, e0e0 + float(et @ et)
+        f[: K - 1] += g.T @ (tail.LT2T @ et) + 2.0 * Mg[: K - 1, K - 1]
+        return H, f, float(Mg[K - 1, K - 1]) + float(et @ et)
     Y0 = (Lw[0] @ Gam0).reshape(4 * K, K - 1)
     e0 = (Lw[0] @ (X0[0] - prob.x_ref[0])[..., None]).reshape(-1)
     half = tail.CC.copy()
@@ -1012,6 +1023,8 @@ class _StaticRows:
     bl_tail: np.ndarray
     bu_tail: np.ndarray
     bl_all: np.ndarray
+    #: ``[lb; bl_all]``: the lower bounds of ``[z; G z]`` with the slack (no end-of-swing box).
+    lower_all: np.ndarray
     #: CoM-box and no-crossing rows with the tail's constant part (set by ``_box_template``).
     G_box: np.ndarray | None = None
 
@@ -1061,8 +1074,9 @@ def _static_rows(par: MPFCParams, sides: tuple[str, ...], N: int, K: int) -> _St
         bl_tail = np.concatenate([bl_tail, np.full(S, -L)])
         bu_tail = np.concatenate([bu_tail, np.full(S, L)])
     bl_all = np.concatenate([np.full(2 * lim.shape[0], -INF), bl_tail])
-    out = _StaticRows(P_diag, lb, ub, lim, G_tail, bl_tail, bu_tail, bl_all)
-    for a in (P_diag, lb, ub, lim, G_tail, bl_tail, bu_tail, bl_all):
+    lower_all = np.concatenate([lb, bl_all])
+    out = _StaticRows(P_diag, lb, ub, lim, G_tail, bl_tail, bu_tail, bl_all, lower_all)
+    for a in (P_diag, lb, ub, lim, G_tail, bl_tail, bu_tail, bl_all, lower_all):
         a.setflags(write=False)
     return out
 
@@ -1191,11 +1205,15 @@ def _condense_fast(prob: MPFCProblem, tail: TailStructure) -> Condensed:
     if slack_col is None:
         bl = np.concatenate([-st.lim - pos, st.bl_tail])
         bu = np.concatenate([st.lim - pos, st.bu_tail])
+        miqp = _miqp(prob, H, f, r, lb, ub, G, bl, bu, p_cols)
     else:
         np.negative(G[: 2 * nb, : K - 1], out=G[2 * nb: 4 * nb, : K - 1])
         bl = st.bl_all
-        bu = np.concatenate([st.lim - pos, st.lim + pos, st.bu_tail])
-    miqp = _miqp(prob, H, f, r, lb, ub, G, bl, bu, p_cols)
+        # The bounds of [z; G z] stacked (CondensedMIQP.bounds_all) are built here at once.
+        upper_all = np.concatenate([ub, st.lim - pos, st.lim + pos, st.bu_tail])
+        miqp = _miqp(prob, H, f, r, lb, ub, G, bl, upper_all[nz:], p_cols)
+        miqp.set_bounds_all(
+            st.lower_all if lb is st.lb else np.concatenate([lb, bl]), upper_all)
     return Condensed(miqp=miqp, n_u=n_u, p_cols=p_cols, slack_col=slack_col,
                      _parts=(X1free, Gam0, tail.T, tail.C, Xt_free))
 
@@ -1495,7 +1513,8 @@ class MPFC:
         x_ref = np.empty((N, K, 4))
         x_ref[0] = cs[K:] @ ref[:8].reshape(2, 4)
         x_ref[1:] = ref[8:8 + n_tail].reshape(N - 1, K, 4)
-        p_ref = ref[8 + n_tail:].reshape(N - 1, 3)
+        n_ref = 8 + n_tail + 3 * (N - 1)
+        p_ref = ref[8 + n_tail:n_ref].reshape(N - 1, 3)
         Ad = self._Ad_template.copy()
         Ad[0] = phi0[1]
         # B_d = A^-1 (A_d - I) B with B = e_4: (cosh - 1) / w^2 A e_4 + sinh / w e_4.
@@ -1522,7 +1541,7 @@ class MPFC:
             params=p, x0=x0v, sides=sides, dt=dt, Ad=Ad, Bd=Bd,
             A_r=self.reset_map.A_r, B_r=self._B_r_xy,
             x_ref=x_ref, p_ref=p_ref, Q=self.Q, Qf=self.Qf, fh=kept, eos_center=eos,
-            sqrt_w=self._sqrt_w, phi0=phi0,
+            sqrt_w=self._sqrt_w, phi0=phi0, x_ref_tail_w=ref[n_ref:],
         )
         return prob, foot, R
 
@@ -1530,7 +1549,9 @@ class MPFC:
         """The reference as one linear map of ``(v_x, v_y, 1)``.
 
         Rows: the mode-1 start state ``x_s`` (4), ``A x_s`` (4), the reference
-        states of modes 2..N ((N-1) K 4) and the reference footsteps ((N-1) 3).
+        states of modes 2..N ((N-1) K 4), the reference footsteps ((N-1) 3) and
+        the tail's reference states through their cost rows ``Lw x_ref`` ((N-1)
+        K 4).
 
         The orbit solves a linear system whose right-hand side is affine in
         ``v`` (the step vectors are), so evaluating at ``v = 0`` and the two
@@ -1548,9 +1569,12 @@ class MPFC:
             p_ref = np.cumsum([orb.step(sides[j]) for j in range(N - 1)], axis=0) if N > 1 \
                 else np.zeros((0, 3))
             parts.append((orb.start_state(sides[0]), tail, np.asarray(p_ref, dtype=float)))
-        # Rows: the mode-1 start state x_s, A x_s, the tail's reference states, the footsteps.
+        # Rows: the mode-1 start state x_s, A x_s, the tail's reference states, the footsteps,
+        # the tail's reference states weighted by their cost rows (Lw x_ref, for condensing).
+        Lw = self._sqrt_w[1:]
         flat = [np.concatenate([part[0], self.alip.A @ part[0], part[1].reshape(-1),
-                                part[2].reshape(-1)]) for part in parts]
+                                part[2].reshape(-1), (Lw @ part[1][..., None]).reshape(-1)])
+                for part in parts]
         c, ex, ey = flat
         m = np.stack([ex - c, ey - c, c], axis=-1)
         m.setflags(write=False)

@@ -449,6 +449,13 @@ class CondensedMIQP:
         """``-H^-1 f``: the minimiser of the objective without any constraint."""
         return self._h_solves()[:, 0].copy()
 
+    def set_bounds_all(self, lower: np.ndarray, upper: np.ndarray) -> None:
+        """Give :meth:`bounds_all` its arrays (``[lb; bl]``, ``[ub; bu]``) when already built."""
+        n = self.nz + self.bl.shape[0]
+        if lower.shape != (n,) or upper.shape != (n,):
+            raise ValueError(f"set_bounds_all: expected shapes ({n},)")
+        self._rows["lower_all"], self._rows["upper_all"] = lower, upper
+
     def bounds_all(self) -> tuple[np.ndarray, np.ndarray]:
         """``(lower, upper)`` of ``[z; G z]`` stacked (nz + mg,) (cached)."""
         if "lower_all" not in self._rows:
@@ -459,7 +466,10 @@ class CondensedMIQP:
     def step_metric(self) -> np.ndarray:
         """``S_j = E_j H^-1 E_j'`` for each future step, shape (S, 2, 2)."""
         X = self._h_solves()[self.p_cols.reshape(-1), 1:]
-        return np.stack([X[2 * j:2 * j + 2, 2 * j:2 * j + 2] for j in range(self.n_steps)])
+        out = np.empty((self.n_steps, 2, 2))
+        for j in range(self.n_steps):
+            out[j] = X[2 * j:2 * j + 2, 2 * j:2 * j + 2]
+        return out
 
     def satisfies_general_rows(self, z: np.ndarray) -> bool:
         """Whether ``z`` meets the simple bounds and the general rows (within ``primal_tol``)."""
@@ -737,7 +747,12 @@ class _Geometry:
         self.starts = prob.row_start[:-1]
         F = prob.Fs
         # a' S_j a of every stacked row for every step (S_j symmetric 2x2).
-        quad = np.stack([F[:, 0] * F[:, 0], 2.0 * F[:, 0] * F[:, 1], F[:, 1] * F[:, 1]])
+        quad = np.empty((3, F.shape[0]))
+        f0, f1 = F[:, 0], F[:, 1]
+        np.multiply(f0, f0, out=quad[0])
+        np.multiply(f0, f1, out=quad[1])
+        quad[1] *= 2.0
+        np.multiply(f1, f1, out=quad[2])
         coef = S_metric.reshape(-1, 4)[:, [0, 1, 3]]
         self.quad = quad
         q_free = coef @ quad  # (S, rows): a' S_j a
@@ -888,12 +903,13 @@ def _child_by_projection(prob: CondensedMIQP, j: int, a: int, z_unc: np.ndarray,
     viol = np.maximum.reduce(cand @ F.T - c, axis=1)
     feasible = viol <= tol
     feasible[m:-1] &= ok
-    if not feasible.any():
+    d = cand[feasible]
+    if d.shape[0] == 0:
         return None
-    d = cand[feasible] - ps
+    d -= ps
     w = _solve2(Sj, d)
     q = np.add.reduce(d * w, axis=1)
-    best = int(np.argmin(q))
+    best = int(q.argmin())
     z = Xj @ w[best]
     z += z_unc
     if not prob.satisfies_general_rows(z):
@@ -905,7 +921,7 @@ def _solve2(S: np.ndarray, d: np.ndarray) -> np.ndarray:
     """Rows of ``d`` (k, 2) multiplied by ``S^-1`` for a symmetric positive-definite 2x2 ``S``."""
     (s00, s01), (_, s11) = S.tolist()
     inv_det = 1.0 / (s00 * s11 - s01 * s01)
-    out = np.empty_like(d)
+    out = np.empty(d.shape)
     out[:, 0] = (s11 * d[:, 0] - s01 * d[:, 1]) * inv_det
     out[:, 1] = (s00 * d[:, 1] - s01 * d[:, 0]) * inv_det
     return out
