@@ -739,3 +739,90 @@ def test_compiled_single_ring_walk_gives_the_opencv_trace_ring() -> None:
         else:
             n_other += 1
     assert n_single > 200 and n_other > 200
+
+
+def test_compiled_local_planes_match_the_numpy_expressions() -> None:
+    """_k_local_planes gives the whole-map NumPy expressions' doubles (sign bits included)
+    on random window moments, flat and degenerate windows among them."""
+    import mapping_service.segmentation as seg
+
+    rng = np.random.default_rng(53)
+    shape = (60, 70)
+    res = 0.04
+    s = res * res * (9 - 1) / 12.0
+    mean = rng.normal(scale=0.3, size=shape)
+    mu = rng.normal(scale=0.02, size=shape)
+    mv = rng.normal(scale=0.02, size=shape)
+    sq = mean * mean + rng.exponential(1e-4, size=shape)
+    sq[:5] = mean[:5] * mean[:5]  # zero variance: c clipped at 0
+    mu[:3, :10] = mv[:3, :10] = 0.0
+    # The reference: the NumPy formulation of rounds 1-4.
+    a = mu * res
+    b = mv * res
+    c = np.maximum(sq - mean * mean, 0.0)
+    half = 0.5 * (s + c)
+    aa = a * a
+    bb = b * b
+    t = ((c - s) * 0.5) ** 2 + aa + bb
+    lam = np.maximum(half - np.sqrt(t), 0.0)
+    nz = s - lam
+    nrm = np.sqrt((aa + bb) + nz * nz)
+    inv_n = np.divide(1.0, nrm, out=np.zeros_like(nrm), where=nrm > 0)
+    ref = (a, b, lam, nz, -a * inv_n, -b * inv_n, nz * inv_n)
+    got = seg._k_local_planes(mean, mu, mv, sq, res, s)
+    for g, r in zip(got, ref, strict=True):
+        np.testing.assert_array_equal(g, r)
+        np.testing.assert_array_equal(np.signbit(g), np.signbit(r))
+
+
+def test_compiled_label_moments_match_bincount() -> None:
+    """_k_label_moments' per-label sums are np.bincount's, bit for bit."""
+    import mapping_service.segmentation as seg
+
+    rng = np.random.default_rng(59)
+    n_lab = 40
+    lab = rng.integers(0, n_lab, 20000).astype(np.intp)
+    p = np.ascontiguousarray(rng.normal(size=(3, lab.size)) * [[3.0], [3.0], [0.5]])
+    counts, sums = seg._k_label_moments(lab, p, n_lab)
+    np.testing.assert_array_equal(counts, np.bincount(lab, minlength=n_lab))
+    col = 0
+    for k in range(3):
+        np.testing.assert_array_equal(sums[:, col], np.bincount(lab, p[k], minlength=n_lab))
+        col += 1
+    for a in range(3):
+        for b in range(a, 3):
+            np.testing.assert_array_equal(sums[:, col],
+                                          np.bincount(lab, p[a] * p[b], minlength=n_lab))
+            col += 1
+
+
+def test_compiled_jump_and_crease_marks_match_the_pair_formulation() -> None:
+    """_k_jump_crease marks both cells of each flagged 4-neighbour pair, as the
+    whole-map np.diff formulation does."""
+    import mapping_service.segmentation as seg
+
+    rng = np.random.default_rng(61)
+    shape = (50, 45)
+    d = np.round(rng.normal(scale=0.05, size=shape), 2)
+    nrm = rng.normal(size=(3,) + shape) * [[[0.2]], [[0.2]], [[1.0]]]
+    nrm /= np.linalg.norm(nrm, axis=0)
+    nx, ny, nz = (np.ascontiguousarray(c) for c in nrm)
+    cos_lim = float(np.cos(np.radians(5.0)))
+    jump, crease = seg._k_jump_crease(d, nx, ny, nz, 0.04, cos_lim, True, True)
+
+    def marks(rows: np.ndarray, cols: np.ndarray) -> np.ndarray:
+        out = np.zeros(shape, dtype=bool)
+        out[:-1] |= rows
+        out[1:] |= rows
+        out[:, :-1] |= cols
+        out[:, 1:] |= cols
+        return out
+
+    np.testing.assert_array_equal(jump, marks(np.abs(np.diff(d, axis=0)) > 0.04,
+                                              np.abs(np.diff(d, axis=1)) > 0.04))
+    dot_x = nx[1:] * nx[:-1] + ny[1:] * ny[:-1] + nz[1:] * nz[:-1]
+    dot_y = nx[:, 1:] * nx[:, :-1] + ny[:, 1:] * ny[:, :-1] + nz[:, 1:] * nz[:, :-1]
+    np.testing.assert_array_equal(crease, marks(dot_x < cos_lim, dot_y < cos_lim))
+    assert jump.any() and not jump.all() and crease.any() and not crease.all()
+    off_j, off_c = seg._k_jump_crease(d, nx, ny, nz, 0.04, cos_lim, False, False)
+    assert not off_j.any() and not off_c.any()
