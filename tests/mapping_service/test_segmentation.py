@@ -804,7 +804,7 @@ def test_compiled_jump_and_crease_marks_match_the_pair_formulation() -> None:
     rng = np.random.default_rng(61)
     shape = (50, 45)
     d = np.round(rng.normal(scale=0.05, size=shape), 2)
-    nrm = rng.normal(size=(3,) + shape) * [[[0.2]], [[0.2]], [[1.0]]]
+    nrm = rng.normal(size=(3,) + shape) * [[[0.05]], [[0.05]], [[1.0]]]
     nrm /= np.linalg.norm(nrm, axis=0)
     nx, ny, nz = (np.ascontiguousarray(c) for c in nrm)
     cos_lim = float(np.cos(np.radians(5.0)))
