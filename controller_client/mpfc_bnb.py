@@ -593,6 +593,16 @@ class _NodeSolver:
         self._rs = prob.row_start.tolist()
 
     @property
+    def n_rows(self) -> int:
+        """Rows in DAQP's order (simple bounds, general rows, foothold rows)."""
+        return self._off_flags.shape[0]
+
+    def row_index(self, j: int, a: int, rows: list[int]) -> list[int]:
+        """DAQP indices of rows ``rows`` (within the foothold) of step ``j`` on foothold ``a``."""
+        base = self.off + j * self.m_total + self._rs[a]
+        return [base + r for r in rows]
+
+    @property
     def A(self) -> np.ndarray:  # noqa: N802 - the module's symbol
         """General rows in ``z`` and DAQP's order, ``[G; foothold rows]`` (built on first use)."""
         if self._rows_full is None:
@@ -622,12 +632,7 @@ class _NodeSolver:
     @property
     def last_working_set(self) -> np.ndarray | None:
         """DAQP sense flags of the last successful solve (1 active, +2 at the lower bound)."""
-        lam = self._lam
-        if lam is None:
-            return None
-        out = (lam != 0.0).astype(np.int32)
-        out[lam < 0.0] = 3
-        return out
+        return None if self._lam is None else _working_set(self._lam)
 
     def _set_cutoff(self, cutoff: float) -> None:
         bound = cutoff + self._offset if math.isfinite(cutoff) else INF
@@ -859,8 +864,9 @@ def _row_pairs(m: int) -> tuple[np.ndarray, np.ndarray]:
     return i, k
 
 
-def _child_by_projection(prob: CondensedMIQP, j: int, a: int, z_unc: np.ndarray,
-                         root_cost: float) -> tuple[np.ndarray, float] | None:
+def _child_by_projection(
+    prob: CondensedMIQP, j: int, a: int, z_unc: np.ndarray, root_cost: float,
+) -> tuple[np.ndarray, float, list[int], list[float]] | None:
     """QP of "step ``j`` on foothold ``a``" below an unconstrained root, or None.
 
     Without the general rows, the child minimises ``1/2 z'Hz + f'z`` with
@@ -873,6 +879,11 @@ def _child_by_projection(prob: CondensedMIQP, j: int, a: int, z_unc: np.ndarray,
     feasible and the minimiser is one of them, so this is exact. When ``z``
     also meets the simple bounds and general rows it is the child QP's
     (unique) minimiser; otherwise None (the caller asks DAQP).
+
+    Returns ``(z, cost, rows, multipliers)``: the polygon's active rows
+    (indices within the foothold) and their multipliers, which are the child
+    QP's (stationarity ``H z + f + E_j' sum_r mu_r a_r = 0``, the general rows
+    inactive): ``S_j^-1 (p - p*) = -sum_r mu_r a_r``.
     """
     lo, hi = prob._row_start_list[a], prob._row_start_list[a + 1]
     F, c = prob.Fs[lo:hi], prob.cs[lo:hi]
@@ -910,11 +921,34 @@ def _child_by_projection(prob: CondensedMIQP, j: int, a: int, z_unc: np.ndarray,
     w = _solve2(Sj, d)
     q = np.add.reduce(d * w, axis=1)
     best = int(q.argmin())
-    z = Xj @ w[best]
+    wb = w[best]
+    z = Xj @ wb
     z += z_unc
     if not prob.satisfies_general_rows(z):
         return None
-    return z, root_cost + 0.5 * float(q[best])
+    k = int(np.flatnonzero(feasible)[best])
+    w0, w1 = wb.tolist()
+    if k < m:  # on row k's line: mu = (a' p* - c) / (a' S a)
+        rows, mus = [k], [float(r[k] / aSa[k])]
+    elif k < m + ii.shape[0]:  # at rows (i, l)'s intersection: [a_i a_l] mu = -w
+        i, l = int(ii[k - m]), int(kk[k - m])
+        (ai0, ai1), (al0, al1) = F[i].tolist(), F[l].tolist()
+        dt = ai0 * al1 - al0 * ai1
+        rows = [i, l]
+        mus = [-(al1 * w0 - al0 * w1) / dt, -(ai0 * w1 - ai1 * w0) / dt]
+    else:  # p* itself
+        rows, mus = [], []
+    # KKT gives mu >= 0; a rounding-level negative (or zero) multiplier means the row is
+    # not in the working set.
+    keep = [(rr, mu) for rr, mu in zip(rows, mus, strict=True) if mu > 0.0]
+    return z, root_cost + 0.5 * float(q[best]), [rr for rr, _ in keep], [mu for _, mu in keep]
+
+
+def _working_set(lam: np.ndarray) -> np.ndarray:
+    """DAQP sense flags of multipliers ``lam`` (1 active at the upper bound, 3 at the lower)."""
+    out = (lam != 0.0).astype(np.int32)
+    out[lam < 0.0] = 3
+    return out
 
 
 def _solve2(S: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -1089,11 +1123,11 @@ def solve_bnb(
     heap: list[Group] = []
 
     def branch(assign: tuple[int, ...], z: np.ndarray, cost: float,
-               inherited: np.ndarray | None, lam: np.ndarray | None) -> None:
-        # Children start DAQP from this node's working set (it stays valid: a child only
-        # adds rows).
+               inherited: np.ndarray | None, lam: np.ndarray | None,
+               warm: np.ndarray | None) -> None:
+        # Children start DAQP from this node's working set ``warm`` (it stays valid: a child
+        # only adds rows).
         nonlocal counter
-        warm = made[0].last_working_set if made else None
         limit = cutoff()
         free = [j for j in range(S) if assign[j] < 0]
         geo = geometry()
@@ -1125,7 +1159,8 @@ def solve_bnb(
 
     # The root's children get the half-space keys only: on the benchmark instances the
     # dual bounds at the root pruned no QP (they pay off below the root).
-    branch(unassigned, z_root, root_cost, None, None)
+    branch(unassigned, z_root, root_cost, None, None,
+           made[0].last_working_set if made else None)
     limit = cutoff()
     while heap:
         entry = heapq.heappop(heap)
@@ -1165,17 +1200,21 @@ def solve_bnb(
             # also meets the general rows; it is kept when it closes or is pruned.
             proj = _child_by_projection(prob, j, children[pos][1], z_root, root_cost)
             if proj is not None:
-                z, cost = proj
+                z, cost, act_rows, act_lam = proj
+                extra_qps += 1
                 if cost >= limit:
-                    extra_qps += 1
                     continue
                 full = completion(assign, z)
                 if full is not None:
-                    extra_qps += 1
                     best_z, best_a, best = z, tuple(full), cost
                     limit = cutoff()
                     continue
-                # It branches: solve it with DAQP for the multipliers and working set.
+                # It branches: its multipliers (in DAQP's row order) are the projection's.
+                ns = node_solver()
+                lam = np.zeros(ns.n_rows)
+                lam[ns.row_index(j, children[pos][1], act_rows)] = act_lam
+                branch(assign, z, max(cost, key), inherited, lam, _working_set(lam))
+                continue
         if is_leaf:
             z, cost = node_solver().solve_exact_leaf(assign, warm, cutoff=limit)
         else:
@@ -1188,7 +1227,7 @@ def solve_bnb(
             best_z, best_a, best = z, tuple(full), cost
             limit = cutoff()
             continue
-        branch(assign, z, max(cost, key), inherited, lam)
+        branch(assign, z, max(cost, key), inherited, lam, node_solver().last_working_set)
 
     if best_z is None:
         return result("infeasible", float("inf"),

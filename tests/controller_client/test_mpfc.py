@@ -537,7 +537,8 @@ def test_child_bounds_never_exceed_the_child_qp(n_footholds: int) -> None:
 
 @pytest.mark.parametrize("n_footholds", [5, 15])
 def test_root_child_projection_matches_daqp(n_footholds: int) -> None:
-    """The projection that solves a child of the unconstrained root equals DAQP's child QP."""
+    """The projection that solves a child of the unconstrained root equals DAQP's child QP
+    (solution, cost and multipliers)."""
     from controller_client.mpfc_bnb import _child_by_projection, _NodeSolver
 
     mpfc = MPFC(PARAMS)
@@ -561,10 +562,15 @@ def test_root_child_projection_matches_daqp(n_footholds: int) -> None:
                     n_declined += 1
                     continue
                 n_projected += 1
-                z, cost = got
+                z, cost, rows, mus = got
                 assert z_ref is not None  # the projection found a feasible point
                 assert cost == pytest.approx(cost_ref, rel=1e-9, abs=1e-9)
                 assert cost == pytest.approx(miqp.objective(z), rel=1e-9, abs=1e-9)
                 np.testing.assert_allclose(z, z_ref, atol=1e-9)
+                # The multipliers are DAQP's (the same rows active, the same values).
+                lam = np.zeros(solver.n_rows)
+                lam[solver.row_index(j, a, rows)] = mus
+                np.testing.assert_allclose(lam, solver.last_lam, rtol=1e-6,
+                                           atol=1e-6 * max(1.0, float(np.abs(lam).max())))
     assert n_projected >= 100
     assert n_declined >= 5  # the general rows (CoM box, no crossing) decline some
