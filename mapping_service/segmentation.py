@@ -1379,16 +1379,76 @@ def _split_planes(
 def _plane_of_cells(pts: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, float]:
     """PCA plane (upward unit normal, offset) of the points pts[idx] (:func:`_fit_plane`).
 
-    The centred covariance comes from one compiled pass (sequential sums, where
-    ``_fit_plane`` gathers the rows and multiplies ``q.T @ q`` in BLAS): the
-    same plane up to rounding, about 1e-16 in the normal.
+    Compiled (:func:`_k_plane_of_cells`): the centred covariance by sequential
+    sums and its smallest eigenvector by Jacobi rotations, where
+    ``_fit_plane`` gathers the rows, multiplies ``q.T @ q`` in BLAS and calls
+    LAPACK: the same plane up to rounding (about 1e-16 in the normal).
     """
+    n, b = _k_plane_of_cells(pts, idx)
+    return n, float(b)
+
+
+@numba.njit(cache=True)
+def _k_plane_of_cells(pts: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, float]:
     c, cov = _k_centred_moments(pts, idx)
-    _, v = np.linalg.eigh(cov)
-    n = v[:, 0]
+    n = _k_smallest_eigenvector(cov)
     if n[2] < 0:
         n = -n
-    return n, float(n @ c)
+    return n, n[0] * c[0] + n[1] * c[1] + n[2] * c[2]
+
+
+@numba.njit(cache=True)
+def _k_smallest_eigenvector(m: np.ndarray) -> np.ndarray:
+    """Unit eigenvector of the smallest eigenvalue of a symmetric 3x3 matrix.
+
+    Cyclic Jacobi rotations (Golub & Van Loan, Matrix Computations, 4th ed.,
+    section 8.5) until the off-diagonal part is below 1e-300 or rounding:
+    accurate to a few ulps for the well separated eigenvalues of a plane's
+    covariance.
+    """
+    a = m.copy()
+    v = np.eye(3)
+    for _sweep in range(30):
+        off = a[0, 1] * a[0, 1] + a[0, 2] * a[0, 2] + a[1, 2] * a[1, 2]
+        diag = a[0, 0] * a[0, 0] + a[1, 1] * a[1, 1] + a[2, 2] * a[2, 2]
+        if off <= 1e-300 or off <= 1e-60 * diag:
+            break
+        for p in range(2):
+            for q in range(p + 1, 3):
+                apq = a[p, q]
+                if apq == 0.0:
+                    continue
+                theta = (a[q, q] - a[p, p]) / (2.0 * apq)
+                t = 1.0 / (abs(theta) + math.sqrt(theta * theta + 1.0))
+                if theta < 0:
+                    t = -t
+                cs = 1.0 / math.sqrt(t * t + 1.0)
+                sn = t * cs
+                for k in range(3):
+                    akp = a[k, p]
+                    akq = a[k, q]
+                    a[k, p] = cs * akp - sn * akq
+                    a[k, q] = sn * akp + cs * akq
+                for k in range(3):
+                    apk = a[p, k]
+                    aqk = a[q, k]
+                    a[p, k] = cs * apk - sn * aqk
+                    a[q, k] = sn * apk + cs * aqk
+                for k in range(3):
+                    vkp = v[k, p]
+                    vkq = v[k, q]
+                    v[k, p] = cs * vkp - sn * vkq
+                    v[k, q] = sn * vkp + cs * vkq
+    j = 0
+    if a[1, 1] < a[j, j]:
+        j = 1
+    if a[2, 2] < a[j, j]:
+        j = 2
+    out = np.empty(3)
+    nrm = math.sqrt(v[0, j] * v[0, j] + v[1, j] * v[1, j] + v[2, j] * v[2, j])
+    for k in range(3):
+        out[k] = v[k, j] / nrm
+    return out
 
 
 @numba.njit(cache=True)
