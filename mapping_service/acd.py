@@ -43,7 +43,7 @@ import shapely
 from shapely.geometry import LineString, MultiLineString, Polygon
 from shapely.geometry.polygon import orient
 
-from mapping_service._ring import hypot
+from mapping_service._ring import hypot, norm2
 from mapping_service._ring import ring_next as _nxt
 from mapping_service._ring import ring_prev as _prv
 
@@ -306,7 +306,12 @@ def _in_wedge(v: np.ndarray, i: int, d: np.ndarray) -> bool:
 
 
 def _bisector_cut(v: np.ndarray, i: int) -> tuple[np.ndarray, float] | None:
-    """Cut ring v from reflex vertex i along its angle bisector; returns (ring points, length)."""
+    """Cut ring v from reflex vertex i along its angle bisector; returns (ring points, length).
+
+    The NumPy formulation; production uses the compiled :func:`_k_cut_notch`,
+    which the tests check against this (and :func:`_in_wedge`,
+    :func:`_segments_clear`, :func:`_split_ring`) bit for bit.
+    """
     n = v.shape[0]
     e_in = v[i] - v[(i - 1) % n]
     e_out = v[(i + 1) % n] - v[i]
@@ -348,23 +353,43 @@ def _insert_and_split_point(v: np.ndarray, i: int, k: int, s: float, q: np.ndarr
     return w, ii, k + 1
 
 
-def _s_segments_clear(xs: list[float], ys: list[float], i: int, j: int, eps: float) -> bool:
-    """:func:`_segments_clear` on the ring's coordinate lists (same tests, same order of
-    operations), with ``eps = 1e-12 * scale**2`` given."""
-    n = len(xs)
-    px, py = xs[i], ys[i]
-    qx, qy = xs[j], ys[j]
-    ux, uy = qx - px, qy - py
+def _s_segments_clear(xs: Sequence[float], ys: Sequence[float], i: int, j: int,
+                      eps: float) -> bool:
+    """:func:`_segments_clear` on the ring's coordinates (same tests, same order of
+    operations), with ``eps = 1e-12 * scale**2`` given; compiled (:func:`_k_segments_clear`)."""
+    return bool(_k_segments_clear(np.asarray(xs, dtype=np.float64),
+                                  np.asarray(ys, dtype=np.float64), i, j, eps))
+
+
+def _s_in_wedge(xs: Sequence[float], ys: Sequence[float], i: int, dx: float, dy: float
+                ) -> bool:
+    """:func:`_in_wedge` on the ring's coordinates; compiled (:func:`_k_in_wedge`)."""
+    return bool(_k_in_wedge(np.asarray(xs, dtype=np.float64), np.asarray(ys, dtype=np.float64),
+                            i, dx, dy))
+
+
+@numba.njit(cache=True)
+def _k_segments_clear(xs: np.ndarray, ys: np.ndarray, i: int, j: int, eps: float) -> bool:
+    n = xs.shape[0]
+    px = xs[i]
+    py = ys[i]
+    qx = xs[j]
+    qy = ys[j]
+    ux = qx - px
+    uy = qy - py
     for k in range(n):
         k1 = k + 1 if k + 1 < n else 0
         if k == i or k1 == i or k == j or k1 == j:
             continue
-        ax, ay = xs[k], ys[k]
-        bx, by = xs[k1], ys[k1]
+        ax = xs[k]
+        ay = ys[k]
+        bx = xs[k1]
+        by = ys[k1]
         d1 = ux * (ay - py) - uy * (ax - px)
         d2 = ux * (by - py) - uy * (bx - px)
         if d1 * d2 <= eps:
-            ex, ey = bx - ax, by - ay
+            ex = bx - ax
+            ey = by - ay
             d3 = ex * (py - ay) - ey * (px - ax)
             d4 = ex * (qy - ay) - ey * (qx - ax)
             if d3 * d4 <= eps:
@@ -372,9 +397,9 @@ def _s_segments_clear(xs: list[float], ys: list[float], i: int, j: int, eps: flo
     return True
 
 
-def _s_in_wedge(xs: list[float], ys: list[float], i: int, dx: float, dy: float) -> bool:
-    """:func:`_in_wedge` on coordinate lists."""
-    n = len(xs)
+@numba.njit(cache=True)
+def _k_in_wedge(xs: np.ndarray, ys: np.ndarray, i: int, dx: float, dy: float) -> bool:
+    n = xs.shape[0]
     ip = (i - 1) % n
     i1 = (i + 1) % n
     c1 = (xs[i1] - xs[i]) * dy - (ys[i1] - ys[i]) * dx
@@ -383,9 +408,14 @@ def _s_in_wedge(xs: list[float], ys: list[float], i: int, dx: float, dy: float) 
 
 
 def _cut_notch(v: np.ndarray, conc: np.ndarray, reflex: np.ndarray, r: int) -> list[np.ndarray]:
-    """Resolve notch r of ring v; returns the two rings (or [] if no cut was found)."""
-    best: tuple[float, np.ndarray, int, int] | None = None
-    # Diagonals to other notches that resolve both angles.
+    """Resolve notch r of ring v; returns the two rings (or [] if no cut was found).
+
+    The candidates (the reflex vertices of largest concavity and the nearest
+    ones) are chosen here with NumPy's sorts; their tests, the bisector cut and
+    the split are compiled (:func:`_k_cut_notch`), with the formulas of
+    :func:`_in_wedge`, :func:`_segments_clear` and :func:`_bisector_cut` and the
+    cut lengths as ``np.linalg.norm`` gives them (:func:`_ring.norm2`).
+    """
     cand = np.flatnonzero(reflex)
     cand = cand[cand != r]
     if cand.size:
@@ -393,45 +423,147 @@ def _cut_notch(v: np.ndarray, conc: np.ndarray, reflex: np.ndarray, r: int) -> l
         # Also the nearest reflex vertices: short cuts score well.
         dist = np.linalg.norm(v[cand] - v[r], axis=1)
         near = np.argsort(dist)[:_MAX_DIAGONAL_CANDIDATES]
-        # The tests of each candidate on Python floats (a few dozen vertices, where
-        # NumPy's per-call cost dominated), in the order and with the formulas of
-        # _in_wedge and _segments_clear; the cut length still by np.linalg.norm.
-        xs = v[:, 0].tolist()
-        ys = v[:, 1].tolist()
-        n = len(xs)
-        scale = max(max(xs) - min(xs), max(ys) - min(ys), 1e-12)
-        eps = 1e-12 * scale * scale
-        conc_r = float(conc[r])
-        for t in cand[np.unique(np.concatenate([order, near]))].tolist():
-            dx = xs[t] - xs[r]
-            dy = ys[t] - ys[r]
-            if dx == 0.0 and dy == 0.0:
-                continue  # zero length
-            if not (_s_in_wedge(xs, ys, r, dx, dy) and _s_in_wedge(xs, ys, t, -dx, -dy)):
-                continue
-            if (t - r) % n in (1, n - 1):
-                continue
-            if not _s_segments_clear(xs, ys, r, t, eps):
-                continue
-            ln = float(np.linalg.norm(v[t] - v[r]))
-            if ln <= 0:
-                continue
-            score = (conc_r + float(conc[t])) / ln
-            if best is None or score > best[0]:
-                best = (score, v, r, t)
-    bis = _bisector_cut(v, r)
-    if bis is not None:
-        (w, ii, jj), ln = bis
-        score = conc[r] / max(ln, 1e-12)
-        if best is None or score > best[0]:
-            best = (score, w, ii, jj)
-    if best is None:
-        return []
-    _, w, ii, jj = best
-    if (jj - ii) % w.shape[0] in (0, 1, w.shape[0] - 1):
-        return []
-    r1, r2 = _split_ring(w, ii, jj)
-    return [r1, r2]
+        sel = cand[np.unique(np.concatenate([order, near]))].astype(np.int64)
+    else:
+        sel = np.zeros(0, dtype=np.int64)
+    r1, r2, ok = _k_cut_notch(np.ascontiguousarray(v, dtype=np.float64),
+                              np.ascontiguousarray(conc, dtype=np.float64), r, sel)
+    return [r1, r2] if ok else []
+
+
+@numba.njit(cache=True)
+def _k_cut_notch(v: np.ndarray, conc: np.ndarray, r: int, sel: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, bool]:
+    """The best cut of notch r: a diagonal to a candidate in ``sel`` or the bisector.
+
+    Returns the two rings (each (m, 2)) and True, or empty rings and False when
+    no valid cut exists.
+    """
+    n = v.shape[0]
+    xs = np.empty(n)
+    ys = np.empty(n)
+    for k in range(n):
+        xs[k] = v[k, 0]
+        ys[k] = v[k, 1]
+    scale = _k_extent_floor(xs, ys)
+    eps = 1e-12 * scale * scale
+    have = False
+    best = 0.0
+    best_t = -1  # the diagonal's end; -1: the bisector
+    conc_r = conc[r]
+    for c in range(sel.shape[0]):
+        t = sel[c]
+        dx = xs[t] - xs[r]
+        dy = ys[t] - ys[r]
+        if dx == 0.0 and dy == 0.0:
+            continue  # zero length
+        if not (_k_in_wedge(xs, ys, r, dx, dy) and _k_in_wedge(xs, ys, t, -dx, -dy)):
+            continue
+        if (t - r) % n == 1 or (t - r) % n == n - 1:
+            continue
+        if not _k_segments_clear(xs, ys, r, t, eps):
+            continue
+        ln = norm2(dx, dy)
+        if ln <= 0:
+            continue
+        score = (conc_r + conc[t]) / ln
+        if not have or score > best:
+            have = True
+            best = score
+            best_t = t
+    # The bisector of the notch's angle, up to the first boundary it meets.
+    ip = (r - 1) % n
+    i1 = (r + 1) % n
+    ein_x = xs[r] - xs[ip]
+    ein_y = ys[r] - ys[ip]
+    eout_x = xs[i1] - xs[r]
+    eout_y = ys[i1] - ys[r]
+    ln_in = norm2(ein_x, ein_y)
+    ln_out = norm2(eout_x, eout_y)
+    ln_in = 1e-300 if 1e-300 > ln_in else ln_in
+    ln_out = 1e-300 if 1e-300 > ln_out else ln_out
+    uin_x = ein_x / ln_in
+    uin_y = ein_y / ln_in
+    uout_x = eout_x / ln_out
+    uout_y = eout_y / ln_out
+    # The interior of a CCW ring is on the left of each edge: the sum of the two
+    # edges' left normals bisects the interior angle.
+    dx = -uin_y + -uout_y
+    dy = uin_x + uout_x
+    if norm2(dx, dy) < 1e-12:
+        dx = -uin_x
+        dy = -uin_y
+    ld = norm2(dx, dy)
+    dx = dx / ld
+    dy = dy / ld
+    lim = 1e-9 * scale
+    k_hit = -1
+    t_hit = 0.0
+    s_hit = 0.0
+    for k in range(n):
+        if k == r or k == ip:
+            continue
+        k1 = k + 1 if k + 1 < n else 0
+        ex = xs[k1] - xs[k]
+        ey = ys[k1] - ys[k]
+        den = dx * ey - dy * ex
+        if abs(den) < 1e-300:
+            continue
+        wx = xs[k] - xs[r]
+        wy = ys[k] - ys[r]
+        tk = (wx * ey - wy * ex) / den
+        sk = (wx * dy - wy * dx) / den
+        if sk < -1e-12 or sk > 1 + 1e-12 or not tk > lim:
+            continue
+        if k_hit < 0 or tk < t_hit:  # the first of equal distances (np.nanargmin)
+            k_hit = k
+            t_hit = tk
+            s_hit = sk
+    w = v
+    ii = r
+    jj = best_t
+    if k_hit >= 0:
+        score = conc_r / (1e-12 if 1e-12 > t_hit else t_hit)
+        if not have or score > best:
+            have = True
+            if s_hit <= 1e-9:
+                jj = k_hit
+            elif s_hit >= 1 - 1e-9:
+                jj = (k_hit + 1) % n
+            else:
+                # The hit point inserted after vertex k_hit.
+                w = np.empty((n + 1, 2))
+                for k in range(k_hit + 1):
+                    w[k, 0] = v[k, 0]
+                    w[k, 1] = v[k, 1]
+                w[k_hit + 1, 0] = v[r, 0] + t_hit * dx
+                w[k_hit + 1, 1] = v[r, 1] + t_hit * dy
+                for k in range(k_hit + 1, n):
+                    w[k + 1, 0] = v[k, 0]
+                    w[k + 1, 1] = v[k, 1]
+                ii = r if r <= k_hit else r + 1
+                jj = k_hit + 1
+    empty = np.zeros((0, 2))
+    m = w.shape[0]
+    if not have or (jj - ii) % m == 0 or (jj - ii) % m == 1 or (jj - ii) % m == m - 1:
+        return empty, empty, False
+    # Split at ii != jj into the rings ii..jj and jj..ii (both ends included).
+    lo = ii if ii < jj else jj
+    hi = jj if ii < jj else ii
+    inner = w[lo:hi + 1].copy()
+    outer = np.empty((m - (hi - lo) + 1, 2))
+    q = 0
+    for k in range(hi, m):
+        outer[q, 0] = w[k, 0]
+        outer[q, 1] = w[k, 1]
+        q += 1
+    for k in range(lo + 1):
+        outer[q, 0] = w[k, 0]
+        outer[q, 1] = w[k, 1]
+        q += 1
+    if ii < jj:
+        return inner, outer, True
+    return outer, inner, True
 
 
 def _cyclic(ring: np.ndarray, i: int, j: int) -> np.ndarray:

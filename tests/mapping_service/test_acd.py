@@ -202,3 +202,76 @@ def test_scalar_cut_tests_match_the_array_versions() -> None:
                 assert acd._s_segments_clear(xs, ys, i, j, eps) == acd._segments_clear(v, i, j)
                 checked += 1
     assert checked > 2500
+
+
+def _cut_notch_reference(v: np.ndarray, conc: np.ndarray, reflex: np.ndarray, r: int) -> list:
+    """The NumPy notch cut of rounds 1-4 (array tests, np.linalg.norm lengths)."""
+    from mapping_service import acd
+
+    best = None
+    cand = np.flatnonzero(reflex)
+    cand = cand[cand != r]
+    if cand.size:
+        order = np.argsort(-conc[cand])[:acd._MAX_DIAGONAL_CANDIDATES]
+        near = np.argsort(np.linalg.norm(v[cand] - v[r], axis=1))[:acd._MAX_DIAGONAL_CANDIDATES]
+        n = v.shape[0]
+        for t in cand[np.unique(np.concatenate([order, near]))].tolist():
+            d = v[t] - v[r]
+            if not d.any() or not (acd._in_wedge(v, r, d) and acd._in_wedge(v, t, -d)):
+                continue
+            if (t - r) % n in (1, n - 1) or not acd._segments_clear(v, r, t):
+                continue
+            ln = float(np.linalg.norm(d))
+            score = (float(conc[r]) + float(conc[t])) / ln
+            if best is None or score > best[0]:
+                best = (score, v, r, t)
+    bis = acd._bisector_cut(v, r)
+    if bis is not None:
+        (w, ii, jj), ln = bis
+        score = conc[r] / max(ln, 1e-12)
+        if best is None or score > best[0]:
+            best = (score, w, ii, jj)
+    if best is None:
+        return []
+    _, w, ii, jj = best
+    if (jj - ii) % w.shape[0] in (0, 1, w.shape[0] - 1):
+        return []
+    return list(acd._split_ring(w, ii, jj))
+
+
+def test_compiled_notch_cut_matches_the_numpy_version() -> None:
+    """_cut_notch (compiled tests, bisector and split) gives the NumPy version's rings,
+    bit for bit, at every notch of random star polygons and lattice rings."""
+    from mapping_service import acd
+
+    rng = np.random.default_rng(67)
+    cuts = 0
+    for k in range(60):
+        poly = star_polygon(rng, int(rng.integers(6, 40)))
+        if not poly.is_valid:
+            continue
+        v = acd.ring_of(poly)
+        if k % 3 == 0:
+            v = np.round(v * 25.0) / 25.0  # collinear and touching cases
+            if not Polygon(v).is_valid or len(np.unique(v, axis=0)) < v.shape[0]:
+                continue
+        conc = vertex_concavity(v)
+        scale2 = max(float(np.ptp(v[:, 0])), float(np.ptp(v[:, 1])), 1e-12) ** 2
+        reflex = acd._turn(v) < -1e-12 * scale2
+        for r in np.flatnonzero(reflex).tolist():
+            got = acd._cut_notch(v, conc, reflex, r)
+            ref = _cut_notch_reference(v, conc, reflex, r)
+            assert len(got) == len(ref)
+            for g, e in zip(got, ref, strict=True):
+                np.testing.assert_array_equal(g, e)
+            cuts += len(got) > 0
+    assert cuts > 150
+
+
+def test_compiled_norm2_is_numpys_vector_norm() -> None:
+    from mapping_service._ring import norm2
+
+    rng = np.random.default_rng(71)
+    v = rng.normal(size=(20000, 2)) * rng.choice([1e-3, 1.0, 1e3], (20000, 1))
+    got = np.array([norm2(x, y) for x, y in v.tolist()])
+    np.testing.assert_array_equal(got, [np.linalg.norm(row) for row in v])
