@@ -1387,11 +1387,10 @@ class MPFC:
         self._Bd_template = np.empty((p.n_modes, 4))
         self._Bd_template[1:] = self.Bd_ss
         self._ref_maps = {side: self._reference_maps(side) for side in ("left", "right")}
-        self._knot_index2 = np.concatenate([self._knot_index, self._knot_index])
         self._eye_a = np.stack([_EYE4.reshape(-1), self.alip.A.reshape(-1)])
         self._a_col4 = self.alip.A[:, 3].copy()
         self._dt_template = np.full(p.n_modes, self.dt_ss)
-        for a in (self._knot_index2, self._eye_a, self._a_col4, self._dt_template):
+        for a in (self._eye_a, self._a_col4, self._dt_template):
             a.setflags(write=False)
         # Knot times of modes 2..N relative to the end of mode 1 (row 0 is overwritten).
         mode = np.arange(p.n_modes, dtype=float)[:, None]
@@ -1502,13 +1501,10 @@ class MPFC:
         # Mode 1 in closed form: expm(A t) = cosh(w t) I + sinh(w t) / w A (A A = w^2 I), at
         # the knot times (for Phi0) and at the reference's times t_ss - t_rem + t (x_ref[0]).
         w = self.alip.omega
-        tt = self._knot_index2 * dt0
-        tt[K:] += p.t_ss_s - t_rem
-        tt *= w
-        cs = np.empty((2 * K, 2))
-        np.cosh(tt, out=cs[:, 0])
-        np.sinh(tt, out=cs[:, 1])
-        cs[:, 1] /= w
+        # (2 K scalars: math.cosh / math.sinh and one array beat five small ufunc calls.)
+        t_off = p.t_ss_s - t_rem
+        tt = [k * dt0 * w for k in range(K)] + [(k * dt0 + t_off) * w for k in range(K)]
+        cs = np.array([(math.cosh(x), math.sinh(x) / w) for x in tt])
         phi0 = (cs[:K] @ self._eye_a).reshape(K, 4, 4)  # Ad0^k
         x_ref = np.empty((N, K, 4))
         x_ref[0] = cs[K:] @ ref[:8].reshape(2, 4)

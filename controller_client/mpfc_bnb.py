@@ -269,6 +269,13 @@ class CondensedMIQP:
         """Number of condensed decision variables."""
         return int(self.H.shape[0])
 
+    def foothold_lists(self) -> tuple[list[list[float]], list[float]]:
+        """``Fs`` and ``cs`` as Python lists (cached; for the small per-polygon loops)."""
+        if "fs_list" not in self._rows:
+            self._rows["fs_list"] = self.Fs.tolist()  # type: ignore[assignment]
+            self._rows["cs_list"] = self.cs.tolist()  # type: ignore[assignment]
+        return self._rows["fs_list"], self._rows["cs_list"]  # type: ignore[return-value]
+
     def foothold_row_blocks(self) -> tuple[np.ndarray, np.ndarray]:
         """All foothold rows ``F_i p_j <= c_i``, step-major then foothold.
 
@@ -855,15 +862,6 @@ class _Geometry:
         return q
 
 
-@functools.lru_cache(maxsize=16)
-def _row_pairs(m: int) -> tuple[np.ndarray, np.ndarray]:
-    """Every pair ``(i, k)``, ``i < k < m``, of a polygon's rows (cached)."""
-    i, k = np.triu_indices(m, 1)
-    i.setflags(write=False)
-    k.setflags(write=False)
-    return i, k
-
-
 def _child_by_projection(
     prob: CondensedMIQP, j: int, a: int, z_unc: np.ndarray, root_cost: float,
 ) -> tuple[np.ndarray, float, list[int], list[float]] | None:
@@ -873,75 +871,83 @@ def _child_by_projection(
     step ``j``'s xy ``p`` in polygon ``a``; over the other variables that is
     ``root_cost + 1/2 (p - p*)' S_j^-1 (p - p*)`` (``p* = z_unc[p_cols[j]]``,
     ``S_j = E_j H^-1 E_j'``) at ``z = z_unc + H^-1 E_j' S_j^-1 (p - p*)``.
-    The minimiser over the polygon is ``p*`` itself, the projection onto one
-    row's line, or the intersection of two rows, whichever of those that lies
-    in the polygon (within ``primal_tol``) costs least: every candidate is
-    feasible and the minimiser is one of them, so this is exact. When ``z``
-    also meets the simple bounds and general rows it is the child QP's
-    (unique) minimiser; otherwise None (the caller asks DAQP).
+    This 2D problem is solved by its KKT conditions, which are sufficient
+    (convex): ``p*`` when it lies in the polygon; else the projection onto a
+    violated row's line (multiplier ``(a' p* - c) / (a' S_j a) > 0``) that
+    meets the other rows; else an intersection of two rows that meets every
+    row with both multipliers ``>= 0``. When none qualifies within the
+    tolerances, or ``z`` violates a simple bound or general row, None is
+    returned (the caller asks DAQP); otherwise ``z`` is the child QP's unique
+    minimiser. Plain floats: a polygon has a handful of rows.
 
     Returns ``(z, cost, rows, multipliers)``: the polygon's active rows
     (indices within the foothold) and their multipliers, which are the child
-    QP's (stationarity ``H z + f + E_j' sum_r mu_r a_r = 0``, the general rows
-    inactive): ``S_j^-1 (p - p*) = -sum_r mu_r a_r``.
+    QP's (stationarity ``H z + f + E_j' sum_r mu_r a_r = 0`` with the general
+    rows inactive): ``S_j^-1 (p - p*) = -sum_r mu_r a_r``.
     """
     lo, hi = prob._row_start_list[a], prob._row_start_list[a + 1]
-    F, c = prob.Fs[lo:hi], prob.cs[lo:hi]
-    m = hi - lo
+    Fl, cl = prob.foothold_lists()
+    F, c = Fl[lo:hi], cl[lo:hi]
     X = prob._h_solves()
     c0 = int(prob.p_cols[j, 0])
     Xj = X[:, 1 + 2 * j:3 + 2 * j]  # H^-1 E_j'  (nz, 2)
-    Sj = Xj[c0:c0 + 2]  # E_j H^-1 E_j'  (2, 2)
-    ps = z_unc[c0:c0 + 2]
+    (s00, s01), (_, s11) = Xj[c0:c0 + 2].tolist()  # S_j = E_j H^-1 E_j'
+    px, py = z_unc[c0:c0 + 2].tolist()
     tol = prob.primal_tol
-    # Candidates: the projections onto each row's line, the pairwise intersections, p*.
-    ii, kk = _row_pairs(m)
-    cand = np.empty((m + ii.shape[0] + 1, 2))
-    r = F @ ps
-    r -= c
-    SF = F @ Sj  # rows S_j a (S_j symmetric)
-    aSa = np.add.reduce(SF * F, axis=1)
-    np.multiply(SF, (r / aSa)[:, None], out=cand[:m])
-    np.subtract(ps, cand[:m], out=cand[:m])
-    Fi, Fk = F[ii], F[kk]
-    det = Fi[:, 0] * Fk[:, 1] - Fi[:, 1] * Fk[:, 0]
-    ok = np.abs(det) > 1e-12
-    det[~ok] = 1.0
-    ci, ck = c[ii], c[kk]
-    cand[m:-1, 0] = (Fk[:, 1] * ci - Fi[:, 1] * ck) / det
-    cand[m:-1, 1] = (Fi[:, 0] * ck - Fk[:, 0] * ci) / det
-    cand[-1] = ps
-    viol = np.maximum.reduce(cand @ F.T - c, axis=1)
-    feasible = viol <= tol
-    feasible[m:-1] &= ok
-    d = cand[feasible]
-    if d.shape[0] == 0:
+    m = hi - lo
+    r = [f0 * px + f1 * py - ck for (f0, f1), ck in zip(F, c, strict=True)]
+    rows: list[int]
+    mus: list[float]
+    found = False
+    if max(r) <= tol:
+        w0 = w1 = 0.0
+        rows, mus, found = [], [], True
+    if not found:
+        for k in range(m):
+            if r[k] <= 0.0:
+                continue
+            f0, f1 = F[k]
+            sa0, sa1 = s00 * f0 + s01 * f1, s01 * f0 + s11 * f1
+            t = r[k] / (f0 * sa0 + f1 * sa1)
+            qx, qy = px - t * sa0, py - t * sa1
+            if all(g0 * qx + g1 * qy - cg <= tol for (g0, g1), cg in zip(F, c, strict=True)):
+                w0, w1 = -t * f0, -t * f1  # S_j^-1 (q - p*)
+                rows, mus, found = [k], [t], True
+                break
+    if not found:
+        det_s = s00 * s11 - s01 * s01
+        for i in range(m):
+            ai0, ai1 = F[i]
+            for k in range(i + 1, m):
+                ak0, ak1 = F[k]
+                det = ai0 * ak1 - ai1 * ak0
+                if abs(det) <= 1e-12:
+                    continue
+                qx = (ak1 * c[i] - ai1 * c[k]) / det
+                qy = (ai0 * c[k] - ak0 * c[i]) / det
+                if not all(g0 * qx + g1 * qy - cg <= tol
+                           for (g0, g1), cg in zip(F, c, strict=True)):
+                    continue
+                dx, dy = qx - px, qy - py
+                w0, w1 = (s11 * dx - s01 * dy) / det_s, (s00 * dy - s01 * dx) / det_s
+                mu_i = -(ak1 * w0 - ak0 * w1) / det
+                mu_k = -(ai0 * w1 - ai1 * w0) / det
+                if mu_i < 0.0 or mu_k < 0.0:
+                    continue
+                rows, mus, found = [i, k], [mu_i, mu_k], True
+                break
+            if found:
+                break
+    if not found:
         return None
-    d -= ps
-    w = _solve2(Sj, d)
-    q = np.add.reduce(d * w, axis=1)
-    best = int(q.argmin())
-    wb = w[best]
-    z = Xj @ wb
+    z = Xj @ np.array((w0, w1))
     z += z_unc
     if not prob.satisfies_general_rows(z):
         return None
-    k = int(np.flatnonzero(feasible)[best])
-    w0, w1 = wb.tolist()
-    if k < m:  # on row k's line: mu = (a' p* - c) / (a' S a)
-        rows, mus = [k], [float(r[k] / aSa[k])]
-    elif k < m + ii.shape[0]:  # at rows (i, l)'s intersection: [a_i a_l] mu = -w
-        i, l = int(ii[k - m]), int(kk[k - m])
-        (ai0, ai1), (al0, al1) = F[i].tolist(), F[l].tolist()
-        dt = ai0 * al1 - al0 * ai1
-        rows = [i, l]
-        mus = [-(al1 * w0 - al0 * w1) / dt, -(ai0 * w1 - ai1 * w0) / dt]
-    else:  # p* itself
-        rows, mus = [], []
-    # KKT gives mu >= 0; a rounding-level negative (or zero) multiplier means the row is
-    # not in the working set.
+    # S_j^-1 (q - p*) = w, so the cost increase is (q - p*)' w / 2 = w' S_j w / 2.
+    inc = 0.5 * (w0 * (s00 * w0 + s01 * w1) + w1 * (s01 * w0 + s11 * w1))
     keep = [(rr, mu) for rr, mu in zip(rows, mus, strict=True) if mu > 0.0]
-    return z, root_cost + 0.5 * float(q[best]), [rr for rr, _ in keep], [mu for _, mu in keep]
+    return z, root_cost + inc, [rr for rr, _ in keep], [mu for _, mu in keep]
 
 
 def _working_set(lam: np.ndarray) -> np.ndarray:
