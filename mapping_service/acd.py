@@ -550,7 +550,10 @@ def _k_cut_notch(v: np.ndarray, conc: np.ndarray, r: int, sel: np.ndarray
     # Split at ii != jj into the rings ii..jj and jj..ii (both ends included).
     lo = ii if ii < jj else jj
     hi = jj if ii < jj else ii
-    inner = w[lo:hi + 1].copy()
+    inner = np.empty((hi - lo + 1, 2))
+    for k in range(lo, hi + 1):
+        inner[k - lo, 0] = w[k, 0]
+        inner[k - lo, 1] = w[k, 1]
     outer = np.empty((m - (hi - lo) + 1, 2))
     q = 0
     for k in range(hi, m):
@@ -900,7 +903,9 @@ def _k_small_tau_convex(v: np.ndarray, tau_m: float) -> tuple[np.ndarray, int]:
     m = hull.shape[0]
     if m == 0:
         return keep, 0
-    hv = hull.copy()  # sorted by insertion (compiles far faster than np.sort)
+    hv = np.empty(m, dtype=np.int64)  # sorted by insertion (compiles faster than np.sort)
+    for k in range(m):
+        hv[k] = hull[k]
     for k in range(1, m):
         x = hv[k]
         i = k

@@ -940,7 +940,7 @@ def _k_single_ring(comp: np.ndarray) -> tuple[np.ndarray, bool]:
             return empty, False
     if steps != edges:
         return empty, False
-    return out[:m].copy(), True
+    return out[:m], True
 
 
 def _component_outline(
@@ -1384,17 +1384,21 @@ def _plane_of_cells(pts: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, float
     ``_fit_plane`` gathers the rows, multiplies ``q.T @ q`` in BLAS and calls
     LAPACK: the same plane up to rounding (about 1e-16 in the normal).
     """
-    n, b = _k_plane_of_cells(pts, idx)
+    n = np.empty(3)
+    n[0], n[1], n[2], b = _k_plane_of_cells(pts, idx)
     return n, float(b)
 
 
 @numba.njit(cache=True)
-def _k_plane_of_cells(pts: np.ndarray, idx: np.ndarray) -> tuple[np.ndarray, float]:
+def _k_plane_of_cells(pts: np.ndarray, idx: np.ndarray) -> tuple[float, float, float, float]:
+    """(n_x, n_y, n_z, offset) of the upward unit normal of pts[idx]'s PCA plane."""
     c, cov = _k_centred_moments(pts, idx)
     n = _k_smallest_eigenvector(cov)
-    if n[2] < 0:
-        n = -n
-    return n, n[0] * c[0] + n[1] * c[1] + n[2] * c[2]
+    sg = -1.0 if n[2] < 0 else 1.0
+    n0 = sg * n[0]
+    n1 = sg * n[1]
+    n2 = sg * n[2]
+    return n0, n1, n2, n0 * c[0] + n1 * c[1] + n2 * c[2]
 
 
 @numba.njit(cache=True)
@@ -1406,8 +1410,12 @@ def _k_smallest_eigenvector(m: np.ndarray) -> np.ndarray:
     accurate to a few ulps for the well separated eigenvalues of a plane's
     covariance.
     """
-    a = m.copy()
-    v = np.eye(3)
+    a = np.empty((3, 3))
+    v = np.empty((3, 3))
+    for p in range(3):
+        for q in range(3):
+            a[p, q] = m[p, q]
+            v[p, q] = 1.0 if p == q else 0.0
     for _sweep in range(30):
         off = a[0, 1] * a[0, 1] + a[0, 2] * a[0, 2] + a[1, 2] * a[1, 2]
         diag = a[0, 0] * a[0, 0] + a[1, 1] * a[1, 1] + a[2, 2] * a[2, 2]
@@ -1460,7 +1468,7 @@ def _k_bin_cells(inv: np.ndarray, bin_k: int, remaining: np.ndarray) -> np.ndarr
         if inv[i] == bin_k and remaining[i]:
             out[m] = i
             m += 1
-    return out[:m].copy()
+    return out[:m]
 
 
 @numba.njit(cache=True)
@@ -1510,7 +1518,7 @@ def _k_plane_inliers(pts: np.ndarray, nrm: np.ndarray, remaining: np.ndarray, n:
                                      + nrm[i, 2] * n[2]) > cos_lim:
             out[m] = i
             m += 1
-    return out[:m].copy()
+    return out[:m]
 
 
 @numba.njit(cache=True)
@@ -1529,12 +1537,11 @@ def _k_remove_cells(inv: np.ndarray, seed: np.ndarray, inl: np.ndarray, remainin
                     counts: np.ndarray) -> int:
     """Take the cells seed and inl out of ``remaining`` and their bins' counts (in place);
     the number of cells left."""
-    for idx in (seed, inl):
-        for r in range(idx.shape[0]):
-            i = idx[r]
-            if remaining[i]:
-                remaining[i] = False
-                counts[inv[i]] -= 1
+    for r in range(seed.shape[0] + inl.shape[0]):
+        i = seed[r] if r < seed.shape[0] else inl[r - seed.shape[0]]
+        if remaining[i]:
+            remaining[i] = False
+            counts[inv[i]] -= 1
     left = 0
     for i in range(remaining.shape[0]):
         left += remaining[i]
