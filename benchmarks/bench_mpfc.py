@@ -33,6 +33,22 @@ solves during which the collector ran, the longest collection, and the
 largest solve time among the solves it did not touch (``max_without_gc``),
 so a maximum can be attributed to the collector, to preemption (wall far
 above CPU) or to the solve itself.
+
+Telling the solver's own slow cases from the machine's: around every timed
+solve the thread's CPU time (``time.thread_time``) and its resource usage
+(``getrusage(RUSAGE_THREAD)``: minor page faults, voluntary and involuntary
+context switches) are recorded, and the host's steal time (``/proc/stat``,
+10 ms ticks, both CPUs) over the instance's generation and solve. After the
+back-to-back pass, the ``OUTLIERS`` slowest instances of the after-Gurobi
+series and of the back-to-back series are each solved ``OUTLIER_REPEATS``
+more times back to back: an instance that is slow again every time (the
+median of the repeats at least half its outlying time) is the solver's own
+("algorithmic": many QPs); one that is fast when repeated was slowed by the
+machine (preemption, time stolen from the virtual CPU, caches). The JSON
+holds each of these instances (``params.outliers``) and, per count, the
+number of each kind, the slowest instance by the median of its repeats
+(``slowest_repeat_median``), the solves with an involuntary context switch
+or with page faults, and the steal ticks seen during the timed solves.
 """
 
 from __future__ import annotations
@@ -42,13 +58,14 @@ import gc
 import logging
 import os
 import pathlib
+import resource
 import time
 from collections.abc import Sequence
 
 import numpy as np
 
 from controller_client.mpfc import MPFC, MPFCParams
-from controller_client.mpfc_backends import random_instance
+from controller_client.mpfc_backends import Instance, random_instance
 
 from .common import BenchReport, versions
 
@@ -64,6 +81,28 @@ FOOTHOLD_COUNTS = (1, 3, 5, 7, 10, 15)
 REPEATS = 3
 #: Untimed solves before the timed ones at each count (see the module docstring).
 WARM_UP = 5
+#: Slowest instances of each series examined by repeating them (see the module docstring).
+OUTLIERS = 5
+#: Back-to-back repeats of each examined outlier.
+OUTLIER_REPEATS = 20
+#: ``getrusage`` of the calling thread where the platform has it (Linux), else the process.
+_RUSAGE = getattr(resource, "RUSAGE_THREAD", resource.RUSAGE_SELF)
+
+
+def _steal_ticks() -> int:
+    """Host steal time of all CPUs so far, in ``/proc/stat`` ticks (-1 where unavailable)."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+    except OSError:
+        return -1
+    return int(fields[8]) if len(fields) > 8 and fields[0] == "cpu" else -1
+
+
+def _usage() -> tuple[int, int, int, int]:
+    """(minor faults, major faults, voluntary, involuntary context switches) of this thread."""
+    r = resource.getrusage(_RUSAGE)
+    return r.ru_minflt, r.ru_majflt, r.ru_nvcsw, r.ru_nivcsw
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -122,6 +161,48 @@ def _warm_up(mpfc: MPFC, rng: np.random.Generator, nf: int, n: int = WARM_UP) ->
     mpfc.reset()
 
 
+def _examine_outliers(mpfc: MPFC, instances: Sequence[Instance], times: Sequence[float],
+                      b2b: Sequence[float], least: Sequence[float], qps: Sequence[int],
+                      cpu: Sequence[float], thread_cpu: Sequence[float],
+                      usage: Sequence[tuple[int, ...]], b2b_switches: Sequence[int],
+                      ) -> list[dict[str, object]]:
+    """Repeat the slowest instances of both series back to back and say whose time it was.
+
+    An instance is "algorithmic" when the median of its ``OUTLIER_REPEATS``
+    repeats is at least half of its outlying time (it is slow every time),
+    otherwise "machine" (see the module docstring).
+    """
+    picked: dict[int, str] = {}
+    for series, name in ((times, "after_gurobi"), (b2b, "back_to_back")):
+        for i in np.argsort(series)[::-1][:OUTLIERS].tolist():
+            picked[i] = "both" if i in picked else name
+    out = []
+    for i, series in picked.items():
+        inst = instances[i]
+        reps = []
+        for _ in range(OUTLIER_REPEATS):
+            mpfc.reset()
+            sol = mpfc.solve(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
+                             inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
+            reps.append(sol.solve_time_s * 1e3)
+        outlying = times[i] if series == "after_gurobi" else (
+            b2b[i] if series == "back_to_back" else max(times[i], b2b[i]))
+        med = float(np.median(reps))
+        minflt, majflt, nvcsw, nivcsw, steal = usage[i]
+        out.append({
+            "instance": i, "series": series, "qps": int(qps[i]),
+            "after_gurobi_ms": times[i], "cpu_ms": cpu[i], "thread_cpu_ms": thread_cpu[i],
+            "back_to_back_ms": b2b[i], "least_of_3_ms": least[i],
+            "repeat_min_ms": float(np.min(reps)), "repeat_median_ms": med,
+            "repeat_max_ms": float(np.max(reps)),
+            "minor_faults": minflt, "major_faults": majflt, "voluntary_switches": nvcsw,
+            "involuntary_switches": nivcsw, "steal_ticks": steal,
+            "back_to_back_involuntary_switches": int(b2b_switches[i]),
+            "verdict": "algorithmic" if med >= 0.5 * outlying else "machine",
+        })
+    return out
+
+
 def run(args: argparse.Namespace) -> BenchReport:
     from controller_client.mpfc_backends import (
         GurobiMPFC,
@@ -171,20 +252,29 @@ def run(args: argparse.Namespace) -> BenchReport:
             # the process are not charged to the first timed instances.
             _warm_up(mpfc, np.random.default_rng([args.seed, nf, 1]), nf)
             times, search, qps, g_times, diffs, s_times, s_diffs = [], [], [], [], [], [], []
-            cpu, g_cpu = [], []
+            cpu, g_cpu, thread_cpu = [], [], []
+            usage: list[tuple[int, ...]] = []  # per solve: minflt, majflt, nvcsw, nivcsw, steal
             gc_hit: list[bool] = []
             gc_pauses: list[float] = []
             instances = []
             n_infeasible = 0
             for it in range(args.instances):
+                steal0 = _steal_ticks()
                 inst = random_instance(rng, mpfc, nf)
                 instances.append(inst)
                 mpfc.reset()  # independent instances: no warm start between them
                 gc_events.clear()
-                c0 = time.process_time()
+                u0 = _usage()
+                c0, th0 = time.process_time(), time.thread_time()
                 sol = mpfc.solve(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
                                  inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
-                cpu.append((time.process_time() - c0) * 1e3)
+                th1, c1 = time.thread_time(), time.process_time()
+                u1 = _usage()
+                steal1 = _steal_ticks()
+                cpu.append((c1 - c0) * 1e3)
+                thread_cpu.append((th1 - th0) * 1e3)
+                usage.append((*(b - a for a, b in zip(u0, u1, strict=True)),
+                              steal1 - steal0 if min(steal0, steal1) >= 0 else -1))
                 gc_hit.append(bool(gc_events))
                 gc_pauses.extend(gc_events)
                 times.append(sol.solve_time_s * 1e3)
@@ -212,18 +302,52 @@ def run(args: argparse.Namespace) -> BenchReport:
             # least of them the instance's own cost without outside interference.
             again = MPFC(params)
             _warm_up(again, np.random.default_rng([args.seed, nf, 1]), nf)
-            b2b, least = [], []
+            b2b, least, b2b_switches = [], [], []
             for inst in instances:
                 runs = []
-                for _ in range(REPEATS):
+                for r in range(REPEATS):
                     again.reset()
+                    u0 = _usage()
                     sol = again.solve(inst.x0, inst.stance_foot, inst.stance_side,
                                       inst.footholds, inst.v_des, inst.t_remaining_s,
                                       yaw_rad=inst.yaw_rad)
+                    if r == 0:
+                        b2b_switches.append(_usage()[3] - u0[3])
                     runs.append(sol.solve_time_s * 1e3)
                 b2b.append(runs[0])
                 least.append(min(runs))
             case = {"footholds": nf}
+            outliers = _examine_outliers(again, instances, times, b2b, least, qps, cpu,
+                                         thread_cpu, usage, b2b_switches)
+            # The largest times among the solves that were not preempted (no involuntary
+            # context switch of the thread during the solve).
+            calm = [t for t, u in zip(times, usage, strict=True) if u[3] == 0]
+            if calm:
+                report.add_value(case, "footholds", "max_without_involuntary_switch", "ms",
+                                 max(calm))
+            calm = [t for t, n in zip(b2b, b2b_switches, strict=True) if n == 0]
+            if calm:
+                report.add_value(case, "footholds",
+                                 "back_to_back_max_without_involuntary_switch", "ms", max(calm))
+            report.add_value(case, "footholds", "back_to_back_with_involuntary_switch", "1",
+                             sum(n > 0 for n in b2b_switches))
+            report.params.setdefault("outliers", {})[str(nf)] = outliers
+            n_alg = sum(o["verdict"] == "algorithmic" for o in outliers)
+            report.add_value(case, "footholds", "outliers_algorithmic", "1", n_alg)
+            report.add_value(case, "footholds", "outliers_machine", "1", len(outliers) - n_alg)
+            slowest = max(outliers, key=lambda o: o["repeat_median_ms"])
+            report.add_value(case, "footholds", "slowest_repeat_median", "ms",
+                             slowest["repeat_median_ms"])
+            report.add_value(case, "footholds", "slowest_repeat_median_instance", "1",
+                             slowest["instance"])
+            report.add_value(case, "footholds", "slowest_repeat_median_qps", "1", slowest["qps"])
+            report.add_stats(case, "footholds", "thread_cpu_time", "ms", thread_cpu)
+            report.add_value(case, "footholds", "after_gurobi_with_involuntary_switch", "1",
+                             sum(u[3] > 0 for u in usage))
+            report.add_value(case, "footholds", "solves_with_page_faults", "1",
+                             sum(u[0] + u[1] > 0 for u in usage))
+            report.add_value(case, "footholds", "steal_ticks_during_solves", "1",
+                             sum(max(u[4], 0) for u in usage))
             report.add_stats(case, "footholds", "solve_time", "ms", times)
             report.add_stats(case, "footholds", "search_time", "ms", search)
             report.add_stats(case, "footholds", "cpu_time", "ms", cpu)
