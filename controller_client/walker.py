@@ -108,6 +108,10 @@ class WalkerConfig:
         face right outside it (a riser up: the back of a tread coming down a
         staircase, its front going up), where the swing foot passes over
         that face's nosing; None: the same margin everywhere.
+    foothold_margin_down_m : float or None
+        Margin for such an edge at the back of a face along the heading (the
+        face the robot steps down onto: the heel passes the nosing above it);
+        None: ``foothold_margin_wall_m`` (or ``foothold_margin_m``).
     alip_momentum : {"contact", "com", "hybrid"}
         The ALIP's ``L``: ``"contact"`` (default) is the whole-body angular
         momentum about the contact point (the paper's definition); ``"com"``
@@ -260,6 +264,7 @@ class WalkerConfig:
     alip_momentum: str = "contact"
     foothold_margin_m: float = 0.11
     foothold_margin_wall_m: float | None = None
+    foothold_margin_down_m: float | None = None
     ds_alip_task: bool = False
     swing_pitch: str = "foothold"
     swing_edge_waypoint: str = "down"
@@ -300,6 +305,8 @@ class WalkerConfig:
         check_nonnegative(o, "max_step_m", self.max_step_m)
         if self.foothold_margin_wall_m is not None:
             check_range(o, "foothold_margin_wall_m", self.foothold_margin_wall_m, 0.0, 0.5)
+        if self.foothold_margin_down_m is not None:
+            check_range(o, "foothold_margin_down_m", self.foothold_margin_down_m, 0.0, 0.5)
         check_nonnegative(o, "com_height_blend_s", self.com_height_blend_s)
         check_range(o, "step_crouch_gain", self.step_crouch_gain, 0.0, 1.0)
         check_range(o, "step_down_crouch_gain", self.step_down_crouch_gain, 0.0, 1.0)
@@ -488,10 +495,16 @@ def inset_foothold_by_edge(f: ConvexFoothold, margins_m: Sequence[float]
 
 
 def edge_margins(fhs: Sequence[ConvexFoothold], margin_m: float, wall_margin_m: float,
-                 probe_m: float = 0.03, min_rise_m: float = 0.025) -> list[list[float]]:
+                 probe_m: float = 0.03, min_rise_m: float = 0.025,
+                 back_wall_margin_m: float | None = None,
+                 heading_xy: np.ndarray | None = None) -> list[list[float]]:
     """Per-edge margins of each foothold: ``wall_margin_m`` for an edge whose outside (a
     point ``probe_m`` beyond its midpoint) lies on another foothold at least ``min_rise_m``
-    higher (a riser up next to the edge), else ``margin_m``."""
+    higher (a riser up next to the edge), else ``margin_m``. With ``back_wall_margin_m``
+    and ``heading_xy`` (2,), such an edge whose outward normal points backwards
+    (``n . heading < 0``: the back of a tread the robot steps down onto) gets
+    ``back_wall_margin_m`` instead."""
+    hd = None if heading_xy is None else np.asarray(heading_xy, dtype=np.float64)
     out = []
     for i, f in enumerate(fhs):
         xy = np.asarray(f.vertices[:, :2], dtype=np.float64)
@@ -505,7 +518,13 @@ def edge_margins(fhs: Sequence[ConvexFoothold], margin_m: float, wall_margin_m: 
             z = float(f.height_at(mid))
             wall = any(j != i and bool(g.contains_xy(q, tol=1e-3))
                        and float(g.height_at(q)) >= z + min_rise_m for j, g in enumerate(fhs))
-            row.append(wall_margin_m if wall else margin_m)
+            if not wall:
+                row.append(margin_m)
+            elif (back_wall_margin_m is not None and hd is not None
+                  and float(t[1] * hd[0] - t[0] * hd[1]) < 0.0):
+                row.append(back_wall_margin_m)
+            else:
+                row.append(wall_margin_m)
         out.append(row)
     return out
 
@@ -818,12 +837,16 @@ class Walker:
         margin = self.config.foothold_margin_m
         if margin > 0:
             if fhs is not self._inset_src:  # a new set: shrink it once
-                wall = self.config.foothold_margin_wall_m
-                if wall is None or wall == margin:
+                cfg = self.config
+                wall = margin if cfg.foothold_margin_wall_m is None else cfg.foothold_margin_wall_m
+                down = wall if cfg.foothold_margin_down_m is None else cfg.foothold_margin_down_m
+                if wall == margin and down == margin:
                     shrunk = [inset_foothold(f, margin) for f in fhs]
                 else:
-                    shrunk = [inset_foothold_by_edge(f, m)
-                              for f, m in zip(fhs, edge_margins(fhs, margin, wall), strict=True)]
+                    heading = np.array([math.cos(self.heading), math.sin(self.heading)])
+                    em = edge_margins(fhs, margin, wall, back_wall_margin_m=down,
+                                      heading_xy=heading)
+                    shrunk = [inset_foothold_by_edge(f, m) for f, m in zip(fhs, em, strict=True)]
                 pairs = [(g, f) for g, f in zip(shrunk, fhs, strict=True) if g is not None]
                 self._inset_cache = [g for g, _ in pairs]
                 self._inset_full_origin = [f for _, f in pairs]

@@ -151,6 +151,24 @@ def test_edge_margins_mark_the_side_next_to_a_higher_face() -> None:
     assert g_high.vertices[:, 0].min() - g_low.vertices[:, 0].max() == pytest.approx(0.27)
 
 
+@pytest.mark.parametrize("heading", [(1.0, 0.0), (-1.0, 0.0)])
+def test_edge_margins_back_of_a_tread_stepped_down_onto(heading: tuple[float, float]) -> None:
+    """The same two treads walked down (heading -x: the lower tread's edge at x = 1 is its
+    back, the nosing above it behind the heel) get ``back_wall_margin_m`` there; walked up
+    (+x) the wall margin; the upper tread never."""
+    from foothold_api.messages import ConvexFoothold
+
+    low = ConvexFoothold.from_polygon([[0, -1], [1, -1], [1, 1], [0, 1]], (0, 0, 1), 0.0)
+    high = ConvexFoothold.from_polygon([[1, -1], [2, -1], [2, 1], [1, 1]], (0, 0, 1), 0.15)
+    m = edge_margins([low, high], 0.11, 0.12, back_wall_margin_m=0.14,
+                     heading_xy=np.array(heading))
+    k_edge = [k for k in range(4) if low.vertices[k, 0] == pytest.approx(1.0)
+              and low.vertices[(k + 1) % 4, 0] == pytest.approx(1.0)]
+    want = 0.12 if heading[0] > 0 else 0.14
+    assert m[0] == [want if k in k_edge else 0.11 for k in range(4)]
+    assert m[1] == [0.11] * 4
+
+
 @pytest.mark.parametrize("bad", [dict(mpfc_rate_hz=300.0), dict(stale_limit_s=0.1),
                                  dict(touchdown_min_fraction=1.5), dict(com_height_m=-1.0),
                                  dict(max_step_m=-0.1),
@@ -158,7 +176,9 @@ def test_edge_margins_mark_the_side_next_to_a_higher_face() -> None:
                                  dict(step_crouch_gain=1.5), dict(mpfc_max_step_length_m=0.0),
                                  dict(mpfc_max_step_length_m=-0.4),
                                  dict(alip_residual_gain=-0.5), dict(alip_residual_alpha=0.0),
-                                 dict(alip_residual_alpha=1.5)])
+                                 dict(alip_residual_alpha=1.5),
+                                 dict(step_down_crouch_gain=1.5),
+                                 dict(foothold_margin_down_m=-0.1)])
 def test_config_validation(bad: dict[str, float]) -> None:
     with pytest.raises(ConfigError):
         WalkerConfig(**bad)
