@@ -61,6 +61,7 @@ import pathlib
 import resource
 import time
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 
@@ -165,7 +166,7 @@ def _examine_outliers(mpfc: MPFC, instances: Sequence[Instance], times: Sequence
                       b2b: Sequence[float], least: Sequence[float], qps: Sequence[int],
                       cpu: Sequence[float], thread_cpu: Sequence[float],
                       usage: Sequence[tuple[int, ...]], b2b_switches: Sequence[int],
-                      ) -> list[dict[str, object]]:
+                      ) -> list[dict[str, Any]]:
     """Repeat the slowest instances of both series back to back and say whose time it was.
 
     An instance is "algorithmic" when the median of its ``OUTLIER_REPEATS``
@@ -177,7 +178,7 @@ def _examine_outliers(mpfc: MPFC, instances: Sequence[Instance], times: Sequence
         for i in np.argsort(series)[::-1][:OUTLIERS].tolist():
             picked[i] = "both" if i in picked else name
     out = []
-    for i, series in picked.items():
+    for i, which in picked.items():
         inst = instances[i]
         reps = []
         for _ in range(OUTLIER_REPEATS):
@@ -185,12 +186,12 @@ def _examine_outliers(mpfc: MPFC, instances: Sequence[Instance], times: Sequence
             sol = mpfc.solve(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
                              inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
             reps.append(sol.solve_time_s * 1e3)
-        outlying = times[i] if series == "after_gurobi" else (
-            b2b[i] if series == "back_to_back" else max(times[i], b2b[i]))
+        outlying = times[i] if which == "after_gurobi" else (
+            b2b[i] if which == "back_to_back" else max(times[i], b2b[i]))
         med = float(np.median(reps))
         minflt, majflt, nvcsw, nivcsw, steal = usage[i]
         out.append({
-            "instance": i, "series": series, "qps": int(qps[i]),
+            "instance": i, "series": which, "qps": int(qps[i]),
             "after_gurobi_ms": times[i], "cpu_ms": cpu[i], "thread_cpu_ms": thread_cpu[i],
             "back_to_back_ms": b2b[i], "least_of_3_ms": least[i],
             "repeat_min_ms": float(np.min(reps)), "repeat_median_ms": med,

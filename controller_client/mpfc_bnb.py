@@ -241,6 +241,7 @@ class CondensedMIQP:
             raise ValueError("CondensedMIQP: foothold arrays do not match")
         self._row_start_list = rs
         self._lists: tuple[list[list[float]], list[float], list[list[int]]] | None = None
+        self._fc_lists: tuple[list[list[float]], list[float]] | None = None
 
     @property
     def F(self) -> list[np.ndarray]:
@@ -271,10 +272,9 @@ class CondensedMIQP:
 
     def foothold_lists(self) -> tuple[list[list[float]], list[float]]:
         """``Fs`` and ``cs`` as Python lists (cached; for the small per-polygon loops)."""
-        if "fs_list" not in self._rows:
-            self._rows["fs_list"] = self.Fs.tolist()  # type: ignore[assignment]
-            self._rows["cs_list"] = self.cs.tolist()  # type: ignore[assignment]
-        return self._rows["fs_list"], self._rows["cs_list"]  # type: ignore[return-value]
+        if self._fc_lists is None:
+            self._fc_lists = (self.Fs.tolist(), self.cs.tolist())
+        return self._fc_lists
 
     def foothold_row_blocks(self) -> tuple[np.ndarray, np.ndarray]:
         """All foothold rows ``F_i p_j <= c_i``, step-major then foothold.
@@ -1217,9 +1217,9 @@ def solve_bnb(
                     continue
                 # It branches: its multipliers (in DAQP's row order) are the projection's.
                 ns = node_solver()
-                lam = np.zeros(ns.n_rows)
-                lam[ns.row_index(j, children[pos][1], act_rows)] = act_lam
-                branch(assign, z, max(cost, key), inherited, lam, _working_set(lam))
+                lam_p = np.zeros(ns.n_rows)
+                lam_p[ns.row_index(j, children[pos][1], act_rows)] = act_lam
+                branch(assign, z, max(cost, key), inherited, lam_p, _working_set(lam_p))
                 continue
         if is_leaf:
             z, cost = node_solver().solve_exact_leaf(assign, warm, cutoff=limit)
