@@ -634,8 +634,8 @@ def _k_clip(xs: np.ndarray, ys: np.ndarray, ax: float, ay: float, b: float
     s = np.empty(n)
     for k in range(n):
         s[k] = xs[k] * ax + ys[k] * ay - b
-    ox = np.empty(n + 1)
-    oy = np.empty(n + 1)
+    ox = np.empty(2 * n)  # each vertex gives itself and at most one crossing
+    oy = np.empty(2 * n)
     m = 0
     for k in range(n):
         k1 = k + 1 if k + 1 < n else 0
