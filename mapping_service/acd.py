@@ -220,11 +220,38 @@ def vertex_concavity(v: np.ndarray) -> np.ndarray:
     hv = np.roll(hull, -int(np.argmin(hull)))
     if np.any(np.diff(hv) <= 0):
         hv = np.sort(hull)
-    k = np.searchsorted(hv, np.arange(n), side="right") - 1
-    a_idx = hv[k]  # k == -1 wraps to the last hull vertex
-    b_idx = hv[(k + 1) % hv.size]
-    out = _seg_dist(v, v[a_idx], v[b_idx])
-    out[hv] = 0.0
+    return _k_pocket_distances(np.ascontiguousarray(v, dtype=np.float64),
+                               np.ascontiguousarray(hv, dtype=np.int64))
+
+
+@numba.njit(cache=True)
+def _k_pocket_distances(v: np.ndarray, hv: np.ndarray) -> np.ndarray:
+    """Distance of every vertex of ring v (n, 2) to the bridge of its pocket (compiled).
+
+    ``hv`` are the hull corners' indices, increasing; a vertex between hull
+    corners a and b (cyclically) gets its distance to the segment a-b (the
+    formulas of :func:`_seg_dist`), hull corners 0.
+    """
+    n = v.shape[0]
+    m = hv.shape[0]
+    out = np.empty(n)
+    k = -1  # last hull position with hv[k] <= i
+    for i in range(n):
+        while k + 1 < m and hv[k + 1] <= i:
+            k += 1
+        a = hv[k] if k >= 0 else hv[m - 1]
+        b = hv[(k + 1) % m]
+        abx = v[b, 0] - v[a, 0]
+        aby = v[b, 1] - v[a, 1]
+        ll = abx * abx + aby * aby
+        t = ((v[i, 0] - v[a, 0]) * abx + (v[i, 1] - v[a, 1]) * aby) / ll if ll > 0 else 0.0
+        t = t if t > 0.0 else 0.0  # np.clip(t, 0, 1)
+        t = t if t < 1.0 else 1.0
+        dx = v[i, 0] - (v[a, 0] + t * abx)
+        dy = v[i, 1] - (v[a, 1] + t * aby)
+        out[i] = math.sqrt(dx * dx + dy * dy)
+    for j in range(m):
+        out[hv[j]] = 0.0
     return out
 
 

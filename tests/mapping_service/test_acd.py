@@ -275,3 +275,31 @@ def test_compiled_norm2_is_numpys_vector_norm() -> None:
     v = rng.normal(size=(20000, 2)) * rng.choice([1e-3, 1.0, 1e3], (20000, 1))
     got = np.array([norm2(x, y) for x, y in v.tolist()])
     np.testing.assert_array_equal(got, [np.linalg.norm(row) for row in v])
+
+
+def test_compiled_pocket_distances_match_the_numpy_formulation() -> None:
+    """vertex_concavity's compiled pocket distances equal the searchsorted / _seg_dist
+    formulation bit for bit."""
+    from mapping_service import acd
+
+    rng = np.random.default_rng(73)
+    checked = 0
+    for k in range(80):
+        poly = star_polygon(rng, int(rng.integers(5, 90)))
+        if not poly.is_valid:
+            continue
+        v = acd.ring_of(poly)
+        if k % 3 == 0:
+            v = np.round(v * 25.0) / 25.0
+        hull = acd.hull_indices(v)
+        if hull is None:
+            continue
+        hv = np.sort(hull)
+        n = v.shape[0]
+        j = np.searchsorted(hv, np.arange(n), side="right") - 1
+        ref = acd._seg_dist(v, v[hv[j]], v[hv[(j + 1) % hv.size]])
+        ref[hv] = 0.0
+        got = acd._k_pocket_distances(np.ascontiguousarray(v), hv.astype(np.int64))
+        np.testing.assert_array_equal(got, ref)
+        checked += 1
+    assert checked > 60
