@@ -108,13 +108,33 @@ def hull_indices(v: np.ndarray) -> np.ndarray | None:
     if not isinstance(hull, Polygon) or hull.is_empty:
         return None
     hc = shapely.get_coordinates(hull.exterior)[:-1]
-    lookup = {pt: i for i, pt in enumerate(map(tuple, v.tolist()))}
-    idx = np.fromiter((lookup[pt] for pt in map(tuple, hc.tolist())), dtype=np.int64,
-                      count=hc.shape[0])
+    idx = _k_last_index_of(np.ascontiguousarray(v, dtype=np.float64), hc)
+    if idx.size and idx.min() < 0:
+        raise ValueError("hull_indices: a GEOS hull corner is not an input point")
     x, y = hc[:, 0], hc[:, 1]
     if float(np.dot(x, _nxt(y)) - np.dot(y, _nxt(x))) < 0:
         idx = idx[::-1]
     return idx
+
+
+@numba.njit(cache=True)
+def _k_last_index_of(v: np.ndarray, pts: np.ndarray) -> np.ndarray:
+    """For each point of pts (h, 2), the last index of an equal row of v (n, 2).
+
+    (A dict from coordinates to index, built in order, keeps the last one too.)
+    Every point must occur in v (GEOS's hull corners are input points).
+    """
+    out = np.empty(pts.shape[0], dtype=np.int64)
+    for k in range(pts.shape[0]):
+        x = pts[k, 0]
+        y = pts[k, 1]
+        found = -1
+        for i in range(v.shape[0] - 1, -1, -1):
+            if v[i, 0] == x and v[i, 1] == y:
+                found = i
+                break
+        out[k] = found
+    return out
 
 
 def monotone_hull(xs: Sequence[float], ys: Sequence[float]) -> list[int] | None:
