@@ -23,7 +23,11 @@ Algorithm
   foothold rows of the assigned steps only (those of unassigned steps are
   dropped, so it is a relaxation of every completion of the node).
 * The root QP is first tried through its unconstrained minimiser ``-H^-1 f``
-  (exact whenever that point is feasible, common on easy terrain).
+  (exact whenever that point is feasible, common on easy terrain; ``H`` is
+  factorised once per solve, ``H = U'U``). Its children are then solved
+  without DAQP by projecting the step onto the foothold in the ``S_j``
+  metric whenever the result meets the general rows
+  (:func:`_child_by_projection`: exact, with the child QP's multipliers).
 * If a node's QP solution already puts every unassigned step inside some
   foothold (and satisfies every big-M row), it is feasible for the MIQP at
   the node's bound: it closes the node and becomes the incumbent when better.
@@ -55,7 +59,9 @@ Algorithm
   leaves are always exact.
 
 QPs are solved with DAQP (a dual active-set solver) through one
-``daqp.Model`` per solve that holds every foothold row; a node switches rows
+``daqp.Model`` per solve that holds every foothold row, in the whitened
+coordinates ``w = U (z + H^-1 f)`` (Hessian ``I``: DAQP's cheap diagonal
+set-up; the same LDP, multipliers and objective); a node switches rows
 on and off through DAQP's ``IMMUTABLE`` sense flag (an inactive immutable
 row is never added to the working set) and starts from its parent's working set
 (warm start; a child only adds rows, so the parent's active set stays
