@@ -9,6 +9,32 @@ clock (``footholds``) and, on the CPU, with the thread's CPU time
 (``footholds_cpu``: excludes the time the OS gave other processes, the
 fairer figure on a shared machine).
 
+Telling the pipeline's own slow frames from the machine's: the recording is
+run ``--passes`` times (default 3), each pass with a fresh pipeline in the
+same process (every pass gives the same footholds: checked, ``params``
+``passes_identical``). Around every timed frame the thread's CPU time
+(``time.thread_time``), its resource usage (``getrusage(RUSAGE_THREAD)``:
+user and system time, minor page faults, involuntary context switches) and
+the host's steal time (``/proc/stat`` ticks) are recorded. A frame's least
+total over the passes (``footholds_least_of_N``) is what the pipeline itself
+needs for it: a frame that is slow in every pass is algorithmic (a recentring,
+a long ray march, a large region's buffer), one that is fast in another pass
+was slowed by the machine. Slow frames (total above twice the recording's
+median) are counted by kind: ``preempted`` (an involuntary context switch
+and wall time at least 2 ms above the thread's CPU time: the OS ran
+something else), ``cpu_inflated`` (thread CPU time itself at least twice
+the frame's least: the same instructions took longer on the CPU, which on
+this virtual machine happens with no switch and no steal tick, from the
+host), and ``algorithmic`` (the frame's least is at least half its slow
+time). The ``SLOW_FRAMES_KEPT`` slowest frames are listed in
+``params.slow_frames`` with their figures. A fixed deterministic workload
+(``params.machine_probe``, ``MACHINE_PROBE_CALLS`` calls of a few ms) is
+timed the same way before the recordings: its share of calls over twice
+its median is the machine's own rate of such slowdowns at that moment.
+
+The first pass is the headline (``footholds``, comparable with earlier
+rounds); ``footholds_all_passes`` pools every pass.
+
 The segmentation stage is then broken into its sub-stages (filters,
 steppability, regions, decomposition, footholds) by re-running the public
 functions of :mod:`mapping_service.terrain_segmentation`'s chain on the
@@ -34,6 +60,7 @@ paper's 30 Hz); ratios are budget / measured (> 1 meets it).
 from __future__ import annotations
 
 import argparse
+import resource
 import subprocess
 import sys
 import time
@@ -52,6 +79,149 @@ __all__ = ["NAME", "HELP", "add_arguments", "run"]
 BUDGET_MEDIAN_MS = 16.0
 BUDGET_P99_MS = 33.0
 RECORDINGS = ("curb", "stairs", "stepping_stones")
+#: Warm-up frames left out of every figure (first-use allocations, compiled kernels' loading).
+WARMUP_FRAMES = 10
+#: Slowest frames per recording listed in ``params.slow_frames``.
+SLOW_FRAMES_KEPT = 8
+#: A slow frame's total exceeds this many times the recording's median total.
+SLOW_FACTOR = 2.0
+#: Calls of the fixed workload of the machine probe.
+MACHINE_PROBE_CALLS = 200
+
+_RUSAGE = getattr(resource, "RUSAGE_THREAD", resource.RUSAGE_SELF)
+
+
+def _steal_ticks() -> int:
+    """Host steal time of all CPUs so far, in ``/proc/stat`` ticks (-1 where unavailable)."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+    except OSError:
+        return -1
+    return int(fields[8]) if len(fields) > 8 and fields[0] == "cpu" else -1
+
+
+def _usage() -> tuple[float, float, int, int, int]:
+    """(user s, system s, minor faults, involuntary switches, steal ticks) of this thread."""
+    r = resource.getrusage(_RUSAGE)
+    return r.ru_utime, r.ru_stime, r.ru_minflt, r.ru_nivcsw, _steal_ticks()
+
+
+def _timed_call(fn: Any) -> tuple[Any, dict[str, float]]:
+    """``fn()`` with its wall and thread CPU time (ms) and resource usage over the call."""
+    u0 = _usage()
+    c0 = time.thread_time()
+    w0 = time.perf_counter()
+    out = fn()
+    w1 = time.perf_counter()
+    c1 = time.thread_time()
+    u1 = _usage()
+    steal = u1[4] - u0[4] if min(u0[4], u1[4]) >= 0 else -1
+    return out, {"wall_ms": (w1 - w0) * 1e3, "thread_cpu_ms": (c1 - c0) * 1e3,
+                 "user_ms": (u1[0] - u0[0]) * 1e3, "system_ms": (u1[1] - u0[1]) * 1e3,
+                 "minor_faults": u1[2] - u0[2], "involuntary_switches": u1[3] - u0[3],
+                 "steal_ticks": steal}
+
+
+def machine_probe(calls: int = MACHINE_PROBE_CALLS) -> dict[str, Any]:
+    """Time a fixed deterministic workload (sorts and a Python loop, a few ms) ``calls`` times.
+
+    Returns
+    -------
+    dict
+        ``median_ms`` / ``p99_ms`` / ``max_ms`` of wall time and of thread
+        CPU time, ``share_over_2x_median`` (wall), ``slow_calls_with_switch``
+        and ``slow_calls_with_steal`` (of the calls over twice the median).
+    """
+    a = np.random.default_rng(0).random(20_000)
+
+    def work() -> float:
+        s = 0.0
+        for _ in range(20):
+            s += float(np.sort(a)[0])
+        x = 0
+        for i in range(30_000):
+            x += i
+        return s + x
+
+    rows = [_timed_call(work)[1] for _ in range(max(1, calls))]
+    w = np.array([r["wall_ms"] for r in rows])
+    c = np.array([r["thread_cpu_ms"] for r in rows])
+    slow = [r for r in rows if r["wall_ms"] > SLOW_FACTOR * float(np.median(w))]
+    return {"calls": len(rows), "median_ms": float(np.median(w)),
+            "p99_ms": float(np.percentile(w, 99)), "max_ms": float(w.max()),
+            "thread_cpu_median_ms": float(np.median(c)),
+            "thread_cpu_max_ms": float(c.max()),
+            "share_over_2x_median": len(slow) / len(rows),
+            "slow_calls_with_switch": sum(r["involuntary_switches"] > 0 for r in slow),
+            "slow_calls_with_steal": sum(r["steal_ticks"] > 0 for r in slow)}
+
+
+def classify_slow_frames(passes: list[list[dict[str, Any]]], warmup: int = WARMUP_FRAMES,
+                         factor: float = SLOW_FACTOR) -> tuple[np.ndarray, list[dict[str, Any]]]:
+    """Per-frame least total over the passes, and the slow frames with their kind.
+
+    Parameters
+    ----------
+    passes : list of list of dict
+        One list per pass, one dict per frame with ``wall_ms``,
+        ``thread_cpu_ms``, ``involuntary_switches`` (and any other figures,
+        copied to the output) and ``stages_ms`` (dict stage -> ms).
+    warmup : int
+        Leading frames of each pass left out.
+    factor : float
+        A frame is slow when its wall total exceeds ``factor`` times the
+        median total of all passes.
+
+    Returns
+    -------
+    least_ms : ndarray, shape (n_frames - warmup,)
+        Each frame's least wall total over the passes (ms).
+    slow : list of dict
+        Per slow frame (slowest first): ``pass``, ``frame``, its figures,
+        ``least_ms``, ``slowest_stage``, ``preempted``, ``cpu_inflated``
+        and ``verdict`` (``"algorithmic"`` when ``least_ms`` is at least
+        half its wall time, else ``"machine"``).
+
+    Examples
+    --------
+    >>> def fr(w, c, n=0):
+    ...     return {"wall_ms": w, "thread_cpu_ms": c, "involuntary_switches": n,
+    ...             "stages_ms": {"segmentation": w}}
+    >>> least, slow = classify_slow_frames([[fr(10, 10), fr(40, 40), fr(10, 10), fr(30, 30)],
+    ...                                     [fr(10, 10), fr(10, 10), fr(10, 10), fr(31, 31)],
+    ...                                     [fr(50, 10, 3), fr(10, 10), fr(10, 10), fr(29, 29)]],
+    ...                                    warmup=0)
+    >>> least.tolist()
+    [10.0, 10.0, 10.0, 29.0]
+    >>> [(s["pass"], s["frame"], s["verdict"], s["preempted"], s["cpu_inflated"]) for s in slow]
+    ... # doctest: +NORMALIZE_WHITESPACE
+    [(2, 0, 'machine', True, False), (0, 1, 'machine', False, True),
+     (1, 3, 'algorithmic', False, False), (0, 3, 'algorithmic', False, False),
+     (2, 3, 'algorithmic', False, False)]
+    """
+    wall = np.array([[f["wall_ms"] for f in p[warmup:]] for p in passes], dtype=np.float64)
+    least = wall.min(axis=0)
+    least_cpu = np.array([[f["thread_cpu_ms"] for f in p[warmup:]] for p in passes]).min(axis=0)
+    limit = factor * float(np.median(wall))
+    slow = []
+    for ip, p in enumerate(passes):
+        for k, f in enumerate(p[warmup:]):
+            if f["wall_ms"] <= limit:
+                continue
+            row = {key: v for key, v in f.items() if key != "stages_ms"}
+            stages = {key: v for key, v in f["stages_ms"].items() if key != "total"}
+            row.update({
+                "pass": ip, "frame": k + warmup, "least_ms": float(least[k]),
+                "stages_ms": stages, "slowest_stage": max(stages, key=stages.__getitem__),
+                "preempted": bool(f["involuntary_switches"] > 0
+                                  and f["wall_ms"] - f["thread_cpu_ms"] >= 2.0),
+                "cpu_inflated": bool(f["thread_cpu_ms"] >= 2.0 * least_cpu[k]),
+                "verdict": "algorithmic" if least[k] >= 0.5 * f["wall_ms"] else "machine",
+            })
+            slow.append(row)
+    slow.sort(key=lambda r: -r["wall_ms"])
+    return least, slow
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -64,6 +234,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--live", action="store_true",
                         help="also the three-process live figure (rate, end-to-end latency)")
     parser.add_argument("--live-seconds", type=float, default=8.0)
+    parser.add_argument("--passes", type=int, default=3,
+                        help="runs over each recording in this process (default 3): a frame's "
+                             "least total over them tells its own cost from the machine's")
 
 
 def _frames(name: str, n: int) -> list[Any]:
@@ -118,20 +291,56 @@ def _substages(grids: list[Any]) -> dict[str, list[float]]:
     return out
 
 
-def _run_pipeline(frames: list[Any], device: str, timer: Any) -> tuple[dict[str, list[float]],
-                                                                       list[Any]]:
+def _run_pipeline(frames: list[Any], device: str, timer: Any
+                  ) -> tuple[dict[str, list[float]], list[Any], list[dict[str, Any]], list[Any]]:
+    """One pass: stage latencies (s), grids, per-frame figures (:func:`_timed_call`), outputs."""
     from mapping_service.pipeline import MappingPipeline, PipelineConfig
 
     pipe = MappingPipeline(PipelineConfig(device=device), timer=timer)
     lat: dict[str, list[float]] = {}
     grids = []
+    rows: list[dict[str, Any]] = []
+    outputs: list[Any] = []
     for fr in frames:
-        out = pipe.process(fr.cloud, fr.state, fr.stamp_ns * 1e-9)
+        out, row = _timed_call(lambda fr=fr: pipe.process(fr.cloud, fr.state,
+                                                          fr.stamp_ns * 1e-9))
+        row["stages_ms"] = {k: v * 1e3 for k, v in out.latency_s.items()}
+        rows.append(row)
         for k, v in out.latency_s.items():
             lat.setdefault(k, []).append(v)
         if out.segmentation is not None:
             grids.append(out.grid)
-    return lat, grids
+        outputs.append([(f.foothold_id, f.vertices.tobytes()) for f in out.footholds])
+    return lat, grids, rows, outputs
+
+
+def _add_slow_frames(report: BenchReport, case: dict[str, Any], name: str,
+                     passes: list[list[dict[str, Any]]]) -> None:
+    least, slow = classify_slow_frames(passes)
+    n = len(passes)
+    report.add_stats(case, f"footholds_least_of_{n}", "total_latency", "ms", least)
+    report.add_ratio(case, f"33 ms budget / footholds_least_of_{n} p99 total",
+                     BUDGET_P99_MS / float(np.percentile(least, 99)))
+    frames = [f for p in passes for f in p[WARMUP_FRAMES:]]
+    report.add_stats(case, "footholds_all_passes", "total_latency", "ms",
+                     [f["wall_ms"] for f in frames])
+    report.add_stats(case, "footholds_all_passes", "thread_cpu_time", "ms",
+                     [f["thread_cpu_ms"] for f in frames])
+    report.add_value(case, "footholds_all_passes", "frames", "1", len(frames))
+    report.add_value(case, "footholds_all_passes", "frames_with_involuntary_switch", "1",
+                     sum(f["involuntary_switches"] > 0 for f in frames))
+    report.add_value(case, "footholds_all_passes", "steal_ticks_during_frames", "1",
+                     sum(max(f["steal_ticks"], 0) for f in frames))
+    report.add_value(case, "footholds_all_passes", "slow_frames", "1", len(slow))
+    over = [f for f in frames if f["wall_ms"] > BUDGET_P99_MS]
+    report.add_value(case, "footholds_all_passes", "frames_over_33ms", "1", len(over))
+    for kind in ("preempted", "cpu_inflated"):
+        report.add_value(case, "footholds_all_passes", f"slow_frames_{kind}", "1",
+                         sum(bool(r[kind]) for r in slow))
+    for verdict in ("algorithmic", "machine"):
+        report.add_value(case, "footholds_all_passes", f"slow_frames_{verdict}", "1",
+                         sum(r["verdict"] == verdict for r in slow))
+    report.params.setdefault("slow_frames", {})[name] = slow[:SLOW_FRAMES_KEPT]
 
 
 #: Sets received in the first second after the first newly processed frame are not scored
@@ -274,6 +483,18 @@ def _live(report: BenchReport, seconds: float) -> None:
                          50.0 / float(np.percentile(fig["latency_ms"], 99)))
 
 
+def _add_stage_stats(report: BenchReport, case: dict[str, Any], method: str,
+                     lat: dict[str, list[float]]) -> None:
+    for stage, v in lat.items():
+        report.add_stats(case, method, f"{stage}_latency", "ms",
+                         np.asarray(v[WARMUP_FRAMES:]) * 1e3)
+    tot = np.asarray(lat["total"][WARMUP_FRAMES:]) * 1e3
+    report.add_ratio(case, f"16 ms budget / {method} median total",
+                     BUDGET_MEDIAN_MS / float(np.median(tot)))
+    report.add_ratio(case, f"33 ms budget / {method} p99 total",
+                     BUDGET_P99_MS / float(np.percentile(tot, 99)))
+
+
 def run(args: argparse.Namespace) -> BenchReport:
     import torch
 
@@ -281,33 +502,38 @@ def run(args: argparse.Namespace) -> BenchReport:
     devices = ["cpu"] + (["cuda"] if torch.cuda.is_available() else [])
     names = [n for n in args.recordings.split(",") if n]
     report = BenchReport(NAME, params={
-        "frames": args.frames, "warmup_frames": 10, "recordings": names, "devices": devices,
+        "frames": args.frames, "warmup_frames": WARMUP_FRAMES, "passes": max(1, args.passes),
+        "slow_frame_factor": SLOW_FACTOR, "recordings": names, "devices": devices,
         "torch_threads": torch.get_num_threads(), "map": "4 m at 0.025 m (160 x 160)",
         "cloud": "160 x 90 depth image (14 400 points)",
         "budget_ms": {"median": BUDGET_MEDIAN_MS, "p99": BUDGET_P99_MS},
         "versions": versions("torch", "numpy", "shapely", "gtsam", "cv2"),
     })
+    if names:
+        report.params["machine_probe"] = machine_probe()
+    identical: dict[str, bool] = {}
     for name in names:
         frames = _frames(name, args.frames)
         for dev in devices:
-            clocks = [("footholds", time.perf_counter)]
-            if dev == "cpu":
-                clocks.append(("footholds_cpu", time.thread_time))
-            for method, timer in clocks:
-                lat, grids = _run_pipeline(frames, dev, timer)
-                case = {"recording": name, "device": dev}
-                for stage, v in lat.items():
-                    report.add_stats(case, method, f"{stage}_latency", "ms",
-                                     np.asarray(v[10:]) * 1e3)
-                tot = np.asarray(lat["total"][10:]) * 1e3
-                report.add_ratio(case, f"16 ms budget / {method} median total",
-                                 BUDGET_MEDIAN_MS / float(np.median(tot)))
-                report.add_ratio(case, f"33 ms budget / {method} p99 total",
-                                 BUDGET_P99_MS / float(np.percentile(tot, 99)))
-                if dev == "cpu" and method == "footholds":
-                    for sub_name, v in _substages(grids[10:]).items():
+            case = {"recording": name, "device": dev}
+            passes: list[list[dict[str, Any]]] = []
+            first_out = None
+            for ip in range(max(1, args.passes)):
+                lat, grids, rows, outs = _run_pipeline(frames, dev, time.perf_counter)
+                passes.append(rows)
+                if ip == 0:
+                    first_out = outs
+                    _add_stage_stats(report, case, "footholds", lat)
+                    for sub_name, v in _substages(grids[WARMUP_FRAMES:]).items():
                         report.add_stats(case, "footholds", f"segmentation.{sub_name}_latency",
                                          "ms", np.asarray(v) * 1e3)
+                identical[f"{name}/{dev}"] = (identical.get(f"{name}/{dev}", True)
+                                              and outs == first_out)
+            if dev == "cpu":
+                lat, _, _, _ = _run_pipeline(frames, dev, time.thread_time)
+                _add_stage_stats(report, case, "footholds_cpu", lat)
+            _add_slow_frames(report, case, name, passes)
+    report.params["passes_identical"] = identical
     if args.live:
         _live(report, args.live_seconds)
     return report

@@ -34,6 +34,51 @@ def test_bench_mapping_report_shape() -> None:
     assert ratio["value"] == pytest.approx(BUDGET_MEDIAN_MS / tot["median"])
     js = rep.to_json()
     assert js["benchmark"] == "mapping" and js["params"]["torch_threads"] == 1
+    # Three passes over the same frames give the same footholds; each frame's least total is
+    # at most its first-pass total, and every slow frame listed has a verdict.
+    assert js["params"]["passes_identical"] == {"curb/cpu": True}
+    least = rows[("footholds_least_of_3", "total_latency")]
+    assert least["n"] == 4 and least["max"] <= tot["max"] + 1e-9
+    assert rows[("footholds_all_passes", "frames")]["value"] == 12
+    n_slow = rows[("footholds_all_passes", "slow_frames")]["value"]
+    assert (rows[("footholds_all_passes", "slow_frames_algorithmic")]["value"]
+            + rows[("footholds_all_passes", "slow_frames_machine")]["value"]) == n_slow
+    assert len(js["params"]["slow_frames"]["curb"]) == min(n_slow, 8)
+    probe = js["params"]["machine_probe"]
+    assert probe["calls"] == 200 and 0.0 < probe["median_ms"] <= probe["max_ms"]
+
+
+def _frame(wall: float, cpu: float, switches: int = 0) -> dict[str, object]:
+    return {"wall_ms": wall, "thread_cpu_ms": cpu, "involuntary_switches": switches,
+            "minor_faults": 0, "steal_ticks": 0,
+            "stages_ms": {"map_update": 0.25 * wall, "segmentation": 0.75 * wall,
+                          "total": wall}}
+
+
+def test_classify_slow_frames_tells_algorithmic_from_machine() -> None:
+    from footholds_benchmarks.bench_mapping import classify_slow_frames
+
+    rng = np.random.default_rng(3)
+    base = rng.uniform(8.0, 12.0, 30)
+    base[17] = 40.0  # a frame that is slow in every pass: the pipeline's own cost
+    passes = [[_frame(float(b), float(b)) for b in base] for _ in range(3)]
+    passes[1][5] = _frame(60.0, 9.0, switches=4)  # off the CPU: preempted
+    passes[2][9] = _frame(45.0, 44.0)  # on the CPU, no switch: the instructions ran slower
+    least, slow = classify_slow_frames(passes, warmup=2)
+    expected = base[2:].copy()
+    assert least == pytest.approx(expected)  # the modified frames keep their fast passes
+    got = {(r["pass"], r["frame"]): r for r in slow}
+    assert set(got) == {(0, 17), (1, 17), (2, 17), (1, 5), (2, 9)}
+    assert [r["wall_ms"] for r in slow] == sorted((r["wall_ms"] for r in slow), reverse=True)
+    for ip in range(3):
+        r = got[(ip, 17)]
+        assert r["verdict"] == "algorithmic" and not r["preempted"] and not r["cpu_inflated"]
+        assert r["least_ms"] == 40.0 and r["slowest_stage"] == "segmentation"
+    assert got[(1, 5)]["verdict"] == "machine" and got[(1, 5)]["preempted"]
+    assert not got[(1, 5)]["cpu_inflated"]
+    assert got[(2, 9)]["verdict"] == "machine" and got[(2, 9)]["cpu_inflated"]
+    assert not got[(2, 9)]["preempted"]
+    assert "stages_ms" in got[(2, 9)] and "total" not in got[(2, 9)]["stages_ms"]
 
 
 def test_live_figures_count_each_processed_frame_once() -> None:
