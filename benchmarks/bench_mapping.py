@@ -347,6 +347,9 @@ def _add_slow_frames(report: BenchReport, case: dict[str, Any], name: str,
 #: in the live figure (documented warm-up: the map starts empty, and the sensor process is
 #: still paging its recording in).
 LIVE_WARMUP_S = 1.0
+#: Issue 7's live budget: end-to-end p99 (ms); the sensor's frame period at 30 Hz (ms).
+LIVE_BUDGET_P99_MS = 50.0
+LIVE_FRAME_PERIOD_MS = 1e3 / 30.0
 
 
 def live_figures(received: list[tuple[int, int, float]], warmup_s: float = LIVE_WARMUP_S
@@ -414,6 +417,72 @@ def _wait_ready(req: Any, timeout_s: float) -> Any:
                 raise
 
 
+def live_breakdown(received: list[tuple[int, int, float]],
+                   stages: dict[int, tuple[float, float]],
+                   warmup_s: float = LIVE_WARMUP_S) -> dict[str, np.ndarray]:
+    """Each scored frame's end-to-end latency split into waiting, processing and delivery.
+
+    Parameters
+    ----------
+    received : list of (receive_ns, map_stamp_ns, source_age_s)
+        As for :func:`live_figures`.
+    stages : dict map_stamp_ns -> (input_age_s, total_s)
+        From the first set of each frame (its ``stage_latency_s``): how long
+        the frame had waited when the service started on it (in the socket
+        and behind the frame before), and the pipeline's total on it.
+    warmup_s : float
+
+    Returns
+    -------
+    dict of ndarray (ms), one entry per scored frame with known stages
+        ``latency``, ``waiting`` (input age), ``processing`` (pipeline
+        total) and ``delivery`` (the rest: publication, transport, the
+        subscriber's wake-up).
+
+    Examples
+    --------
+    >>> ms = 1_000_000
+    >>> b = live_breakdown([(0, 0, 0.0), (1_030 * ms, 1_000 * ms, 0.0)],
+    ...                    {1_000 * ms: (0.004, 0.020)}, warmup_s=1.0)
+    >>> [float(b[k][0]) for k in ("latency", "waiting", "processing", "delivery")]
+    [30.0, 4.0, 20.0, 6.0]
+    """
+    t_first = received[0][0] if received else 0
+    first: dict[int, int] = {}
+    for t, stamp, _ in received:
+        if t - t_first < warmup_s * 1e9:
+            first.setdefault(stamp, -1)
+        else:
+            first.setdefault(stamp, t)
+    rows = [((first[s] - s) * 1e-6, 1e3 * stages[s][0], 1e3 * stages[s][1])
+            for s in sorted(first) if first[s] >= 0 and s in stages]
+    a = np.array(rows, dtype=np.float64).reshape(-1, 3)
+    return {"latency": a[:, 0], "waiting": a[:, 1], "processing": a[:, 2],
+            "delivery": a[:, 0] - a[:, 1] - a[:, 2]}
+
+
+def _add_live_breakdown(report: BenchReport, case: dict[str, Any],
+                        got: list[tuple[int, int, float]],
+                        stages: dict[int, tuple[float, float]]) -> None:
+    b = live_breakdown(got, stages)
+    if not b["latency"].size:
+        return
+    for part in ("waiting", "processing", "delivery"):
+        report.add_stats(case, "footholds", f"end_to_end.{part}", "ms", b[part])
+    late = b["latency"] > LIVE_BUDGET_P99_MS
+    report.add_value(case, "footholds", "frames_over_50ms", "frames", int(late.sum()))
+    # What made a late frame late: its own processing over a frame period, or the wait
+    # behind the frame before it (which was processed slowly).
+    slow_proc = b["processing"] > LIVE_FRAME_PERIOD_MS
+    report.add_value(case, "footholds", "frames_over_50ms_slow_processing", "frames",
+                     int((late & slow_proc).sum()))
+    report.add_value(case, "footholds", "frames_over_50ms_waiting", "frames",
+                     int((late & ~slow_proc & (b["waiting"] > LIVE_FRAME_PERIOD_MS / 2)).sum()))
+    report.params["live_late_frames"] = [
+        {k: float(b[k][i]) for k in ("latency", "waiting", "processing", "delivery")}
+        for i in np.flatnonzero(late)[:SLOW_FRAMES_KEPT].tolist()]
+
+
 def _live(report: BenchReport, seconds: float) -> None:
     from datasets.builtin import builtin_recording
     from foothold_api.transport import (
@@ -431,6 +500,7 @@ def _live(report: BenchReport, seconds: float) -> None:
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     sensor = None
     got: list[tuple[int, int, float]] = []
+    stages: dict[int, tuple[float, float]] = {}  # map stamp -> (input age, processing) in s
     before = after = None
     try:
         with FootholdSubscriber(ep.footholds) as sub, RequestClient(ep.request) as req:
@@ -444,6 +514,10 @@ def _live(report: BenchReport, seconds: float) -> None:
                 if fs is None:
                     continue
                 got.append((time.monotonic_ns(), fs.map_stamp_ns, fs.source_age_s))
+                sl = fs.stage_latency_s
+                if fs.map_stamp_ns not in stages and "total" in sl:
+                    stages[fs.map_stamp_ns] = (float(sl.get("input_age", 0.0)),
+                                               float(sl["total"]))
                 if end is None:
                     end = time.monotonic() + LIVE_WARMUP_S + seconds
                 elif before is None and time.monotonic() > end - seconds:
@@ -463,6 +537,7 @@ def _live(report: BenchReport, seconds: float) -> None:
     report.add_value(case, "footholds", "new_frames_scored", "frames", fig["new_frames"])
     if fig["new_frames"]:
         report.add_stats(case, "footholds", "end_to_end_latency", "ms", fig["latency_ms"])
+    _add_live_breakdown(report, case, got, stages)
     report.add_value(case, "footholds", "republished_sets", "sets", fig["republished"])
     if fig["republished"]:
         # Their age is not a latency; counted with the new sets it made the tail (docs).
@@ -480,7 +555,7 @@ def _live(report: BenchReport, seconds: float) -> None:
     report.add_ratio(case, "new_sets_rate / 30 Hz", fig["rate_hz"] / 30.0)
     if fig["new_frames"]:
         report.add_ratio(case, "50 ms budget / end-to-end p99",
-                         50.0 / float(np.percentile(fig["latency_ms"], 99)))
+                         LIVE_BUDGET_P99_MS / float(np.percentile(fig["latency_ms"], 99)))
 
 
 def _add_stage_stats(report: BenchReport, case: dict[str, Any], method: str,

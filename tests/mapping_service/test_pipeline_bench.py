@@ -104,3 +104,33 @@ def test_live_figures_count_each_processed_frame_once() -> None:
     assert float(f["republished_age_ms"].max()) == pytest.approx(229.0)
     empty = live_figures([])
     assert empty["new_frames"] == 0 and empty["rate_hz"] == 0.0
+
+
+def test_live_breakdown_splits_each_scored_frame() -> None:
+    from footholds_benchmarks.bench_mapping import live_breakdown
+
+    ms = 1_000_000
+    rng = np.random.default_rng(5)
+    got, stages, want = [], {}, []
+    for k in range(40):
+        stamp = 10_000 * ms + 33 * ms * k
+        wait, proc, deliver = rng.uniform(1, 20), rng.uniform(5, 60), rng.uniform(0.2, 3)
+        t = stamp + int(round((wait + proc + deliver) * ms))
+        got.append((t, stamp, 0.0))
+        got.append((t + 4 * ms, stamp, 0.004))  # a republication: not a second frame
+        stages[stamp] = (wait * 1e-3, proc * 1e-3)
+        want.append((wait, proc, deliver))
+    got.sort()
+    b = live_breakdown(got, stages, warmup_s=0.0)
+    w = np.array(want)
+    assert b["waiting"] == pytest.approx(w[:, 0])
+    assert b["processing"] == pytest.approx(w[:, 1])
+    assert b["delivery"] == pytest.approx(w[:, 2], abs=1e-6)
+    assert b["latency"] == pytest.approx(w.sum(axis=1), abs=1e-6)
+    # The warm-up leaves out the frames live_figures leaves out (first set within 0.1 s).
+    from footholds_benchmarks.bench_mapping import live_figures
+
+    cut = live_breakdown(got, stages, warmup_s=0.1)["latency"]
+    ref = live_figures(got, warmup_s=0.1)["latency_ms"]
+    assert 30 <= cut.size < 40 and cut == pytest.approx(ref)
+    assert live_breakdown([], {})["latency"].size == 0
