@@ -29,8 +29,9 @@ host), and ``algorithmic`` (the frame's least is at least half its slow
 time). The ``SLOW_FRAMES_KEPT`` slowest frames are listed in
 ``params.slow_frames`` with their figures. A fixed deterministic workload
 (``params.machine_probe``, ``MACHINE_PROBE_CALLS`` calls of a few ms) is
-timed the same way before the recordings: its share of calls over twice
-its median is the machine's own rate of such slowdowns at that moment.
+timed the same way just before each recording's passes: its share of calls
+over twice its median is the machine's own rate of such slowdowns at that
+moment.
 
 The first pass is the headline (``footholds``, comparable with earlier
 rounds); ``footholds_all_passes`` pools every pass.
@@ -584,11 +585,10 @@ def run(args: argparse.Namespace) -> BenchReport:
         "budget_ms": {"median": BUDGET_MEDIAN_MS, "p99": BUDGET_P99_MS},
         "versions": versions("torch", "numpy", "shapely", "gtsam", "cv2"),
     })
-    if names:
-        report.params["machine_probe"] = machine_probe()
     identical: dict[str, bool] = {}
     for name in names:
         frames = _frames(name, args.frames)
+        report.params.setdefault("machine_probe", {})[name] = machine_probe()
         for dev in devices:
             case = {"recording": name, "device": dev}
             passes: list[list[dict[str, Any]]] = []

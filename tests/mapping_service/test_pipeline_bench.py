@@ -44,7 +44,7 @@ def test_bench_mapping_report_shape() -> None:
     assert (rows[("footholds_all_passes", "slow_frames_algorithmic")]["value"]
             + rows[("footholds_all_passes", "slow_frames_machine")]["value"]) == n_slow
     assert len(js["params"]["slow_frames"]["curb"]) == min(n_slow, 8)
-    probe = js["params"]["machine_probe"]
+    probe = js["params"]["machine_probe"]["curb"]
     assert probe["calls"] == 200 and 0.0 < probe["median_ms"] <= probe["max_ms"]
 
 
