@@ -335,6 +335,9 @@ def _add_slow_frames(report: BenchReport, case: dict[str, Any], name: str,
     report.add_value(case, "footholds_all_passes", "slow_frames", "1", len(slow))
     over = [f for f in frames if f["wall_ms"] > BUDGET_P99_MS]
     report.add_value(case, "footholds_all_passes", "frames_over_33ms", "1", len(over))
+    # Frames over the p99 budget in every pass: the pipeline's own misses of it.
+    report.add_value(case, f"footholds_least_of_{n}", "frames_over_33ms", "1",
+                     int(np.count_nonzero(least > BUDGET_P99_MS)))
     for kind in ("preempted", "cpu_inflated"):
         report.add_value(case, "footholds_all_passes", f"slow_frames_{kind}", "1",
                          sum(bool(r[kind]) for r in slow))

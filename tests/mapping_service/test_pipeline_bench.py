@@ -40,6 +40,8 @@ def test_bench_mapping_report_shape() -> None:
     least = rows[("footholds_least_of_3", "total_latency")]
     assert least["n"] == 4 and least["max"] <= tot["max"] + 1e-9
     assert rows[("footholds_all_passes", "frames")]["value"] == 12
+    n_least_over = rows[("footholds_least_of_3", "frames_over_33ms")]["value"]
+    assert n_least_over <= rows[("footholds_all_passes", "frames_over_33ms")]["value"] / 3
     n_slow = rows[("footholds_all_passes", "slow_frames")]["value"]
     assert (rows[("footholds_all_passes", "slow_frames_algorithmic")]["value"]
             + rows[("footholds_all_passes", "slow_frames_machine")]["value"]) == n_slow
