@@ -93,6 +93,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-wall", type=float, default=0.0,
                         help="start no trial after this many wall-clock seconds (0: no limit); "
                              "the report then covers the finished trials")
+    parser.add_argument("--walker", metavar="KEY=VALUE", action="append", default=[],
+                        help="a WalkerConfig field for every trial (repeatable; numbers are "
+                             "floats, else strings), e.g. alip_residual_horizon_gain=0.5")
     parser.add_argument("--records", metavar="PATH",
                         help="also append each trial's record to this JSON-lines file as the "
                              "trial finishes (kept if the run is interrupted)")
@@ -111,7 +114,34 @@ def _tick_stats(samples: list[float]) -> dict[str, float | int] | None:
     return stats(samples) if samples else None
 
 
-def run_trial(case_name: str, seed: int, max_time_s: float) -> TrialResult:
+def parse_walker_overrides(items: list[str]) -> dict[str, Any]:
+    """``KEY=VALUE`` strings to a WalkerConfig mapping (validated by building the config).
+
+    Raises
+    ------
+    ValueError
+        On an item without ``=``.
+    foothold_api.errors.ConfigError
+        On an unknown field or a value the config rejects.
+    """
+    from controller_client.walker import WalkerConfig
+    from foothold_api.config import from_mapping
+
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise ValueError(f"--walker expects KEY=VALUE, got {item!r}")
+        try:
+            out[key.strip()] = float(value)
+        except ValueError:
+            out[key.strip()] = value.strip()
+    from_mapping(WalkerConfig, out)
+    return out
+
+
+def run_trial(case_name: str, seed: int, max_time_s: float,
+              walker: dict[str, Any] | None = None) -> TrialResult:
     """Run trial ``seed`` of case ``case_name`` (a fresh simulation; any process).
 
     Parameters
@@ -122,6 +152,8 @@ def run_trial(case_name: str, seed: int, max_time_s: float) -> TrialResult:
         Seeds the initial joint perturbation and, on stepping stones, the stone sizes.
     max_time_s : float
         Simulated time limit, s.
+    walker : dict, optional
+        WalkerConfig fields replacing the defaults (:func:`parse_walker_overrides`).
 
     Returns
     -------
@@ -136,6 +168,8 @@ def run_trial(case_name: str, seed: int, max_time_s: float) -> TrialResult:
         terrain_params,
         touchdown_on_face,
     )
+    from controller_client.walker import WalkerConfig
+    from foothold_api.config import from_mapping
     from sim.terrain import make_terrain
 
     case = CASES[case_name]
@@ -154,7 +188,8 @@ def run_trial(case_name: str, seed: int, max_time_s: float) -> TrialResult:
         goal = course_end_x(make_terrain(name, **params)) + 1.0
         res = simulate_walk(WalkSetup(terrain=case["terrain"], speed_mps=case["speed"],
                                       duration_s=max_time_s, seed=seed, goal_x_m=goal,
-                                      terrain_overrides=overrides))
+                                      terrain_overrides=overrides,
+                                      walker=from_mapping(WalkerConfig, walker or {})))
     except Exception as exc:  # noqa: BLE001 - one broken trial must not end the benchmark
         log.warning("%s seed %d raised %s: %s", case_name, seed, type(exc).__name__, exc)
         record.update(success=False, error=f"{type(exc).__name__}: {exc}")
@@ -192,7 +227,8 @@ def _worker_init(log_level: int) -> None:
 
 def run_trials(tasks: list[tuple[str, int]], max_time_s: float, jobs: int,
                progress: bool = False, records_path: str | None = None,
-               max_wall_s: float = 0.0) -> list[TrialResult]:
+               max_wall_s: float = 0.0,
+               walker: dict[str, Any] | None = None) -> list[TrialResult]:
     """Run ``(case, seed)`` trials, ``jobs`` at a time; results in ``tasks`` order.
 
     ``jobs == 1`` runs them in this process; otherwise in spawned worker
@@ -201,6 +237,7 @@ def run_trials(tasks: list[tuple[str, int]], max_time_s: float, jobs: int,
     each record is appended to that JSON-lines file as soon as its trial ends.
     With ``max_wall_s > 0`` no trial starts once that much wall time has passed
     (trials already running finish); the result then holds the finished ones.
+    ``walker`` replaces WalkerConfig defaults in every trial.
     """
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
@@ -227,14 +264,14 @@ def run_trials(tasks: list[tuple[str, int]], max_time_s: float, jobs: int,
             for i, (name, seed) in enumerate(tasks):
                 if time.perf_counter() >= deadline:
                     break
-                done(i, run_trial(name, seed, max_time_s))
+                done(i, run_trial(name, seed, max_time_s, walker))
         else:
             ctx = multiprocessing.get_context("spawn")
             with cf.ProcessPoolExecutor(max_workers=jobs, mp_context=ctx,
                                         initializer=_worker_init,
                                         initargs=(logging.getLogger().getEffectiveLevel(),)
                                         ) as pool:
-                futures = {pool.submit(run_trial, name, seed, max_time_s): i
+                futures = {pool.submit(run_trial, name, seed, max_time_s, walker): i
                            for i, (name, seed) in enumerate(tasks)}
                 for fut in cf.as_completed(futures):
                     if fut.cancelled():
@@ -349,6 +386,7 @@ def run(args: argparse.Namespace) -> BenchReport:
     jobs = int(getattr(args, "jobs", default_jobs()))
     if jobs < 1:
         raise ValueError(f"--jobs must be >= 1, got {jobs}")
+    walker = parse_walker_overrides(list(getattr(args, "walker", None) or []))
     # Seed-major order: an interrupted run has about as many trials of every case.
     tasks = [(name, seed) for seed in range(args.trials) for name in names]
     import controller_client
@@ -356,7 +394,8 @@ def run(args: argparse.Namespace) -> BenchReport:
     report = WalkReport(NAME, params={
         "trials": args.trials, "max_time_s": args.max_time, "cases": names,
         "physics_hz": 1000, "osc_hz": 1000, "mpfc_hz": 100, "seeds": f"0..{args.trials - 1}",
-        "jobs": jobs, "concurrent_trials": min(jobs, len(tasks)), "cpu_count": os.cpu_count(),
+        "walker_overrides": walker, "jobs": jobs, "concurrent_trials": min(jobs, len(tasks)),
+        "cpu_count": os.cpu_count(),
         "loadavg_start": list(os.getloadavg()),
         "controller_code": os.path.dirname(os.path.abspath(controller_client.__file__)),
         "real_time_factor": "per trial: simulated time / wall time of its control loop, "
@@ -372,7 +411,7 @@ def run(args: argparse.Namespace) -> BenchReport:
     results = run_trials(tasks, args.max_time, jobs,
                          progress=not getattr(args, "no_progress", False),
                          records_path=getattr(args, "records", None),
-                         max_wall_s=float(getattr(args, "max_wall", 0.0)))
+                         max_wall_s=float(getattr(args, "max_wall", 0.0)), walker=walker)
     report.params["wall_s"] = time.perf_counter() - t0
     report.params["trials_finished"] = len(results)
     report.params["stopped_by_max_wall"] = len(results) < len(tasks)

@@ -408,6 +408,14 @@ class SagittalResidual:
         self._prev_k = k
         self._prev_x, self._prev_l, self._prev_u = x_m, l_y, u_nm
 
+    def mean_moment(self, n_ticks: int) -> float:
+        """Mean residual (N m) over ticks ``1..n_ticks`` of a stance (``n_ticks`` >= 1,
+        cut to the profile's length): the constant moment that gives the same momentum."""
+        if not (isinstance(n_ticks, int) and n_ticks >= 1):
+            raise ValueError(f"SagittalResidual.mean_moment: n_ticks must be an int >= 1, "
+                             f"got {n_ticks!r}")
+        return float(self.profile[1:n_ticks + 1].mean()) if len(self.profile) > 1 else 0.0
+
     def remaining_impulse(self, k: int) -> float:
         """The residual's expected momentum from tick ``k`` to the end of the profile,
         ``dt * sum(profile[k+1:])`` (kg m^2/s)."""

@@ -610,6 +610,16 @@ class MPFCProblem:
     x_ref_tail_w : ((N-1) K 4,) array, optional
         ``Lw x_ref`` of modes 2..N (``Lw`` of :meth:`sqrt_weights`), from
         :class:`MPFC`'s reference map; derived when absent.
+    disturbance_nm : (2,) array or None
+        Known constant moments ``(d_sagittal, d_lateral)`` (N m) added to
+        ``dL_y/dt`` and ``dL_x/dt`` over the whole horizon (single and double
+        stance); None: none (the paper's model).
+    Ed : (N, 4) array or None
+        Per-mode discrete effect of the disturbance over one knot interval,
+        ``A^-1 (A_d - I) E d`` (the ankle torque's discretisation).
+    r_d : (4,) array or None
+        The disturbance's effect over double stance, ``A^-1 (A_r - I) E d``,
+        added to the reset map.
     """
 
     params: MPFCParams
@@ -629,6 +639,34 @@ class MPFCProblem:
     sqrt_w: np.ndarray | None = field(default=None, repr=False)
     phi0: np.ndarray | None = field(default=None, repr=False)
     x_ref_tail_w: np.ndarray | None = field(default=None, repr=False)
+    disturbance_nm: np.ndarray | None = None
+    Ed: np.ndarray | None = field(default=None, repr=False)
+    r_d: np.ndarray | None = field(default=None, repr=False)
+
+    @functools.cached_property
+    def disturbance_response(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """The states' response to the disturbance alone, or None without one.
+
+        Returns ``(Xd0, Dtail)``: ``Xd0`` (K, 4) mode 1's knots from a zero
+        initial state, ``Dtail`` (N-1, K, 4) modes 2..N's knots when mode 1 ends
+        at zero; with inputs and footsteps at zero. The whole response is
+        ``Xd0`` for mode 1 and ``T Xd0[K-1] + Dtail`` for the tail (``T`` of
+        :class:`TailStructure`).
+        """
+        if self.Ed is None or self.r_d is None:
+            return None
+        N, K = self.N, self.K
+        Xd0 = np.zeros((K, 4))
+        for k in range(K - 1):
+            Xd0[k + 1] = self.Ad[0] @ Xd0[k] + self.Ed[0]
+        Dtail = np.zeros((N - 1, K, 4))
+        c = self.r_d
+        for n in range(1, N):
+            Dtail[n - 1, 0] = c
+            for k in range(K - 1):
+                Dtail[n - 1, k + 1] = self.Ad[n] @ Dtail[n - 1, k] + self.Ed[n]
+            c = self.A_r @ Dtail[n - 1, K - 1] + self.r_d
+        return Xd0, Dtail
 
     @functools.cached_property
     def footholds(self) -> list[StanceFoothold]:
@@ -689,6 +727,8 @@ class Condensed:
     _parts: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None = field(
         default=None, repr=False)
     _cache: dict[str, np.ndarray] = field(default_factory=dict, repr=False, compare=False)
+    #: The tail's disturbance response when mode 1 ends at zero ((N-1) K 4,), or None.
+    _dtail: np.ndarray | None = field(default=None, repr=False)
 
     def _expand(self) -> None:
         # Mode 1: X1 = X1free + Gam0 u1; tail: T x_{1,K} + C z (see TailStructure).
@@ -737,6 +777,8 @@ class Condensed:
         out[0] += Gam0 @ z[: K - 1]
         xt = T.reshape(-1, 4) @ out[0, K - 1]
         xt += C.reshape(xt.shape[0], -1) @ z
+        if self._dtail is not None:
+            xt += self._dtail
         out[1:] = xt.reshape(N - 1, K, 4)
         return out
 
@@ -851,13 +893,21 @@ def _states_generic(prob: MPFCProblem) -> tuple[np.ndarray, np.ndarray]:
     # Mode-start state as an affine function of z: x = c0 + T z.
     c0 = prob.x0.copy()
     T = np.zeros((4, nz))
+    dist = prob.Ed is not None and prob.r_d is not None
     for n in range(N):
         Phi, Gam = _propagators(prob.Ad[n], prob.Bd[n], K)
         X0[n] = Phi @ c0
+        if dist:
+            assert prob.Ed is not None
+            # The constant disturbance as a fixed input: x_{k+1} = Ad x_k + Bd u_k + Ed.
+            for k in range(1, K):
+                X0[n, k] += np.sum(Phi[:k], axis=0) @ prob.Ed[n]
         Gx[n] = Phi @ T
         Gx[n, :, :, n * (K - 1):(n + 1) * (K - 1)] += Gam
         if n < N - 1:
             c0 = prob.A_r @ X0[n, K - 1]
+            if dist:
+                c0 += prob.r_d
             T = prob.A_r @ Gx[n, K - 1]
             T[:, p_cols[n]] += prob.B_r
             if n > 0:
@@ -952,10 +1002,15 @@ def _states_fast(prob: MPFCProblem, tail: TailStructure,
     X0 = np.empty((N, K, 4))
     Gx = np.empty((N, K, 4, nz))
     X0[0] = Phi0 @ prob.x0
+    dr = prob.disturbance_response
+    if dr is not None:
+        X0[0] += dr[0]
     Gx[0] = 0.0
     Gx[0, :, :, : K - 1] = Gam0
     T = tail.T if tail.T is not None else tail.Mfree @ tail.A_r
     X0[1:] = T @ X0[0, K - 1]
+    if dr is not None:
+        X0[1:] += dr[1]
     Gx[1:] = tail.C
     Gx[1:, :, :, : K - 1] += T @ Gam0[K - 1]
     return X0, Gx
@@ -978,6 +1033,10 @@ def _cost_fast(prob: MPFCProblem, tail: TailStructure, X0: np.ndarray,
         et -= prob.x_ref_tail_w
     else:
         et -= (Lw[1:] @ prob.x_ref[1:, ..., None]).reshape(-1)
+    dr = prob.disturbance_response
+    if dr is not None:
+        # The tail's free response carries the disturbance's part not passed through x_{1,K}.
+        et += (Lw[1:] @ dr[1][..., None]).reshape(-1)
     if tail.W1 is not None and tail.CC2 is not None:
         # Mode 1's knots 1..K-1 share the weight Q1 and its last knot has none (N > 1):
         # with Gd = [Gam0[1..K-1] stacked, d] (d the mode's free-response error), one Gram
@@ -1180,8 +1239,15 @@ def _condense_fast(prob: MPFCProblem, tail: TailStructure) -> Condensed:
     assert tail.T is not None and tail.T_pos is not None and st.G_box is not None
     Phi0, Gam0 = _mode1_response(prob)
     X1free = Phi0 @ prob.x0  # (K, 4)
+    dr = prob.disturbance_response
+    dtail = None
+    if dr is not None:
+        X1free += dr[0]
+        dtail = dr[1].reshape(-1)
     x1K = X1free[K - 1]
     Xt_free = tail.T.reshape(-1, 4) @ x1K  # ((N-1) K 4,)
+    if dtail is not None:
+        Xt_free += dtail
     X0 = np.empty((N, K, 4))
     X0[0] = X1free
     X0[1:] = Xt_free.reshape(N - 1, K, 4)
@@ -1215,7 +1281,7 @@ def _condense_fast(prob: MPFCProblem, tail: TailStructure) -> Condensed:
         miqp.set_bounds_all(
             st.lower_all if lb is st.lb else np.concatenate([lb, bl]), upper_all)
     return Condensed(miqp=miqp, n_u=n_u, p_cols=p_cols, slack_col=slack_col,
-                     _parts=(X1free, Gam0, tail.T, tail.C, Xt_free))
+                     _parts=(X1free, Gam0, tail.T, tail.C, Xt_free), _dtail=dtail)
 
 
 @dataclass(frozen=True)
@@ -1456,6 +1522,7 @@ class MPFC:
         t_remaining_s: float,
         *,
         yaw_rad: float = 0.0,
+        disturbance_moment_nm: tuple[float, float] = (0.0, 0.0),
     ) -> MPFCProblem:
         """The stance-frame problem :meth:`solve` would solve (for other backends).
 
@@ -1463,7 +1530,7 @@ class MPFC:
         the previous solve for pruning and the end-of-swing box.
         """
         return self._build(x0, stance_foot, stance_side, footholds, v_des, t_remaining_s,
-                           yaw_rad)[0]
+                           yaw_rad, disturbance_moment_nm)[0]
 
     def _build(
         self,
@@ -1474,6 +1541,7 @@ class MPFC:
         v_des: npt.ArrayLike,
         t_remaining_s: float,
         yaw_rad: float,
+        disturbance_moment_nm: tuple[float, float] = (0.0, 0.0),
     ) -> tuple[MPFCProblem, np.ndarray, np.ndarray]:
         """:meth:`build_problem`, also returning the stance foot (3,) and the yaw rotation."""
         p = self.params
@@ -1488,6 +1556,7 @@ class MPFC:
         if not (math.isfinite(t_rem) and -1e-9 <= t_rem <= p.t_ss_s + 1e-9):
             raise ValueError(f"t_remaining_s must be in [0, {p.t_ss_s}], got {t_remaining_s!r}")
         t_rem = min(max(t_rem, 0.0), p.t_ss_s)
+        dist = _as_vector("disturbance_moment_nm", disturbance_moment_nm, 2)
         stacked = self._stacked(footholds)
 
         N, K = p.n_modes, p.n_knots
@@ -1533,11 +1602,22 @@ class MPFC:
             anchor = p_ref[0, :2] if N > 1 else np.zeros(2)
         kept = _select(footholds, foot, R, anchor, p.reach_radius_m, p.max_footholds,
                        stacked, need_distances=False)[0]
+        d_nm = Ed = r_d = None
+        if dist.any():
+            # A known constant moment: E d = (0, 0, d_lateral, d_sagittal) enters like the
+            # ankle torque (B = e_4), discretised the same way per knot interval, and over
+            # double stance (the reset map's free part) as A^-1 (A_r - I) E d.
+            Ecol = np.array([0.0, 0.0, dist[1], dist[0]])
+            Ainv = self.alip.A_inv()
+            Ed = (Ad - _EYE4) @ (Ainv @ Ecol)
+            r_d = Ainv @ ((self.reset_map.A_r - _EYE4) @ Ecol)
+            d_nm = dist
         prob = MPFCProblem(
             params=p, x0=x0v, sides=sides, dt=dt, Ad=Ad, Bd=Bd,
             A_r=self.reset_map.A_r, B_r=self._B_r_xy,
             x_ref=x_ref, p_ref=p_ref, Q=self.Q, Qf=self.Qf, fh=kept, eos_center=eos,
             sqrt_w=self._sqrt_w, phi0=phi0, x_ref_tail_w=ref[n_ref:],
+            disturbance_nm=d_nm, Ed=Ed, r_d=r_d,
         )
         return prob, foot, R
 
@@ -1624,6 +1704,7 @@ class MPFC:
         t_remaining_s: float,
         *,
         yaw_rad: float = 0.0,
+        disturbance_moment_nm: tuple[float, float] = (0.0, 0.0),
     ) -> MPFCSolution:
         """Plan footsteps and ankle torques.
 
@@ -1642,6 +1723,11 @@ class MPFC:
             Time left in the current single stance, in ``[0, t_ss_s]``.
         yaw_rad : float, keyword-only
             Yaw of the yaw frame in ``odom``.
+        disturbance_moment_nm : (2,) array_like, keyword-only
+            Known constant moments ``(d_sagittal, d_lateral)`` (N m) in the
+            prediction of every mode: ``dL_y/dt = m g x + u + d_sagittal`` and
+            ``dL_x/dt = -m g y + d_lateral`` (yaw-frame axes), in single and
+            double stance. ``(0, 0)``: the paper's model, bit for bit.
 
         Returns
         -------
@@ -1658,7 +1744,7 @@ class MPFC:
         t_start = self._clock()
         p = self.params
         prob, foot, R = self._build(x0, stance_foot, stance_side, footholds, v_des,
-                                    t_remaining_s, yaw_rad)
+                                    t_remaining_s, yaw_rad, disturbance_moment_nm)
         if self._tail is None and prob.N > 1:
             self._tail = tail_structure(prob)
         cond = condense(prob, self._tail)

@@ -105,6 +105,17 @@ def cvxpy_solver_available(name: str) -> bool:
     return name in cp.installed_solvers()
 
 
+def _disturbance_terms(prob: MPFCProblem) -> tuple[np.ndarray, np.ndarray]:
+    """The disturbance's constant terms ``Ed`` (N, 4) per knot interval and ``r_d`` (4,) per reset.
+
+    Zeros when ``prob`` has no disturbance (the uncondensed dynamics rows then
+    equal the paper's).
+    """
+    if prob.Ed is None or prob.r_d is None:
+        return np.zeros((prob.N, 4)), np.zeros(4)
+    return prob.Ed, prob.r_d
+
+
 def _weights(prob: MPFCProblem) -> np.ndarray:
     W = np.zeros((prob.N, prob.K, 4, 4))
     for n in range(prob.N):
@@ -167,7 +178,9 @@ class GurobiMPFC:
     def _build_static(self, prob: MPFCProblem) -> None:
         """(Re)build the rows that depend only on the parameters."""
         par = prob.params
-        key = (id(par), prob.A_r.tobytes(), prob.Ad[1].tobytes() if prob.N > 1 else b"")
+        key = (id(par), prob.A_r.tobytes(), prob.Ad[1].tobytes() if prob.N > 1 else b"",
+               b"" if prob.Ed is None else prob.Ed[1:].tobytes(),
+               b"" if prob.r_d is None else prob.r_d.tobytes())
         if key == self._static_key:
             return
         m, x, u, p, s = self.model, self.x, self.u, self.p, self.s
@@ -175,12 +188,14 @@ class GurobiMPFC:
             m.remove(c)
         st = []
         N, K = self.N, self.K
+        Ed, r_d = _disturbance_terms(prob)
         for n in range(1, N):
             for k in range(K - 1):
-                st.append(m.addConstr(x[n, k + 1] == prob.Ad[n] @ x[n, k] + prob.Bd[n] * u[n, k]))
+                st.append(m.addConstr(
+                    x[n, k + 1] == prob.Ad[n] @ x[n, k] + prob.Bd[n] * u[n, k] + Ed[n]))
         for n in range(N - 1):
             step = p[n, :2] - (p[n - 1, :2] if n > 0 else 0.0)
-            st.append(m.addConstr(x[n + 1, 0] == prob.A_r @ x[n, K - 1] + prob.B_r @ step))
+            st.append(m.addConstr(x[n + 1, 0] == prob.A_r @ x[n, K - 1] + prob.B_r @ step + r_d))
         lim = par.ankle_torque_limit_nm
         u.setAttr("LB", -lim)
         u.setAttr("UB", lim)
@@ -215,8 +230,10 @@ class GurobiMPFC:
         x[0, 0].setAttr("LB", prob.x0)
         x[0, 0].setAttr("UB", prob.x0)
         K, S = self.K, prob.n_steps
+        Ed, _ = _disturbance_terms(prob)
         for k in range(K - 1):
-            cons.append(m.addConstr(x[0, k + 1] == prob.Ad[0] @ x[0, k] + prob.Bd[0] * u[0, k]))
+            cons.append(m.addConstr(
+                x[0, k + 1] == prob.Ad[0] @ x[0, k] + prob.Bd[0] * u[0, k] + Ed[0]))
         p.setAttr("LB", -GRB.INFINITY)
         p.setAttr("UB", GRB.INFINITY)
         if S and prob.eos_center is not None:
@@ -289,12 +306,13 @@ def solve_cvxpy(prob: MPFCProblem, solver: str = "SCIP", **solver_opts: object) 
     mu = cp.Variable((max(S, 1), max(nf, 1)), boolean=True)
     s = cp.Variable(nonneg=True)
     cons = [x[0][0] == prob.x0, cp.abs(u) <= par.ankle_torque_limit_nm]
+    Ed, r_d = _disturbance_terms(prob)
     for n in range(N):
         for k in range(K - 1):
-            cons.append(x[n][k + 1] == prob.Ad[n] @ x[n][k] + prob.Bd[n] * u[n, k])
+            cons.append(x[n][k + 1] == prob.Ad[n] @ x[n][k] + prob.Bd[n] * u[n, k] + Ed[n])
         if n < N - 1:
             step = p[n, :2] - (p[n - 1, :2] if n > 0 else 0.0)
-            cons.append(x[n + 1][0] == prob.A_r @ x[n][K - 1] + prob.B_r @ step)
+            cons.append(x[n + 1][0] == prob.A_r @ x[n][K - 1] + prob.B_r @ step + r_d)
         lo = 1 if n == 0 else 0
         cons.append(cp.abs(x[n][lo:, 0]) <= par.com_x_limit_m + s)
         cons.append(cp.abs(x[n][lo:, 1]) <= par.com_y_limit_m + s)

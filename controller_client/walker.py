@@ -244,7 +244,18 @@ class WalkerConfig:
         ``alip_residual_alpha`` per stance). Before each MPFC solve the state's
         ``L_y`` gets ``gain`` times the residual's momentum over the stance
         time still to come, so the MPFC's touchdown prediction includes it
-        (docs/walking.md, fourth and fifth rounds). 0: off.
+        (docs/walking.md, fourth and fifth rounds). With
+        ``alip_residual_horizon_gain`` > 0 this adds ``gain`` times that
+        momentum *minus* what the MPFC's constant disturbance already predicts
+        over the rest of the stance (``d t_remaining``), so the current stance
+        is not counted twice. 0: off.
+    alip_residual_horizon_gain : float
+        The residual's mean over a stance (:meth:`SagittalResidual.mean_moment`)
+        times this gain is passed to the MPFC as a constant sagittal moment
+        ``d`` in every mode's ALIP prediction (``dL_y/dt = m g x + u + d``,
+        ``MPFC.solve(disturbance_moment_nm=(d, 0))``), so the steps after the
+        current one are planned with it too (docs/walking.md, sixth round).
+        0: off (the fifth round).
     alip_residual_alpha : float
         Weight of the newest stance in the residual's average, in (0, 1].
     stale_after_s, stale_limit_s : float
@@ -277,6 +288,7 @@ class WalkerConfig:
     mpfc_max_step_length_m: float | None = None
     ds_load_transfer_s: float = 0.066
     alip_residual_gain: float = 1.0
+    alip_residual_horizon_gain: float = 0.0
     alip_residual_alpha: float = 0.2
     speed_ramp_mps2: float = 0.5
     touchdown_min_fraction: float = 0.5
@@ -296,6 +308,7 @@ class WalkerConfig:
         check_nonnegative(o, "stand_time_s", self.stand_time_s)
         check_nonnegative(o, "touchdown_late_s", self.touchdown_late_s)
         check_range(o, "alip_residual_gain", self.alip_residual_gain, 0.0, 2.0)
+        check_range(o, "alip_residual_horizon_gain", self.alip_residual_horizon_gain, 0.0, 2.0)
         if not (0.0 < self.alip_residual_alpha <= 1.0):
             raise ConfigError(f"{o}.alip_residual_alpha must be in (0, 1], "
                               f"got {self.alip_residual_alpha!r}")
@@ -711,8 +724,11 @@ class Walker:
             SagittalResidual(osc.wbm.total_mass_kg, p.gravity_mps2, self.dt,
                              max(1, round(2.0 * self.t_ss / self.dt)),
                              self.config.alip_residual_alpha)
-            if self.config.alip_residual_gain > 0 else None)
+            if self.config.alip_residual_gain > 0 or self.config.alip_residual_horizon_gain > 0
+            else None)
         self.last_solution: MPFCSolution | None = None
+        #: Sagittal moment (N m) of the last MPFC solve (``alip_residual_horizon_gain``).
+        self.last_disturbance_nm = 0.0
         self.last_footholds: Sequence[ConvexFoothold] = ()
         self._state_seq = 0
         self._inset_src: Sequence[ConvexFoothold] | None = None
@@ -883,13 +899,20 @@ class Walker:
         t_rem = min(max(self.t_ss - self.ticks_in_phase * self.dt, 0.0), self.t_ss)
         fhs = self._footholds(t_s)
         x0 = self.alip_state()
+        d_sag = 0.0
         if self.residual is not None:
-            x0[3] += self.config.alip_residual_gain * self.residual.remaining_impulse(
-                self.ticks_in_phase)
+            cfg = self.config
+            if cfg.alip_residual_horizon_gain > 0:
+                d_sag = cfg.alip_residual_horizon_gain * self.residual.mean_moment(
+                    max(1, round(self.t_ss / self.dt)))
+            if cfg.alip_residual_gain > 0:
+                x0[3] += cfg.alip_residual_gain * (
+                    self.residual.remaining_impulse(self.ticks_in_phase) - d_sag * t_rem)
+        self.last_disturbance_nm = d_sag
         t0 = self.clock()
         try:
             sol = self.mpfc.solve(x0, self.stance_foot, self.stance, fhs, self.v_cmd, t_rem,
-                                  yaw_rad=self.yaw)
+                                  yaw_rad=self.yaw, disturbance_moment_nm=(d_sag, 0.0))
         except ValueError as exc:
             logger.warning("MPFC rejected its input: %s", exc)
             sol = None

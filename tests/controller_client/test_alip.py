@@ -160,6 +160,11 @@ def test_sagittal_residual_recovers_a_constant_moment(d: float) -> None:
     assert prof[0] == 0.0 and np.all(prof[n:] == 0.0)  # no interval before tick 0 / past n
     np.testing.assert_allclose(prof[1:n], d, atol=2e-3)
     assert res.remaining_impulse(100) == pytest.approx(d * (n - 101) * dt, abs=1e-3)
+    # The stance mean over ticks 1..n-1 is d; ticks past the stance (never measured) count 0.
+    assert res.mean_moment(n - 1) == pytest.approx(d, abs=2e-3)
+    assert res.mean_moment(2 * (n - 1)) == pytest.approx(d / 2, abs=2e-3)
+    with pytest.raises(ValueError):
+        res.mean_moment(0)
     # The same motion produced by an ankle torque u = d (the MPFC's plan): no residual.
     res_u = SagittalResidual(M, G, dt, n, alpha=1.0)
     for k in range(n):

@@ -574,3 +574,131 @@ def test_root_child_projection_matches_daqp(n_footholds: int) -> None:
                                            atol=1e-6 * max(1.0, float(np.abs(lam).max())))
     assert n_projected >= 100
     assert n_declined >= 5  # the general rows (CoM box, no crossing) decline some
+
+
+def _alip_rhs_with_moment(x: np.ndarray, cop_xy: np.ndarray, u: float, d: np.ndarray,
+                          alip: object) -> np.ndarray:
+    """ALIP about the stance foot written out by hand, the CoP at ``cop_xy`` from it, plus
+    the constant moments ``d = (sagittal, lateral)`` on ``L_y`` and ``L_x``."""
+    m, H, g = alip.mass_kg, alip.com_height_m, alip.gravity_mps2  # type: ignore[attr-defined]
+    rx, ry = x[0] - cop_xy[0], x[1] - cop_xy[1]
+    return np.array([x[3] / (m * H), -x[2] / (m * H), -m * g * ry + d[1],
+                     m * g * rx + u + d[0]])
+
+
+@pytest.mark.parametrize("hold", ["foh", "zoh"])
+def test_disturbance_plan_matches_integrated_alip_with_the_moment(hold: str) -> None:
+    """With ``disturbance_moment_nm`` the planned states are those of the ALIP ODE with the
+    constant moments added (solve_ivp through every single stance with the planned ankle
+    torques, and through each double stance with the CoP moving as the reset map assumes),
+    and they differ from the undisturbed plan's by far more than the tolerance."""
+    from scipy.integrate import solve_ivp
+
+    params = dataclasses.replace(PARAMS, reset_hold=hold)
+    mpfc = MPFC(params)
+    alip = mpfc.alip
+    ivp = {"method": "DOP853", "rtol": 1e-12, "atol": 1e-12}
+    d = np.array([6.4, -2.5])
+    t_ds = params.t_ds_s
+    insts = random_instances(3, 6, seed=41)
+    checked = 0
+    for inst in insts:
+        mpfc.reset()
+        sol = mpfc.solve(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
+                         inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad,
+                         disturbance_moment_nm=tuple(d))
+        if not sol:
+            continue
+        prob = sol.problem
+        assert prob is not None and prob.disturbance_nm is not None
+        X, U, P = sol.states, sol.ankle_torques_nm, sol.footsteps_stance
+        x = inst.x0.astype(float)
+        prev = np.zeros(2)
+        for n in range(prob.N):
+            np.testing.assert_allclose(X[n, 0], x, atol=1e-7)
+            for k in range(prob.K - 1):
+                r = solve_ivp(lambda s, y, u=U[n, k]: _alip_rhs_with_moment(
+                    y, np.zeros(2), u, d, alip), (0.0, prob.dt[n]), x, **ivp)
+                x = r.y[:, -1]
+                np.testing.assert_allclose(X[n, k + 1], x, atol=1e-7)
+            if n < prob.N - 1:
+                step = P[n, :2] - prev
+
+                def cop(s: float, st: np.ndarray = step) -> np.ndarray:
+                    return s / t_ds * st if hold == "foh" else st
+
+                r = solve_ivp(lambda s, y: _alip_rhs_with_moment(y, cop(s), 0.0, d, alip),
+                              (0.0, t_ds), x, **ivp)
+                x = r.y[:, -1] - np.r_[step, 0.0, 0.0]
+                prev = P[n, :2]
+        plain = solve(MPFC(params), inst)
+        assert plain
+        assert float(np.max(np.abs(plain.states - X))) > 1e-3
+        checked += 1
+    assert checked >= 4
+
+
+@pytest.mark.parametrize("n_footholds", [1, 3, 5])
+def test_disturbance_optimum_against_brute_force(n_footholds: int) -> None:
+    """With a disturbance the fast condensing's optimum equals the brute-force enumeration
+    on the generic recursion (cost 1e-7 relative), whose cost is the paper's objective on
+    the returned (disturbed) states."""
+    mpfc = MPFC(PARAMS)
+    rng = np.random.default_rng([43, n_footholds])
+    n_feasible = 0
+    for inst in random_instances(n_footholds, 40, seed=43):
+        d = tuple(rng.uniform(-8.0, 8.0, 2))
+        mpfc.reset()
+        sol = mpfc.solve(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
+                         inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad,
+                         disturbance_moment_nm=d)
+        assert sol.problem is not None
+        ref = solve_brute_force(sol.problem)
+        assert bool(sol) == ref.feasible, sol.reason
+        if not ref.feasible:
+            continue
+        n_feasible += 1
+        assert sol.status is MPFCStatus.OPTIMAL
+        assert abs(sol.cost - ref.cost) <= 1e-7 * max(1.0, abs(ref.cost))
+        assert paper_cost(sol) == pytest.approx(sol.cost, rel=1e-8, abs=1e-8)
+    assert n_feasible >= 25
+
+
+def test_disturbance_fast_condensing_matches_generic_recursion() -> None:
+    """With a disturbance the fast path's free response, cost and states equal the generic
+    recursion's (the disturbance enters the tail through x_{1,K} and its own part)."""
+    mpfc = MPFC(PARAMS)
+    rng = np.random.default_rng(47)
+    for inst in random_instances(4, 6, seed=47):
+        prob = mpfc.build_problem(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
+                                  inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad,
+                                  disturbance_moment_nm=(5.0, 1.5))
+        generic, fast = condense(prob), condense(prob, tail_structure(prob))
+        z = rng.normal(0.0, 1.0, generic.miqp.nz)
+        X = (generic.X0.reshape(-1) + generic.Gx.reshape(-1, z.shape[0]) @ z).reshape(
+            prob.N, prob.K, 4)
+        np.testing.assert_allclose(fast.states(z), X, rtol=1e-11, atol=1e-9)
+        np.testing.assert_allclose(fast.X0, generic.X0, rtol=1e-11, atol=1e-9)
+        for a, b in ((fast.miqp.H, generic.miqp.H), (fast.miqp.f, generic.miqp.f)):
+            np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-6)
+        assert fast.miqp.r == pytest.approx(generic.miqp.r, rel=1e-9)
+        np.testing.assert_allclose(fast.miqp.bu, generic.miqp.bu, rtol=1e-11, atol=1e-9)
+
+
+def test_zero_disturbance_is_the_paper_model_and_bad_disturbance_raises() -> None:
+    """``(0, 0)`` builds no disturbance terms and returns the default call's plan exactly;
+    NaN, inf or a wrong shape raise ``ValueError``."""
+    inst = random_instances(3, 1, seed=53)[0]
+    a = solve(MPFC(PARAMS), inst)
+    b = MPFC(PARAMS).solve(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
+                           inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad,
+                           disturbance_moment_nm=(0.0, 0.0))
+    assert b.problem is not None and b.problem.Ed is None and b.problem.disturbance_nm is None
+    assert a.cost == b.cost
+    np.testing.assert_array_equal(a.states, b.states)
+    np.testing.assert_array_equal(a.footsteps_world, b.footsteps_world)
+    mpfc = MPFC(PARAMS)
+    for bad in ((float("nan"), 0.0), (0.0, float("inf")), (1.0,), (1.0, 2.0, 3.0)):
+        with pytest.raises(ValueError, match="disturbance_moment_nm"):
+            mpfc.solve(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
+                       inst.v_des, inst.t_remaining_s, disturbance_moment_nm=bad)

@@ -146,3 +146,32 @@ def test_step_length_limit_matches_gurobi(n_footholds: int) -> None:
         dx = np.diff(np.concatenate([[0.0], g.footsteps[:, 0]]))
         assert np.all(np.abs(dx) <= 0.22 + 1e-6)
     assert n_feasible >= 10
+
+
+@needs_gurobi
+@pytest.mark.parametrize("n_footholds", [3, 10])
+def test_disturbance_matches_gurobi_on_the_uncondensed_model(n_footholds: int) -> None:
+    """With a constant disturbance moment, Gurobi on the uncondensed dynamics (the moment
+    as a constant in every knot row and every reset row) finds the project's optimum (cost
+    1e-5 relative); the model reused across disturbances rebuilds its static rows."""
+    mpfc = MPFC(PARAMS)
+    grb = GurobiMPFC(15, PARAMS.n_modes, PARAMS.n_knots)
+    rng = np.random.default_rng([59, n_footholds])
+    n_feasible = 0
+    try:
+        for i in range(10):
+            inst = random_instance(rng, mpfc, n_footholds)
+            d = (0.0, 0.0) if i == 0 else tuple(rng.uniform(-8.0, 8.0, 2))
+            mpfc.reset()
+            sol = mpfc.solve(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
+                             inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad,
+                             disturbance_moment_nm=d)
+            assert sol.problem is not None
+            g = grb.solve(sol.problem)
+            assert g.feasible == bool(sol), (g.status, sol.reason)
+            if g.feasible:
+                n_feasible += 1
+                assert abs(sol.cost - g.cost) <= 1e-5 * max(1.0, abs(g.cost))
+    finally:
+        grb.close()
+    assert n_feasible >= 6

@@ -177,6 +177,8 @@ def test_edge_margins_back_of_a_tread_stepped_down_onto(heading: tuple[float, fl
                                  dict(mpfc_max_step_length_m=-0.4),
                                  dict(alip_residual_gain=-0.5), dict(alip_residual_alpha=0.0),
                                  dict(alip_residual_alpha=1.5),
+                                 dict(alip_residual_horizon_gain=-0.1),
+                                 dict(alip_residual_horizon_gain=2.5),
                                  dict(step_down_crouch_gain=1.5),
                                  dict(foothold_margin_down_m=-0.1)])
 def test_config_validation(bad: dict[str, float]) -> None:
@@ -246,3 +248,18 @@ def test_touchdown_on_face_uses_the_resting_foot() -> None:
     assert not touchdown_on_face(stairs, td)
     with pytest.raises(ValueError):
         touchdown_on_face(stairs, td, at="middle")
+
+
+def test_bench_walker_overrides_parse_and_validate() -> None:
+    """``footholds bench walk --walker KEY=VALUE``: numbers become floats, other values
+    strings; unknown fields, values the config rejects and items without ``=`` raise."""
+    from footholds_benchmarks.bench_walk import parse_walker_overrides
+
+    got = parse_walker_overrides(["alip_residual_horizon_gain=0.5", "swing_edge_waypoint=off"])
+    assert got == {"alip_residual_horizon_gain": 0.5, "swing_edge_waypoint": "off"}
+    assert parse_walker_overrides([]) == {}
+    for bad in (["no_such_field=1"], ["alip_residual_horizon_gain=3"]):
+        with pytest.raises(ConfigError):
+            parse_walker_overrides(bad)
+    with pytest.raises(ValueError, match="KEY=VALUE"):
+        parse_walker_overrides(["alip_residual_horizon_gain"])
