@@ -172,14 +172,18 @@ class PipelineSource:
         return self._newest_ns
 
     def warm_up(self, n_frames: int = 3) -> float:
-        """Run the pipeline on synthetic frames of flat ground, then forget them.
+        """Run the pipeline on synthetic frames (ground and a block), then forget them.
 
         The first frames through a fresh process pay one-time costs (torch
         kernel set-up, lazily imported modules, first calls into shapely and
         scipy): measured on the curb recording, the first frame took 162 ms
         and the next ones 80-120 ms against 50-70 ms in steady state under
         the same load. The service runs this before it binds its sockets, so
-        those costs never land on a sensor's frames. Counters are unchanged;
+        those costs never land on a sensor's frames. The frames show flat
+        ground with an L-shaped block of :data:`WARM_UP_BLOCK_M`
+        (:func:`warm_up_frame`): on flat ground alone 4 of the compiled
+        decomposition kernels (notch cuts, small-tau test, hulls) were still
+        loaded on the first real frames, 10-25 ms each. Counters are unchanged;
         the map and the segmentation history are reset afterwards.
 
         Parameters
@@ -197,7 +201,8 @@ class PipelineSource:
         worst = 0.0
         grid = self.pipeline.config.elevation
         for k in range(n_frames):
-            frame = warm_up_frame(stamp_ns=30_000_000 * k, depth_m=0.5 * grid.length_m)
+            frame = warm_up_frame(stamp_ns=30_000_000 * k, depth_m=0.5 * grid.length_m,
+                                  block_m=WARM_UP_BLOCK_M)
             out = self.pipeline.process(frame, None, frame.header.stamp_ns * 1e-9)
             worst = max(worst, out.latency_s["total"])
         self.pipeline.reset()
@@ -304,14 +309,35 @@ class PipelineSource:
         self._latency = lat
 
 
+#: Footprint of the warm-up block (odom x0, x1, y0, y1 of its two arms, m): an L, whose top
+#: and whose surround (a region with a hole) are not convex, so the warm-up reaches the
+#: decomposition's notch and hole cuts and the hulls (their compiled kernels load on first
+#: use: 10-25 ms each on this machine, on the first real frames after a flat warm-up).
+WARM_UP_BLOCK_ARMS_M = ((0.6, 0.9, -0.6, 0.6), (0.6, 1.15, 0.25, 0.6))
+
+
+#: Height of the warm-up block (m): a curb's, steppable on top.
+WARM_UP_BLOCK_M = 0.1
+
+
+def _in_block(xy: np.ndarray) -> np.ndarray:
+    inside = np.zeros(len(xy), dtype=bool)
+    for x0, x1, y0, y1 in WARM_UP_BLOCK_ARMS_M:
+        inside |= (xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1)
+    return inside
+
+
 def warm_up_frame(*, stamp_ns: int = 0, rows: int = 90, cols: int = 160,
-                  height_m: float = 1.0, pitch_rad: float = 0.7, depth_m: float = 2.0
-                  ) -> PointCloudFrame:
-    """A depth frame of flat ground seen by a pinhole camera (for :meth:`PipelineSource.warm_up`).
+                  height_m: float = 1.0, pitch_rad: float = 0.7, depth_m: float = 2.0,
+                  block_m: float = 0.0) -> PointCloudFrame:
+    """A depth frame of the ground seen by a pinhole camera (for :meth:`PipelineSource.warm_up`).
 
     The camera (87 x 58 degree field of view, the D455's) sits ``height_m``
     above the ground at the odom origin, pitched down by ``pitch_rad``; pixels
-    whose ray misses the ground within ``depth_m`` (sensor x) are NaN.
+    whose ray misses the ground within ``depth_m`` (sensor x) are NaN. With
+    ``block_m > 0`` an L-shaped block of that height stands on the ground
+    (:data:`WARM_UP_BLOCK_ARMS_M`): rays meeting its top see the top, rays
+    that would reach the ground under it (they hit a side face) are NaN.
 
     Returns
     -------
@@ -328,6 +354,15 @@ def warm_up_frame(*, stamp_ns: int = 0, rows: int = 90, cols: int = 160,
     with np.errstate(divide="ignore", invalid="ignore"):
         scale = np.where(down < -1e-6, height_m / -down, np.nan)
     pts = d * scale[:, None]
+    if block_m > 0.0:
+        if not block_m < height_m:
+            raise ConfigError(f"warm_up_frame: block_m must be below height_m, got {block_m!r}")
+        world = pts @ rot.T  # odom offsets from the camera; ground at z = -height_m
+        top = pts * ((height_m - block_m) / height_m)  # the same rays, stopped at the top
+        hit_top = _in_block((top @ rot.T)[:, :2]) & np.isfinite(scale)
+        hidden = _in_block(world[:, :2]) & ~hit_top
+        pts = np.where(hit_top[:, None], top, pts)
+        pts[hidden] = np.nan
     pts[~(pts[:, 0] <= depth_m)] = np.nan
     pose = np.eye(4)
     pose[:3, :3] = rot

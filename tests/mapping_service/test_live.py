@@ -289,6 +289,52 @@ def test_warm_up_frame_is_flat_ground_in_view() -> None:
     assert not top.any() and bottom.all()
 
 
+def test_warm_up_frame_block_top_and_hidden_ground() -> None:
+    from mapping_service.pipeline_source import WARM_UP_BLOCK_ARMS_M
+
+    f = warm_up_frame(rows=60, cols=80, height_m=1.0, pitch_rad=0.7, depth_m=2.0, block_m=0.1)
+    flat = warm_up_frame(rows=60, cols=80, height_m=1.0, pitch_rad=0.7, depth_m=2.0)
+    ok = np.isfinite(f.points).all(axis=1)
+    world = f.points[ok].astype(np.float64) @ f.sensor_pose[:3, :3].T + f.sensor_pose[:3, 3]
+
+    def inside(xy: np.ndarray) -> np.ndarray:
+        return np.any([(xy[:, 0] >= a) & (xy[:, 0] <= b) & (xy[:, 1] >= c) & (xy[:, 1] <= d)
+                       for a, b, c, d in WARM_UP_BLOCK_ARMS_M], axis=0)
+
+    on_top = np.isclose(world[:, 2], 0.1, atol=1e-5)
+    on_ground = np.isclose(world[:, 2], 0.0, atol=1e-5)
+    assert (on_top | on_ground).all() and on_top.sum() > 100
+    assert inside(world[on_top, :2]).all() and not inside(world[on_ground, :2]).any()
+    # Each ray is the flat frame's ray: same direction, stopped at the top or dropped.
+    both = ok & np.isfinite(flat.points).all(axis=1)
+    d_flat = flat.points[both] / np.linalg.norm(flat.points[both], axis=1, keepdims=True)
+    d = f.points[both] / np.linalg.norm(f.points[both], axis=1, keepdims=True)
+    assert both.sum() > 1000 and np.allclose(d, d_flat, atol=1e-5)
+    # The rays that see the block's side (ground behind its front face) are missing.
+    lost = np.isfinite(flat.points).all(axis=1) & ~ok
+    assert lost.sum() > 0
+    with pytest.raises(ConfigError):
+        warm_up_frame(block_m=1.5, height_m=1.0)
+
+
+def test_warm_up_reaches_the_decomposition_cuts() -> None:
+    """The warm-up's block gives non-convex regions: several pieces on the top and around it."""
+    from mapping_service.pipeline_source import WARM_UP_BLOCK_M
+
+    pipe = MappingPipeline()
+    out = None
+    for k in range(3):
+        frame = warm_up_frame(stamp_ns=30_000_000 * k, block_m=WARM_UP_BLOCK_M,
+                              depth_m=0.5 * pipe.config.elevation.length_m)
+        out = pipe.process(frame, None, frame.header.stamp_ns * 1e-9)
+    assert out is not None
+    z = [float(np.mean(fh.vertices[:, 2])) for fh in out.footholds]
+    top = [h for h in z if abs(h - WARM_UP_BLOCK_M) < 0.02]
+    ground = [h for h in z if abs(h) < 0.02]
+    # An L-shaped top needs two convex pieces at least; the ground around the block too.
+    assert len(top) >= 2 and len(ground) >= 2 and len(top) + len(ground) == len(z)
+
+
 def test_warm_up_leaves_no_trace(frames) -> None:  # type: ignore[no-untyped-def]
     src = PipelineSource()
     worst = src.warm_up(2)
