@@ -263,3 +263,56 @@ def test_bench_walker_overrides_parse_and_validate() -> None:
             parse_walker_overrides(bad)
     with pytest.raises(ValueError, match="KEY=VALUE"):
         parse_walker_overrides(["alip_residual_horizon_gain"])
+
+
+@pytest.mark.parametrize(("ff", "h"), [(1.0, 0.0), (1.0, 1.0), (0.0, 1.0), (0.5, 2.0), (0.0, 0.0)])
+def test_walker_passes_the_residual_to_the_mpfc(ff: float, h: float) -> None:
+    """With a residual profile of 6.4 N m on every tick: the MPFC gets ``d = h 6.4`` as its
+    sagittal disturbance, and ``L_y`` gets ``ff`` times the residual's momentum over the rest
+    of the profile minus ``d t_remaining`` (the current stance counted once)."""
+    sim_biped = pytest.importorskip("sim.biped")
+    from controller_client.mpfc import MPFC, MPFCParams
+    from controller_client.osc import BipedOsc
+    from controller_client.robot import RobotSample
+    from controller_client.walker import Walker
+
+    model = sim_biped.biped_model()
+    osc = BipedOsc(sim_biped.generate_urdf(model), model.joint_names, model.torque_limits_nm)
+    mpfc = MPFC(MPFCParams(mass_kg=model.total_mass_kg))
+    calls: list[tuple[np.ndarray, tuple[float, float]]] = []
+
+    class Recording:
+        def __getattr__(self, name: str) -> object:
+            return getattr(mpfc, name)
+
+        def solve(self, x0: np.ndarray, *args: object, **kw: object) -> object:
+            calls.append((np.array(x0, dtype=float), kw["disturbance_moment_nm"]))  # type: ignore[arg-type]
+            return mpfc.solve(x0, *args, **kw)  # type: ignore[arg-type]
+
+    walker = Walker(osc, mpfc, footholds=ServiceFootholds(lambda t: None, lambda s: None),
+                    config=WalkerConfig(alip_residual_gain=ff, alip_residual_horizon_gain=h))
+    walker.mpfc = Recording()  # type: ignore[assignment]
+    names = model.joint_names
+    s = RobotSample(time_s=0.0, base_position=np.array([0.0, 0.0, 0.9]),
+                    base_quat_wxyz=np.array([1.0, 0.0, 0.0, 0.0]),
+                    base_linear_velocity=np.array([0.4, 0.0, 0.0]),
+                    base_angular_velocity=np.zeros(3), joint_names=names,
+                    joint_positions=model.nominal_vector(), joint_velocities=np.zeros(len(names)))
+    osc.wbm.set_from_sample(s)
+    assert (walker.residual is None) == (ff == 0 and h == 0)
+    dt, k = 1e-3, 100
+    n_profile = 0
+    if walker.residual is not None:
+        walker.residual.profile[:] = 6.4
+        n_profile = len(walker.residual.profile)
+        assert n_profile == 640  # 2 T_ss at 1 kHz
+    walker.ticks_in_phase = k
+    raw = walker.alip_state()[3]
+    walker._solve_mpfc(0.0)
+    assert len(calls) == 1
+    x0, d = calls[0]
+    t_rem = 0.32 - k * dt
+    assert d == (pytest.approx(h * 6.4, rel=1e-12), 0.0)
+    assert walker.last_disturbance_nm == pytest.approx(h * 6.4, rel=1e-12)
+    expect = raw + ff * (6.4 * (n_profile - k - 1) * dt - h * 6.4 * t_rem)
+    assert x0[3] == pytest.approx(expect, rel=1e-12, abs=1e-12)
