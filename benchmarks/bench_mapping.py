@@ -108,7 +108,7 @@ def _usage() -> tuple[float, float, int, int, int]:
     return r.ru_utime, r.ru_stime, r.ru_minflt, r.ru_nivcsw, _steal_ticks()
 
 
-def _timed_call(fn: Any) -> tuple[Any, dict[str, float]]:
+def _timed_call(fn: Any) -> tuple[Any, dict[str, Any]]:
     """``fn()`` with its wall and thread CPU time (ms) and resource usage over the call."""
     u0 = _usage()
     c0 = time.thread_time()
