@@ -254,8 +254,9 @@ class WalkerConfig:
         times this gain is passed to the MPFC as a constant sagittal moment
         ``d`` in every mode's ALIP prediction (``dL_y/dt = m g x + u + d``,
         ``MPFC.solve(disturbance_moment_nm=(d, 0))``), so the steps after the
-        current one are planned with it too (docs/walking.md, sixth round).
-        0: off (the fifth round).
+        current one are planned with it too. 0: off (the fifth round), the
+        default: at 1 the 20-trial benchmark fell on every curb, 0.5 m stair
+        and stepping-stone trial (docs/walking.md, sixth round).
     alip_residual_alpha : float
         Weight of the newest stance in the residual's average, in (0, 1].
     stale_after_s, stale_limit_s : float
