@@ -69,7 +69,7 @@ from typing import Any
 
 import numpy as np
 
-from .common import BenchReport, versions
+from .common import THREAD_RUSAGE, BenchReport, steal_ticks, versions
 
 NAME = "mapping"
 HELP = "whole mapping pipeline: per-stage and total latency on the built-in recordings"
@@ -89,23 +89,11 @@ SLOW_FACTOR = 2.0
 #: Calls of the fixed workload of the machine probe.
 MACHINE_PROBE_CALLS = 200
 
-_RUSAGE = getattr(resource, "RUSAGE_THREAD", resource.RUSAGE_SELF)
-
-
-def _steal_ticks() -> int:
-    """Host steal time of all CPUs so far, in ``/proc/stat`` ticks (-1 where unavailable)."""
-    try:
-        with open("/proc/stat") as f:
-            fields = f.readline().split()
-    except OSError:
-        return -1
-    return int(fields[8]) if len(fields) > 8 and fields[0] == "cpu" else -1
-
 
 def _usage() -> tuple[float, float, int, int, int]:
     """(user s, system s, minor faults, involuntary switches, steal ticks) of this thread."""
-    r = resource.getrusage(_RUSAGE)
-    return r.ru_utime, r.ru_stime, r.ru_minflt, r.ru_nivcsw, _steal_ticks()
+    r = resource.getrusage(THREAD_RUSAGE)
+    return r.ru_utime, r.ru_stime, r.ru_minflt, r.ru_nivcsw, steal_ticks()
 
 
 def _timed_call(fn: Any) -> tuple[Any, dict[str, Any]]:

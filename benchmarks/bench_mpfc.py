@@ -68,7 +68,7 @@ import numpy as np
 from controller_client.mpfc import MPFC, MPFCParams
 from controller_client.mpfc_backends import Instance, random_instance
 
-from .common import BenchReport, versions
+from .common import THREAD_RUSAGE, BenchReport, steal_ticks, versions
 
 NAME = "mpfc"
 HELP = "MPFC MIQP solve time vs number of footholds (branch-and-bound vs Gurobi, SCIP)"
@@ -86,23 +86,11 @@ WARM_UP = 5
 OUTLIERS = 5
 #: Back-to-back repeats of each examined outlier.
 OUTLIER_REPEATS = 20
-#: ``getrusage`` of the calling thread where the platform has it (Linux), else the process.
-_RUSAGE = getattr(resource, "RUSAGE_THREAD", resource.RUSAGE_SELF)
-
-
-def _steal_ticks() -> int:
-    """Host steal time of all CPUs so far, in ``/proc/stat`` ticks (-1 where unavailable)."""
-    try:
-        with open("/proc/stat") as f:
-            fields = f.readline().split()
-    except OSError:
-        return -1
-    return int(fields[8]) if len(fields) > 8 and fields[0] == "cpu" else -1
 
 
 def _usage() -> tuple[int, int, int, int]:
     """(minor faults, major faults, voluntary, involuntary context switches) of this thread."""
-    r = resource.getrusage(_RUSAGE)
+    r = resource.getrusage(THREAD_RUSAGE)
     return r.ru_minflt, r.ru_majflt, r.ru_nvcsw, r.ru_nivcsw
 
 
@@ -260,7 +248,7 @@ def run(args: argparse.Namespace) -> BenchReport:
             instances = []
             n_infeasible = 0
             for it in range(args.instances):
-                steal0 = _steal_ticks()
+                steal0 = steal_ticks()
                 inst = random_instance(rng, mpfc, nf)
                 instances.append(inst)
                 mpfc.reset()  # independent instances: no warm start between them
@@ -271,7 +259,7 @@ def run(args: argparse.Namespace) -> BenchReport:
                                  inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
                 th1, c1 = time.thread_time(), time.process_time()
                 u1 = _usage()
-                steal1 = _steal_ticks()
+                steal1 = steal_ticks()
                 cpu.append((c1 - c0) * 1e3)
                 thread_cpu.append((th1 - th0) * 1e3)
                 usage.append((*(b - a for a, b in zip(u0, u1, strict=True)),

@@ -23,6 +23,7 @@ import json
 import os
 import pathlib
 import platform
+import resource
 import sys
 import time
 from collections.abc import Callable, Iterable, Mapping
@@ -31,7 +32,11 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["BenchReport", "stats", "machine_info", "time_calls", "versions"]
+__all__ = ["BenchReport", "THREAD_RUSAGE", "stats", "machine_info", "steal_ticks", "time_calls",
+           "versions"]
+
+#: ``getrusage`` of the calling thread where the platform has it (Linux), else the process.
+THREAD_RUSAGE = getattr(resource, "RUSAGE_THREAD", resource.RUSAGE_SELF)
 
 
 def stats(samples: Iterable[float]) -> dict[str, float | int]:
@@ -46,6 +51,16 @@ def stats(samples: Iterable[float]) -> dict[str, float | int]:
         "p99": float(np.percentile(a, 99)),
         "max": float(a.max()),
     }
+
+
+def steal_ticks() -> int:
+    """Host steal time of all CPUs so far, in ``/proc/stat`` ticks (-1 where unavailable)."""
+    try:
+        with open("/proc/stat") as f:
+            fields = f.readline().split()
+    except OSError:
+        return -1
+    return int(fields[8]) if len(fields) > 8 and fields[0] == "cpu" else -1
 
 
 def time_calls(fn: Callable[[], Any], n: int, warmup: int = 3) -> list[float]:
