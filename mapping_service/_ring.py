@@ -24,7 +24,7 @@ import numpy as np
 from numba import types
 from numba.extending import intrinsic
 
-__all__ = ["ring_next", "ring_prev", "hypot", "norm2"]
+__all__ = ["ring_next", "ring_prev", "hypot", "insertion_sort", "norm2"]
 
 # 2**27 + 1: splits a double into two halves of 26 bits whose products are exact.
 _VELTKAMP = 134217729.0
@@ -51,6 +51,22 @@ def _exact_square(x: float) -> tuple[float, float]:
     q = hi * lo + lo * hi
     z = p + q
     return z, p - z + q + lo * lo
+
+
+@numba.njit(cache=True)
+def insertion_sort(a: np.ndarray, m: int) -> None:
+    """Sort ``a[:m]`` ascending in place, by insertion (stable).
+
+    For the few dozen values the kernels sort; compiles far faster than
+    ``np.sort`` in numba.
+    """
+    for k in range(1, m):
+        x = a[k]
+        j = k
+        while j > 0 and a[j - 1] > x:
+            a[j] = a[j - 1]
+            j -= 1
+        a[j] = x
 
 
 @numba.njit(cache=True)

@@ -43,7 +43,7 @@ import shapely
 from shapely.geometry import LineString, MultiLineString, Polygon
 from shapely.geometry.polygon import orient
 
-from mapping_service._ring import hypot, norm2
+from mapping_service._ring import hypot, insertion_sort, norm2
 from mapping_service._ring import ring_next as _nxt
 from mapping_service._ring import ring_prev as _prv
 
@@ -487,11 +487,7 @@ def _k_cut_notch(v: np.ndarray, conc: np.ndarray, r: int, sel: np.ndarray
     no valid cut exists.
     """
     n = v.shape[0]
-    xs = np.empty(n)
-    ys = np.empty(n)
-    for k in range(n):
-        xs[k] = v[k, 0]
-        ys[k] = v[k, 1]
+    xs, ys = _k_columns(v)
     scale = _k_extent_floor(xs, ys)
     eps = 1e-12 * scale * scale
     have = False
@@ -908,11 +904,7 @@ def _small_tau_convex(v: np.ndarray, tau_m: float) -> np.ndarray | None:
 def _k_small_tau_convex(v: np.ndarray, tau_m: float) -> tuple[np.ndarray, int]:
     """(indices of the distinct vertices, 0 = tau-convex or degenerate / 1 = not)."""
     n0 = v.shape[0]
-    xs = np.empty(n0)
-    ys = np.empty(n0)
-    for k in range(n0):
-        xs[k] = v[k, 0]
-        ys[k] = v[k, 1]
+    xs, ys = _k_columns(v)
     scale = _k_extent_floor(xs, ys)
     lim = 1e-12 * scale
     keep = np.empty(n0, dtype=np.int64)
@@ -950,16 +942,10 @@ def _k_small_tau_convex(v: np.ndarray, tau_m: float) -> tuple[np.ndarray, int]:
     m = hull.shape[0]
     if m == 0:
         return keep, 0
-    hv = np.empty(m, dtype=np.int64)  # sorted by insertion (compiles faster than np.sort)
+    hv = np.empty(m, dtype=np.int64)
     for k in range(m):
         hv[k] = hull[k]
-    for k in range(1, m):
-        x = hv[k]
-        i = k
-        while i > 0 and hv[i - 1] > x:
-            hv[i] = hv[i - 1]
-            i -= 1
-        hv[i] = x
+    insertion_sort(hv, m)
     on_hull = np.zeros(n, dtype=np.bool_)
     for k in range(m):
         on_hull[hv[k]] = True
@@ -991,6 +977,18 @@ def _k_small_tau_convex(v: np.ndarray, tau_m: float) -> tuple[np.ndarray, int]:
         if math.sqrt(dx * dx + dy * dy) > tau_m:
             return keep, 1
     return keep, 0
+
+
+@numba.njit(cache=True)
+def _k_columns(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The x and y columns of ``v`` (n, 2) as two contiguous arrays."""
+    n = v.shape[0]
+    xs = np.empty(n)
+    ys = np.empty(n)
+    for k in range(n):
+        xs[k] = v[k, 0]
+        ys[k] = v[k, 1]
+    return xs, ys
 
 
 @numba.njit(cache=True)

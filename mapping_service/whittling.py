@@ -58,7 +58,7 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
-from mapping_service._ring import hypot
+from mapping_service._ring import hypot, insertion_sort
 from mapping_service._ring import ring_next as _nxt
 from mapping_service._ring import ring_prev as _prv
 from mapping_service.acd import _k_monotone_hull, hull_indices
@@ -702,14 +702,7 @@ def _k_sweep_hinge(alpha: np.ndarray, beta: np.ndarray) -> tuple[float, bool]:
         if abs(beta[k]) > 1e-15 * (abs(alpha[k]) + 1.0):
             bps[m] = -alpha[k] / beta[k]
             m += 1
-    # Sorted by insertion (a few dozen values; compiles far faster than np.sort).
-    for k in range(1, m):
-        x = bps[k]
-        j = k
-        while j > 0 and bps[j - 1] > x:
-            bps[j] = bps[j - 1]
-            j -= 1
-        bps[j] = x
+    insertion_sort(bps, m)  # a few dozen values
     lo_i = 0
     hi_i = m  # first breakpoint with g >= 0, by bisection
     while lo_i < hi_i:
