@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+
 import numpy as np
 import pytest
 import shapely
@@ -9,6 +11,25 @@ from segmentation_test_polygons import blocky_region, star_polygon
 from shapely.geometry import Polygon, box
 
 from mapping_service.acd import approximate_convex_decomposition, ring_of, vertex_concavity
+
+
+def _star_rings(seed: int, n: int, lo: int, hi: int, *, keep_invalid_lattice: bool = False
+                ) -> Iterator[np.ndarray]:
+    """Rings (m, 2) of valid random star polygons with ``lo <= m < hi`` vertices; every
+    third one rounded to a 4 cm lattice (collinear and touching cases), and dropped when
+    that makes it invalid or repeats a vertex unless ``keep_invalid_lattice``."""
+    rng = np.random.default_rng(seed)
+    for k in range(n):
+        poly = star_polygon(rng, int(rng.integers(lo, hi)))
+        if not poly.is_valid:
+            continue
+        v = ring_of(poly)
+        if k % 3 == 0:
+            v = np.round(v * 25.0) / 25.0
+            if not keep_invalid_lattice and (
+                    not Polygon(v).is_valid or len(np.unique(v, axis=0)) < v.shape[0]):
+                continue
+        yield v
 
 
 def _check_decomposition(poly: Polygon, pieces: list[Polygon], tau: float) -> None:
@@ -177,17 +198,8 @@ def test_scalar_cut_tests_match_the_array_versions() -> None:
     """The list-based wedge and segment tests of _cut_notch decide as the NumPy ones."""
     from mapping_service import acd
 
-    rng = np.random.default_rng(41)
     checked = 0
-    for k in range(30):
-        poly = star_polygon(rng, int(rng.integers(5, 28)))
-        if not poly.is_valid:
-            continue
-        v = acd.ring_of(poly)
-        if k % 3 == 0:
-            v = np.round(v * 25.0) / 25.0  # lattice-like rings: collinear and touching cases
-            if not Polygon(v).is_valid or len(np.unique(v, axis=0)) < v.shape[0]:
-                continue
+    for v in _star_rings(41, 30, 5, 28):
         xs, ys = v[:, 0].tolist(), v[:, 1].tolist()
         n = v.shape[0]
         scale = max(float(np.ptp(v[:, 0])), float(np.ptp(v[:, 1])), 1e-12)
@@ -244,17 +256,8 @@ def test_compiled_notch_cut_matches_the_numpy_version() -> None:
     bit for bit, at every notch of random star polygons and lattice rings."""
     from mapping_service import acd
 
-    rng = np.random.default_rng(67)
     cuts = 0
-    for k in range(60):
-        poly = star_polygon(rng, int(rng.integers(6, 40)))
-        if not poly.is_valid:
-            continue
-        v = acd.ring_of(poly)
-        if k % 3 == 0:
-            v = np.round(v * 25.0) / 25.0  # collinear and touching cases
-            if not Polygon(v).is_valid or len(np.unique(v, axis=0)) < v.shape[0]:
-                continue
+    for v in _star_rings(67, 60, 6, 40):
         conc = vertex_concavity(v)
         scale2 = max(float(np.ptp(v[:, 0])), float(np.ptp(v[:, 1])), 1e-12) ** 2
         reflex = acd._turn(v) < -1e-12 * scale2
@@ -282,15 +285,8 @@ def test_compiled_pocket_distances_match_the_numpy_formulation() -> None:
     formulation bit for bit."""
     from mapping_service import acd
 
-    rng = np.random.default_rng(73)
     checked = 0
-    for k in range(80):
-        poly = star_polygon(rng, int(rng.integers(5, 90)))
-        if not poly.is_valid:
-            continue
-        v = acd.ring_of(poly)
-        if k % 3 == 0:
-            v = np.round(v * 25.0) / 25.0
+    for v in _star_rings(73, 80, 5, 90, keep_invalid_lattice=True):
         hull = acd.hull_indices(v)
         if hull is None:
             continue
