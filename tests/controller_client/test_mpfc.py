@@ -18,6 +18,7 @@ import shapely.geometry
 from controller_client.mpfc import (
     MPFC,
     MPFCParams,
+    MPFCProblem,
     MPFCSolution,
     MPFCStatus,
     condense,
@@ -119,6 +120,13 @@ def random_instances(n_footholds: int, count: int, seed: int) -> list[Instance]:
     rng = np.random.default_rng([seed, n_footholds])
     mpfc = MPFC(PARAMS)
     return [random_instance(rng, mpfc, n_footholds) for _ in range(count)]
+
+
+def _problem(mpfc: MPFC, inst: Instance, **kw: object) -> MPFCProblem:
+    """``mpfc.build_problem`` for a random instance (``kw``: e.g. a disturbance)."""
+    return mpfc.build_problem(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
+                              inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad,
+                              **kw)  # type: ignore[arg-type]
 
 
 def solve_like_brute_force(mpfc: MPFC, inst: Instance) -> tuple[MPFCSolution, bool]:
@@ -285,8 +293,7 @@ def test_pruning_rule_against_shapely() -> None:
 def test_fast_condensing_matches_generic_recursion() -> None:
     mpfc = MPFC(PARAMS)
     for inst in random_instances(5, 10, seed=9):
-        prob = mpfc.build_problem(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
-                                  inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
+        prob = _problem(mpfc, inst)
         a, b = condense(prob), condense(prob, tail_structure(prob))
         np.testing.assert_allclose(b.miqp.H, a.miqp.H, rtol=1e-11, atol=1e-9)
         np.testing.assert_allclose(b.miqp.f, a.miqp.f, rtol=1e-11, atol=1e-9)
@@ -381,8 +388,7 @@ def test_lazy_corners_and_containment_match_direct_computation() -> None:
     mpfc = MPFC(PARAMS)
     rng = np.random.default_rng(17)
     for inst in random_instances(7, 6, seed=13):
-        prob = mpfc.build_problem(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
-                                  inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
+        prob = _problem(mpfc, inst)
         miqp = condense(prob).miqp
         V, ok = miqp.corners()
         V_ref, ok_ref = corners_from_halfspaces(prob.fh.Fs, prob.fh.cs, prob.fh.row_start)
@@ -401,8 +407,7 @@ def test_fast_condensing_states_match_generic_map() -> None:
     mpfc = MPFC(PARAMS)
     rng = np.random.default_rng(23)
     for inst in random_instances(5, 6, seed=21):
-        prob = mpfc.build_problem(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
-                                  inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
+        prob = _problem(mpfc, inst)
         generic, fast = condense(prob), condense(prob, tail_structure(prob))
         z = rng.normal(0.0, 1.0, generic.miqp.nz)
         X = (generic.X0.reshape(-1) + generic.Gx.reshape(-1, z.shape[0]) @ z).reshape(
@@ -420,8 +425,7 @@ def test_node_cutoff_prunes_exactly_above_the_optimum() -> None:
     mpfc = MPFC(PARAMS)
     checked = 0
     for inst in random_instances(5, 10, seed=31):
-        prob = mpfc.build_problem(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
-                                  inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
+        prob = _problem(mpfc, inst)
         miqp = condense(prob).miqp
         solver = _NodeSolver(miqp)
         for assign in ((0, 1), (2, 3), (4, 0)):
@@ -505,8 +509,7 @@ def test_child_bounds_never_exceed_the_child_qp(n_footholds: int) -> None:
     mpfc = MPFC(PARAMS)
     n_checked = n_tighter = 0
     for inst in random_instances(n_footholds, 12, seed=53):
-        prob = mpfc.build_problem(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
-                                  inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
+        prob = _problem(mpfc, inst)
         miqp = condense(prob).miqp
         S, nf = miqp.n_steps, miqp.n_footholds
         solver = _NodeSolver(miqp)
@@ -544,8 +547,7 @@ def test_root_child_projection_matches_daqp(n_footholds: int) -> None:
     mpfc = MPFC(PARAMS)
     n_projected = n_declined = 0
     for inst in random_instances(n_footholds, 30, seed=61):
-        prob = mpfc.build_problem(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
-                                  inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad)
+        prob = _problem(mpfc, inst)
         miqp = condense(prob).miqp
         z_unc = miqp.unconstrained_minimiser()
         if not miqp.satisfies_general_rows(z_unc):
@@ -670,9 +672,7 @@ def test_disturbance_fast_condensing_matches_generic_recursion() -> None:
     mpfc = MPFC(PARAMS)
     rng = np.random.default_rng(47)
     for inst in random_instances(4, 6, seed=47):
-        prob = mpfc.build_problem(inst.x0, inst.stance_foot, inst.stance_side, inst.footholds,
-                                  inst.v_des, inst.t_remaining_s, yaw_rad=inst.yaw_rad,
-                                  disturbance_moment_nm=(5.0, 1.5))
+        prob = _problem(mpfc, inst, disturbance_moment_nm=(5.0, 1.5))
         generic, fast = condense(prob), condense(prob, tail_structure(prob))
         z = rng.normal(0.0, 1.0, generic.miqp.nz)
         X = (generic.X0.reshape(-1) + generic.Gx.reshape(-1, z.shape[0]) @ z).reshape(
