@@ -117,25 +117,18 @@ def _tick_stats(samples: list[float]) -> dict[str, float | int] | None:
 def parse_walker_overrides(items: list[str]) -> dict[str, Any]:
     """``KEY=VALUE`` strings to a WalkerConfig mapping (validated by building the config).
 
+    Values are parsed as :func:`sim.cli_sim.parse_assignments` parses them.
+
     Raises
     ------
-    ValueError
-        On an item without ``=``.
     foothold_api.errors.ConfigError
-        On an unknown field or a value the config rejects.
+        On an item without ``=``, an unknown field or a value the config rejects.
     """
     from controller_client.walker import WalkerConfig
     from foothold_api.config import from_mapping
+    from sim.cli_sim import parse_assignments
 
-    out: dict[str, Any] = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep or not key:
-            raise ValueError(f"--walker expects KEY=VALUE, got {item!r}")
-        try:
-            out[key.strip()] = float(value)
-        except ValueError:
-            out[key.strip()] = value.strip()
+    out = parse_assignments(items)
     from_mapping(WalkerConfig, out)
     return out
 
