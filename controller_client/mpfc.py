@@ -854,10 +854,9 @@ class TailStructure:
     #: CoM position rows of the tail, (2, (N-1) K, 4) of ``T`` and (2, (N-1) K, nz) of ``C``.
     T_pos: np.ndarray | None = field(default=None, repr=False)
     C_pos: np.ndarray | None = field(default=None, repr=False)
-    #: Mode 1's knot weight when knots 1..K-1 share it and the last has none (else None),
-    #: and the doubled Gram blocks ``CC + CC'``, ``2 CT``, ``2 LC'``, ``2 LT'``.
-    Q1: np.ndarray | None = field(default=None, repr=False)
-    #: ``kron(I_{K-1}, Q1)``: the weight of mode 1's stacked knots 1..K-1 (with ``Q1``).
+    #: ``kron(I_{K-1}, Q1)``: the weight of mode 1's stacked knots 1..K-1 when they share one
+    #: knot weight ``Q1`` and the last has none (else None), and the doubled Gram blocks
+    #: ``CC + CC'``, ``2 CT``, ``2 LC'``, ``2 LT'``.
     W1: np.ndarray | None = field(default=None, repr=False)
     CC2: np.ndarray | None = field(default=None, repr=False)
     CT2: np.ndarray | None = field(default=None, repr=False)
@@ -959,11 +958,10 @@ def tail_structure(prob: MPFCProblem) -> TailStructure:
         a.setflags(write=False)
     W1 = None
     if Q1 is not None:
-        Q1.setflags(write=False)
         W1 = np.kron(np.eye(K - 1), Q1)
         W1.setflags(write=False)
     return TailStructure(Mfree=Mfree, C=C, A_r=prob.A_r, key=key, T=T, LT=LT, LC=LC, CC=CC,
-                         CT=CT, TT=TT, Lw=Lw, T_pos=T_pos, C_pos=C_pos, Q1=Q1, W1=W1, CC2=CC2,
+                         CT=CT, TT=TT, Lw=Lw, T_pos=T_pos, C_pos=C_pos, W1=W1, CC2=CC2,
                          CT2=CT2, LC2T=LC2T, LT2T=LT2T)
 
 

@@ -616,8 +616,9 @@ class _NodeSolver:
         return [base + r for r in rows]
 
     @property
-    def A(self) -> np.ndarray:  # noqa: N802 - the module's symbol
-        """General rows in ``z`` and DAQP's order, ``[G; foothold rows]`` (built on first use)."""
+    def rows_full(self) -> np.ndarray:
+        """Every constraint row in ``z`` and DAQP's order, ``[I; G; foothold rows]``
+        (nz + rows, nz) (built on first use)."""
         if self._rows_full is None:
             prob = self.prob
             nz, mt = prob.nz, self.m_total
@@ -627,14 +628,6 @@ class _NodeSolver:
             for j, (c, _) in enumerate(prob.p_cols.tolist()):
                 full[self.off + j * mt:self.off + (j + 1) * mt, c:c + 2] = prob.Fs
             self._rows_full = full
-        return self._rows_full[self.prob.nz:]
-
-    @property
-    def rows_full(self) -> np.ndarray:
-        """Every constraint row in ``z`` and DAQP's order, ``[I; A]`` (nz + rows, nz) (cached)."""
-        if self._rows_full is None:
-            self.A  # noqa: B018 - builds it
-        assert self._rows_full is not None
         return self._rows_full
 
     @property
@@ -960,16 +953,6 @@ def _working_set(lam: np.ndarray) -> np.ndarray:
     """DAQP sense flags of multipliers ``lam`` (1 active at the upper bound, 3 at the lower)."""
     out = (lam != 0.0).astype(np.int32)
     out[lam < 0.0] = 3
-    return out
-
-
-def _solve2(S: np.ndarray, d: np.ndarray) -> np.ndarray:
-    """Rows of ``d`` (k, 2) multiplied by ``S^-1`` for a symmetric positive-definite 2x2 ``S``."""
-    (s00, s01), (_, s11) = S.tolist()
-    inv_det = 1.0 / (s00 * s11 - s01 * s01)
-    out = np.empty(d.shape)
-    out[:, 0] = (s11 * d[:, 0] - s01 * d[:, 1]) * inv_det
-    out[:, 1] = (s00 * d[:, 1] - s01 * d[:, 0]) * inv_det
     return out
 
 
