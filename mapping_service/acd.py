@@ -35,7 +35,6 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Sequence
 
 import numba
 import numpy as np
@@ -135,17 +134,6 @@ def _k_last_index_of(v: np.ndarray, pts: np.ndarray) -> np.ndarray:
                 break
         out[k] = found
     return out
-
-
-def monotone_hull(xs: Sequence[float], ys: Sequence[float]) -> list[int] | None:
-    """Convex hull corner indices of a few points, counter-clockwise from the lowest (x, y).
-
-    Andrew's monotone chain, compiled (``_k_monotone_hull``); collinear points
-    (turns up to 1e-12 of the squared extent) are dropped. None when the
-    points are flat (fewer than three hull corners).
-    """
-    h = _k_monotone_hull(np.asarray(xs, dtype=np.float64), np.asarray(ys, dtype=np.float64))
-    return h.tolist() if h.shape[0] else None
 
 
 @numba.njit(cache=True)
@@ -398,21 +386,6 @@ def _insert_and_split_point(v: np.ndarray, i: int, k: int, s: float, q: np.ndarr
     w = np.insert(v, k + 1, q, axis=0)
     ii = i if i <= k else i + 1
     return w, ii, k + 1
-
-
-def _s_segments_clear(xs: Sequence[float], ys: Sequence[float], i: int, j: int,
-                      eps: float) -> bool:
-    """:func:`_segments_clear` on the ring's coordinates (same tests, same order of
-    operations), with ``eps = 1e-12 * scale**2`` given; compiled (:func:`_k_segments_clear`)."""
-    return bool(_k_segments_clear(np.asarray(xs, dtype=np.float64),
-                                  np.asarray(ys, dtype=np.float64), i, j, eps))
-
-
-def _s_in_wedge(xs: Sequence[float], ys: Sequence[float], i: int, dx: float, dy: float
-                ) -> bool:
-    """:func:`_in_wedge` on the ring's coordinates; compiled (:func:`_k_in_wedge`)."""
-    return bool(_k_in_wedge(np.asarray(xs, dtype=np.float64), np.asarray(ys, dtype=np.float64),
-                            i, dx, dy))
 
 
 @numba.njit(cache=True)

@@ -50,7 +50,6 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numba
@@ -694,7 +693,16 @@ def _k_hinge_slope(alpha: np.ndarray, beta: np.ndarray, t: float) -> float:
 
 @numba.njit(cache=True)
 def _k_sweep_hinge(alpha: np.ndarray, beta: np.ndarray) -> tuple[float, bool]:
-    """:func:`_s_sweep_hinge`: (minimiser, found)."""
+    """Exact minimiser of ``sum max(alpha + s beta, 0)^2`` by bisection over its breakpoints.
+
+    The half derivative ``g(s) = sum max(alpha + s beta, 0) beta`` is
+    continuous, piecewise linear and non-decreasing: bisection on the sorted
+    breakpoints ``-alpha_k / beta_k`` finds the interval holding its zero
+    (each g evaluated afresh, O(n log n) in all), where g is linear and its
+    zero is the stationary point of that interval's active set. Used when
+    Newton on the active set cycles. Returns (minimiser, found): not found
+    when g has no zero (not for a vertex inside the polygon).
+    """
     n = alpha.shape[0]
     bps = np.empty(n)
     m = 0
@@ -738,22 +746,6 @@ def _k_sweep_hinge(alpha: np.ndarray, beta: np.ndarray) -> tuple[float, bool]:
     if math.isfinite(hi):
         return hi, True
     return 0.0, False
-
-
-def _s_sweep_hinge(alpha: Sequence[float], beta: Sequence[float]) -> float | None:
-    """Exact minimiser of ``sum max(alpha + s beta, 0)^2`` by bisection over its breakpoints.
-
-    The half derivative ``g(s) = sum max(alpha + s beta, 0) beta`` is
-    continuous, piecewise linear and non-decreasing: bisection on the sorted
-    breakpoints ``-alpha_k / beta_k`` finds the interval holding its zero
-    (each g evaluated afresh, O(n log n) in all), where g is linear and its
-    zero is the stationary point of that interval's active set. Used when
-    Newton on the active set cycles. None when g has no zero (not for a
-    vertex inside the polygon). Compiled (``_k_sweep_hinge``).
-    """
-    s, ok = _k_sweep_hinge(np.asarray(alpha, dtype=np.float64),
-                           np.asarray(beta, dtype=np.float64))
-    return float(s) if ok else None
 
 
 @numba.njit(cache=True)

@@ -195,12 +195,12 @@ def test_small_ring_tau_test_matches_vertex_concavity(seed: int) -> None:
 
 
 def test_scalar_cut_tests_match_the_array_versions() -> None:
-    """The list-based wedge and segment tests of _cut_notch decide as the NumPy ones."""
+    """The compiled wedge and segment tests of _cut_notch decide as the NumPy ones."""
     from mapping_service import acd
 
     checked = 0
     for v in _star_rings(41, 30, 5, 28):
-        xs, ys = v[:, 0].tolist(), v[:, 1].tolist()
+        xs, ys = np.ascontiguousarray(v[:, 0]), np.ascontiguousarray(v[:, 1])
         n = v.shape[0]
         scale = max(float(np.ptp(v[:, 0])), float(np.ptp(v[:, 1])), 1e-12)
         eps = 1e-12 * scale * scale
@@ -209,9 +209,10 @@ def test_scalar_cut_tests_match_the_array_versions() -> None:
                 if i == j:
                     continue
                 d = v[j] - v[i]
-                assert acd._s_in_wedge(xs, ys, i, float(d[0]), float(d[1])) == \
+                assert bool(acd._k_in_wedge(xs, ys, i, float(d[0]), float(d[1]))) == \
                     acd._in_wedge(v, i, d)
-                assert acd._s_segments_clear(xs, ys, i, j, eps) == acd._segments_clear(v, i, j)
+                assert bool(acd._k_segments_clear(xs, ys, i, j, eps)) == \
+                    acd._segments_clear(v, i, j)
                 checked += 1
     assert checked > 2500
 

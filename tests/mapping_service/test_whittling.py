@@ -241,7 +241,7 @@ def test_whittle_ring_equals_whittle_of_the_polygon() -> None:
 
 
 def test_bisection_hinge_minimiser_matches_enumeration() -> None:
-    from mapping_service.whittling import _enumerate_hinge, _s_sweep_hinge
+    from mapping_service.whittling import _enumerate_hinge, _k_sweep_hinge
 
     rng = np.random.default_rng(31)
     for k in range(300):
@@ -256,9 +256,9 @@ def test_bisection_hinge_minimiser_matches_enumeration() -> None:
         def f(s: float, a: np.ndarray = alpha, b: np.ndarray = beta) -> float:
             return float(np.sum(np.maximum(a + s * b, 0.0) ** 2))
 
-        s1 = _s_sweep_hinge(alpha.tolist(), beta.tolist())
+        s1, found = _k_sweep_hinge(alpha, beta)
         s2 = _enumerate_hinge(alpha, beta)
-        assert s1 is not None
+        assert found
         assert f(s1) <= f(s2) + 1e-12 * (1.0 + f(s2))
         assert f(s2) <= f(s1) + 1e-12 * (1.0 + f(s1))
 
