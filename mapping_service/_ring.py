@@ -24,7 +24,7 @@ import numpy as np
 from numba import types
 from numba.extending import intrinsic
 
-__all__ = ["ring_next", "ring_prev", "hypot", "insertion_sort", "norm2"]
+__all__ = ["ring_next", "ring_prev", "extent", "hypot", "insertion_sort", "norm2"]
 
 # 2**27 + 1: splits a double into two halves of 26 bits whose products are exact.
 _VELTKAMP = 134217729.0
@@ -51,6 +51,27 @@ def _exact_square(x: float) -> tuple[float, float]:
     q = hi * lo + lo * hi
     z = p + q
     return z, p - z + q + lo * lo
+
+
+@numba.njit(cache=True)
+def extent(xs: np.ndarray, ys: np.ndarray) -> float:
+    """``max(max(xs) - min(xs), max(ys) - min(ys))``."""
+    x0 = x1 = xs[0]
+    y0 = y1 = ys[0]
+    for k in range(1, xs.shape[0]):
+        x = xs[k]
+        y = ys[k]
+        if x > x1:
+            x1 = x
+        if x < x0:
+            x0 = x
+        if y > y1:
+            y1 = y
+        if y < y0:
+            y0 = y
+    dx = x1 - x0
+    dy = y1 - y0
+    return dy if dy > dx else dx
 
 
 @numba.njit(cache=True)

@@ -42,7 +42,7 @@ import shapely
 from shapely.geometry import LineString, MultiLineString, Polygon
 from shapely.geometry.polygon import orient
 
-from mapping_service._ring import hypot, insertion_sort, norm2
+from mapping_service._ring import extent, hypot, insertion_sort, norm2
 from mapping_service._ring import ring_next as _nxt
 from mapping_service._ring import ring_prev as _prv
 
@@ -166,14 +166,7 @@ def _k_monotone_hull(xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
     empty = np.zeros(0, dtype=np.int64)
     if n == 0:
         return empty
-    x0 = x1 = xs[0]
-    y0 = y1 = ys[0]
-    for k in range(1, n):
-        x1 = xs[k] if xs[k] > x1 else x1
-        x0 = xs[k] if xs[k] < x0 else x0
-        y1 = ys[k] if ys[k] > y1 else y1
-        y0 = ys[k] if ys[k] < y0 else y0
-    ext = y1 - y0 if y1 - y0 > x1 - x0 else x1 - x0
+    ext = extent(xs, ys)
     if not ext > 0:
         return empty
     tol = 1e-12 * ext * ext
@@ -967,16 +960,7 @@ def _k_columns(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 @numba.njit(cache=True)
 def _k_extent_floor(xs: np.ndarray, ys: np.ndarray) -> float:
     """``max(max(xs) - min(xs), max(ys) - min(ys), 1e-12)`` (Python's max: first of equals)."""
-    x0 = x1 = xs[0]
-    y0 = y1 = ys[0]
-    for k in range(1, xs.shape[0]):
-        x1 = xs[k] if xs[k] > x1 else x1
-        x0 = xs[k] if xs[k] < x0 else x0
-        y1 = ys[k] if ys[k] > y1 else y1
-        y0 = ys[k] if ys[k] < y0 else y0
-    e = x1 - x0
-    if y1 - y0 > e:
-        e = y1 - y0
+    e = extent(xs, ys)
     if 1e-12 > e:
         e = 1e-12
     return e

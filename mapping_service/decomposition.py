@@ -45,7 +45,7 @@ from shapely.geometry.polygon import orient
 from foothold_api.config import check_choice, check_nonnegative, check_positive
 from foothold_api.errors import ConfigError
 from foothold_api.messages import ConvexFoothold
-from mapping_service._ring import hypot
+from mapping_service._ring import extent, hypot
 from mapping_service._ring import ring_next as _nxt
 from mapping_service.acd import acd_rings
 from mapping_service.whittling import (
@@ -173,16 +173,10 @@ def _k_clean_convex(v: np.ndarray, max_vertices: int) -> np.ndarray:
     n = v.shape[0]
     xs = np.empty(n)
     ys = np.empty(n)
-    x0 = x1 = v[0, 0]
-    y0 = y1 = v[0, 1]
     for k in range(n):
         xs[k] = v[k, 0]
         ys[k] = v[k, 1]
-        x1 = xs[k] if xs[k] > x1 else x1
-        x0 = xs[k] if xs[k] < x0 else x0
-        y1 = ys[k] if ys[k] > y1 else y1
-        y0 = ys[k] if ys[k] < y0 else y0
-    scale = y1 - y0 if y1 - y0 > x1 - x0 else x1 - x0
+    scale = extent(xs, ys)
     if not scale > 0:
         return np.zeros((0, 2))
     tol = 1e-9 * scale

@@ -57,7 +57,7 @@ import numpy as np
 import shapely
 from shapely.geometry import Polygon
 
-from mapping_service._ring import hypot, insertion_sort
+from mapping_service._ring import extent, hypot, insertion_sort
 from mapping_service._ring import ring_next as _nxt
 from mapping_service._ring import ring_prev as _prv
 from mapping_service.acd import _k_monotone_hull, hull_indices
@@ -581,27 +581,6 @@ def _k_centroid(xs: np.ndarray, ys: np.ndarray) -> tuple[float, float]:
 
 
 @numba.njit(cache=True)
-def _k_extent(xs: np.ndarray, ys: np.ndarray) -> float:
-    """``max(max(xs) - min(xs), max(ys) - min(ys))``."""
-    x0 = x1 = xs[0]
-    y0 = y1 = ys[0]
-    for k in range(1, xs.shape[0]):
-        x = xs[k]
-        y = ys[k]
-        if x > x1:
-            x1 = x
-        if x < x0:
-            x0 = x
-        if y > y1:
-            y1 = y
-        if y < y0:
-            y0 = y
-    dx = x1 - x0
-    dy = y1 - y0
-    return dy if dy > dx else dx
-
-
-@numba.njit(cache=True)
 def _k_halfspaces(xs: np.ndarray, ys: np.ndarray
                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Outward unit normals (nx, ny) and offsets c of a CCW convex ring (zero edges skipped)."""
@@ -756,7 +735,7 @@ def _k_make_cut(vx: float, vy: float, xs: np.ndarray, ys: np.ndarray
     cx, cy = _k_centroid(xs, ys)
     gx = vx - cx
     gy = vy - cy
-    scale = _k_extent(xs, ys)
+    scale = extent(xs, ys)
     if hypot(gx, gy) <= 1e-9 * (scale if scale > 1e-12 else 1e-12):
         return 0.0, 0.0, False
     gg = gx * gx + gy * gy
@@ -870,7 +849,7 @@ def _k_whittle(ext: np.ndarray, deepest: bool, repair: bool):
         ys0[k] = ext[k, 1]
         xr[n - 1 - k] = ext[k, 0]
         yr[n - 1 - k] = ext[k, 1]
-    scale = _k_extent(xs0, ys0)
+    scale = extent(xs0, ys0)
     eps = 1e-9 * scale
     area0 = _k_area(xs0, ys0)
     # Convex input: its own hull (as in `whittle`).
