@@ -24,7 +24,7 @@ import numpy as np
 from numba import types
 from numba.extending import intrinsic
 
-__all__ = ["ring_next", "ring_prev", "extent", "hypot", "insertion_sort", "norm2"]
+__all__ = ["ring_next", "ring_prev", "columns", "extent", "hypot", "insertion_sort", "norm2"]
 
 # 2**27 + 1: splits a double into two halves of 26 bits whose products are exact.
 _VELTKAMP = 134217729.0
@@ -51,6 +51,18 @@ def _exact_square(x: float) -> tuple[float, float]:
     q = hi * lo + lo * hi
     z = p + q
     return z, p - z + q + lo * lo
+
+
+@numba.njit(cache=True)
+def columns(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The x and y columns of ``v`` (n, 2) as two contiguous arrays."""
+    n = v.shape[0]
+    xs = np.empty(n)
+    ys = np.empty(n)
+    for k in range(n):
+        xs[k] = v[k, 0]
+        ys[k] = v[k, 1]
+    return xs, ys
 
 
 @numba.njit(cache=True)

@@ -42,7 +42,7 @@ import shapely
 from shapely.geometry import LineString, MultiLineString, Polygon
 from shapely.geometry.polygon import orient
 
-from mapping_service._ring import extent, hypot, insertion_sort, norm2
+from mapping_service._ring import columns, extent, hypot, insertion_sort, norm2
 from mapping_service._ring import ring_next as _nxt
 from mapping_service._ring import ring_prev as _prv
 
@@ -453,7 +453,7 @@ def _k_cut_notch(v: np.ndarray, conc: np.ndarray, r: int, sel: np.ndarray
     no valid cut exists.
     """
     n = v.shape[0]
-    xs, ys = _k_columns(v)
+    xs, ys = columns(v)
     scale = _k_extent_floor(xs, ys)
     eps = 1e-12 * scale * scale
     have = False
@@ -870,7 +870,7 @@ def _small_tau_convex(v: np.ndarray, tau_m: float) -> np.ndarray | None:
 def _k_small_tau_convex(v: np.ndarray, tau_m: float) -> tuple[np.ndarray, int]:
     """(indices of the distinct vertices, 0 = tau-convex or degenerate / 1 = not)."""
     n0 = v.shape[0]
-    xs, ys = _k_columns(v)
+    xs, ys = columns(v)
     scale = _k_extent_floor(xs, ys)
     lim = 1e-12 * scale
     keep = np.empty(n0, dtype=np.int64)
@@ -943,18 +943,6 @@ def _k_small_tau_convex(v: np.ndarray, tau_m: float) -> tuple[np.ndarray, int]:
         if math.sqrt(dx * dx + dy * dy) > tau_m:
             return keep, 1
     return keep, 0
-
-
-@numba.njit(cache=True)
-def _k_columns(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The x and y columns of ``v`` (n, 2) as two contiguous arrays."""
-    n = v.shape[0]
-    xs = np.empty(n)
-    ys = np.empty(n)
-    for k in range(n):
-        xs[k] = v[k, 0]
-        ys[k] = v[k, 1]
-    return xs, ys
 
 
 @numba.njit(cache=True)

@@ -45,7 +45,7 @@ from shapely.geometry.polygon import orient
 from foothold_api.config import check_choice, check_nonnegative, check_positive
 from foothold_api.errors import ConfigError
 from foothold_api.messages import ConvexFoothold
-from mapping_service._ring import extent, hypot
+from mapping_service._ring import columns, extent, hypot
 from mapping_service._ring import ring_next as _nxt
 from mapping_service.acd import acd_rings
 from mapping_service.whittling import (
@@ -171,11 +171,7 @@ def clean_convex(v: np.ndarray, max_vertices: int = ConvexFoothold.MAX_VERTICES)
 def _k_clean_convex(v: np.ndarray, max_vertices: int) -> np.ndarray:
     """:func:`clean_convex` of a (k >= 3, 2) float64 ring."""
     n = v.shape[0]
-    xs = np.empty(n)
-    ys = np.empty(n)
-    for k in range(n):
-        xs[k] = v[k, 0]
-        ys[k] = v[k, 1]
+    xs, ys = columns(v)
     scale = extent(xs, ys)
     if not scale > 0:
         return np.zeros((0, 2))
