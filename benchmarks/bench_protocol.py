@@ -10,9 +10,15 @@ The message is a ``FootholdSet`` of 20 footholds with 8 vertices each
   (``RequestClient`` -> ``RequestServer``). Per round trip the client builds
   and encodes the ``Request``, sends it and waits; the server decodes and
   validates the request, calls its handler (which returns the same set
-  object every time, not a cached frame), encodes the set and sends it; the
-  client decodes and validates the set (protocol version 2: the packed
-  foothold table, ``foothold_api/PROTOCOL.md``);
+  object every time, as the service returns its latest published set until
+  the next one) and sends the set's frame; the client decodes and validates
+  the set (protocol version 2: the packed foothold table,
+  ``foothold_api/PROTOCOL.md``). Two servers differ in one thing:
+  ``footholds`` is the service's path, where a reply that is the set last
+  encoded in the process (the one the service just published) is sent as
+  that frame (``RequestServer(reuse_encoded=True)``, the default), and
+  ``footholds_uncached`` encodes the set for every reply
+  (``reuse_encoded=False``);
 - ``max_sustained_rate_hz``: the highest publish rate (of the ones tried) at
   which a subscriber in another process that decodes every set loses none
   and keeps up over a ``--trial-s`` trial (its publish-to-decoded delay grows
@@ -153,9 +159,10 @@ class _GcTimer:
         gc.callbacks.remove(self._cb)
 
 
-def _reply_server(ep_codec: str, ep_pickle: str, tcp_port: int, n_f: int, n_v: int, seed: int,
-                  max_s: float) -> None:
-    """Serves ``latest_footholds`` (codec) and pickle bytes (bare REP, plain TCP).
+def _reply_server(ep_codec: str, ep_uncached: str, ep_pickle: str, tcp_port: int, n_f: int,
+                  n_v: int, seed: int, max_s: float) -> None:
+    """Serves ``latest_footholds`` (codec: the frame reused, and encoded per reply) and
+    pickle bytes (bare REP, plain TCP).
 
     On ``quit`` (pickle REP) it answers with its garbage-collector pauses, pickled.
     """
@@ -163,6 +170,7 @@ def _reply_server(ep_codec: str, ep_pickle: str, tcp_port: int, n_f: int, n_v: i
     frame = codec.encode(fs)
     ctx = zmq.Context()
     srv = RequestServer(lambda req: fs, ep_codec, context=ctx)
+    unc = RequestServer(lambda req: fs, ep_uncached, context=ctx, reuse_encoded=False)
     raw = ctx.socket(zmq.REP)
     raw.setsockopt(zmq.LINGER, 0)
     raw.bind(ep_pickle)
@@ -171,6 +179,7 @@ def _reply_server(ep_codec: str, ep_pickle: str, tcp_port: int, n_f: int, n_v: i
     lsock.settimeout(None)
     poller = zmq.Poller()
     poller.register(srv.socket, zmq.POLLIN)
+    poller.register(unc.socket, zmq.POLLIN)
     poller.register(raw, zmq.POLLIN)
     poller.register(lsock.fileno(), zmq.POLLIN)
     gct = _GcTimer()
@@ -180,6 +189,8 @@ def _reply_server(ep_codec: str, ep_pickle: str, tcp_port: int, n_f: int, n_v: i
             ev = dict(poller.poll(100))
             if srv.socket in ev:
                 srv.handle_once(0.0)
+            if unc.socket in ev:
+                unc.handle_once(0.0)
             if raw in ev:
                 msg = raw.recv()
                 if msg == b"quit":
@@ -198,6 +209,7 @@ def _reply_server(ep_codec: str, ep_pickle: str, tcp_port: int, n_f: int, n_v: i
         gct.stop()
         lsock.close()
         srv.close()
+        unc.close()
         raw.close(0)
         ctx.term()
 
@@ -309,12 +321,13 @@ def _steal_jiffies() -> tuple[int, int]:
 
 def _round_trips(args: argparse.Namespace, report: BenchReport, case: dict[str, Any]) -> None:
     ctx = zmq.Context()
-    ep_codec, ep_pickle = _bound(ctx), _bound(ctx)
+    ep_codec, ep_uncached, ep_pickle = _bound(ctx), _bound(ctx), _bound(ctx)
     listener = socket.create_server(("127.0.0.1", 0))
-    proc = _spawn("_reply_server", ep_codec, ep_pickle, listener.getsockname()[1],
+    proc = _spawn("_reply_server", ep_codec, ep_uncached, ep_pickle, listener.getsockname()[1],
                   args.footholds, args.vertices, args.seed, 300.0)
     try:
         cli = RequestClient(ep_codec, context=ctx)
+        cli_unc = RequestClient(ep_uncached, context=ctx)
         raw = ctx.socket(zmq.REQ)
         raw.setsockopt(zmq.LINGER, 0)
         raw.connect(ep_pickle)
@@ -323,12 +336,16 @@ def _round_trips(args: argparse.Namespace, report: BenchReport, case: dict[str, 
         tcp.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
         tcp.settimeout(None)
         ref = make_foothold_set(args.footholds, args.vertices, args.seed)
-        got = cli.request("latest_footholds", timeout_s=1.0, retries=60)  # start-up
-        if got != ref:
-            raise RuntimeError("round trip returned a different FootholdSet")
+        for c in (cli, cli_unc):
+            got = c.request("latest_footholds", timeout_s=1.0, retries=60)  # start-up
+            if got != ref:
+                raise RuntimeError("round trip returned a different FootholdSet")
 
         def codec_rt() -> None:
             cli.request("latest_footholds", timeout_s=5.0)
+
+        def uncached_rt() -> None:
+            cli_unc.request("latest_footholds", timeout_s=5.0)
 
         def pickle_rt() -> None:
             raw.send(b"get")
@@ -343,8 +360,8 @@ def _round_trips(args: argparse.Namespace, report: BenchReport, case: dict[str, 
             raw.send(b"bytes")
             raw.recv()
 
-        methods = {"footholds": codec_rt, "pickle+zmq": pickle_rt, "pickle+tcp": tcp_rt,
-                   "bytes+zmq": bytes_rt}
+        methods = {"footholds": codec_rt, "footholds_uncached": uncached_rt,
+                   "pickle+zmq": pickle_rt, "pickle+tcp": tcp_rt, "bytes+zmq": bytes_rt}
         for fn in methods.values():
             for _ in range(50):
                 fn()
@@ -398,13 +415,15 @@ def _round_trips(args: argparse.Namespace, report: BenchReport, case: dict[str, 
         report.add_value(case, "machine", "cpu_steal_fraction", "1",
                          d_steal / d_total if d_total else 0.0)
         report.params["round_trip_threads_sampled"] = sched.threads
-        for anchor in ("pickle+zmq", "pickle+tcp", "bytes+zmq"):
-            report.add_ratio(case, f"{anchor}/footholds median round_trip",
-                             float(np.median(rt[anchor]) / np.median(rt["footholds"])))
-            report.add_ratio(case, f"{anchor}/footholds p99 round_trip",
-                             float(np.percentile(rt[anchor], 99)
-                                   / np.percentile(rt["footholds"], 99)))
+        for ours in ("footholds", "footholds_uncached"):
+            for anchor in ("pickle+zmq", "pickle+tcp", "bytes+zmq"):
+                report.add_ratio(case, f"{anchor}/{ours} median round_trip",
+                                 float(np.median(rt[anchor]) / np.median(rt[ours])))
+                report.add_ratio(case, f"{anchor}/{ours} p99 round_trip",
+                                 float(np.percentile(rt[anchor], 99)
+                                       / np.percentile(rt[ours], 99)))
         cli.close()
+        cli_unc.close()
         raw.close(0)
         tcp.close()
     finally:

@@ -401,6 +401,7 @@ _UNIT_TOL = 1e-6
 #: A row whose norm is off 1 by more than the tolerance has a squared norm off 1 by more
 #: than this (|r^2 - 1| = |r - 1| (r + 1) > tol (2 - tol)); such rows get the exact check.
 _SQ_NORM_BAND = _UNIT_TOL * (2.0 - _UNIT_TOL) - 1e-12
+_SQ_LO, _SQ_HI = 1.0 - _SQ_NORM_BAND, 1.0 + _SQ_NORM_BAND
 _TABLE = "FootholdSet.footholds"
 #: Per column of the table: key, reason prefix, dtype, columns, item size, most rows.
 _TABLE_CHECKS = tuple(
@@ -520,7 +521,13 @@ class _Layout:
         nxt = np.arange(1, K + 1)
         nxt[v_start[1:] - 1] = v_start[:-1]
         self.nxt = nxt
-        for a in (self.norm_starts, self.v_starts, self.nxt):
+        # Where the shoelace terms' factors lie in the set's one buffer (normals, A, c, then
+        # the vertices from 3F + 3M): [[x_i, x_next(i)], [y_next(i), y_i]], so one gather
+        # gives both products of every vertex.
+        x_i = 3 * F + 3 * M + 3 * np.arange(K)
+        x_n = 3 * F + 3 * M + 3 * nxt
+        self.shoelace_idx = np.array([[x_i, x_n], [x_n + 1, x_i + 1]], dtype=np.intp)
+        for a in (self.norm_starts, self.v_starts, self.nxt, self.shoelace_idx):
             a.setflags(write=False)
         # One (m, k) for all footholds: their arrays are the views of one reshape each.
         self.uniform = bool(F) and nh.count(nh[0]) == F and nv.count(nv[0]) == F
@@ -565,15 +572,19 @@ def _certainly_valid(flat: np.ndarray, F: int, lay: _Layout) -> bool:
         return False
     head = flat[:3 * F + 2 * lay.M]
     sq = np.add.reduceat(head * head, lay.norm_starts)
-    if not np.maximum.reduce(np.abs(sq - 1.0)) <= _SQ_NORM_BAND:
+    # All within the band around 1 (finite values: the sum above); 1 -/+ the band are
+    # rounded by at most an ulp of 1, far inside the band's 1e-12 margin.
+    if not (_SQ_LO <= np.minimum.reduce(sq) and np.maximum.reduce(sq) <= _SQ_HI):
         return False
     if not np.minimum.reduce(flat[2:3 * F:3]) > 0.0:  # n_z of every normal
         return False
-    V = flat[3 * F + 3 * lay.M:].reshape(lay.K, 3)
-    x, y, nxt, starts = V[:, 0], V[:, 1], lay.nxt, lay.v_starts
-    d = np.add.reduceat(x * y[nxt], starts) - np.add.reduceat(x[nxt] * y, starts)
-    xmax, ymax = np.maximum.reduce(np.abs(V[:, :2]), axis=0).tolist()
-    return bool(np.minimum.reduce(d) > _AREA_GUARD * xmax * ymax)
+    # Twice the signed area of each polygon: sum x_i y_next(i) - sum x_next(i) y_i, the same
+    # products summed in the same order as _check_table's; T[0, 0] holds every x, T[1, 1]
+    # every y.
+    T = flat[lay.shoelace_idx]
+    s = np.add.reduceat(T[0] * T[1], lay.v_starts, axis=1)
+    m = np.maximum.reduce(np.abs(T), axis=2)
+    return bool(np.minimum.reduce(s[0] - s[1]) > _AREA_GUARD * float(m[0, 0]) * float(m[1, 1]))
 
 
 def _check_table(flat: np.ndarray, F: int, lay: _Layout, ids: tuple[int, ...],
@@ -692,12 +703,13 @@ def _dec_table(t: Any) -> tuple[ConvexFoothold, ...]:
         cs = [c_all[a0:a1] for a0, a1 in pairwise(a_idx)]
         Vs = [V_all[v0:v1] for v0, v1 in pairwise(v_idx)]
     new = object.__new__
-    out = []
+    out: list[ConvexFoothold] = []
+    append = out.append
     for n, off, A, c, V, fid, area in zip(normals, offsets, As, cs, Vs, ids, areas, strict=True):
         f = new(ConvexFoothold)
-        f.__dict__.update(normal=n, offset=off, A=A, c=c, vertices=V, foothold_id=fid,
-                          area_m2=area)
-        out.append(f)
+        f.__dict__.update({"normal": n, "offset": off, "A": A, "c": c, "vertices": V,
+                           "foothold_id": fid, "area_m2": area})
+        append(f)
     return tuple(out)
 
 

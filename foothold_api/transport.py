@@ -84,12 +84,39 @@ log = logging.getLogger(__name__)
 
 #: Default high-water mark (messages queued per socket and peer before dropping).
 DEFAULT_HWM = 100
+#: Longest wait one receive takes (RCVTIMEO is a C int of milliseconds: about 24.8 days).
+_MAX_RCVTIMEO_MS = 2**31 - 1
 #: Rejections logged at WARNING before only every 1000th is (the rest at DEBUG).
 _LOG_FIRST_REJECTS = 20
 
 
 class RequestTimeout(TransportError):
     """No reply arrived in time (the request socket has been reset)."""
+
+
+#: The FootholdSet last encoded by a transport of this process: (set, its
+#: ``stage_latency_s`` when encoded, its frame). See :func:`_encode_set`.
+_last_set: tuple[FootholdSet, dict[str, float], bytes] | None = None
+
+
+def _encode_set(fs: FootholdSet) -> bytes:
+    """``codec.encode(fs)``, reusing the frame when ``fs`` is the set last encoded here.
+
+    The service publishes each set once and answers ``latest_footholds`` with
+    that same object until the next one (``mapping_service.service``), so
+    the publisher's frame serves every request in between. A hit needs the
+    very object (``is``, held by this cache so its id cannot be reused) with
+    an equal ``stage_latency_s``, the one mutable field (a dict); every other
+    part of a message is immutable (frozen dataclasses, tuples, read-only
+    arrays), so the frame is the one ``codec.encode`` would make again.
+    """
+    global _last_set
+    last = _last_set
+    if last is not None and last[0] is fs and last[1] == fs.stage_latency_s:
+        return last[2]
+    data = codec.encode(fs)
+    _last_set = (fs, dict(fs.stage_latency_s), data)
+    return data
 
 
 @dataclass(frozen=True)
@@ -348,6 +375,7 @@ class _Endpoint:
             sock.curve_publickey = self._client_keys.public_key
             sock.curve_secretkey = self._client_keys.secret_key
         self._configure(sock)
+        self._rcvtimeo_ms = -1  # ZeroMQ's default: block
         try:
             if self._bind:
                 sock.bind(_bind_address(self._target))
@@ -380,19 +408,21 @@ class _Endpoint:
     def _recv_frames(self, timeout_s: float | None) -> list[bytes] | None:
         """All frames of the next message, or None when none arrives within ``timeout_s``.
 
-        ``timeout_s`` 0 (or less) only looks; None waits indefinitely. A wait
-        goes through ``zmq.zmq_poll`` directly (``Socket.poll`` builds a
-        ``Poller`` per call, a measurable share of a loopback round trip).
+        ``timeout_s`` 0 (or less, or under a millisecond) only looks; None waits
+        indefinitely. A wait is one blocking receive under the socket's
+        ``RCVTIMEO``, set only when the timeout differs from the last one: no
+        poll set is built per call, and there is one call into ZeroMQ.
         """
         sock = self.socket
-        flags = 0
-        if timeout_s is not None:
-            flags = zmq.NOBLOCK
-            ms = int(timeout_s * 1000) if timeout_s > 0 else 0
-            if ms > 0 and not zmq.zmq_poll([(sock, zmq.POLLIN)], ms):
-                return None
+        ms = -1 if timeout_s is None else (
+            min(int(timeout_s * 1000), _MAX_RCVTIMEO_MS) if timeout_s > 0 else 0)
         try:
-            return sock.recv_multipart(flags, copy=True)
+            if ms == 0:
+                return sock.recv_multipart(zmq.NOBLOCK)
+            if ms != self._rcvtimeo_ms:
+                sock.setsockopt(zmq.RCVTIMEO, ms)
+                self._rcvtimeo_ms = ms
+            return sock.recv_multipart(0)
         except zmq.Again:
             return None
 
@@ -480,7 +510,7 @@ class FootholdPublisher(_Sender):
         """Publish one set; returns False when it was dropped (a full queue)."""
         if not isinstance(msg, FootholdSet):
             raise MessageError(f"publish: expected a FootholdSet, got {type(msg).__name__}")
-        return self._send(codec.encode(msg))
+        return self._send(_encode_set(msg))
 
     def publish_bytes(self, data: bytes) -> bool:
         """Publish an already encoded frame (used by benchmarks and fault tests)."""
@@ -612,13 +642,20 @@ class RequestServer(_Endpoint):
         Builds the reply (ServiceStatus, FootholdSet or ErrorReply).
     endpoint, context, hwm, server_keys
         As for :class:`FootholdPublisher`.
+    reuse_encoded : bool
+        Send a ``FootholdSet`` reply that is the set last encoded in this
+        process (by a :class:`FootholdPublisher` or this server) as that
+        frame, without encoding it again: the same bytes. False encodes every
+        reply (``footholds bench protocol`` measures both).
     """
 
     def __init__(self, handler: Handler, endpoint: str = "tcp://127.0.0.1:0", *,
                  context: zmq.Context[Any] | None = None, hwm: int = DEFAULT_HWM,
-                 server_keys: CurveServerKeys | None = None) -> None:
+                 server_keys: CurveServerKeys | None = None,
+                 reuse_encoded: bool = True) -> None:
         self._handler = handler
         self._reply_seq = 0
+        self.reuse_encoded = bool(reuse_encoded)
         super().__init__(zmq.REP, endpoint, bind=True, context=context, hwm=hwm,
                          server_keys=server_keys)
 
@@ -645,7 +682,8 @@ class RequestServer(_Endpoint):
                 self.stats.received += 1
                 try:
                     reply = self._handler(req)  # type: ignore[arg-type]
-                    data = codec.encode(reply)
+                    data = (_encode_set(reply) if self.reuse_encoded
+                            and type(reply) is FootholdSet else codec.encode(reply))
                 except Exception as exc:  # a failing handler must not take the service down
                     log.exception("request handler failed on %r", req)
                     reply = self._error("handler_error", f"{type(exc).__name__}: {exc}")
@@ -713,13 +751,17 @@ class RequestClient(_Endpoint):
     def request_bytes(self, data: bytes, *, timeout_s: float = 1.0, retries: int = 0) -> Message:
         """Send a raw frame (fault tests, benchmarks) and decode the reply as :meth:`request`."""
         for attempt in range(retries + 1):
+            sock = self.socket
             try:
-                self.socket.send(data, zmq.NOBLOCK)
+                sock.send(data, zmq.NOBLOCK)
             except zmq.Again:
-                pass  # no connection yet: wait for the reply window anyway, then reset
+                # No connection yet: nothing was sent, so no reply can come (and a REQ
+                # socket may not receive now); wait out the reply window, then reset.
+                zmq.zmq_poll([(sock, zmq.POLLIN)], int(timeout_s * 1000))
+                frames = None
             else:
                 self.stats.sent += 1
-            frames = self._recv_frames(timeout_s)
+                frames = self._recv_frames(timeout_s)
             if frames is not None:
                 if len(frames) != 1:
                     self._reject(f"expected one frame, got {len(frames)}", sum(map(len, frames)))

@@ -859,3 +859,29 @@ def test_the_example_frame_in_protocol_md_is_what_the_codec_writes() -> None:
     msg = Request(Header(seq=7, stamp_ns=10, frame_id="odom"), kind="status")
     assert codec.encode(msg) == data
     assert codec.decode(data) == msg
+
+
+def test_shoelace_gather_gives_the_areas_of_the_reference_formula_bit_for_bit() -> None:
+    """The certificate's one gather (layout index) vs the 1-D products and sums per column.
+
+    ``_check_table`` (and the certificate before the gather) sums ``x * y[nxt]`` and
+    ``x[nxt] * y`` with ``np.add.reduceat`` over the vertex column; the gathered (2, K)
+    sums must be those very doubles, and the gather's x and y rows the vertex columns.
+    """
+    rng = np.random.default_rng(11)
+    for _ in range(40):
+        ks = rng.integers(3, 65, int(rng.integers(1, 30)))
+        ms = rng.integers(3, 65, len(ks))
+        F, M, K = len(ks), int(ms.sum()), int(ks.sum())
+        lay = codec._Layout(bytes(ms.tolist()), bytes(ks.tolist()))
+        flat = rng.normal(0.0, 10.0 ** rng.uniform(-3, 3), 3 * F + 3 * M + 3 * K)
+        T = flat[lay.shoelace_idx]
+        s = np.add.reduceat(T[0] * T[1], lay.v_starts, axis=1)
+        V = flat[3 * F + 3 * M:].reshape(K, 3)
+        x, y = V[:, 0], V[:, 1]
+        starts = np.cumsum(np.r_[0, ks[:-1]])
+        nxt = np.concatenate([np.r_[a + 1:a + k, a] for a, k in zip(starts, ks, strict=True)])
+        assert np.array_equal(lay.nxt, nxt) and np.array_equal(lay.v_starts, starts)
+        assert np.array_equal(s[0], np.add.reduceat(x * y[nxt], starts))
+        assert np.array_equal(s[1], np.add.reduceat(x[nxt] * y, starts))
+        assert np.array_equal(T[0, 0], x) and np.array_equal(T[1, 1], y)

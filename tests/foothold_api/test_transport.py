@@ -395,3 +395,101 @@ def test_reply_decode_error_is_typed(ctx: zmq.Context) -> None:
         t.join(5)
         cli.close()
         rep.close(0)
+
+
+class _SpySends:
+    """Records the bytes objects a wrapper sends (wraps its socket's ``send``)."""
+
+    def __init__(self, wrapper: object) -> None:
+        self.sent: list[bytes] = []
+        sock = wrapper.socket  # type: ignore[attr-defined]
+        real = sock.send
+
+        def send(data: bytes, *a: object, **k: object) -> object:
+            self.sent.append(data)
+            return real(data, *a, **k)
+
+        sock.send = send
+
+
+def test_a_published_set_is_answered_with_its_frame_and_a_changed_one_is_encoded_anew(
+        ctx: zmq.Context) -> None:
+    """The service answers ``latest_footholds`` with the set it just published: same frame."""
+    latest = {"set": _set(5, 3)}
+    pub = FootholdPublisher(context=ctx)
+    srv = RequestServer(lambda req: latest["set"], context=ctx)
+    cli = RequestClient(srv.endpoint, context=ctx)
+    spy_pub, spy_srv = _SpySends(pub), _SpySends(srv)
+
+    def ask() -> Message:
+        cli.socket.send(codec.encode(Request(Header(), kind="latest_footholds")))
+        assert srv.handle_once(2.0)
+        assert cli.socket.poll(2000)
+        return codec.decode(cli.socket.recv())
+
+    try:
+        assert pub.publish(latest["set"])
+        assert ask() == latest["set"] and ask() == latest["set"]
+        frame = codec.encode(latest["set"])
+        assert spy_pub.sent == [frame] and spy_srv.sent == [frame, frame]
+        assert spy_srv.sent[0] is spy_pub.sent[0] and spy_srv.sent[1] is spy_pub.sent[0]
+        # The one mutable field of a set changed in place: encoded again, not the old frame.
+        latest["set"].stage_latency_s["segment"] = 0.25
+        got = ask()
+        assert got.stage_latency_s == {"segment": 0.25}  # type: ignore[union-attr]
+        assert spy_srv.sent[-1] == codec.encode(latest["set"]) != frame
+        # An equal set that is another object is encoded (the same bytes).
+        latest["set"] = _set(5, 3)
+        assert ask() == latest["set"] and spy_srv.sent[-1] == frame
+        assert spy_srv.sent[-1] is not spy_pub.sent[0]
+    finally:
+        cli.close()
+        srv.close()
+        pub.close()
+
+
+def test_reuse_encoded_off_encodes_every_reply(ctx: zmq.Context,
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    fs = _set(2, 2)
+    calls: list[type] = []
+    real = codec.encode
+
+    def counting(msg: Message) -> bytes:
+        calls.append(type(msg))
+        return real(msg)
+
+    srv = _ServerThread(RequestServer(lambda req: fs, context=ctx, reuse_encoded=False))
+    cli = RequestClient(srv.server.endpoint, context=ctx)
+    try:
+        monkeypatch.setattr(codec, "encode", counting)
+        for _ in range(3):
+            assert cli.request("latest_footholds", timeout_s=2.0) == fs
+        # Each round trip: the client's Request, the server's FootholdSet.
+        assert calls.count(FootholdSet) == 3 and calls.count(Request) == 3
+    finally:
+        cli.close()
+        srv.stop()
+
+
+def test_receive_timeouts_none_zero_and_changing(ctx: zmq.Context) -> None:
+    """Receives wait under RCVTIMEO: bounded waits end, None waits, 0 only looks."""
+    pub, sub = _connected_pub_sub(ctx)
+    try:
+        for timeout_s in (0.05, 0.0, 0.02, 0.0004, 0.05):
+            t0 = time.monotonic()
+            assert sub.receive(timeout_s) is None
+            waited = time.monotonic() - t0
+            assert waited < timeout_s + 1.0
+            if timeout_s >= 0.001:
+                assert waited >= 0.9 * timeout_s
+        timer = threading.Timer(0.05, lambda: pub.publish(_set(9, 1)))
+        timer.start()
+        got = sub.receive(None)
+        timer.join()
+        assert got is not None and got.header.seq == 9
+        pub.publish(_set(10, 1))
+        got = sub.receive(2.0)
+        assert got is not None and got.header.seq == 10
+    finally:
+        sub.close()
+        pub.close()
