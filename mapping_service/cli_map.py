@@ -158,8 +158,10 @@ def run_map(args: argparse.Namespace) -> int:
 
     old = {s: signal.signal(s, _stop) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
+        # The pipeline's footholds change only with a point cloud: no set per state.
         with MappingService(source, ChannelEndpoints.from_base(args.bind), service_cfg,
-                            server_keys=keys, on_publish=writer) as svc:
+                            server_keys=keys, on_publish=writer,
+                            publish_on_state=not isinstance(source, PipelineSource)) as svc:
             e = svc.endpoints
             print(f"footholds map: serving {label} "
                   f"footholds={e.footholds} state={e.state} request={e.request}", flush=True)

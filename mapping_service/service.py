@@ -12,9 +12,11 @@ interface. Per iteration the loop
    transport);
 2. answers every queued request (``status``, ``latest_footholds``, ``reset``);
 3. when a point cloud arrived (at once: the processing bounds that rate),
-   when only states arrived (at most ``max_publish_rate_hz``), or every
-   ``1 / heartbeat_rate_hz`` seconds while data is old, asks the source for
-   an update and publishes it as a ``FootholdSet``.
+   when only states arrived (at most ``max_publish_rate_hz``, and only for a
+   source whose footholds follow the robot state: ``publish_on_state``), or
+   every ``1 / heartbeat_rate_hz`` seconds while no new data (no new point
+   cloud, with ``publish_on_state`` off) arrived, asks the source for an
+   update and publishes it as a ``FootholdSet``.
 
 Nothing here is paced by the wall clock except the socket poll timeout; the
 clock is injected (``clock_ns``), so a test can drive :meth:`MappingService.step`
@@ -182,6 +184,18 @@ class MappingService:
         Called with every set before it is published (``footholds map
         --record-out`` writes them to a file); its failures are logged and
         counted (``record_errors``), never fatal.
+    publish_on_state : bool
+        Whether a ``RobotState`` alone triggers a set (rate-limited by
+        ``max_publish_rate_hz``). True for a source whose footholds follow
+        the robot (the truth source serves a window around it); False for
+        one whose footholds change only with a point cloud (the perception
+        pipeline, ``footholds map --source pipeline``): there a state's set
+        repeated the last footholds, cost the service its encoding and every
+        subscriber a decode, and, when the state came alone in a poll, went
+        out just before the frame's own cloud was read (in the live
+        benchmark 55-150 of about 400 sets were such repeats). States still
+        reach the source and count as data (``source_age_s``, staleness);
+        the heartbeat then runs while no new cloud arrives.
     """
 
     def __init__(
@@ -193,6 +207,7 @@ class MappingService:
         server_keys: CurveServerKeys | None = None,
         clock_ns: Callable[[], int] = time.monotonic_ns,
         on_publish: Callable[[FootholdSet], None] | None = None,
+        publish_on_state: bool = True,
     ) -> None:
         if not isinstance(source, FootholdSource):
             raise ConfigError(f"MappingService: {source!r} does not implement FootholdSource")
@@ -200,6 +215,10 @@ class MappingService:
         self.config = config or ServiceConfig()
         self._clock_ns = clock_ns
         self._on_publish = on_publish
+        if not isinstance(publish_on_state, bool):
+            raise ConfigError(f"MappingService: publish_on_state must be a bool, got "
+                              f"{publish_on_state!r}")
+        self.publish_on_state = publish_on_state
         self._start_ns = clock_ns()
         cfg = self.config
         self._ctx: zmq.Context[Any] = zmq.Context()
@@ -250,7 +269,8 @@ class MappingService:
         """
         assert self.state_rx is not None and self.requests is not None
         wait = self.config.poll_timeout_s if timeout_s is None else timeout_s
-        if self._new_data and not self._new_cloud and self._last_pub_ns is not None:
+        if (self.publish_on_state and self._new_data and not self._new_cloud
+                and self._last_pub_ns is not None):
             # Wake up when a pending publication becomes due, not a poll period later.
             due_ns = self._last_pub_ns + int(1e9 / self.config.max_publish_rate_hz)
             wait = min(wait, max(0.0, (due_ns - self._clock_ns()) * 1e-9))
@@ -293,7 +313,7 @@ class MappingService:
         if self._last_pub_ns is None or self._new_cloud:
             return True
         since_s = (now_ns - self._last_pub_ns) * 1e-9
-        if self._new_data:
+        if self._new_data and self.publish_on_state:
             return since_s >= 1.0 / self.config.max_publish_rate_hz
         return since_s >= 1.0 / self.config.heartbeat_rate_hz
 

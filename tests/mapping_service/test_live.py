@@ -15,8 +15,10 @@ import sys
 import numpy as np
 import pytest
 
+from datasets.cli_stream import restamp, stream_frames
 from datasets.readers import RosbagReader
 from datasets.sim_recording import RecordingConfig, record_simulation
+from foothold_api import codec
 from foothold_api.errors import ConfigError
 from foothold_api.messages import (
     ConvexFoothold,
@@ -235,6 +237,66 @@ def test_restamped_keeps_everything_but_the_stamp(frames) -> None:  # type: igno
     assert np.array_equal(s.base_pose, state.base_pose)
     c2, s2 = restamped(cloud, None, 5)
     assert s2 is None and c2.header == Header(cloud.header.seq, 5, cloud.header.frame_id)
+
+
+def test_sensor_restamp_changes_only_the_stamp(frames) -> None:  # type: ignore[no-untyped-def]
+    cloud, state = frames[3]
+    for msg in (cloud, state):
+        out = restamp(msg, 987_654_321)
+        assert out.header == Header(msg.header.seq, 987_654_321, msg.header.frame_id)
+        assert msg.header.stamp_ns != 987_654_321  # the original is untouched
+        back = codec.decode(codec.encode(out))
+        ref = dataclasses.replace(msg, header=out.header)  # through the validating constructor
+        assert type(back) is type(msg) and back == ref
+
+
+class _FakeTime:
+    """A clock that only sleeps move (ns), recording every sleep."""
+
+    def __init__(self) -> None:
+        self.ns = 5_000_000_000
+        self.sleeps: list[float] = []
+
+    def clock(self) -> int:
+        return self.ns
+
+    def sleep(self, s: float) -> None:
+        self.sleeps.append(s)
+        self.ns += round(s * 1e9)
+
+
+def test_sensor_paces_restamps_and_loops(frames) -> None:  # type: ignore[no-untyped-def]
+    rec = [(1_000_000_000 + 40_000_000 * k, frames[k][1], frames[k][0]) for k in range(3)]
+    rec[1] = (rec[1][0], None, rec[1][2])  # a frame without a state sends only its cloud
+    ft = _FakeTime()
+    sent: list[object] = []
+
+    def send(m: object) -> bool:
+        sent.append(m)
+        return len(sent) != 2  # the second message is "dropped"
+
+    n_ok, n_drop = stream_frames(lambda: rec, send, rate=2.0, loop=True, duration_s=0.09,
+                                 clock_ns=ft.clock, sleep=ft.sleep)
+    # 20 ms apart at rate 2; a new round starts at once; the frame due at 0.1 s is not sent.
+    assert ft.sleeps == pytest.approx([0.02, 0.02, 0.02, 0.02, 0.02], abs=1e-9)
+    t0 = 5_000_000_000
+    stamps = [m.header.stamp_ns for m in sent]  # type: ignore[attr-defined]
+    ms = 1_000_000
+    assert stamps == [t0, t0, t0 + 20 * ms, t0 + 40 * ms, t0 + 40 * ms,
+                      t0 + 40 * ms, t0 + 40 * ms, t0 + 60 * ms, t0 + 80 * ms, t0 + 80 * ms,
+                      t0 + 80 * ms, t0 + 80 * ms]
+    kinds = [type(m).__name__[0] for m in sent]
+    assert kinds == list("RPPRP" * 2 + "RP")
+    assert (n_ok, n_drop) == (11, 1)
+    assert [m.header.seq for m in sent[:5]] == [  # type: ignore[attr-defined]
+        rec[0][1].header.seq, rec[0][2].header.seq, rec[1][2].header.seq,
+        rec[2][1].header.seq, rec[2][2].header.seq]
+    # Without looping, one round; rate 0 never sleeps.
+    ft2 = _FakeTime()
+    sent.clear()
+    assert stream_frames(lambda: rec, lambda m: True, rate=0.0, loop=False,
+                         clock_ns=ft2.clock, sleep=ft2.sleep) == (5, 0)
+    assert ft2.sleeps == []
 
 
 def test_faulty_recording_replayed_through_the_service(frames, tmp_path: pathlib.Path, caplog

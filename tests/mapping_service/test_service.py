@@ -49,10 +49,12 @@ def _state(x: float, y: float, stamp_ns: int, seq: int = 0) -> RobotState:
 class Rig:
     """A service plus client-side sockets, all stepped from this thread."""
 
-    def __init__(self, source: object, config: ServiceConfig | None = None) -> None:
+    def __init__(self, source: object, config: ServiceConfig | None = None, *,
+                 publish_on_state: bool = True) -> None:
         self.clock = FakeClock()
         self.svc = MappingService(source, ChannelEndpoints.from_base("tcp://127.0.0.1:0"),
-                                  config, clock_ns=self.clock)  # type: ignore[arg-type]
+                                  config, clock_ns=self.clock,  # type: ignore[arg-type]
+                                  publish_on_state=publish_on_state)
         self.ctx = zmq.Context()
         e = self.svc.endpoints
         self.sub = FootholdSubscriber(e.footholds, context=self.ctx)
@@ -266,6 +268,52 @@ def test_a_point_cloud_is_published_at_once_states_are_rate_limited() -> None:
         assert fs.header.stamp_ns == first.header.stamp_ns  # same instant: no limit waited out
     finally:
         r.close()
+
+
+def _cloud(stamp_ns: int) -> PointCloudFrame:
+    return PointCloudFrame(Header(stamp_ns=stamp_ns), np.zeros((4, 3), np.float32), np.eye(4))
+
+
+def test_without_publish_on_state_only_clouds_and_heartbeats_publish() -> None:
+    src = _CountingSource()
+    r = Rig(src, ServiceConfig(max_publish_rate_hz=10.0, heartbeat_rate_hz=2.0),
+            publish_on_state=False)
+    try:
+        r.send_state(0.0, 0.0)  # the first data: one (empty) set, so subscribers see it
+        first = r.next_set()
+        assert src.updates == 1
+        # States 0.2 s apart (twice the rate limit's period), none older than the heartbeat
+        # period: the source gets each of them, no set is published for them.
+        for k in range(2):
+            r.clock.ns += 190_000_000  # send_state adds 10 ms: 0.2 s after the last one
+            s = r.send_state(0.0, 0.0)
+            assert r.until(lambda k=k: r.svc.counters["robot_states"] == 2 + k)
+            for _ in range(20):
+                r.svc.step(0.001)
+            assert r.svc.counters["sets_published"] == 1 and src.updates == 1
+            assert src.newest_data_ns() == s.header.stamp_ns
+        # A cloud is processed and published at once (same instant, no limit waited out).
+        assert r.tx.send(_cloud(r.clock.ns))
+        fs = r.next_set()
+        assert src.clouds == 1 and src.updates == 2
+        assert fs.header.seq == first.header.seq + 1 and fs.header.stamp_ns == r.clock.ns
+        # More states, then the heartbeat period since that set: one heartbeat set.
+        r.send_state(0.0, 0.0)
+        assert r.until(lambda: r.svc.counters["robot_states"] == 4)
+        for _ in range(20):
+            r.svc.step(0.001)
+        assert r.sub.receive(0.0) is None and src.updates == 2
+        r.clock.ns = fs.header.stamp_ns + 500_000_000
+        hb = r.next_set()
+        assert hb.header.seq == fs.header.seq + 1 and src.updates == 3
+    finally:
+        r.close()
+
+
+def test_publish_on_state_must_be_a_bool() -> None:
+    with pytest.raises(ConfigError, match="publish_on_state"):
+        MappingService(_CountingSource(), ChannelEndpoints.from_base("tcp://127.0.0.1:0"),
+                       publish_on_state=0)  # type: ignore[arg-type]
 
 
 def test_a_failing_source_is_counted_and_does_not_stop_the_service() -> None:
