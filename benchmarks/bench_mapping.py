@@ -61,6 +61,7 @@ paper's 30 Hz); ratios are budget / measured (> 1 meets it).
 from __future__ import annotations
 
 import argparse
+import os
 import resource
 import subprocess
 import sys
@@ -396,6 +397,30 @@ def live_figures(received: list[tuple[int, int, float]], warmup_s: float = LIVE_
             "republished_age_ms": np.asarray(again)}
 
 
+def process_cpu_s(pid: int) -> float | None:
+    """User plus system CPU seconds of process ``pid`` so far (``/proc``), None where unreadable.
+
+    >>> import os
+    >>> v = process_cpu_s(os.getpid())
+    >>> v is None or v >= 0.0
+    True
+    """
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+        return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def _cpu_snapshot(pids: dict[str, int]) -> tuple[float, dict[str, float | None]]:
+    """(monotonic s, CPU s per process name); ``"subscriber"`` is this process."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    out: dict[str, float | None] = {k: process_cpu_s(v) for k, v in pids.items()}
+    out["subscriber"] = r.ru_utime + r.ru_stime
+    return time.monotonic(), out
+
+
 def _wait_ready(req: Any, timeout_s: float) -> Any:
     """The service's status once it answers (it binds after its imports and warm-up)."""
     from foothold_api.errors import TransportError
@@ -494,6 +519,8 @@ def _live(report: BenchReport, seconds: float) -> None:
     got: list[tuple[int, int, float]] = []
     stages: dict[int, tuple[float, float]] = {}  # map stamp -> (input age, processing) in s
     before = after = None
+    cpu0 = cpu1 = None
+    load = [os.getloadavg()[0]]
     try:
         with FootholdSubscriber(ep.footholds) as sub, RequestClient(ep.request) as req:
             _wait_ready(req, 90.0)  # imports and the pipeline's warm-up, then the sockets
@@ -513,8 +540,11 @@ def _live(report: BenchReport, seconds: float) -> None:
                 if end is None:
                     end = time.monotonic() + LIVE_WARMUP_S + seconds
                 elif before is None and time.monotonic() > end - seconds:
+                    cpu0 = _cpu_snapshot({"service": svc.pid, "sensor": sensor.pid})
                     before = req.request("status", timeout_s=5.0, retries=2)
+            cpu1 = _cpu_snapshot({"service": svc.pid, "sensor": sensor.pid})
             after = req.request("status", timeout_s=5.0, retries=2)
+            load.append(os.getloadavg()[0])
     finally:
         for p in (sensor, svc):
             if p is not None:
@@ -524,6 +554,15 @@ def _live(report: BenchReport, seconds: float) -> None:
                 except subprocess.TimeoutExpired:
                     p.kill()
     case = {"recording": "curb", "mode": "live"}
+    report.params["live_load_average_1min"] = load
+    if cpu0 is not None and cpu1 is not None and cpu1[0] > cpu0[0]:
+        # Each process's CPU over the scored window, % of one core (the pipeline's own work
+        # is most of the service's; the sensor and this subscriber share the cores with it).
+        for proc, c in cpu1[1].items():
+            c0 = cpu0[1].get(proc)
+            if c is not None and c0 is not None:
+                report.add_value(case, proc, "cpu_share", "% of a core",
+                                 100.0 * (c - c0) / (cpu1[0] - cpu0[0]))
     fig = live_figures(got)
     report.add_value(case, "footholds", "new_sets_rate", "Hz", fig["rate_hz"])
     report.add_value(case, "footholds", "new_frames_scored", "frames", fig["new_frames"])

@@ -136,3 +136,21 @@ def test_live_breakdown_splits_each_scored_frame() -> None:
     ref = live_figures(got, warmup_s=0.1)["latency_ms"]
     assert 30 <= cut.size < 40 and cut == pytest.approx(ref)
     assert live_breakdown([], {})["latency"].size == 0
+
+
+def test_process_cpu_s_matches_getrusage() -> None:
+    import os
+    import resource
+
+    from footholds_benchmarks.bench_mapping import process_cpu_s
+
+    x = 0
+    for i in range(2_000_000):  # some CPU time on this process's clock
+        x += i
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    got = process_cpu_s(os.getpid())
+    assert got is not None
+    # /proc counts in clock ticks (1/100 s), getrusage in microseconds: two ticks apart at most.
+    assert abs(got - (r.ru_utime + r.ru_stime)) <= 2.0 / os.sysconf("SC_CLK_TCK") + 1e-9
+    assert got > 0.0 and x > 0
+    assert process_cpu_s(2**22 + 12345) is None  # above the kernel's largest pid
