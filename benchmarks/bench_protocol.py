@@ -54,6 +54,48 @@ sample). ``over_1ms_without_wait`` counts round trips over 1 ms that stay
 over 1 ms after their wait is taken off. The garbage collector's pauses in
 both processes (``gc.callbacks``) and the machine's CPU steal fraction
 (``/proc/stat``) during the round trips are reported too.
+
+What a round trip spent, and what changed (issue 2, 2026-12-12; the shared
+2-core machine at load 1.8 to 6, so figures are indicative). Timed inside
+this benchmark's interleaved round trips (``perf_counter`` around each call,
+both processes), where every call runs with cold caches: the client's
+decode of the set 0.14 - 0.20 ms (0.065 - 0.075 ms back to back), the
+server's encode of it 0.05 - 0.07 ms (0.032), its decode of the ``Request``
+0.02 - 0.03 ms (0.003), the client's building and encoding of the
+``Request`` about 0.02 ms, each ZeroMQ send or receive call 0.01 - 0.04 ms;
+no garbage collection, logging or clock call on the path. The rest is the
+transport: the bare 9 kB ZeroMQ round trip takes 0.03 ms back to back but
+0.17 - 0.22 ms here, six thread wake-ups (client, its I/O thread, the
+server's I/O thread and main thread, and back), each dearer from an idle
+virtual CPU; under load its p99 is the run-queue wait of those wake-ups (a
+few ms at load 5 for every method, ``bytes+zmq`` included). Changes:
+
+- ``RequestServer(reuse_encoded=True)`` (default): a ``FootholdSet`` reply
+  that is the set last encoded in the process - the one the service just
+  published and answers every ``latest_footholds`` with until the next -
+  is sent as that frame (``transport._encode_set``: the same object, an
+  equal ``stage_latency_s``, its one mutable field). ``footholds`` is this
+  path, ``footholds_uncached`` encodes every reply; same bytes either way.
+  The client still decodes and validates every reply in full.
+- Receives wait in one blocking ``recv`` under ``RCVTIMEO`` (set only when
+  the timeout changes) instead of ``zmq_poll`` + a non-blocking ``recv``:
+  about 3 us back to back, within the noise here.
+- Codec certificate: the shoelace sums from one gather of the layout's
+  index (the same doubles as before, tested), the norm band as two
+  reductions; decode 70.9 -> 65.6 us median back to back (interleaved A/B).
+
+A/B against c0b5534, interleaved in one run (load 5.1, n = 2500 each):
+round-trip median 0.419 ms (c0b5534), 0.326 (``footholds``), 0.405
+(``footholds_uncached``), 0.096 (bare ZeroMQ); p99 5.3, 4.9, 5.3, 4.8 (the
+machine's run-queue waits). Measured and not kept: ``copy=False`` receives
+(no gain for 9 kB: a ``Frame`` costs what the copy saves), a context with two
+I/O threads (0.072 vs 0.070 ms bare), ``ipc://`` (5 us less than TCP, but
+the protocol's endpoints are TCP), compiling the certificate with numba
+(0.2 s import and 0.6 s first call from its cache in every process that
+decodes). Plain TCP saves two of the six wake-ups (0.03 ms at load 6,
+0.25 ms on a quiet machine) but is not ZeroMQ: a protocol change. Decoding
+the table lazily would only hide its cost from this benchmark, whose client
+never reads the footholds.
 """
 
 from __future__ import annotations
