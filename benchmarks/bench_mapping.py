@@ -44,7 +44,8 @@ one step.
 
 ``--live`` adds the end-to-end figure of issue 7 (footholds at >= 30 Hz, p99
 <= 50 ms): a service process (``--source pipeline``, which warms its
-pipeline up on synthetic frames before it binds), a sensor process
+pipeline up on synthetic frames before it binds; with
+``--live-realtime-priority N`` under SCHED_FIFO), a sensor process
 streaming the curb recording at its recorded rate once the service answers
 a status request, and this process subscribing. Per newly processed frame
 (distinct ``map_stamp_ns``), latency is the first receive time minus the
@@ -52,7 +53,10 @@ frame's stamp (set by the sensor when it sent the frame, same machine
 clock); sets repeating a stamp (state-triggered and heartbeat
 republications) are counted apart, their age is not a latency. The first
 second after the first set is the documented warm-up (:data:`LIVE_WARMUP_S`),
-left out; nothing else is.
+left out; nothing else is. Each process's CPU share over the scored window
+(``cpu_share`` of ``service``, ``sensor``, ``subscriber``: this process) and
+the load average before and after (``params.live_load_average_1min``) say
+what the three processes spent and how busy the machine was.
 
 Anchor: the issue's budget, 16 ms median and 33 ms p99 per frame (twice the
 paper's 30 Hz); ratios are budget / measured (> 1 meets it).
@@ -224,6 +228,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--live", action="store_true",
                         help="also the three-process live figure (rate, end-to-end latency)")
     parser.add_argument("--live-seconds", type=float, default=8.0)
+    parser.add_argument("--live-realtime-priority", type=int, default=0, metavar="N",
+                        help="run the live service with `footholds map --realtime-priority N` "
+                             "(SCHED_FIFO; needs root or CAP_SYS_NICE); 0: the normal "
+                             "scheduler (default, the headline setup)")
     parser.add_argument("--passes", type=int, default=3,
                         help="runs over each recording in this process (default 3): a frame's "
                              "least total over them tells its own cost from the machine's")
@@ -500,7 +508,7 @@ def _add_live_breakdown(report: BenchReport, case: dict[str, Any],
         for i in np.flatnonzero(late)[:SLOW_FRAMES_KEPT].tolist()]
 
 
-def _live(report: BenchReport, seconds: float) -> None:
+def _live(report: BenchReport, seconds: float, realtime_priority: int = 0) -> None:
     from datasets.builtin import builtin_recording
     from foothold_api.transport import (
         ChannelEndpoints,
@@ -513,7 +521,8 @@ def _live(report: BenchReport, seconds: float) -> None:
     base = f"tcp://127.0.0.1:{free_base_port()}"
     ep = ChannelEndpoints.from_base(base)
     svc = subprocess.Popen([sys.executable, "-m", "mapping_service", "--source", "pipeline",
-                            "--bind", base, "--duration-s", str(seconds + 120)],
+                            "--bind", base, "--duration-s", str(seconds + 120),
+                            "--realtime-priority", str(realtime_priority)],
                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     sensor = None
     got: list[tuple[int, int, float]] = []
@@ -640,5 +649,6 @@ def run(args: argparse.Namespace) -> BenchReport:
             _add_slow_frames(report, case, name, passes)
     report.params["passes_identical"] = identical
     if args.live:
-        _live(report, args.live_seconds)
+        report.params["live_realtime_priority"] = args.live_realtime_priority
+        _live(report, args.live_seconds, args.live_realtime_priority)
     return report

@@ -17,6 +17,7 @@ from __future__ import annotations
 import argparse
 import gc
 import logging
+import os
 import pathlib
 import signal
 import sys
@@ -34,7 +35,8 @@ from mapping_service.record_out import open_set_writer
 from mapping_service.service import MappingService, ServiceConfig
 from mapping_service.truth_source import TruthSource, TruthSourceConfig, terrain_from_spec
 
-__all__ = ["register", "add_map_arguments", "run_map", "CONFIG_SECTIONS", "load_server_keys"]
+__all__ = ["register", "add_map_arguments", "run_map", "CONFIG_SECTIONS", "load_server_keys",
+           "check_realtime_priority", "set_realtime_priority"]
 
 #: Configuration sections of ``footholds config show``.
 CONFIG_SECTIONS: dict[str, type] = {"service": ServiceConfig, "truth_source": TruthSourceConfig,
@@ -62,6 +64,13 @@ def add_map_arguments(p: argparse.ArgumentParser) -> None:
                    help="synthetic frames the pipeline source processes before the sockets "
                         "are bound, so a sensor's first frames do not pay the one-time costs "
                         "of a fresh process; 0 disables (default %(default)s)")
+    p.add_argument("--realtime-priority", type=int, default=0, metavar="N",
+                   help="run the service loop (and its socket I/O thread) under the real-time "
+                        "SCHED_FIFO policy at priority N (1-99; needs root or CAP_SYS_NICE), "
+                        "set after the warm-up; 0 keeps the normal scheduler (default). On "
+                        "a robot's shared CPU this keeps other processes from delaying a "
+                        "frame (the kernel's real-time throttling still leaves them 5 %% of "
+                        "each second)")
     p.add_argument("--record-out", metavar="FILE",
                    help="write every published FootholdSet to FILE (JSON Lines, one set a "
                         "line; or, with --record-format mcap, a new rosbag2/MCAP folder; see "
@@ -122,11 +131,48 @@ def load_server_keys(secret_file: str | None, allow_dir: str | None) -> CurveSer
     return CurveServerKeys(public, secret, allowed)
 
 
+def check_realtime_priority(priority: int) -> None:
+    """Raise :class:`ConfigError` unless ``priority`` is 0 or a SCHED_FIFO priority here."""
+    if isinstance(priority, bool) or not isinstance(priority, int) or priority < 0:
+        raise ConfigError(f"--realtime-priority must be an int >= 0, got {priority!r}")
+    if priority == 0:
+        return
+    if not hasattr(os, "sched_setscheduler"):
+        raise ConfigError("--realtime-priority: SCHED_FIFO is not available on this platform")
+    top = os.sched_get_priority_max(os.SCHED_FIFO)
+    if priority > top:
+        raise ConfigError(f"--realtime-priority must be at most {top}, got {priority}")
+
+
+def set_realtime_priority(priority: int) -> None:
+    """Put the calling thread under SCHED_FIFO at ``priority`` (0: leave the scheduler alone).
+
+    Threads it starts afterwards (ZeroMQ's I/O thread of a new context)
+    inherit the policy.
+
+    Raises
+    ------
+    ConfigError
+        An invalid ``priority`` (:func:`check_realtime_priority`), or no
+        permission to use SCHED_FIFO.
+    """
+    check_realtime_priority(priority)
+    if priority == 0:
+        return
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except PermissionError as exc:
+        raise ConfigError(f"--realtime-priority {priority}: not permitted ({exc}); run as "
+                          f"root or grant CAP_SYS_NICE") from exc
+    log.info("service loop under SCHED_FIFO priority %d", priority)
+
+
 def run_map(args: argparse.Namespace) -> int:
     """Run the service until ``--duration-s`` passes or SIGINT/SIGTERM."""
     cfgs = _load_sections(args.config, {**CONFIG_SECTIONS, "pipeline": PipelineConfig})
     service_cfg, truth_cfg = cfgs["service"], cfgs["truth_source"]
     keys = load_server_keys(args.curve_secret, args.curve_allow)
+    check_realtime_priority(args.realtime_priority)  # before the slow warm-up
     source: TruthSource | PipelineSource
     replay: str | None = None
     if args.source == "pipeline" or args.source.startswith("replay:"):
@@ -151,6 +197,9 @@ def run_map(args: argparse.Namespace) -> int:
     # process: move it out of the collector's reach. A full collection over it took 0.3 s on
     # this 2-core machine (215 k tracked objects with torch imported), 0 ms after the freeze.
     gc.freeze()
+    # After the warm-up (which would otherwise hold a core at real-time priority) and before
+    # the sockets' context starts its I/O thread, which inherits the policy.
+    set_realtime_priority(args.realtime_priority)
     stop = {"flag": False}
 
     def _stop(signum: int, frame: object) -> None:

@@ -350,3 +350,38 @@ def test_map_rejects_a_misspelled_config_section(tmp_path: pathlib.Path) -> None
     out = subprocess.run([PY, "-m", "mapping_service", "--config", str(cfg), "--duration-s", "1"],
                          capture_output=True, text=True, timeout=60, cwd=REPO, env=_env())
     assert out.returncode == 2 and "valid keys" in out.stderr
+
+
+def test_map_realtime_priority_puts_the_loop_under_sched_fifo(tmp_path: pathlib.Path) -> None:
+    s = Service(free_base_port(), "--source", "truth:flat", "--realtime-priority", "3",
+                log_path=tmp_path / "svc.log")
+    try:
+        try:
+            s.status(timeout_s=20.0)
+        except RequestTimeout:
+            # Not permitted here (no root, no CAP_SYS_NICE): a clear error, exit status 2.
+            assert s.proc.wait(10) == 2
+            assert "--realtime-priority 3: not permitted" in s.log_path.read_text()
+            return
+        # The main thread (tid = pid) and the sockets' I/O thread run under SCHED_FIFO 3.
+        fifo = {}
+        for task in pathlib.Path(f"/proc/{s.proc.pid}/task").iterdir():
+            tid = int(task.name)
+            fifo[(task / "comm").read_text().strip()] = (os.sched_getscheduler(tid),
+                                                         os.sched_getparam(tid).sched_priority)
+        assert os.sched_getscheduler(s.proc.pid) == os.SCHED_FIFO
+        assert os.sched_getparam(s.proc.pid).sched_priority == 3
+        io = [v for k, v in fifo.items() if k.startswith("ZMQbg/IO")]
+        assert io and all(v == (os.SCHED_FIFO, 3) for v in io), fifo
+    finally:
+        s.close()
+
+
+@pytest.mark.parametrize("value", ["-1", "100"])
+def test_map_rejects_a_bad_realtime_priority(value: str) -> None:
+    out = subprocess.run([PY, "-m", "mapping_service", "--source", "truth:flat",
+                          "--realtime-priority", value, "--duration-s", "0.1"],
+                         capture_output=True, text=True, timeout=60, cwd=REPO, env=_env())
+    assert out.returncode == 2, out.stdout + out.stderr
+    assert "--realtime-priority must be" in out.stderr
+    assert "serving" not in out.stdout
