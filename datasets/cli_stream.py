@@ -40,7 +40,7 @@ __all__ = ["register", "run_stream", "main"]
 log = logging.getLogger(__name__)
 
 
-_M = TypeVar("_M", RobotState, PointCloudFrame)
+_M = TypeVar("_M", bound=RobotState | PointCloudFrame)
 
 
 def restamp(msg: _M, stamp_ns: int) -> _M:
