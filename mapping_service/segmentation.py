@@ -171,6 +171,24 @@ class RegionConfig:
         ETH's RANSAC refinement).
     max_planes_per_region : int
         Planes extracted from one component at most.
+    lattice_margin_min_holes : int
+        Simplified outlines with at least this many holes are shrunk by the
+        margin in cell units, on the exact half-cell lattice, instead of in
+        the map frame (:func:`_margin_buffer`): the same region up to
+        coordinate rounding (areas within ~3e-12 m^2), and on the outlines
+        where GEOS's map-frame buffer falls back to snap rounding (common
+        on the stairs' largest regions, which have 30-70 holes) about 3x
+        faster. Rounding-level changes of a polygon can still move the
+        footholds whittled from it (on the built-in recordings, with 0
+        here: safe precision unchanged, coverage and foothold-union IoU
+        within 5e-4); with the default 30 the ``footholds eval`` quality
+        metrics of the built-in recordings are unchanged. Beyond rounding,
+        one difference: a strip exactly two margins wide erodes to a line on
+        the lattice, so a piece it joins to a larger part is a part of its
+        own there (dropped when under ``min_area_m2``), where the map-frame
+        rounding may leave a ~1e-16 m wide sliver holding them together. 0
+        puts every outline on the lattice; a number no outline reaches keeps
+        the map-frame buffer everywhere.
     """
 
     margin_m: float = 0.05
@@ -178,9 +196,12 @@ class RegionConfig:
     min_area_m2: float = 0.1
     max_plane_error_m: float = 0.025
     max_planes_per_region: int = 8
+    lattice_margin_min_holes: int = 30
 
     def __post_init__(self) -> None:
         o = "RegionConfig"
+        if self.lattice_margin_min_holes < 0:
+            raise ConfigError(f"{o}.lattice_margin_min_holes must be >= 0")
         check_nonnegative(o, "margin_m", self.margin_m)
         check_range(o, "simplify_tolerance_cells", self.simplify_tolerance_cells, 0.0, 5.0)
         check_nonnegative(o, "min_area_m2", self.min_area_m2)
@@ -1029,6 +1050,82 @@ def _component_outline(
     return geom
 
 
+#: Largest distance (in cells) of a simplified outline vertex from the half-cell lattice
+#: for the lattice buffer of :func:`_margin_buffer` (vertices are cell corners: the
+#: distance is the rounding of index_to_xy, ~1e-14).
+_LATTICE_TOL_CELLS = 1e-6
+
+
+def _margin_buffer(simple: np.ndarray, erode_m: float, geometry: GridGeometry,
+                   min_holes: int = 0) -> np.ndarray:
+    """Mitred inward buffer of simplified outlines by ``erode_m``, computed in cell units.
+
+    Every vertex of a traced and simplified outline is a cell corner (the
+    tracing puts vertices on corners and the simplification only drops
+    vertices), so in the frame ``u = (xy - origin) / res`` (a translation and
+    a positive scaling of the map frame, for any signed-permutation axes) the
+    vertices are exact half-integers once the rounding of
+    :meth:`GridGeometry.index_to_xy` is removed. GEOS buffers that exact input
+    by ``erode_m / res`` with the same mitred joins; mapped back, the result is
+    the map-frame buffer up to coordinate rounding (symmetric difference
+    ~1e-12 m^2, tested). The map-frame buffer of such outlines often hits
+    GEOS's noding-failure fallback (offset edges of rings a whole number of
+    cells apart nearly coincide after rounding; GEOS then buffers again with
+    snap rounding), which on the stairs' largest region costs ~9 ms instead of
+    ~3 ms; on the exact lattice the coincidences are exact (no fallback on the
+    stairs' largest regions, ``footholds bench mapping`` recordings). The
+    rounding differs from the map-frame buffer's, so vertices that the
+    map-frame rounding kept ~1e-14 apart can merge (the polygon's vertex list
+    can be shorter), and a strip exactly two margins wide erodes to a line,
+    not to a sliver of ~1e-16 m that may join two parts. So only outlines
+    with at least ``min_holes`` holes take the lattice path
+    (:attr:`RegionConfig.lattice_margin_min_holes`); the others are buffered
+    in the map frame exactly as before, and so are all of them if a vertex is
+    off the lattice (not expected).
+
+    Parameters
+    ----------
+    simple : (n,) object array of Polygon
+        Simplified outlines in the map frame.
+    erode_m : float
+        Inward distance (m), > 0.
+    geometry : GridGeometry
+        The grid the outlines were traced on.
+    min_holes : int
+        Outlines with fewer holes are buffered in the map frame.
+
+    Returns
+    -------
+    (n,) object array of (Multi)Polygon
+        The shrunk outlines in the map frame.
+    """
+    org = np.asarray(geometry.origin_xy, dtype=np.float64)
+    res = geometry.resolution_m
+    off_lattice = False
+
+    def to_cells(xy: np.ndarray) -> np.ndarray:
+        nonlocal off_lattice
+        u = (xy - org) / res
+        q = np.round(2.0 * u) * 0.5
+        if q.size and np.abs(u - q).max() > _LATTICE_TOL_CELLS:
+            off_lattice = True
+        return q
+
+    out = np.empty(simple.shape, dtype=object)
+    holes = shapely.get_num_interior_rings(simple)
+    many = holes >= min_holes
+    if many.any():
+        lattice = shapely.transform(simple[many], to_cells)
+        if not off_lattice:
+            shrunk = shapely.buffer(lattice, -erode_m / res, join_style="mitre", mitre_limit=2.0)
+            out[many] = shapely.transform(shrunk, lambda u: org + res * u)
+        else:
+            many[:] = False
+    if not many.all():
+        out[~many] = shapely.buffer(simple[~many], -erode_m, join_style="mitre", mitre_limit=2.0)
+    return out
+
+
 def _polygons_of(geom: object) -> list[Polygon]:
     if isinstance(geom, Polygon):
         return [] if geom.is_empty else [geom]
@@ -1683,7 +1780,7 @@ def extract_regions(
         # each (the same operations as one at a time, without the per-call overhead).
         outlines = np.array([q[1] for q in todo], dtype=object)
         simple = shapely.simplify(outlines, tol, preserve_topology=True) if tol > 0 else outlines
-        shrunk = shapely.buffer(simple, -erode, join_style="mitre", mitre_limit=2.0) \
+        shrunk = _margin_buffer(simple, erode, geometry, cfg.lattice_margin_min_holes) \
             if erode > 0 else simple
         min_area = max(cfg.min_area_m2, 1e-12)
         kept = [[part for part in _polygons_of(geom) if part.area >= min_area]
