@@ -96,6 +96,15 @@ decodes). Plain TCP saves two of the six wake-ups (0.03 ms at load 6,
 0.25 ms on a quiet machine) but is not ZeroMQ: a protocol change. Decoding
 the table lazily would only hide its cost from this benchmark, whose client
 never reads the footholds.
+
+The full benchmark after these changes (21:15, load 6.7 -> 7.2, n = 2000):
+round-trip median / p99 ms ``footholds`` 0.474 / 7.53, ``footholds_uncached``
+0.552 / 6.74, ``pickle+zmq`` 0.613 / 6.81, ``pickle+tcp`` 0.467 / 5.57,
+``bytes+zmq`` 0.219 / 5.86; less the run-queue wait, p99 0.917, 1.162,
+1.325, 0.942, 0.397. The p99 target is missed at that load by every method,
+the bare transport included; without the wait ``footholds`` is under 1 ms.
+Above ``bytes+zmq`` at the median: 0.255 ms (``footholds``), 0.333
+(uncached), against 0.40 before (18:44, load 0.7). 1250 Hz sustained.
 """
 
 from __future__ import annotations
