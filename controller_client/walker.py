@@ -183,6 +183,24 @@ class WalkerConfig:
         the PD drove it up at 0.9 m/s and the swing foot, hanging from the
         rising pelvis, fell 10-27 cm behind its spline (docs/walking.md,
         third round).
+        Seventh round (docs/walking.md): with 0.2 s the crouch before a step
+        up (``step_crouch_gain``) was still being reached at the touchdown, the
+        CoM falling at up to 0.2 m/s where the plane through both feet rises,
+        and ``L_y`` about the higher new foot came out 3-4 kg m^2/s below the
+        MPFC's reset prediction: the MPFC then planned a step to its stance
+        foot and the robot stalled at the third riser of the 15 cm x 1 m
+        stairs (all 20 trials of the fifth round's benchmark); with 0.1 s all
+        three risers were climbed on 6/6 seeds (falls later, in the descent),
+        with 0.05 s also 6/6, and with 0.15 s (and the descent settings of
+        ``com_height_blend_down_s``) 7 of 12 seeds fell at the top riser.
+    com_height_blend_down_s : float or None
+        ``com_height_blend_s`` in a stance whose next footstep goes down (by
+        at least the swing's step threshold); None: the same. Measured with
+        ``com_height_blend_s`` 0.1, ``step_down_crouch_gain`` 1 and
+        ``foothold_margin_down_m`` 0.16 (docs/walking.md, seventh round): 0.2
+        s took the 15 cm x 1 m stairs from 3/12 to 14/20 but the 15 cm x 0.5 m
+        stairs from 11/12 to 1/20 (the foot stepping down lands short, its
+        heel on the nosing); 0.15 s 4/10 and 0/10, 0.3 s 1/12.
     step_crouch_gain : float
         While a step up is ahead or was just taken, the CoM-height target is
         lowered by this fraction of the step height (the MPFC keeps H). The
@@ -282,6 +300,7 @@ class WalkerConfig:
     swing_edge_waypoint: str = "down"
     max_step_m: float = 0.0
     com_height_blend_s: float = 0.2
+    com_height_blend_down_s: float | None = None
     step_crouch_gain: float = 0.5
     step_down_crouch_gain: float = 0.0
     mpfc_reset_hold: str = "zoh"
@@ -322,6 +341,8 @@ class WalkerConfig:
         if self.foothold_margin_down_m is not None:
             check_range(o, "foothold_margin_down_m", self.foothold_margin_down_m, 0.0, 0.5)
         check_nonnegative(o, "com_height_blend_s", self.com_height_blend_s)
+        if self.com_height_blend_down_s is not None:
+            check_nonnegative(o, "com_height_blend_down_s", self.com_height_blend_down_s)
         check_range(o, "step_crouch_gain", self.step_crouch_gain, 0.0, 1.0)
         check_range(o, "step_down_crouch_gain", self.step_down_crouch_gain, 0.0, 1.0)
         check_choice(o, "alip_momentum", self.alip_momentum, ("com", "contact", "hybrid"))
@@ -715,6 +736,7 @@ class Walker:
         self._unsettled: list[Touchdown] = []  # touchdowns whose foot is not yet flat
         self._com_gap0 = 0.0
         self._crouch = 0.0
+        self._next_down = False  # the next footstep goes down (set per stance)
         self._prev_stance_z = 0.0
         self.yaw = 0.0
         self.heading = 0.0
@@ -981,7 +1003,8 @@ class Walker:
         thr = self.swing_config.step_height_threshold_m
         rise = max(h_step, h_prev)
         self._crouch = self.config.step_crouch_gain * rise if rise >= thr else 0.0
-        if -h_step >= thr:
+        self._next_down = -h_step >= thr
+        if self._next_down:
             self._crouch = max(self._crouch, self.config.step_down_crouch_gain * -h_step)
         self._com_gap0 = (self.config.com_height_m - self._crouch - self._com_plane_height()
                           if max(abs(h_step), abs(h_prev)) >= thr else 0.0)
@@ -997,6 +1020,8 @@ class Walker:
         switch (a step up or down) is not a step in the CoM-height task's error."""
         h = self.config.com_height_m - self._crouch
         tb = self.config.com_height_blend_s
+        if self._next_down and self.config.com_height_blend_down_s is not None:
+            tb = self.config.com_height_blend_down_s
         if tb <= 0 or self.phase != "single":
             return h
         f = min(1.0, self.ticks_in_phase * self.dt / tb)

@@ -180,7 +180,8 @@ def test_edge_margins_back_of_a_tread_stepped_down_onto(heading: tuple[float, fl
                                  dict(alip_residual_horizon_gain=-0.1),
                                  dict(alip_residual_horizon_gain=2.5),
                                  dict(step_down_crouch_gain=1.5),
-                                 dict(foothold_margin_down_m=-0.1)])
+                                 dict(foothold_margin_down_m=-0.1),
+                                 dict(com_height_blend_down_s=-0.1)])
 def test_config_validation(bad: dict[str, float]) -> None:
     with pytest.raises(ConfigError):
         WalkerConfig(**bad)
@@ -316,3 +317,32 @@ def test_walker_passes_the_residual_to_the_mpfc(ff: float, h: float) -> None:
     assert walker.last_disturbance_nm == pytest.approx(h * 6.4, rel=1e-12)
     expect = raw + ff * (6.4 * (n_profile - k - 1) * dt - h * 6.4 * t_rem)
     assert x0[3] == pytest.approx(expect, rel=1e-12, abs=1e-12)
+
+
+@pytest.mark.parametrize(("down_s", "next_down", "tb"), [
+    (None, True, 0.1), (0.2, True, 0.2), (0.2, False, 0.1), (0.0, True, 0.0)])
+def test_com_height_blend_uses_its_own_time_before_a_step_down(
+        down_s: float | None, next_down: bool, tb: float) -> None:
+    """The CoM-height target ``H - crouch - gap0 (1 + cos(pi min(1, t / tb))) / 2`` in single
+    stance, with ``tb`` = ``com_height_blend_down_s`` when the stance's next footstep goes
+    down and it is set, else ``com_height_blend_s``; ``H - crouch`` in double stance."""
+    sim_biped = pytest.importorskip("sim.biped")
+    from controller_client.mpfc import MPFC, MPFCParams
+    from controller_client.osc import BipedOsc
+    from controller_client.walker import Walker
+
+    model = sim_biped.biped_model()
+    osc = BipedOsc(sim_biped.generate_urdf(model), model.joint_names, model.torque_limits_nm)
+    walker = Walker(osc, MPFC(MPFCParams(mass_kg=model.total_mass_kg)),
+                    footholds=ServiceFootholds(lambda t: None, lambda s: None),
+                    config=WalkerConfig(com_height_blend_s=0.1, com_height_blend_down_s=down_s))
+    walker.phase = "single"
+    walker._crouch, walker._com_gap0, walker._next_down = 0.15, -0.12, next_down
+    for k in (0, 30, 70, 100, 150, 250):
+        walker.ticks_in_phase = k
+        t = k * 1e-3
+        f = 1.0 if tb <= 0 else min(1.0, t / tb)
+        want = 0.85 - 0.15 - (0.0 if tb <= 0 else -0.12 * 0.5 * (1.0 + np.cos(np.pi * f)))
+        assert walker._com_height_reference() == pytest.approx(want, abs=1e-12)
+    walker.phase = "double"
+    assert walker._com_height_reference() == pytest.approx(0.70, abs=1e-12)
