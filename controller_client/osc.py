@@ -808,6 +808,9 @@ class OscReference:
         The CoM-height task's target above the plane when it differs from
         ``com_height_m`` (the ALIP's H, which the CoM acceleration task keeps):
         the walker's blend after a stance switch. None: ``com_height_m``.
+    com_height_weight_scale : float
+        Factor on the CoM-height task's weight (``OscConfig.com_z``) this tick
+        (the walker raises it over steps down, ``WalkerConfig.step_down_com_weight_gain``).
     """
 
     stance_side: str
@@ -828,6 +831,7 @@ class OscReference:
     ds_next_foot: np.ndarray | None = None
     swing_pitch_rad: float | None = None
     com_height_target_m: float | None = None
+    com_height_weight_scale: float = 1.0
 
 
 class BipedOsc:
@@ -918,8 +922,9 @@ class BipedOsc:
         jc = dot(c_dir, jcom)
         h_des = ref.com_height_m if ref.com_height_target_m is None else ref.com_height_target_m
         acc = cfg.com_z.accel1(h_des - y, -yd)
-        tasks.append(TaskTerm("com_z", jc[None, :], np.array([dot(c_dir, acom)]), acc,
-                              cfg.com_z.w))
+        w_com = (cfg.com_z.w if ref.com_height_weight_scale == 1.0
+                 else cfg.com_z.w * ref.com_height_weight_scale)
+        tasks.append(TaskTerm("com_z", jc[None, :], np.array([dot(c_dir, acom)]), acc, w_com))
         if ref.com_xy_target is None and cfg.alip_com_weight > 0 and (
                 not ref.double_stance or ref.ds_next_foot is not None):
             # ALIP horizontal CoM acceleration about the stance point; in double stance

@@ -63,6 +63,7 @@ __all__ = [
     "inset_foothold_by_edge",
     "edge_margins",
     "clip_to_disc",
+    "reach_limited_com_height",
 ]
 
 logger = logging.getLogger(__name__)
@@ -202,6 +203,27 @@ class WalkerConfig:
         above it, reach 0.975 m): measured on the 15 cm x 0.5 m stairs its foot
         was 5-7 cm above its spline at the end of swing and landed heel first,
         toe up 25-42 deg (docs/walking.md, fifth round). 0: off.
+    step_reach_m : float or None
+        When set, the CoM-height target of a single stance is capped so that at
+        the planned touchdown (the MPFC's predicted CoM at the end of the
+        stance) both legs are within this hip-pitch-to-ankle distance: the swing
+        leg to the ankle point over its target, the stance leg to its own ankle
+        (:func:`reach_limited_com_height`; the legs' full length is 0.94 m).
+        Stepping 15 cm down with the CoM on the plane through both feet the
+        swing leg reached its full length 0.25 s into the swing with the sole
+        6-11 cm above the target (docs/walking.md, seventh round). None: off.
+    step_down_com_weight_gain : float
+        Factor on the OSC's CoM-height task weight in a single stance whose next
+        footstep goes down or whose last one went down (by at least the swing's
+        step threshold), and in the double stance after it. The step-down swing
+        (0.5 m of travel, a 15 cm drop after the heel clears the nosing) asks for
+        55-75 m/s^2 of foot acceleration; the QP then raised the stance foot's
+        normal force for the friction the swing leg's yaw reaction needs, and the
+        CoM rose 5-8 cm above its target instead of coming down (docs/walking.md,
+        seventh round). 1: off.
+    step_reach_floor_m : float
+        The lowest CoM-height target the reach cap sets (a leg out of reach
+        horizontally gives no bound of its own).
     ds_alip_task : bool
         In double stance, also ask the OSC for the ALIP CoM acceleration about
         the virtual CoP moving to the new foot (the MPFC's reset model). Off
@@ -284,6 +306,9 @@ class WalkerConfig:
     com_height_blend_s: float = 0.2
     step_crouch_gain: float = 0.5
     step_down_crouch_gain: float = 0.0
+    step_reach_m: float | None = None
+    step_reach_floor_m: float = 0.7
+    step_down_com_weight_gain: float = 1.0
     mpfc_reset_hold: str = "zoh"
     mpfc_stance_width_m: float = 0.33
     mpfc_max_step_length_m: float | None = None
@@ -324,6 +349,10 @@ class WalkerConfig:
         check_nonnegative(o, "com_height_blend_s", self.com_height_blend_s)
         check_range(o, "step_crouch_gain", self.step_crouch_gain, 0.0, 1.0)
         check_range(o, "step_down_crouch_gain", self.step_down_crouch_gain, 0.0, 1.0)
+        if self.step_reach_m is not None:
+            check_range(o, "step_reach_m", self.step_reach_m, 0.3, 2.0)
+        check_positive(o, "step_reach_floor_m", self.step_reach_floor_m)
+        check_range(o, "step_down_com_weight_gain", self.step_down_com_weight_gain, 1.0, 100.0)
         check_choice(o, "alip_momentum", self.alip_momentum, ("com", "contact", "hybrid"))
         check_choice(o, "mpfc_reset_hold", self.mpfc_reset_hold, ("zoh", "foh"))
         if self.mpfc_max_step_length_m is not None:
@@ -618,6 +647,65 @@ def least_inclined_plane(step_s: np.ndarray) -> tuple[float, float]:
     return pz * px / d, pz * py / d
 
 
+def reach_limited_com_height(com_xy: np.ndarray, hip_offsets: np.ndarray, ankles: np.ndarray,
+                             kx: float, ky: float, reach_m: float) -> float:
+    """Largest CoM height above the CoM plane (m) with every leg within ``reach_m``.
+
+    All coordinates are in the stance (yaw) frame relative to the stance contact
+    point; the CoM plane is ``z = k_x x + k_y y + h`` (the OSC's CoM-height
+    task). Leg ``i``'s hip pitch joint sits at ``c + hip_offsets[i]`` with the CoM
+    ``c = (x, y, k_x x + k_y y + h)``; its ankle joint at ``ankles[i]``. The hip
+    above the ankle, ``|hip - ankle| <= reach_m`` is ``h <= a_z + sqrt(reach^2 -
+    dx^2 - dy^2) - o_z - k_x x - k_y y``.
+
+    Parameters
+    ----------
+    com_xy : (2,) array
+        CoM x, y (m) at the instant checked (the planned touchdown).
+    hip_offsets : (k, 3) array
+        Each leg's hip pitch joint minus the CoM (m).
+    ankles : (k, 3) array
+        Each leg's ankle joint at that instant (m).
+    kx, ky : float
+        Slopes of the CoM plane.
+    reach_m : float
+        Hip-pitch-to-ankle distance allowed (m, > 0).
+
+    Returns
+    -------
+    float
+        The bound on ``h``; ``-inf`` when a leg is out of reach horizontally.
+
+    Raises
+    ------
+    ValueError
+        On shapes other than (2,), (k, 3), (k, 3), non-finite input or ``reach_m <= 0``.
+
+    >>> reach_limited_com_height(np.zeros(2), np.array([[0.0, 0.0, 0.03]]),
+    ...                          np.array([[0.3, 0.0, -0.1]]), 0.0, 0.0, 0.5)
+    0.27
+    """
+    c = np.asarray(com_xy, dtype=np.float64)
+    o = np.asarray(hip_offsets, dtype=np.float64)
+    a = np.asarray(ankles, dtype=np.float64)
+    if c.shape != (2,) or o.ndim != 2 or o.shape[1] != 3 or a.shape != o.shape:
+        raise ValueError(f"reach_limited_com_height: shapes (2,), (k, 3), (k, 3) expected, got "
+                         f"{c.shape}, {o.shape}, {a.shape}")
+    if not (np.all(np.isfinite(c)) and np.all(np.isfinite(o)) and np.all(np.isfinite(a))
+            and math.isfinite(kx) and math.isfinite(ky)):
+        raise ValueError("reach_limited_com_height: input must be finite")
+    if not reach_m > 0:
+        raise ValueError(f"reach_limited_com_height: reach_m must be > 0, got {reach_m}")
+    x, y = float(c[0]), float(c[1])
+    best = math.inf
+    for (ox, oy, oz), (ax, ay, az) in zip(o.tolist(), a.tolist(), strict=True):
+        r2 = reach_m * reach_m - (x + ox - ax) ** 2 - (y + oy - ay) ** 2
+        if r2 < 0:
+            return -math.inf
+        best = min(best, az + math.sqrt(r2) - oz - kx * x - ky * y)
+    return best
+
+
 @dataclass
 class Touchdown:
     """A recorded touchdown: time (s), side, foot-frame position (3,) and the MPFC target (3,).
@@ -716,6 +804,11 @@ class Walker:
         self._com_gap0 = 0.0
         self._crouch = 0.0
         self._prev_stance_z = 0.0
+        #: CoM-height bound from the legs' reach at the planned touchdown (``step_reach_m``).
+        self.reach_height_m: float | None = None
+        self._stepping_down = False  # this stance's next step goes down or its last went down
+        self._leg_joints: dict[str, tuple[int, int]] | None = None
+        self._ankle_in_foot: np.ndarray | None = None
         self.yaw = 0.0
         self.heading = 0.0
         self.v_cmd = np.zeros(2)
@@ -939,6 +1032,8 @@ class Walker:
             n_y = yaw_rotation(self.yaw).T @ n
             # the face's slope along the heading, dz/dx = -n_x / n_z; toe down on a descent
             self.swing_pitch = math.atan2(n_y[0], n_y[2])
+        if self.config.step_reach_m is not None:
+            self.reach_height_m = self._reach_height(sol, self.config.step_reach_m)
         edge = None
         h = float(self.target[2] - self.swing_start[2])
         thr = self.swing_config.step_height_threshold_m
@@ -958,6 +1053,46 @@ class Walker:
         self.swing = SwingTrajectory.plan(self.swing_start, self.target,
                                           self.t_ss - self.swing_t0, self.swing_config, edge)
 
+    def _reach_height(self, sol: MPFCSolution, reach_m: float) -> float | None:
+        """:func:`reach_limited_com_height` at the planned touchdown of ``sol``: the CoM
+        where the MPFC predicts it at the end of this stance, the hips where they are
+        now relative to the CoM, the stance ankle where it is, the swing ankle over the
+        target (the foot at ``swing_pitch``); None without a finite prediction."""
+        w = self.osc.wbm
+        if self._leg_joints is None:
+            self._leg_joints = {s: (int(w.model.getJointId(f"{s}_hip_pitch")),
+                                    int(w.model.getJointId(f"{s}_ankle_pitch"))) for s in SIDES}
+        swing = _other(self.stance)
+        omi = w.data.oMi
+        if self._ankle_in_foot is None:  # the ankle joint in the foot frame (rigid)
+            pose = w.frame_pose(self.osc.f_foot[self.stance])
+            ank = np.asarray(omi[self._leg_joints[self.stance][1]].translation)
+            self._ankle_in_foot = pose[:3, :3].T @ (ank - pose[:3, 3])
+        xy = np.asarray(sol.states[0, -1, :2], dtype=np.float64)
+        if not np.all(np.isfinite(xy)):
+            return None
+        r_y = yaw_rotation(self.yaw)
+        com = w.com
+        hips = np.array([r_y.T @ (np.asarray(omi[self._leg_joints[s][0]].translation) - com)
+                         for s in (swing, self.stance)])
+        th = self.swing_pitch or 0.0
+        rot = np.array([[math.cos(th), 0.0, math.sin(th)], [0.0, 1.0, 0.0],
+                        [-math.sin(th), 0.0, math.cos(th)]])
+        if self.target is None:
+            return None
+        swing_ankle = r_y.T @ (self.target - self.stance_foot) + rot @ self._ankle_in_foot
+        stance_ankle = r_y.T @ (np.asarray(omi[self._leg_joints[self.stance][1]].translation)
+                                - self.stance_foot)
+        return reach_limited_com_height(xy, hips, np.array([swing_ankle, stance_ankle]),
+                                        self.kx, self.ky, reach_m)
+
+    def _com_height_goal(self) -> float:
+        """H less the crouch, capped by the legs' reach when ``step_reach_m`` is set."""
+        h = self.config.com_height_m - self._crouch
+        if self.reach_height_m is not None and self.config.step_reach_m is not None:
+            h = min(h, max(self.reach_height_m, self.config.step_reach_floor_m))
+        return h
+
     def _start_single(self, stance: str, t_s: float, elapsed_s: float = 0.0) -> None:
         self.phase = "single"
         self.stance = stance
@@ -969,6 +1104,7 @@ class Walker:
         self.target = None
         self.swing = None
         self.swing_pitch = None
+        self.reach_height_m = None
         self._solve_mpfc(t_s)
         if self.target is None:  # no plan at all: a reference step in place
             self.target = self.swing_start.copy()
@@ -979,11 +1115,12 @@ class Walker:
         h_prev = float(self.stance_foot[2] - self._prev_stance_z)  # > 0: this step went up
         self._prev_stance_z = float(self.stance_foot[2])
         thr = self.swing_config.step_height_threshold_m
+        self._stepping_down = -min(h_step, h_prev) >= thr
         rise = max(h_step, h_prev)
         self._crouch = self.config.step_crouch_gain * rise if rise >= thr else 0.0
         if -h_step >= thr:
             self._crouch = max(self._crouch, self.config.step_down_crouch_gain * -h_step)
-        self._com_gap0 = (self.config.com_height_m - self._crouch - self._com_plane_height()
+        self._com_gap0 = (self._com_height_goal() - self._com_plane_height()
                           if max(abs(h_step), abs(h_prev)) >= thr else 0.0)
 
     def _com_plane_height(self) -> float:
@@ -995,7 +1132,7 @@ class Walker:
         """H, less the gap found at the start of single stance fading over
         ``com_height_blend_s`` (a half-cosine), so a jump of the CoM plane at a stance
         switch (a step up or down) is not a step in the CoM-height task's error."""
-        h = self.config.com_height_m - self._crouch
+        h = self._com_height_goal()
         tb = self.config.com_height_blend_s
         if tb <= 0 or self.phase != "single":
             return h
@@ -1084,6 +1221,8 @@ class Walker:
             stance_side=self.stance, double_stance=self.phase != "single",
             stance_foot=self.stance_foot, com_height_m=self.config.com_height_m,
             com_height_target_m=self._com_height_reference(),
+            com_height_weight_scale=(self.config.step_down_com_weight_gain
+                                     if self._stepping_down else 1.0),
             plane_kx=self.kx, plane_ky=self.ky, yaw_rad=self.yaw, yaw_rate_radps=0.0,
             heading_rad=self.heading, swing_pitch_rad=self.swing_pitch,
             swing=self.swing, swing_time_s=self.ticks_in_phase * self.dt - self.swing_t0,

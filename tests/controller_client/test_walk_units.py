@@ -16,6 +16,7 @@ from controller_client.walker import (
     inset_foothold,
     inset_foothold_by_edge,
     least_inclined_plane,
+    reach_limited_com_height,
 )
 from foothold_api.errors import ConfigError
 from foothold_api.messages import ConvexFoothold, FootholdSet, Header
@@ -180,7 +181,10 @@ def test_edge_margins_back_of_a_tread_stepped_down_onto(heading: tuple[float, fl
                                  dict(alip_residual_horizon_gain=-0.1),
                                  dict(alip_residual_horizon_gain=2.5),
                                  dict(step_down_crouch_gain=1.5),
-                                 dict(foothold_margin_down_m=-0.1)])
+                                 dict(foothold_margin_down_m=-0.1),
+                                 dict(step_reach_m=0.1), dict(step_reach_m=float("nan")),
+                                 dict(step_reach_floor_m=0.0),
+                                 dict(step_down_com_weight_gain=0.5)])
 def test_config_validation(bad: dict[str, float]) -> None:
     with pytest.raises(ConfigError):
         WalkerConfig(**bad)
@@ -316,3 +320,130 @@ def test_walker_passes_the_residual_to_the_mpfc(ff: float, h: float) -> None:
     assert walker.last_disturbance_nm == pytest.approx(h * 6.4, rel=1e-12)
     expect = raw + ff * (6.4 * (n_profile - k - 1) * dt - h * 6.4 * t_rem)
     assert x0[3] == pytest.approx(expect, rel=1e-12, abs=1e-12)
+
+
+def test_reach_limited_com_height_against_brute_force() -> None:
+    """The bound is the largest plane height ``h`` at which every hip (CoM + offset, the CoM
+    on the plane ``z = k_x x + k_y y + h``) is within ``reach`` of its ankle: found by bisection
+    on the distances themselves; at the bound the binding leg is exactly at full reach."""
+    rng = np.random.default_rng(11)
+    for _ in range(200):
+        k = int(rng.integers(1, 4))
+        xy = rng.uniform(-0.2, 0.2, 2)
+        hips = np.column_stack([rng.uniform(-0.08, 0.08, k), rng.uniform(-0.15, 0.15, k),
+                                rng.uniform(0.0, 0.06, k)])
+        ankles = np.column_stack([rng.uniform(-0.4, 0.4, k), rng.uniform(-0.3, 0.3, k),
+                                  rng.uniform(-0.2, 0.1, k)])
+        kx, ky = (float(v) for v in rng.uniform(-0.6, 0.6, 2))
+        reach = float(rng.uniform(0.8, 1.0))
+        got = reach_limited_com_height(xy, hips, ankles, kx, ky, reach)
+
+        plane_z = kx * xy[0] + ky * xy[1]
+        rel = hips - ankles + np.array([xy[0], xy[1], plane_z])
+
+        def dists(h: float, rel: np.ndarray = rel) -> np.ndarray:
+            return np.linalg.norm(rel + np.array([0.0, 0.0, h]), axis=1)  # type: ignore[no-any-return]
+
+        lo, hi = 0.0, 3.0  # every hip is above its ankle on this range
+        assert np.all(dists(lo) <= reach) and np.any(dists(hi) > reach)
+        for _ in range(200):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if np.all(dists(mid) <= reach) else (lo, mid)
+        assert got == pytest.approx(lo, abs=1e-9)
+        assert float(dists(got).max()) == pytest.approx(reach, abs=1e-9)
+
+
+def test_reach_limited_com_height_out_of_reach_and_bad_input() -> None:
+    hips, ankles = np.array([[0.0, 0.1, 0.03]]), np.array([[1.2, 0.1, -0.15]])
+    assert reach_limited_com_height(np.zeros(2), hips, ankles, 0.0, 0.0, 0.94) == -np.inf
+    for args in ((np.zeros(3), hips, ankles), (np.zeros(2), hips[0], ankles[0]),
+                 (np.zeros(2), hips, np.zeros((2, 3))), (np.array([np.nan, 0.0]), hips, ankles)):
+        with pytest.raises(ValueError):
+            reach_limited_com_height(*args, 0.0, 0.0, 0.94)
+    with pytest.raises(ValueError):
+        reach_limited_com_height(np.zeros(2), hips, ankles, 0.0, 0.0, 0.0)
+
+
+def _walker_on_the_biped(config: WalkerConfig) -> tuple[object, object, object]:
+    sim_biped = pytest.importorskip("sim.biped")
+    from controller_client.mpfc import MPFC, MPFCParams
+    from controller_client.osc import BipedOsc
+    from controller_client.robot import RobotSample
+    from controller_client.walker import Walker
+
+    model = sim_biped.biped_model()
+    osc = BipedOsc(sim_biped.generate_urdf(model), model.joint_names, model.torque_limits_nm)
+    walker = Walker(osc, MPFC(MPFCParams(mass_kg=model.total_mass_kg)),
+                    footholds=ServiceFootholds(lambda t: None, lambda s: None), config=config)
+    names = model.joint_names
+    s = RobotSample(time_s=0.0, base_position=np.array([0.0, 0.0, 0.9]),
+                    base_quat_wxyz=np.array([1.0, 0.0, 0.0, 0.0]),
+                    base_linear_velocity=np.array([0.4, 0.0, 0.0]),
+                    base_angular_velocity=np.zeros(3), joint_names=names,
+                    joint_positions=model.nominal_vector(), joint_velocities=np.zeros(len(names)))
+    osc.wbm.set_from_sample(s)
+    return walker, osc, model
+
+
+def test_walker_caps_the_com_height_by_the_legs_reach() -> None:
+    """A step 15 cm down: the walker's bound puts the swing hip (where it sits relative to
+    the CoM now) exactly at ``step_reach_m`` from the ankle over the target (the ankle behind
+    and above the foot frame by the spec's ``foot_offset_x_m`` and ``ankle_height_m``), the
+    CoM where the MPFC plans it at the end of the stance; the CoM-height goal is H capped by
+    it (not below the floor); off by default."""
+    from types import SimpleNamespace
+
+    from controller_client.osc import yaw_rotation
+
+    walker, osc, model = _walker_on_the_biped(WalkerConfig(step_reach_m=0.9))
+    w = osc.wbm  # type: ignore[attr-defined]
+    spec = model.spec  # type: ignore[attr-defined]
+    walker.stance = "left"  # type: ignore[attr-defined]
+    walker.stance_foot = w.frame_pose(osc.f_foot["left"])[:3, 3].copy()  # type: ignore[attr-defined]
+    walker.yaw = 0.0  # type: ignore[attr-defined]
+    walker.target = walker.stance_foot + np.array([0.30, -0.30, -0.15])  # type: ignore[attr-defined]
+    walker.kx, walker.ky = least_inclined_plane(walker.target - walker.stance_foot)  # type: ignore[attr-defined]
+    walker.swing_pitch = 0.0  # type: ignore[attr-defined]
+    states = np.zeros((3, 5, 4))
+    states[0, -1, :2] = (0.08, -0.12)
+    h = walker._reach_height(SimpleNamespace(states=states), 0.9)  # type: ignore[attr-defined]
+    assert walker._ankle_in_foot == pytest.approx(  # type: ignore[attr-defined]
+        [-spec.foot_offset_x_m, 0.0, spec.ankle_height_m], abs=1e-9)
+    com = w.com
+    hip_r = np.asarray(w.data.oMi[w.model.getJointId("right_hip_pitch")].translation) - com
+    c_td = walker.stance_foot + np.array(  # type: ignore[attr-defined]
+        [0.08, -0.12, walker.kx * 0.08 + walker.ky * -0.12 + h])  # type: ignore[attr-defined]
+    ankle = walker.target + yaw_rotation(0.0) @ np.array(  # type: ignore[attr-defined]
+        [-spec.foot_offset_x_m, 0.0, spec.ankle_height_m])
+    assert float(np.linalg.norm(c_td + hip_r - ankle)) == pytest.approx(0.9, abs=1e-9)
+    assert 0.7 < h < 0.85  # the swing leg binds: the CoM comes down for this step
+    walker.reach_height_m = h  # type: ignore[attr-defined]
+    assert walker._com_height_goal() == pytest.approx(h)  # type: ignore[attr-defined]
+    walker.reach_height_m = 0.5  # type: ignore[attr-defined]
+    assert walker._com_height_goal() == pytest.approx(0.7)  # type: ignore[attr-defined]
+    walker.reach_height_m = 2.0  # type: ignore[attr-defined]
+    assert walker._com_height_goal() == pytest.approx(0.85)  # type: ignore[attr-defined]
+    off, _, _ = _walker_on_the_biped(WalkerConfig())
+    off.reach_height_m = 0.5  # type: ignore[attr-defined]
+    assert off._com_height_goal() == 0.85  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("drop", [0.0, 0.15])
+def test_step_down_raises_the_com_height_weight(drop: float) -> None:
+    """A stance started after a step down by ``drop`` is marked as stepping down (not after a
+    level step), and the OSC's CoM-height task weight is ``OscConfig.com_z``'s times
+    ``OscReference.com_height_weight_scale``."""
+    from controller_client.osc import OscReference
+
+    walker, osc, _ = _walker_on_the_biped(WalkerConfig(step_down_com_weight_gain=5.0))
+    foot = osc.wbm.frame_pose(osc.f_foot["left"])[:3, 3]  # type: ignore[attr-defined]
+    walker._prev_stance_z = float(foot[2]) + drop  # type: ignore[attr-defined]
+    walker._start_single("left", 0.0)  # type: ignore[attr-defined]
+    assert walker._stepping_down == (drop > 0)  # type: ignore[attr-defined]
+    base = osc.config.com_z.w  # type: ignore[attr-defined]
+    for scale in (1.0, 5.0):
+        ref = OscReference(stance_side="left", double_stance=False, stance_foot=foot,
+                           com_height_m=0.85, com_height_weight_scale=scale)
+        tasks, _ = osc.tasks_and_contacts(ref)  # type: ignore[attr-defined]
+        com = next(t for t in tasks if t.name == "com_z")
+        assert np.array_equal(com.weight, base * scale)
