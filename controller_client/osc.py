@@ -153,6 +153,11 @@ class OscConfig:
         on the error from the integrated heading command. The authors' code
         uses weight 0.02, Kp 0, Kd 4 (rate only); on this biped heading
         drifted by tens of degrees in 10 s with those, hence the defaults.
+    knee_floor : TaskGains
+        One-sided knee task of ``OscReference.knee_floor_rad``: while a knee is
+        flexed less than the floor it is driven back to it (PD on the joint,
+        the one direction in which a straight leg's hip cannot be moved by the
+        Cartesian tasks: at full extension the leg length's Jacobian is zero).
     com_xy : TaskGains
         Horizontal CoM task, used only while standing before the first step
         (the ALIP leaves the CoM to the footsteps once walking).
@@ -193,6 +198,7 @@ class OscConfig:
         default_factory=lambda: _g((4.0, 4.0, 2.0), (400.0, 400.0, 400.0), (35.0, 35.0, 35.0)))
     swing_toe: TaskGains = field(default_factory=lambda: _g((1.0,), (1500.0,), (70.0,)))
     hip_yaw: TaskGains = field(default_factory=lambda: _g((2.0,), (40.0,), (2.0,)))
+    knee_floor: TaskGains = field(default_factory=lambda: _g((20.0,), (300.0,), (35.0,)))
     com_xy: TaskGains = field(
         default_factory=lambda: _g((10.0, 10.0), (60.0, 60.0), (15.0, 15.0)))
     ds_split_weight: float = 0.01
@@ -209,7 +215,8 @@ class OscConfig:
     def __post_init__(self) -> None:
         o = "OscConfig"
         for name, n in (("com_z", 1), ("pelvis_roll_pitch", 2), ("pelvis_yaw_rate", 1),
-                        ("swing_foot", 3), ("swing_toe", 1), ("hip_yaw", 1), ("com_xy", 2)):
+                        ("swing_foot", 3), ("swing_toe", 1), ("hip_yaw", 1), ("com_xy", 2),
+                        ("knee_floor", 1)):
             g = getattr(self, name)
             if not isinstance(g, TaskGains) or len(g.weight) != n:
                 raise ConfigError(f"{o}.{name}: expected TaskGains with {n} axes")
@@ -808,6 +815,9 @@ class OscReference:
         The CoM-height task's target above the plane when it differs from
         ``com_height_m`` (the ALIP's H, which the CoM acceleration task keeps):
         the walker's blend after a stance switch. None: ``com_height_m``.
+    knee_floor_rad : float or None
+        When set, a knee flexed less than this gets the one-sided
+        ``OscConfig.knee_floor`` task (both legs, every phase). None: off.
     com_height_weight_scale : float
         Factor on the CoM-height task's weight (``OscConfig.com_z``) this tick
         (the walker raises it over steps down, ``WalkerConfig.step_down_com_weight_gain``).
@@ -832,6 +842,7 @@ class OscReference:
     swing_pitch_rad: float | None = None
     com_height_target_m: float | None = None
     com_height_weight_scale: float = 1.0
+    knee_floor_rad: float | None = None
 
 
 class BipedOsc:
@@ -1003,6 +1014,12 @@ class BipedOsc:
             tasks.append(TaskTerm("swing_toe", jang, dot(r_yt, jdv_f[3:])[1:2], acc,
                                   cfg.swing_toe.w))
             tasks.append(self._joint_task(f"{swing_side}_hip_yaw", cfg.hip_yaw, 0.0))
+        if ref.knee_floor_rad is not None:
+            floor = float(ref.knee_floor_rad)
+            for s in _SIDES:
+                name = f"{s}_knee"
+                if self.wbm.q[self.wbm.q_index[self.jidx[name]]] < floor:
+                    tasks.append(self._joint_task(name, cfg.knee_floor, floor))
         return tasks, contacts
 
     def compute(self, sample: RobotSample, ref: OscReference) -> OscResult:

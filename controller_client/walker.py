@@ -221,6 +221,13 @@ class WalkerConfig:
         normal force for the friction the swing leg's yaw reaction needs, and the
         CoM rose 5-8 cm above its target instead of coming down (docs/walking.md,
         seventh round). 1: off.
+    knee_floor_rad : float or None
+        Passed to the OSC (``OscReference.knee_floor_rad``): a knee flexed less
+        than this is driven back to it. A leg that landed straight on a lower
+        tread stayed straight through the double stance and the next single
+        stance (the knee at its 0 limit, the CoM 7-11 cm above its target: at
+        full extension the Cartesian tasks cannot shorten the leg; measured,
+        docs/walking.md, seventh round). None: off.
     step_reach_floor_m : float
         The lowest CoM-height target the reach cap sets (a leg out of reach
         horizontally gives no bound of its own).
@@ -309,6 +316,7 @@ class WalkerConfig:
     step_reach_m: float | None = None
     step_reach_floor_m: float = 0.7
     step_down_com_weight_gain: float = 1.0
+    knee_floor_rad: float | None = None
     mpfc_reset_hold: str = "zoh"
     mpfc_stance_width_m: float = 0.33
     mpfc_max_step_length_m: float | None = None
@@ -353,6 +361,8 @@ class WalkerConfig:
             check_range(o, "step_reach_m", self.step_reach_m, 0.3, 2.0)
         check_positive(o, "step_reach_floor_m", self.step_reach_floor_m)
         check_range(o, "step_down_com_weight_gain", self.step_down_com_weight_gain, 1.0, 100.0)
+        if self.knee_floor_rad is not None:
+            check_range(o, "knee_floor_rad", self.knee_floor_rad, 0.0, 1.5)
         check_choice(o, "alip_momentum", self.alip_momentum, ("com", "contact", "hybrid"))
         check_choice(o, "mpfc_reset_hold", self.mpfc_reset_hold, ("zoh", "foh"))
         if self.mpfc_max_step_length_m is not None:
@@ -1223,6 +1233,7 @@ class Walker:
             com_height_target_m=self._com_height_reference(),
             com_height_weight_scale=(self.config.step_down_com_weight_gain
                                      if self._stepping_down else 1.0),
+            knee_floor_rad=self.config.knee_floor_rad,
             plane_kx=self.kx, plane_ky=self.ky, yaw_rad=self.yaw, yaw_rate_radps=0.0,
             heading_rad=self.heading, swing_pitch_rad=self.swing_pitch,
             swing=self.swing, swing_time_s=self.ticks_in_phase * self.dt - self.swing_t0,

@@ -325,3 +325,39 @@ def test_accel_from_floats_is_the_array_formula() -> None:
                                           g.accel(e, de, ff))
     with pytest.raises(ValueError):
         TaskGains((1.0, 1.0), (1.0, 1.0), (1.0, 1.0)).accel_seq([1.0], [1.0, 2.0])
+
+
+def test_knee_floor_task_only_below_the_floor(biped: tuple) -> None:
+    """``OscReference.knee_floor_rad``: a knee straighter than the floor gets a joint task
+    ``Kp (floor - q) - Kd qd`` (the gains of ``OscConfig.knee_floor``) and the QP flexes it;
+    a knee above the floor, or no floor, adds no task."""
+    model, urdf = biped
+    rng = np.random.default_rng(5)
+    osc = BipedOsc(urdf, model.joint_names, model.torque_limits_nm)
+    s = _standing_sample(model, rng)
+    names = list(model.joint_names)
+    q = np.array(s.joint_positions, dtype=float)
+    v = np.zeros(len(names))
+    q[names.index("left_knee")] = 0.05  # nearly straight stance leg
+    v[names.index("left_knee")] = -0.3  # and still straightening
+    s = RobotSample(time_s=0.0, base_position=s.base_position, base_quat_wxyz=s.base_quat_wxyz,
+                    base_linear_velocity=s.base_linear_velocity,
+                    base_angular_velocity=s.base_angular_velocity, joint_names=names,
+                    joint_positions=q, joint_velocities=v)
+    osc.wbm.set_from_sample(s)
+    foot = osc.wbm.frame_pose(osc.f_foot["left"])[:3, 3]
+    g = osc.config.knee_floor
+    for floor, expect in ((None, []), (0.25, ["left_knee"]), (0.02, [])):
+        ref = OscReference("left", False, foot, 0.85, knee_floor_rad=floor)
+        tasks, contacts = osc.tasks_and_contacts(ref)
+        knee = [t for t in tasks if t.name.endswith("_knee")]
+        assert [t.name for t in knee] == expect
+        if expect:
+            assert knee[0].accel[0] == pytest.approx(g.kp[0] * (0.25 - 0.05) + g.kd[0] * 0.3)
+            i = osc.wbm.v_index[names.index("left_knee")]
+            assert knee[0].jacobian[0, i] == 1.0 and np.count_nonzero(knee[0].jacobian) == 1
+            res = osc.solve_terms(ref, tasks, contacts)
+            base = osc.solve_terms(OscReference("left", False, foot, 0.85),
+                                   *osc.tasks_and_contacts(OscReference("left", False, foot,
+                                                                        0.85)))
+            assert res.status == "ok" and res.qdd[i] > base.qdd[i]

@@ -184,7 +184,7 @@ def test_edge_margins_back_of_a_tread_stepped_down_onto(heading: tuple[float, fl
                                  dict(foothold_margin_down_m=-0.1),
                                  dict(step_reach_m=0.1), dict(step_reach_m=float("nan")),
                                  dict(step_reach_floor_m=0.0),
-                                 dict(step_down_com_weight_gain=0.5)])
+                                 dict(step_down_com_weight_gain=0.5), dict(knee_floor_rad=2.0)])
 def test_config_validation(bad: dict[str, float]) -> None:
     with pytest.raises(ConfigError):
         WalkerConfig(**bad)
