@@ -204,7 +204,9 @@ class WalkerConfig:
         was 5-7 cm above its spline at the end of swing and landed heel first,
         toe up 25-42 deg (docs/walking.md, fifth round). 0: off.
     step_reach_m : float or None
-        When set, the CoM-height target of a single stance is capped so that at
+        When set, the CoM-height target of a single stance next to a step down
+        (its next footstep lower, or its own foot just stepped down, by at least
+        the swing's step threshold) is capped so that at
         the planned touchdown (the MPFC's predicted CoM at the end of the
         stance) both legs are within this hip-pitch-to-ankle distance: the swing
         leg to the ankle point over its target, the stance leg to its own ankle
@@ -222,8 +224,9 @@ class WalkerConfig:
         CoM rose 5-8 cm above its target instead of coming down (docs/walking.md,
         seventh round). 1: off.
     knee_floor_rad : float or None
-        Passed to the OSC (``OscReference.knee_floor_rad``): a knee flexed less
-        than this is driven back to it. A leg that landed straight on a lower
+        Passed to the OSC (``OscReference.knee_floor_rad``) next to a step down
+        (as ``step_reach_m``; also the double stance after such a stance): a
+        knee flexed less than this is driven back to it. A leg that landed straight on a lower
         tread stayed straight through the double stance and the next single
         stance (the knee at its 0 limit, the CoM 7-11 cm above its target: at
         full extension the Cartesian tasks cannot shorten the leg; measured,
@@ -1097,9 +1100,11 @@ class Walker:
                                         self.kx, self.ky, reach_m)
 
     def _com_height_goal(self) -> float:
-        """H less the crouch, capped by the legs' reach when ``step_reach_m`` is set."""
+        """H less the crouch, capped by the legs' reach when ``step_reach_m`` is set and
+        this stance is next to a step down."""
         h = self.config.com_height_m - self._crouch
-        if self.reach_height_m is not None and self.config.step_reach_m is not None:
+        if (self._stepping_down and self.reach_height_m is not None
+                and self.config.step_reach_m is not None):
             h = min(h, max(self.reach_height_m, self.config.step_reach_floor_m))
         return h
 
@@ -1233,7 +1238,7 @@ class Walker:
             com_height_target_m=self._com_height_reference(),
             com_height_weight_scale=(self.config.step_down_com_weight_gain
                                      if self._stepping_down else 1.0),
-            knee_floor_rad=self.config.knee_floor_rad,
+            knee_floor_rad=self.config.knee_floor_rad if self._stepping_down else None,
             plane_kx=self.kx, plane_ky=self.ky, yaw_rad=self.yaw, yaw_rate_radps=0.0,
             heading_rad=self.heading, swing_pitch_rad=self.swing_pitch,
             swing=self.swing, swing_time_s=self.ticks_in_phase * self.dt - self.swing_t0,

@@ -390,7 +390,7 @@ def test_walker_caps_the_com_height_by_the_legs_reach() -> None:
     the CoM now) exactly at ``step_reach_m`` from the ankle over the target (the ankle behind
     and above the foot frame by the spec's ``foot_offset_x_m`` and ``ankle_height_m``), the
     CoM where the MPFC plans it at the end of the stance; the CoM-height goal is H capped by
-    it (not below the floor); off by default."""
+    it (not below the floor) in a stance next to a step down; off by default."""
     from types import SimpleNamespace
 
     from controller_client.osc import yaw_rotation
@@ -418,6 +418,8 @@ def test_walker_caps_the_com_height_by_the_legs_reach() -> None:
     assert float(np.linalg.norm(c_td + hip_r - ankle)) == pytest.approx(0.9, abs=1e-9)
     assert 0.7 < h < 0.85  # the swing leg binds: the CoM comes down for this step
     walker.reach_height_m = h  # type: ignore[attr-defined]
+    assert walker._com_height_goal() == 0.85  # type: ignore[attr-defined]  # a level stance
+    walker._stepping_down = True  # type: ignore[attr-defined]
     assert walker._com_height_goal() == pytest.approx(h)  # type: ignore[attr-defined]
     walker.reach_height_m = 0.5  # type: ignore[attr-defined]
     assert walker._com_height_goal() == pytest.approx(0.7)  # type: ignore[attr-defined]
@@ -425,6 +427,7 @@ def test_walker_caps_the_com_height_by_the_legs_reach() -> None:
     assert walker._com_height_goal() == pytest.approx(0.85)  # type: ignore[attr-defined]
     off, _, _ = _walker_on_the_biped(WalkerConfig())
     off.reach_height_m = 0.5  # type: ignore[attr-defined]
+    off._stepping_down = True  # type: ignore[attr-defined]
     assert off._com_height_goal() == 0.85  # type: ignore[attr-defined]
 
 
