@@ -101,6 +101,31 @@ def test_curb_up_and_down() -> None:
     assert s["touchdowns_off_footholds"] == 0, s
 
 
+@pytest.mark.timeout(400)
+def test_short_stairs_descent_with_the_reach_cap() -> None:
+    """The benchmark's 15 cm x 0.5 m stairs at 0.5 m/s, seed 9 (its descent fell with the
+    default walker: the leading leg at full stretch 10 cm above the lower tread), with the
+    seventh round's settings: reaches 1 m past the course's end, no fall, every touchdown on
+    a true face, and every step down lands within 3 cm of its target height."""
+    from controller_client.cli_walk import course_end_x, terrain_params
+    from sim.terrain import make_terrain
+
+    name, params = terrain_params("stairs_short")
+    goal = course_end_x(make_terrain(name, **params)) + 1.0
+    cfg = WalkerConfig(step_reach_m=0.88, step_down_com_weight_gain=5.0)
+    res = simulate_walk(WalkSetup(terrain="stairs_short", speed_mps=0.5, duration_s=20.0,
+                                  seed=9, goal_x_m=goal, walker=cfg))
+    s = res.summary
+    assert s["reached_goal"], s
+    assert s["touchdowns_off_footholds"] == 0, s
+    tds = res.log.touchdowns
+    # a step down: the target 10 cm or more below where the other foot (the stance) stood
+    downs = [b for a, b in zip(tds, tds[1:], strict=False) if b.target[2] < a.position[2] - 0.1]
+    assert len(downs) == 3  # one per riser
+    high = [round(float(td.position[2] - td.target[2]), 3) for td in downs]
+    assert max(high) < 0.03, high
+
+
 @pytest.mark.timeout(240)
 def test_same_seed_same_trajectory_other_seed_differs() -> None:
     runs = [simulate_walk(WalkSetup(speed_mps=0.3, duration_s=1.5, seed=s)).log
