@@ -213,7 +213,9 @@ class WalkerConfig:
         (:func:`reach_limited_com_height`; the legs' full length is 0.94 m).
         Stepping 15 cm down with the CoM on the plane through both feet the
         swing leg reached its full length 0.25 s into the swing with the sole
-        6-11 cm above the target (docs/walking.md, seventh round). None: off.
+        7-12 cm above its spline (docs/walking.md, seventh round). None: off;
+        recommended 0.88 with ``step_down_com_weight_gain`` 5: over 20 seeds the
+        15 cm x 0.5 m stairs 20/20 (11/20 without), curb 20/20, flat unchanged.
     step_down_com_weight_gain : float
         Factor on the OSC's CoM-height task weight in a single stance whose next
         footstep goes down or whose last one went down (by at least the swing's
@@ -226,11 +228,12 @@ class WalkerConfig:
     knee_floor_rad : float or None
         Passed to the OSC (``OscReference.knee_floor_rad``) next to a step down
         (as ``step_reach_m``; also the double stance after such a stance): a
-        knee flexed less than this is driven back to it. A leg that landed straight on a lower
-        tread stayed straight through the double stance and the next single
+        knee flexed less than this is driven back to it. A leg that landed
+        straight on a lower tread stayed straight through the double stance and the next single
         stance (the knee at its 0 limit, the CoM 7-11 cm above its target: at
         full extension the Cartesian tasks cannot shorten the leg; measured,
-        docs/walking.md, seventh round). None: off.
+        docs/walking.md, seventh round). None: off (0.25 with a 0.9 m reach:
+        16/20 on the 0.5 m stairs, slower walks).
     step_reach_floor_m : float
         The lowest CoM-height target the reach cap sets (a leg out of reach
         horizontally gives no bound of its own).
