@@ -342,7 +342,7 @@ def test_knee_floor_task_only_below_the_floor(biped: tuple) -> None:
     v[names.index("left_knee")] = -0.3  # and still straightening
     s = RobotSample(time_s=0.0, base_position=s.base_position, base_quat_wxyz=s.base_quat_wxyz,
                     base_linear_velocity=s.base_linear_velocity,
-                    base_angular_velocity=s.base_angular_velocity, joint_names=names,
+                    base_angular_velocity=s.base_angular_velocity, joint_names=tuple(names),
                     joint_positions=q, joint_velocities=v)
     osc.wbm.set_from_sample(s)
     foot = osc.wbm.frame_pose(osc.f_foot["left"])[:3, 3]

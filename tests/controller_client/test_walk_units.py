@@ -356,10 +356,11 @@ def test_reach_limited_com_height_against_brute_force() -> None:
 def test_reach_limited_com_height_out_of_reach_and_bad_input() -> None:
     hips, ankles = np.array([[0.0, 0.1, 0.03]]), np.array([[1.2, 0.1, -0.15]])
     assert reach_limited_com_height(np.zeros(2), hips, ankles, 0.0, 0.0, 0.94) == -np.inf
-    for args in ((np.zeros(3), hips, ankles), (np.zeros(2), hips[0], ankles[0]),
-                 (np.zeros(2), hips, np.zeros((2, 3))), (np.array([np.nan, 0.0]), hips, ankles)):
+    for xy, o, a in ((np.zeros(3), hips, ankles), (np.zeros(2), hips[0], ankles[0]),
+                     (np.zeros(2), hips, np.zeros((2, 3))),
+                     (np.array([np.nan, 0.0]), hips, ankles)):
         with pytest.raises(ValueError):
-            reach_limited_com_height(*args, 0.0, 0.0, 0.94)
+            reach_limited_com_height(xy, o, a, 0.0, 0.0, 0.94)
     with pytest.raises(ValueError):
         reach_limited_com_height(np.zeros(2), hips, ankles, 0.0, 0.0, 0.0)
 
