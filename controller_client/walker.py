@@ -202,6 +202,13 @@ class WalkerConfig:
         s took the 15 cm x 1 m stairs from 3/12 to 14/20 but the 15 cm x 0.5 m
         stairs from 11/12 to 1/20 (the foot stepping down lands short, its
         heel on the nosing); 0.15 s 4/10 and 0/10, 0.3 s 1/12.
+    com_height_blend_up_s : float or None
+        ``com_height_blend_s`` in a stance next to a step up (its footstep or
+        its own foot's last step at least the swing's step threshold higher)
+        whose next footstep does not go down; None: the same. It makes the
+        seventh round's fast blend before and after a step up (0.1 s: the 1 m
+        stairs' three risers climbed) without changing the blend next to a
+        step down, where ``step_reach_m`` was tuned with 0.2 s.
     step_crouch_gain : float
         While a step up is ahead or was just taken, the CoM-height target is
         lowered by this fraction of the step height (the MPFC keeps H). The
@@ -232,8 +239,10 @@ class WalkerConfig:
         Stepping 15 cm down with the CoM on the plane through both feet the
         swing leg reached its full length 0.25 s into the swing with the sole
         7-12 cm above its spline (docs/walking.md, seventh round). None: off;
-        recommended 0.88 with ``step_down_com_weight_gain`` 5: over 20 seeds the
-        15 cm x 0.5 m stairs 20/20 (11/20 without), curb 20/20, flat unchanged.
+        default 0.88 with ``step_down_com_weight_gain`` 5: over 20 seeds the
+        15 cm x 0.5 m stairs 20/20 (11/20 without), curb 20/20, flat unchanged;
+        a narrow optimum (0.86 or 0.90 with gain 5: 17/20; 0.88 with gain 4 or
+        6: 16/20, 11/20).
     step_down_com_weight_gain : float
         Factor on the OSC's CoM-height task weight in a single stance whose next
         footstep goes down or whose last one went down (by at least the swing's
@@ -242,7 +251,7 @@ class WalkerConfig:
         55-75 m/s^2 of foot acceleration; the QP then raised the stance foot's
         normal force for the friction the swing leg's yaw reaction needs, and the
         CoM rose 5-8 cm above its target instead of coming down (docs/walking.md,
-        seventh round). 1: off.
+        seventh round). 1: off; default 5 (with ``step_reach_m`` 0.88).
     knee_floor_rad : float or None
         Passed to the OSC (``OscReference.knee_floor_rad``) next to a step down
         (as ``step_reach_m``; also the double stance after such a stance): a
@@ -336,11 +345,13 @@ class WalkerConfig:
     max_step_m: float = 0.0
     com_height_blend_s: float = 0.2
     com_height_blend_down_s: float | None = None
+    com_height_blend_up_s: float | None = None
     step_crouch_gain: float = 0.5
     step_down_crouch_gain: float = 0.0
-    step_reach_m: float | None = None
+    # seventh round (docs/walking.md): 15 cm x 0.5 m stairs 11/20 -> 20/20, flat and curb 20/20
+    step_reach_m: float | None = 0.88
     step_reach_floor_m: float = 0.7
-    step_down_com_weight_gain: float = 1.0
+    step_down_com_weight_gain: float = 5.0
     knee_floor_rad: float | None = None
     mpfc_reset_hold: str = "zoh"
     mpfc_stance_width_m: float = 0.33
@@ -382,6 +393,8 @@ class WalkerConfig:
         check_nonnegative(o, "com_height_blend_s", self.com_height_blend_s)
         if self.com_height_blend_down_s is not None:
             check_nonnegative(o, "com_height_blend_down_s", self.com_height_blend_down_s)
+        if self.com_height_blend_up_s is not None:
+            check_nonnegative(o, "com_height_blend_up_s", self.com_height_blend_up_s)
         check_range(o, "step_crouch_gain", self.step_crouch_gain, 0.0, 1.0)
         check_range(o, "step_down_crouch_gain", self.step_down_crouch_gain, 0.0, 1.0)
         if self.step_reach_m is not None:
@@ -841,6 +854,7 @@ class Walker:
         self._com_gap0 = 0.0
         self._crouch = 0.0
         self._next_down = False  # the next footstep goes down (set per stance)
+        self._next_to_up = False  # this stance's footstep or its own last step goes up
         self._prev_stance_z = 0.0
         #: CoM-height bound from the legs' reach at the planned touchdown (``step_reach_m``).
         self.reach_height_m: float | None = None
@@ -1159,6 +1173,7 @@ class Walker:
         rise = max(h_step, h_prev)
         self._crouch = self.config.step_crouch_gain * rise if rise >= thr else 0.0
         self._next_down = -h_step >= thr
+        self._next_to_up = rise >= thr
         if self._next_down:
             self._crouch = max(self._crouch, self.config.step_down_crouch_gain * -h_step)
         self._com_gap0 = (self._com_height_goal() - self._com_plane_height()
@@ -1177,6 +1192,9 @@ class Walker:
         tb = self.config.com_height_blend_s
         if self._next_down and self.config.com_height_blend_down_s is not None:
             tb = self.config.com_height_blend_down_s
+        elif (self._next_to_up and not self._next_down
+              and self.config.com_height_blend_up_s is not None):
+            tb = self.config.com_height_blend_up_s
         if tb <= 0 or self.phase != "single":
             return h
         f = min(1.0, self.ticks_in_phase * self.dt / tb)

@@ -104,9 +104,10 @@ def test_curb_up_and_down() -> None:
 @pytest.mark.timeout(400)
 def test_short_stairs_descent_with_the_reach_cap() -> None:
     """The benchmark's 15 cm x 0.5 m stairs at 0.5 m/s, seed 9 (its descent fell with the
-    default walker: the leading leg at full stretch 10 cm above the lower tread), with the
-    seventh round's settings: reaches 1 m past the course's end, no fall, every touchdown on
-    a true face, and every step down lands within 3 cm of its target height."""
+    sixth round's walker: the leading leg at full stretch 10 cm above the lower tread), with
+    the seventh round's settings (the defaults since, given explicitly here): reaches 1 m
+    past the course's end, no fall, every touchdown on a true face, and every step down
+    lands within 3 cm of its target height."""
     from controller_client.cli_walk import course_end_x, terrain_params
     from sim.terrain import make_terrain
 

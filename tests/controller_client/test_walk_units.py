@@ -183,6 +183,7 @@ def test_edge_margins_back_of_a_tread_stepped_down_onto(heading: tuple[float, fl
                                  dict(step_down_crouch_gain=1.5),
                                  dict(foothold_margin_down_m=-0.1),
                                  dict(com_height_blend_down_s=-0.1),
+                                 dict(com_height_blend_up_s=-0.1),
                                  dict(step_reach_m=0.1), dict(step_reach_m=float("nan")),
                                  dict(step_reach_floor_m=0.0),
                                  dict(step_down_com_weight_gain=0.5), dict(knee_floor_rad=2.0)])
@@ -323,13 +324,19 @@ def test_walker_passes_the_residual_to_the_mpfc(ff: float, h: float) -> None:
     assert x0[3] == pytest.approx(expect, rel=1e-12, abs=1e-12)
 
 
-@pytest.mark.parametrize(("down_s", "next_down", "tb"), [
-    (None, True, 0.1), (0.2, True, 0.2), (0.2, False, 0.1), (0.0, True, 0.0)])
-def test_com_height_blend_uses_its_own_time_before_a_step_down(
-        down_s: float | None, next_down: bool, tb: float) -> None:
+@pytest.mark.parametrize(("down_s", "up_s", "next_down", "next_to_up", "tb"), [
+    (None, None, True, False, 0.1), (0.2, None, True, False, 0.2),
+    (0.2, None, False, False, 0.1), (0.0, None, True, False, 0.0),
+    (None, 0.05, False, True, 0.05), (None, 0.05, False, False, 0.1),
+    (0.2, 0.05, True, True, 0.2), (None, 0.05, True, True, 0.1)])
+def test_com_height_blend_uses_its_own_time_next_to_a_step(
+        down_s: float | None, up_s: float | None, next_down: bool, next_to_up: bool,
+        tb: float) -> None:
     """The CoM-height target ``H - crouch - gap0 (1 + cos(pi min(1, t / tb))) / 2`` in single
     stance, with ``tb`` = ``com_height_blend_down_s`` when the stance's next footstep goes
-    down and it is set, else ``com_height_blend_s``; ``H - crouch`` in double stance."""
+    down and it is set, else ``com_height_blend_up_s`` when the stance is next to a step up
+    (and not before a step down) and it is set, else ``com_height_blend_s``; ``H - crouch``
+    in double stance."""
     sim_biped = pytest.importorskip("sim.biped")
     from controller_client.mpfc import MPFC, MPFCParams
     from controller_client.osc import BipedOsc
@@ -339,9 +346,11 @@ def test_com_height_blend_uses_its_own_time_before_a_step_down(
     osc = BipedOsc(sim_biped.generate_urdf(model), model.joint_names, model.torque_limits_nm)
     walker = Walker(osc, MPFC(MPFCParams(mass_kg=model.total_mass_kg)),
                     footholds=ServiceFootholds(lambda t: None, lambda s: None),
-                    config=WalkerConfig(com_height_blend_s=0.1, com_height_blend_down_s=down_s))
+                    config=WalkerConfig(com_height_blend_s=0.1, com_height_blend_down_s=down_s,
+                                        com_height_blend_up_s=up_s))
     walker.phase = "single"
     walker._crouch, walker._com_gap0, walker._next_down = 0.15, -0.12, next_down
+    walker._next_to_up = next_to_up
     for k in (0, 30, 70, 100, 150, 250):
         walker.ticks_in_phase = k
         t = k * 1e-3
@@ -421,7 +430,8 @@ def test_walker_caps_the_com_height_by_the_legs_reach() -> None:
     the CoM now) exactly at ``step_reach_m`` from the ankle over the target (the ankle behind
     and above the foot frame by the spec's ``foot_offset_x_m`` and ``ankle_height_m``), the
     CoM where the MPFC plans it at the end of the stance; the CoM-height goal is H capped by
-    it (not below the floor) in a stance next to a step down; off by default."""
+    it (not below the floor) in a stance next to a step down; none with ``step_reach_m``
+    None."""
     from types import SimpleNamespace
 
     from controller_client.osc import yaw_rotation
@@ -456,7 +466,7 @@ def test_walker_caps_the_com_height_by_the_legs_reach() -> None:
     assert walker._com_height_goal() == pytest.approx(0.7)  # type: ignore[attr-defined]
     walker.reach_height_m = 2.0  # type: ignore[attr-defined]
     assert walker._com_height_goal() == pytest.approx(0.85)  # type: ignore[attr-defined]
-    off, _, _ = _walker_on_the_biped(WalkerConfig())
+    off, _, _ = _walker_on_the_biped(WalkerConfig(step_reach_m=None))
     off.reach_height_m = 0.5  # type: ignore[attr-defined]
     off._stepping_down = True  # type: ignore[attr-defined]
     assert off._com_height_goal() == 0.85  # type: ignore[attr-defined]
