@@ -224,7 +224,8 @@ class WalkerConfig:
         55-75 m/s^2 of foot acceleration; the QP then raised the stance foot's
         normal force for the friction the swing leg's yaw reaction needs, and the
         CoM rose 5-8 cm above its target instead of coming down (docs/walking.md,
-        seventh round). 1: off.
+        seventh round). 1: off; with ``step_reach_m`` 0.88 over 20 seeds of the
+        0.5 m stairs 3: 17/20, 4: 16/20, 5: 20/20, 6: 11/20, 8: 3/20.
     knee_floor_rad : float or None
         Passed to the OSC (``OscReference.knee_floor_rad``) next to a step down
         (as ``step_reach_m``; also the double stance after such a stance): a
