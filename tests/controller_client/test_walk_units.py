@@ -276,15 +276,9 @@ def test_walker_passes_the_residual_to_the_mpfc(ff: float, h: float) -> None:
     """With a residual profile of 6.4 N m on every tick: the MPFC gets ``d = h 6.4`` as its
     sagittal disturbance, and ``L_y`` gets ``ff`` times the residual's momentum over the rest
     of the profile minus ``d t_remaining`` (the current stance counted once)."""
-    sim_biped = pytest.importorskip("sim.biped")
-    from controller_client.mpfc import MPFC, MPFCParams
-    from controller_client.osc import BipedOsc
-    from controller_client.robot import RobotSample
-    from controller_client.walker import Walker
-
-    model = sim_biped.biped_model()
-    osc = BipedOsc(sim_biped.generate_urdf(model), model.joint_names, model.torque_limits_nm)
-    mpfc = MPFC(MPFCParams(mass_kg=model.total_mass_kg))
+    walker, _, _ = _walker_on_the_biped(
+        WalkerConfig(alip_residual_gain=ff, alip_residual_horizon_gain=h))
+    mpfc = walker.mpfc  # type: ignore[attr-defined]
     calls: list[tuple[np.ndarray, tuple[float, float]]] = []
 
     class Recording:
@@ -295,16 +289,7 @@ def test_walker_passes_the_residual_to_the_mpfc(ff: float, h: float) -> None:
             calls.append((np.array(x0, dtype=float), kw["disturbance_moment_nm"]))  # type: ignore[arg-type]
             return mpfc.solve(x0, *args, **kw)  # type: ignore[arg-type]
 
-    walker = Walker(osc, mpfc, footholds=ServiceFootholds(lambda t: None, lambda s: None),
-                    config=WalkerConfig(alip_residual_gain=ff, alip_residual_horizon_gain=h))
-    walker.mpfc = Recording()  # type: ignore[assignment]
-    names = model.joint_names
-    s = RobotSample(time_s=0.0, base_position=np.array([0.0, 0.0, 0.9]),
-                    base_quat_wxyz=np.array([1.0, 0.0, 0.0, 0.0]),
-                    base_linear_velocity=np.array([0.4, 0.0, 0.0]),
-                    base_angular_velocity=np.zeros(3), joint_names=names,
-                    joint_positions=model.nominal_vector(), joint_velocities=np.zeros(len(names)))
-    osc.wbm.set_from_sample(s)
+    walker.mpfc = Recording()  # type: ignore[attr-defined]
     assert (walker.residual is None) == (ff == 0 and h == 0)
     dt, k = 1e-3, 100
     n_profile = 0
@@ -405,6 +390,8 @@ def test_reach_limited_com_height_out_of_reach_and_bad_input() -> None:
 
 
 def _walker_on_the_biped(config: WalkerConfig) -> tuple[object, object, object]:
+    """A walker on the project's biped (MPFC, OSC), its model set to the nominal posture
+    moving forward at 0.4 m/s; returns ``(walker, osc, model)``."""
     sim_biped = pytest.importorskip("sim.biped")
     from controller_client.mpfc import MPFC, MPFCParams
     from controller_client.osc import BipedOsc
