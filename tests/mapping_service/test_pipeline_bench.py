@@ -35,10 +35,13 @@ def test_bench_mapping_report_shape() -> None:
     js = rep.to_json()
     assert js["benchmark"] == "mapping" and js["params"]["torch_threads"] == 1
     # Three passes over the same frames give the same footholds; each frame's least total is
-    # at most its first-pass total, and every slow frame listed has a verdict.
+    # at most its first-pass total, and every slow frame listed has a verdict. The least is
+    # taken over the wall time of the whole call (the pipeline's own total plus the call's
+    # overhead, tens of microseconds), ``tot`` is the pipeline's own total: hence the 1 ms.
     assert js["params"]["passes_identical"] == {"curb/cpu": True}
     least = rows[("footholds_least_of_3", "total_latency")]
-    assert least["n"] == 4 and least["max"] <= tot["max"] + 1e-9
+    assert least["n"] == 4 and least["max"] <= tot["max"] + 1.0
+    assert least["median"] <= tot["median"] + 1.0
     assert rows[("footholds_all_passes", "frames")]["value"] == 12
     n_least_over = rows[("footholds_least_of_3", "frames_over_33ms")]["value"]
     assert n_least_over <= rows[("footholds_all_passes", "frames_over_33ms")]["value"] / 3
