@@ -933,9 +933,8 @@ class BipedOsc:
         jc = dot(c_dir, jcom)
         h_des = ref.com_height_m if ref.com_height_target_m is None else ref.com_height_target_m
         acc = cfg.com_z.accel1(h_des - y, -yd)
-        w_com = (cfg.com_z.w if ref.com_height_weight_scale == 1.0
-                 else cfg.com_z.w * ref.com_height_weight_scale)
-        tasks.append(TaskTerm("com_z", jc[None, :], np.array([dot(c_dir, acom)]), acc, w_com))
+        tasks.append(TaskTerm("com_z", jc[None, :], np.array([dot(c_dir, acom)]), acc,
+                              cfg.com_z.w * ref.com_height_weight_scale))
         if ref.com_xy_target is None and cfg.alip_com_weight > 0 and (
                 not ref.double_stance or ref.ds_next_foot is not None):
             # ALIP horizontal CoM acceleration about the stance point; in double stance

@@ -1122,7 +1122,7 @@ class Walker:
             ank = np.asarray(omi[self._leg_joints[self.stance][1]].translation)
             self._ankle_in_foot = pose[:3, :3].T @ (ank - pose[:3, 3])
         xy = np.asarray(sol.states[0, -1, :2], dtype=np.float64)
-        if not np.all(np.isfinite(xy)):
+        if self.target is None or not np.all(np.isfinite(xy)):
             return None
         r_y = yaw_rotation(self.yaw)
         com = w.com
@@ -1131,8 +1131,6 @@ class Walker:
         th = self.swing_pitch or 0.0
         rot = np.array([[math.cos(th), 0.0, math.sin(th)], [0.0, 1.0, 0.0],
                         [-math.sin(th), 0.0, math.cos(th)]])
-        if self.target is None:
-            return None
         swing_ankle = r_y.T @ (self.target - self.stance_foot) + rot @ self._ankle_in_foot
         stance_ankle = r_y.T @ (np.asarray(omi[self._leg_joints[self.stance][1]].translation)
                                 - self.stance_foot)
