@@ -25,42 +25,18 @@ re-validating it through its constructor (0.4 ms per state and cloud).
 from __future__ import annotations
 
 import argparse
-import copy
 import logging
 import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
-from typing import Any, TypeVar
+from typing import Any
 
-from foothold_api.messages import Header, PointCloudFrame, RobotState
+from foothold_api.messages import PointCloudFrame, RobotState, restamp
 from foothold_api.transport import ChannelEndpoints, StateSender
 
 __all__ = ["register", "run_stream", "main"]
 
 log = logging.getLogger(__name__)
-
-
-_M = TypeVar("_M", bound=RobotState | PointCloudFrame)
-
-
-def restamp(msg: _M, stamp_ns: int) -> _M:
-    """``msg`` with its header's stamp replaced (sequence number and frame kept).
-
-    A shallow copy of the already validated message with a new (validated)
-    :class:`Header`: the arrays are shared, not copied or checked again.
-
-    Examples
-    --------
-    >>> import numpy as np
-    >>> f = PointCloudFrame(Header(3, 10, "cam"), np.zeros((2, 3), np.float32), np.eye(4))
-    >>> g = restamp(f, 99)
-    >>> g.header, f.header.stamp_ns, g.points is f.points
-    (Header(seq=3, stamp_ns=99, frame_id='cam'), 10, True)
-    """
-    h = msg.header
-    out = copy.copy(msg)
-    object.__setattr__(out, "header", Header(h.seq, stamp_ns, h.frame_id))
-    return out
 
 
 #: One frame to send: (recorded stamp ns, state or None, cloud).

@@ -22,11 +22,12 @@ True
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Literal
+from typing import Any, ClassVar, Literal, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -46,6 +47,7 @@ __all__ = [
     "MESSAGE_TYPES",
     "StanceSide",
     "RequestKind",
+    "restamp",
 ]
 
 StanceSide = Literal["left", "right"]
@@ -653,3 +655,28 @@ MESSAGE_TYPES: dict[str, type] = {
     "ErrorReply": ErrorReply,
     "Request": Request,
 }
+
+
+_Stamped = TypeVar("_Stamped", bound=RobotState | PointCloudFrame)
+
+
+def restamp(msg: _Stamped, stamp_ns: int) -> _Stamped:
+    """``msg`` with its header's stamp replaced (sequence number and frame kept).
+
+    A shallow copy of the already validated message with a new (validated)
+    :class:`Header`: the arrays are shared, not copied or checked again (a
+    recording replayed on a live clock; ``dataclasses.replace`` would validate
+    the whole message again, ~0.4 ms for a 160x90 cloud).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> f = PointCloudFrame(Header(3, 10, "cam"), np.zeros((2, 3), np.float32), np.eye(4))
+    >>> g = restamp(f, 99)
+    >>> g.header, f.header.stamp_ns, g.points is f.points
+    (Header(seq=3, stamp_ns=99, frame_id='cam'), 10, True)
+    """
+    h = msg.header
+    out = copy.copy(msg)
+    object.__setattr__(out, "header", Header(h.seq, int(stamp_ns), h.frame_id))
+    return out

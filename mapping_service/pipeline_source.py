@@ -36,7 +36,6 @@ Examples
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import math
 import time
@@ -48,7 +47,7 @@ import numpy as np
 
 from foothold_api.config import check_positive
 from foothold_api.errors import ConfigError, FootholdsError
-from foothold_api.messages import ConvexFoothold, Header, PointCloudFrame, RobotState
+from foothold_api.messages import ConvexFoothold, Header, PointCloudFrame, RobotState, restamp
 from foothold_api.transport import StateSender
 from mapping_service.pipeline import MappingPipeline, PipelineConfig
 from mapping_service.service import MappingService, SourceUpdate
@@ -373,13 +372,9 @@ def warm_up_frame(*, stamp_ns: int = 0, rows: int = 90, cols: int = 160,
 
 def restamped(cloud: PointCloudFrame, state: RobotState | None, stamp_ns: int
               ) -> tuple[PointCloudFrame, RobotState | None]:
-    """The frame and state with their stamps replaced (a recording replayed on a live clock)."""
-    h = cloud.header
-    c = dataclasses.replace(cloud, header=Header(h.seq, int(stamp_ns), h.frame_id))
-    if state is None:
-        return c, None
-    sh = state.header
-    return c, dataclasses.replace(state, header=Header(sh.seq, int(stamp_ns), sh.frame_id))
+    """The frame and state with their stamps replaced (a recording replayed on a live clock;
+    :func:`foothold_api.messages.restamp`)."""
+    return restamp(cloud, stamp_ns), (None if state is None else restamp(state, stamp_ns))
 
 
 def replay_into_service(
