@@ -898,9 +898,9 @@ def _states_generic(prob: MPFCProblem) -> tuple[np.ndarray, np.ndarray]:
         X0[n] = Phi @ c0
         if dist:
             assert prob.Ed is not None
-            # The constant disturbance as a fixed input: x_{k+1} = Ad x_k + Bd u_k + Ed.
-            for k in range(1, K):
-                X0[n, k] += np.sum(Phi[:k], axis=0) @ prob.Ed[n]
+            # The constant disturbance as a fixed input: x_{k+1} = Ad x_k + Bd u_k + Ed,
+            # so knot k gains sum_{j<k} Phi_j Ed.
+            X0[n, 1:] += np.cumsum(Phi[:K - 1] @ prob.Ed[n], axis=0)
         Gx[n] = Phi @ T
         Gx[n, :, :, n * (K - 1):(n + 1) * (K - 1)] += Gam
         if n < N - 1:
